@@ -26,6 +26,10 @@ Dataset statistics (mean/std/min/max of state and action) live beside the data i
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
+
 # Shared 7-class phase vocabulary. It mirrors the paper's union of per-task phases
 # (None, Pick, Handover, Place, Transport, Insert, Push): the single-arm Meta-World tasks have
 # no hand-over, whose slot is taken by an explicit "reach" (approach before contact).
@@ -55,3 +59,37 @@ STATISTICS_FILE = "dataset_statistics.json"
 def image_key(camera: str) -> str:
     """``'corner'`` -> ``'image_corner'`` (the key under ``steps/observation``)."""
     return IMAGE_KEY_PREFIX + camera
+
+
+@dataclasses.dataclass
+class Episode:
+    """One trajectory in memory, before it is written as RLDS (generator and ingest output).
+
+    Labels are all None for an unlabelled episode, or all set (with ``label_mask`` saying
+    which steps carry labels).
+    """
+
+    episode_id: str
+    task: str
+    instruction: str
+    images: dict[str, np.ndarray]          # camera -> uint8 [T, H, W, 3]
+    state: np.ndarray                      # float32 [T, S]
+    action: np.ndarray                     # float32 [T, A]
+    reward: np.ndarray                     # float32 [T]
+    seed: int = 0
+    failure_type: str = "none"
+    action_repeat: int = 1
+    success: bool = False
+    phase: np.ndarray | None = None        # int32 [T], indices into PHASES
+    failure: np.ndarray | None = None      # int32 [T] in {0, 1}
+    completion: np.ndarray | None = None   # int32 [T] in {0, 1}
+    label_mask: np.ndarray | None = None   # bool [T]
+    timestamps: np.ndarray | None = None   # float64 [T] seconds since the episode start
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.action.shape[0])
+
+    @property
+    def labelled(self) -> bool:
+        return self.phase is not None
