@@ -1,0 +1,329 @@
+"""Offline evaluation metrics of the monitor (paper "Metrics" / "Offline Evaluation"), in NumPy.
+
+Input: per-timestep predictions of whole episodes, in time order (the monitor's final-readout
+prediction at every step, computed causally over that step's window). ``compute_report``
+returns the paper's metrics plus the segmental MS-TCN metrics and failure-detection timing:
+
+  phase_accuracy         % of labelled steps whose predicted phase is right (pooled over episodes)
+  phase_macro_recall     mean per-class recall over the classes present in the labelled truth
+  completion_ap, failure_ap   average precision as sklearn defines it (pooled labelled steps)
+  spurious_switch_rate   % of adjacent labelled pairs with an unchanged TRUE phase whose
+                         PREDICTED phase changes (pooled over episodes)
+  edit_score             MS-TCN normalised segmental Levenshtein score, mean over episodes
+  f1@10, f1@25, f1@50    MS-TCN segmental F1: tp/fp/fn summed over episodes, then F1
+  failure_detection_delay   mean steps from onset to detection over detected failure episodes
+  failure_detection_recall  % of failure episodes detected at or after onset
+  false_alarms_per_nominal_episode   threshold up-crossings of p_fail per nominal episode
+                                     (a count, not a percent)
+
+Rates are percent (0-100); delays are steps. A metric with nothing to average (no positive
+label for an AP, no failure episode, ...) is NaN and logged as a warning.
+
+Conventions (documented choices):
+- Only steps with ``label_mask`` True carry ground truth. Segmental metrics (edit, F1) run on
+  the sequence of labelled steps of an episode (unlabelled steps dropped). Every phase,
+  "none" included, forms segments (``background_phases`` can exclude some, as MS-TCN does).
+- Segments are half-open [start, end). (MS-TCN's reference code ends an episode's last
+  segment at T-1 instead of T, an off-by-one we do not copy.)
+- A failure episode is one with at least one labelled step with true_fail = 1; its onset is
+  the first such step. It is detected at the first step t >= onset with p_fail[t] >= threshold
+  (an alarm already raised at the onset gives delay 0); none -> missed.
+- A false alarm is a rising edge of (p_fail >= threshold) in a nominal episode, over all of
+  its steps: the first step counts if it is already above the threshold.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+F1_THRESHOLDS = (0.10, 0.25, 0.50)
+
+
+@dataclasses.dataclass
+class EpisodePredictions:
+    """Per-step ground truth and monitor predictions of one episode, all [T] in time order."""
+
+    true_phase: np.ndarray   # int [T]
+    pred_phase: np.ndarray   # int [T]
+    p_fail: np.ndarray       # float [T] in [0, 1]
+    true_fail: np.ndarray    # {0, 1} [T]
+    p_comp: np.ndarray       # float [T] in [0, 1]
+    true_comp: np.ndarray    # {0, 1} [T]
+    label_mask: np.ndarray   # bool [T]
+    is_nominal: bool         # a nominal run (no failure); its alarms are false alarms
+    episode_id: str = ""
+
+    def __post_init__(self):
+        where = f"episode {self.episode_id!r}" if self.episode_id else "episode"
+        arrays = {}
+        for name in ("true_phase", "pred_phase", "p_fail", "true_fail", "p_comp", "true_comp",
+                     "label_mask"):
+            value = np.asarray(getattr(self, name))
+            if value.ndim != 1:
+                raise ValueError(f"{where}: {name} must be 1-D [T], got shape {value.shape}")
+            arrays[name] = value
+        lengths = {name: len(value) for name, value in arrays.items()}
+        if len(set(lengths.values())) != 1:
+            raise ValueError(f"{where}: fields have different lengths {lengths}")
+        if arrays["label_mask"].dtype != np.bool_:
+            raise ValueError(f"{where}: label_mask must be bool, got {arrays['label_mask'].dtype}")
+        for name in ("true_phase", "pred_phase"):
+            if not np.issubdtype(arrays[name].dtype, np.integer):
+                raise ValueError(f"{where}: {name} must be integer, got {arrays[name].dtype}")
+        for name in ("p_fail", "p_comp"):
+            value = arrays[name].astype(np.float64)
+            if not (np.all(np.isfinite(value)) and np.all((value >= 0) & (value <= 1))):
+                raise ValueError(f"{where}: {name} must be finite probabilities in [0, 1]")
+            arrays[name] = value
+        labelled = arrays["label_mask"]
+        for name in ("true_fail", "true_comp"):
+            if not np.isin(arrays[name][labelled], (0, 1)).all():
+                raise ValueError(f"{where}: {name} must be 0 or 1 at labelled steps")
+            arrays[name] = arrays[name].astype(np.int64)
+        for name, value in arrays.items():
+            setattr(self, name, value)
+        self.is_nominal = bool(self.is_nominal)
+        if self.is_nominal and np.any(self.true_fail[labelled] == 1):
+            raise ValueError(f"{where}: is_nominal but true_fail is 1 at a labelled step")
+
+
+def as_episode(episode: EpisodePredictions | Mapping[str, Any]) -> EpisodePredictions:
+    """Accepts an ``EpisodePredictions`` or a mapping with its field names."""
+    if isinstance(episode, EpisodePredictions):
+        return episode
+    names = {field.name for field in dataclasses.fields(EpisodePredictions)}
+    unknown = set(episode) - names
+    if unknown:
+        raise ValueError(f"episode: unknown fields {sorted(unknown)}; expected {sorted(names)}")
+    return EpisodePredictions(**episode)
+
+
+# ----------------------------------------------------------------------------- ranking
+
+
+def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
+    """sklearn's average_precision_score: sum_n (R_n - R_{n-1}) P_n, as a fraction.
+
+    The thresholds are the distinct scores in decreasing order; equal scores form ONE
+    threshold (ties are not broken by order). NaN if there is no positive label.
+    scores: [N] float, labels: [N] {0, 1}.
+    """
+    scores = np.asarray(scores, np.float64).ravel()
+    labels = np.asarray(labels).ravel()
+    if scores.shape != labels.shape:
+        raise ValueError(f"average_precision: scores {scores.shape} vs labels {labels.shape}")
+    if not np.any(labels == 1):
+        return float("nan")
+    order = np.argsort(-scores, kind="stable")
+    scores, labels = scores[order], (labels[order] == 1)
+    last_of_each_score = np.r_[np.nonzero(np.diff(scores))[0], scores.size - 1]
+    true_positives = np.cumsum(labels)[last_of_each_score]
+    predicted_positives = last_of_each_score + 1
+    precision = true_positives / predicted_positives
+    recall = true_positives / true_positives[-1]
+    return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+
+
+# ----------------------------------------------------------------------------- segments
+
+
+def segments(labels: Sequence[int], background: Iterable[int] = ()) -> list[tuple[int, int, int]]:
+    """Maximal runs of equal labels as (label, start, end), end exclusive; background dropped."""
+    labels = np.asarray(labels)
+    if labels.size == 0:
+        return []
+    boundaries = np.r_[0, np.nonzero(np.diff(labels))[0] + 1, labels.size]
+    background = set(background)
+    return [(int(labels[start]), int(start), int(end))
+            for start, end in zip(boundaries[:-1], boundaries[1:])
+            if int(labels[start]) not in background]
+
+
+def levenshtein(first: Sequence[int], second: Sequence[int]) -> int:
+    """Edit distance (insert / delete / substitute, each cost 1) between two label sequences."""
+    previous = list(range(len(second) + 1))
+    for i, item in enumerate(first, start=1):
+        current = [i]
+        for j, other in enumerate(second, start=1):
+            current.append(min(previous[j] + 1, current[j - 1] + 1,
+                               previous[j - 1] + (item != other)))
+        previous = current
+    return previous[-1]
+
+
+def edit_score(pred: Sequence[int], true: Sequence[int], background: Iterable[int] = ()) -> float:
+    """MS-TCN edit score as a fraction: 1 - lev(P, Y) / max(|P|, |Y|) over segment labels.
+
+    1.0 when both have no segments.
+    """
+    background = tuple(background)
+    pred_labels = [label for label, _, _ in segments(pred, background)]
+    true_labels = [label for label, _, _ in segments(true, background)]
+    longest = max(len(pred_labels), len(true_labels))
+    return 1.0 if longest == 0 else 1.0 - levenshtein(pred_labels, true_labels) / longest
+
+
+def segment_f1_counts(
+    pred: Sequence[int], true: Sequence[int], iou_threshold: float, background: Iterable[int] = ()
+) -> tuple[int, int, int]:
+    """MS-TCN segmental matching: (tp, fp, fn) at an IoU threshold.
+
+    Each predicted segment, in order, takes the true segment of the same label with the
+    highest IoU (first on ties); it is a tp if that IoU >= threshold and that true segment is
+    not already matched, else a fp. Unmatched true segments are fn.
+    """
+    background = tuple(background)
+    pred_segments, true_segments = segments(pred, background), segments(true, background)
+    matched = np.zeros(len(true_segments), bool)
+    true_positives = false_positives = 0
+    for label, start, end in pred_segments:
+        ious = np.array([
+            max(0, min(end, t_end) - max(start, t_start)) / (max(end, t_end) - min(start, t_start))
+            if t_label == label else 0.0
+            for t_label, t_start, t_end in true_segments
+        ])
+        best = int(np.argmax(ious)) if ious.size else -1
+        if best >= 0 and ious[best] >= iou_threshold and not matched[best]:
+            true_positives += 1
+            matched[best] = True
+        else:
+            false_positives += 1
+    return true_positives, false_positives, int(len(true_segments) - matched.sum())
+
+
+def f1_from_counts(true_positives: int, false_positives: int, false_negatives: int) -> float:
+    """F1 = 2PR / (P + R) as a fraction; 0 where undefined."""
+    precision = true_positives / max(true_positives + false_positives, 1)
+    recall = true_positives / max(true_positives + false_negatives, 1)
+    return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+
+
+# ----------------------------------------------------------------------------- temporal
+
+
+def spurious_switch_counts(
+    true_phase: np.ndarray, pred_phase: np.ndarray, label_mask: np.ndarray
+) -> tuple[int, int]:
+    """(switches, pairs): pairs = adjacent steps, both labelled, with unchanged true phase;
+    switches = those pairs where the predicted phase changes."""
+    true_phase, pred_phase = np.asarray(true_phase), np.asarray(pred_phase)
+    label_mask = np.asarray(label_mask, bool)
+    pairs = label_mask[1:] & label_mask[:-1] & (true_phase[1:] == true_phase[:-1])
+    switches = pairs & (pred_phase[1:] != pred_phase[:-1])
+    return int(switches.sum()), int(pairs.sum())
+
+
+def alarm_onsets(p_fail: np.ndarray, threshold: float) -> np.ndarray:
+    """Indices where (p_fail >= threshold) rises: t with above[t] and (t == 0 or not above[t-1])."""
+    above = np.asarray(p_fail) >= threshold
+    return np.nonzero(above & ~np.r_[False, above[:-1]])[0]
+
+
+def failure_onset(true_fail: np.ndarray, label_mask: np.ndarray) -> int | None:
+    """First labelled step with true_fail == 1, or None for an episode without failure."""
+    hits = np.nonzero((np.asarray(true_fail) == 1) & np.asarray(label_mask, bool))[0]
+    return int(hits[0]) if hits.size else None
+
+
+def detection_delay(p_fail: np.ndarray, onset: int, threshold: float) -> int | None:
+    """Steps from ``onset`` to the first t >= onset with p_fail[t] >= threshold; None if missed."""
+    hits = np.nonzero(np.asarray(p_fail)[onset:] >= threshold)[0]
+    return int(hits[0]) if hits.size else None
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _ratio(numerator: float, denominator: float, name: str) -> float:
+    """numerator / denominator, or NaN (with a warning) when there is nothing to average."""
+    if denominator == 0:
+        logging.warning("metrics: %s is undefined (nothing to average); reporting NaN", name)
+        return float("nan")
+    return float(numerator) / float(denominator)
+
+
+def _percent(numerator: float, denominator: float, name: str) -> float:
+    return 100.0 * _ratio(numerator, denominator, name)
+
+
+def compute_report(
+    episodes: Sequence[EpisodePredictions | Mapping[str, Any]],
+    threshold: float = 0.5,
+    background_phases: Iterable[int] = (),
+) -> dict[str, float]:
+    """All offline metrics over ``episodes`` (see the module docstring for the definitions).
+
+    Returns a dict with phase_accuracy, phase_macro_recall, completion_ap, failure_ap,
+    spurious_switch_rate, edit_score, f1@10, f1@25, f1@50 (percent),
+    failure_detection_delay (steps), failure_detection_recall (percent),
+    false_alarms_per_nominal_episode (count per episode), and the counts num_episodes,
+    num_labelled_steps, num_failure_episodes, num_nominal_episodes.
+    """
+    episodes = [as_episode(episode) for episode in episodes]
+    if not episodes:
+        raise ValueError("compute_report: no episodes")
+    if not 0.0 <= threshold <= 1.0:
+        raise ValueError(f"compute_report: threshold must be in [0, 1], got {threshold}")
+    background_phases = tuple(background_phases)
+
+    def pooled(name):
+        return np.concatenate([getattr(e, name)[e.label_mask] for e in episodes])
+
+    true_phase, pred_phase = pooled("true_phase"), pooled("pred_phase")
+    report: dict[str, float] = {
+        "num_episodes": len(episodes),
+        "num_labelled_steps": int(true_phase.size),
+        "phase_accuracy": _percent(np.sum(true_phase == pred_phase), true_phase.size,
+                                   "phase_accuracy"),
+    }
+    present = np.unique(true_phase)
+    report["phase_macro_recall"] = (
+        100.0 * float(np.mean([np.mean(pred_phase[true_phase == c] == c) for c in present]))
+        if present.size else _percent(0, 0, "phase_macro_recall"))
+    for name, score_key, label_key in (("completion_ap", "p_comp", "true_comp"),
+                                       ("failure_ap", "p_fail", "true_fail")):
+        value = average_precision(pooled(score_key), pooled(label_key))
+        if np.isnan(value):
+            logging.warning("metrics: %s is undefined (no positive label); reporting NaN", name)
+        report[name] = 100.0 * value
+
+    switch_counts = np.array([spurious_switch_counts(e.true_phase, e.pred_phase, e.label_mask)
+                              for e in episodes]).sum(0)
+    report["spurious_switch_rate"] = _percent(switch_counts[0], switch_counts[1],
+                                              "spurious_switch_rate")
+
+    segmented = [(e.pred_phase[e.label_mask], e.true_phase[e.label_mask])
+                 for e in episodes if e.label_mask.any()]
+    report["edit_score"] = (
+        100.0 * float(np.mean([edit_score(p, t, background_phases) for p, t in segmented]))
+        if segmented else _percent(0, 0, "edit_score"))
+    for iou in F1_THRESHOLDS:
+        counts = np.zeros(3, np.int64)
+        for pred, true in segmented:
+            counts += segment_f1_counts(pred, true, iou, background_phases)
+        report[f"f1@{round(iou * 100)}"] = 100.0 * f1_from_counts(*counts)
+
+    delays, num_failure_episodes = [], 0
+    for episode in episodes:
+        onset = failure_onset(episode.true_fail, episode.label_mask)
+        if onset is None:
+            continue
+        num_failure_episodes += 1
+        delay = detection_delay(episode.p_fail, onset, threshold)
+        if delay is not None:
+            delays.append(delay)
+    report["num_failure_episodes"] = num_failure_episodes
+    report["failure_detection_recall"] = _percent(len(delays), num_failure_episodes,
+                                                  "failure_detection_recall")
+    report["failure_detection_delay"] = _ratio(sum(delays), len(delays),
+                                               "failure_detection_delay")
+    nominal = [e for e in episodes if e.is_nominal]
+    report["num_nominal_episodes"] = len(nominal)
+    alarms = sum(len(alarm_onsets(e.p_fail, threshold)) for e in nominal)
+    report["false_alarms_per_nominal_episode"] = _ratio(alarms, len(nominal),
+                                                        "false_alarms_per_nominal_episode")
+    return report
