@@ -1,0 +1,106 @@
+"""Converts a local Hugging Face Qwen3-VL checkpoint to an rmjax orbax checkpoint, and back.
+
+HF -> rmjax (writes ``OUT/params/`` (orbax), ``OUT/config.json`` and the tokenizer files):
+
+  python -m launch.convert_hf --hf_dir /ckpt/Qwen3-VL-4B-Instruct --out /ckpt/rmjax_4b \
+      [--dtype bfloat16] [--mesh data=1,fsdp=-1,tensor=1]
+
+rmjax -> HF (safetensors + config.json that ``transformers`` loads, tokenizer files copied):
+
+  python -m launch.convert_hf --to_hf --ckpt_dir /ckpt/rmjax_4b --out /ckpt/hf_export \
+      [--dtype bfloat16] [--max_shard_bytes 2147483648]
+
+Tensors stream one at a time (a tqdm bar per direction); with ``--mesh`` each is placed
+straight into its sharded ``jax.Array`` under the default logical rules.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import shutil
+
+from absl import app, flags, logging
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("hf_dir", None, "HF checkpoint directory to convert (HF -> rmjax).")
+flags.DEFINE_string("ckpt_dir", None, "rmjax checkpoint directory to export (with --to_hf).")
+flags.DEFINE_string("out", None, "Output directory.", required=True)
+flags.DEFINE_string("dtype", None, "Cast every param to this dtype (default: keep the saved dtype).")
+flags.DEFINE_string("mesh", None, "Mesh to place params on, e.g. 'data=1,fsdp=-1,tensor=1' "
+                    "(default: the first device).")
+flags.DEFINE_bool("to_hf", False, "Export an rmjax checkpoint (--ckpt_dir) to HF safetensors.")
+flags.DEFINE_integer("max_shard_bytes", None, "Largest safetensors file written by --to_hf.")
+
+
+def parse_mesh(spec: str | None):
+    """``'data=1,fsdp=-1,tensor=1'`` -> a ``rmjax.sharding.make_mesh`` mesh (None for None/'')."""
+    from rmjax import sharding
+
+    if not spec:
+        return None
+    shape = {}
+    for part in spec.split(","):
+        name, sep, size = part.partition("=")
+        if not sep or not size.strip().lstrip("-").isdigit():
+            raise ValueError(f"--mesh entry {part!r} is not axis=size (in {spec!r})")
+        shape[name.strip()] = int(size)
+    return sharding.make_mesh(shape)
+
+
+def copy_side_files(src, dst) -> list[str]:
+    """Copies tokenizer / processor / generation files from ``src`` to ``dst``."""
+    from rmjax import convert
+
+    src, dst = pathlib.Path(src), pathlib.Path(dst)
+    copied = []
+    for name in convert.SIDE_FILES:
+        if (src / name).is_file():
+            dst.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src / name, dst / name)
+            copied.append(name)
+    return copied
+
+
+def hf_to_rmjax(hf_dir, out, *, dtype=None, mesh_spec=None) -> pathlib.Path:
+    """HF directory -> ``out/params`` (orbax) + ``out/config.json`` + tokenizer files."""
+    from rmjax import convert
+
+    logging.info("reading %s", hf_dir)
+    config, params = convert.load_hf_qwen3_vl(hf_dir, dtype=dtype, mesh=parse_mesh(mesh_spec))
+    logging.info("writing orbax checkpoint to %s", out)
+    convert.save_params(out, params, config)
+    copied = copy_side_files(hf_dir, out)
+    logging.info("copied %s", copied or "no tokenizer/processor files")
+    return pathlib.Path(out)
+
+
+def rmjax_to_hf(ckpt_dir, out, *, dtype=None, mesh_spec=None, max_shard_bytes=None) -> pathlib.Path:
+    """``ckpt_dir`` (written by :func:`hf_to_rmjax`) -> HF safetensors + config.json."""
+    from rmjax import convert
+
+    logging.info("restoring %s", ckpt_dir)
+    config, params = convert.load_params(ckpt_dir, mesh=parse_mesh(mesh_spec))
+    kwargs = {} if max_shard_bytes is None else {"max_shard_bytes": max_shard_bytes}
+    convert.save_hf_qwen3_vl(config, params, out, dtype=dtype, **kwargs)
+    copied = copy_side_files(ckpt_dir, out)
+    logging.info("copied %s", copied or "no tokenizer/processor files")
+    return pathlib.Path(out)
+
+
+def main(argv) -> None:
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    if FLAGS.to_hf:
+        if not FLAGS.ckpt_dir:
+            raise app.UsageError("--to_hf needs --ckpt_dir (the rmjax checkpoint to export)")
+        rmjax_to_hf(FLAGS.ckpt_dir, FLAGS.out, dtype=FLAGS.dtype, mesh_spec=FLAGS.mesh,
+                    max_shard_bytes=FLAGS.max_shard_bytes)
+    else:
+        if not FLAGS.hf_dir:
+            raise app.UsageError("--hf_dir is required (or --to_hf with --ckpt_dir)")
+        hf_to_rmjax(FLAGS.hf_dir, FLAGS.out, dtype=FLAGS.dtype, mesh_spec=FLAGS.mesh)
+    logging.info("done: %s", FLAGS.out)
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,206 @@
+"""The Qwen3-VL text decoder in Flax linen (params under ``params['language_model']``).
+
+Token embedding with image-token replacement (and optional per-token-id embedding
+overrides), pre-norm decoder layers with GQA attention (q/k RMSNorm over head_dim, then
+interleaved multimodal RoPE), SwiGLU MLP, deepstack injection after the first layers, and a
+final RMSNorm. Attention is causal plus a key padding mask through
+``jax.nn.dot_product_attention``.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Mapping
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rmjax.lora import Dense, LoRAConfig
+from rmjax.models.qwen3_vl.config import Qwen3VLTextConfig
+from rmjax.models.qwen3_vl.vision import apply_rotary
+
+
+def rms_norm(name: str, eps: float, dtype, param_dtype) -> nn.RMSNorm:
+    """RMSNorm computed in fp32, scale with logical axis ``norm``."""
+    return nn.RMSNorm(
+        epsilon=eps,
+        dtype=dtype,
+        param_dtype=param_dtype,
+        use_fast_variance=False,
+        scale_init=nn.with_logical_partitioning(nn.initializers.ones_init(), ("norm",)),
+        name=name,
+    )
+
+
+def mrope_axis_of_frequency(mrope_section: tuple[int, int, int], num_frequencies: int) -> np.ndarray:
+    """Which position row (0=t, 1=h, 2=w) drives each rotary frequency (interleaved MRoPE).
+
+    Frequency ``j`` uses h when ``j % 3 == 1 and j < 3 * sections[1]``, w when
+    ``j % 3 == 2 and j < 3 * sections[2]``, else t: THWTHW... with a TTTT tail.
+    """
+    axis = np.zeros(num_frequencies, np.int32)
+    for row, offset in ((1, 1), (2, 2)):
+        axis[offset:3 * mrope_section[row]:3] = row
+    return axis
+
+
+def text_rotary(position_ids: jax.Array, config: Qwen3VLTextConfig) -> tuple[jax.Array, jax.Array]:
+    """``position_ids [3, B, L]`` -> fp32 ``(cos, sin) [B, L, head_dim]``."""
+    half = config.head_dim // 2
+    inv_freq = 1.0 / config.rope_theta ** (np.arange(0, config.head_dim, 2, dtype=np.float32) / config.head_dim)
+    axis = mrope_axis_of_frequency(config.mrope_section, half)
+    positions = jnp.take(position_ids.astype(jnp.float32), jnp.asarray(axis), axis=0)  # [half, B, L]
+    angles = jnp.moveaxis(positions, 0, -1) * jnp.asarray(inv_freq.astype(np.float32))
+    angles = jnp.concatenate([angles, angles], axis=-1)
+    return jnp.cos(angles), jnp.sin(angles)
+
+
+class TextAttention(nn.Module):
+    """GQA self-attention. ``x [B, L, D]`` -> ``[B, L, D]``."""
+
+    config: Qwen3VLTextConfig
+    dtype: Any
+    param_dtype: Any
+    lora: LoRAConfig | None
+
+    @nn.compact
+    def __call__(self, x, cos, sin, mask):
+        cfg = self.config
+        dense = functools.partial(Dense, use_bias=False, lora=self.lora, dtype=self.dtype,
+                                  param_dtype=self.param_dtype)
+        b, length, _ = x.shape
+        hd = cfg.head_dim
+        query = dense(cfg.num_attention_heads * hd, ("embed", "heads"), name="q_proj")(x)
+        key = dense(cfg.num_key_value_heads * hd, ("embed", "kv_heads"), name="k_proj")(x)
+        value = dense(cfg.num_key_value_heads * hd, ("embed", "kv_heads"), name="v_proj")(x)
+        query = query.reshape(b, length, cfg.num_attention_heads, hd)
+        key = key.reshape(b, length, cfg.num_key_value_heads, hd)
+        value = value.reshape(b, length, cfg.num_key_value_heads, hd)
+        query = rms_norm("q_norm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(query)
+        key = rms_norm("k_norm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(key)
+        cos, sin = cos[:, :, None, :], sin[:, :, None, :]
+        query, key = apply_rotary(query, cos, sin), apply_rotary(key, cos, sin)
+        query = nn.with_logical_constraint(query, ("act_batch", "act_length", "act_heads", None))
+        key = nn.with_logical_constraint(key, ("act_batch", "act_length", "act_kv_heads", None))
+        value = nn.with_logical_constraint(value, ("act_batch", "act_length", "act_kv_heads", None))
+        out = jax.nn.dot_product_attention(query, key, value, mask=mask)
+        out = out.reshape(b, length, cfg.num_attention_heads * hd)
+        return dense(cfg.hidden_size, ("heads", "embed"), name="o_proj")(out)
+
+
+class TextMLP(nn.Module):
+    """SwiGLU: ``down(silu(gate(x)) * up(x))``."""
+
+    config: Qwen3VLTextConfig
+    dtype: Any
+    param_dtype: Any
+    lora: LoRAConfig | None
+
+    @nn.compact
+    def __call__(self, x):
+        cfg = self.config
+        dense = functools.partial(Dense, use_bias=False, lora=self.lora, dtype=self.dtype,
+                                  param_dtype=self.param_dtype)
+        gate = dense(cfg.intermediate_size, ("embed", "mlp"), name="gate_proj")(x)
+        up = dense(cfg.intermediate_size, ("embed", "mlp"), name="up_proj")(x)
+        hidden = nn.with_logical_constraint(jax.nn.silu(gate) * up, ("act_batch", "act_length", "act_mlp"))
+        return dense(cfg.hidden_size, ("mlp", "embed"), name="down_proj")(hidden)
+
+
+class DecoderLayer(nn.Module):
+    config: Qwen3VLTextConfig
+    dtype: Any
+    param_dtype: Any
+    lora: LoRAConfig | None
+
+    @nn.compact
+    def __call__(self, x, cos, sin, mask):
+        cfg = self.config
+        kwargs = dict(config=cfg, dtype=self.dtype, param_dtype=self.param_dtype, lora=self.lora)
+        normed = rms_norm("input_layernorm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(x)
+        x = x + TextAttention(**kwargs, name="self_attn")(normed, cos, sin, mask)
+        normed = rms_norm("post_attention_layernorm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(x)
+        x = x + TextMLP(**kwargs, name="mlp")(normed)
+        return nn.with_logical_constraint(x, ("act_batch", "act_length", "act_embed"))
+
+
+def attention_mask_4d(attention_mask: jax.Array | None, batch: int, length: int) -> jax.Array:
+    """Causal AND key-padding mask ``[B, 1, L, L]`` bool from ``attention_mask [B, L]`` (1 = token)."""
+    causal = jnp.tril(jnp.ones((length, length), bool))[None, None]
+    if attention_mask is None:
+        return jnp.broadcast_to(causal, (batch, 1, length, length))
+    return causal & attention_mask.astype(bool)[:, None, None, :]
+
+
+class Qwen3TextModel(nn.Module):
+    """The decoder; ``attend`` gives tied-embedding logits."""
+
+    config: Qwen3VLTextConfig
+    dtype: str = "float32"
+    param_dtype: str = "float32"
+    remat: bool = False
+    lora: LoRAConfig | None = None
+
+    def setup(self):
+        cfg = self.config
+        dtype, param_dtype = jnp.dtype(self.dtype), jnp.dtype(self.param_dtype)
+        self.embed_tokens = nn.Embed(
+            cfg.vocab_size, cfg.hidden_size, dtype=dtype, param_dtype=param_dtype,
+            embedding_init=nn.with_logical_partitioning(nn.initializers.normal(0.02), ("vocab", "embed")),
+        )
+        layer_cls = nn.remat(DecoderLayer) if self.remat else DecoderLayer
+        self.layers = [layer_cls(cfg, dtype, param_dtype, self.lora) for _ in range(cfg.num_hidden_layers)]
+        self.norm = rms_norm(None, cfg.rms_norm_eps, dtype, param_dtype)
+
+    def __call__(
+        self,
+        input_ids: jax.Array,
+        position_ids: jax.Array,
+        attention_mask: jax.Array | None = None,
+        visual_mask: jax.Array | None = None,
+        visual_embeds: jax.Array | None = None,
+        deepstack_embeds: tuple[jax.Array, ...] = (),
+        token_embedding_overrides: Mapping[int, jax.Array] | None = None,
+    ) -> jax.Array:
+        """Runs the decoder.
+
+        Args:
+          input_ids: ``[B, L]`` int.
+          position_ids: ``[3, B, L]`` (t, h, w) MRoPE positions.
+          attention_mask: ``[B, L]`` 1 for tokens, 0 for padding (None: no padding).
+          visual_mask: ``[B, L]`` bool, True at image-token positions.
+          visual_embeds: ``[T_img, D]`` image embeddings in sequence order (row-major over B, L).
+          deepstack_embeds: tuple of ``[T_img, D]``; entry k is added at visual positions after
+            decoder layer k.
+          token_embedding_overrides: ``{token_id: [D] row}`` replacing the embedding-table row
+            of that id (e.g. a learned readout-token embedding).
+
+        Returns:
+          ``[B, L, D]`` final hidden states after the last RMSNorm.
+        """
+        batch, length = input_ids.shape
+        dtype = jnp.dtype(self.dtype)
+        x = self.embed_tokens(input_ids)
+        for token_id, row in (token_embedding_overrides or {}).items():
+            x = jnp.where((input_ids == int(token_id))[..., None], row.astype(dtype), x)
+        gather = None
+        if visual_embeds is not None:
+            flat_mask = visual_mask.reshape(-1)
+            source = jnp.clip(jnp.cumsum(flat_mask) - 1, 0, visual_embeds.shape[0] - 1)
+            gather = lambda table: jnp.take(table.astype(dtype), source, axis=0).reshape(batch, length, -1)  # noqa: E731
+            x = jnp.where(visual_mask[..., None], gather(visual_embeds), x)
+        x = nn.with_logical_constraint(x.astype(dtype), ("act_batch", "act_length", "act_embed"))
+        cos, sin = text_rotary(position_ids, self.config)
+        mask = attention_mask_4d(attention_mask, batch, length)
+        for index, layer in enumerate(self.layers):
+            x = layer(x, cos, sin, mask)
+            if gather is not None and index < len(deepstack_embeds):
+                x = x + jnp.where(visual_mask[..., None], gather(deepstack_embeds[index]), 0).astype(dtype)
+        return self.norm(x)
+
+    def attend(self, hidden: jax.Array) -> jax.Array:
+        """Tied LM head: ``hidden [B, L, D] @ embed_tokens.T`` -> ``[B, L, V]``."""
+        return self.embed_tokens.attend(hidden)
