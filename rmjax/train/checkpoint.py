@@ -1,0 +1,306 @@
+"""Checkpoints that survive being killed: orbax ``CheckpointManager`` with resume and fallback.
+
+Layout under a run's ``workdir``::
+
+    checkpoints/<step>/state/   TrainState (params, opt_state, step, rng), sharded arrays
+    checkpoints/<step>/data/    data-iterator position, JSON
+    checkpoints_corrupt/<step>  a latest checkpoint that failed to restore, moved aside
+    best/<step>/params/         params of the best evaluation so far (``save_best``), only one
+    best/<step>/metrics         the evaluation metrics that made it best (orbax metadata)
+
+* Saves are asynchronous (``save`` returns once the arrays are copied off the devices; the
+  write finishes in the background) every ``save_every`` steps, keeping the last ``keep``.
+  An interrupted write stays in an orbax tmp directory, is never listed as a step and is
+  removed when the next run opens the directory.
+* ``restore_latest`` restores the newest step into an abstract, sharded target (each host
+  reads only its shards). A step whose files are damaged raises during restore: it is moved
+  to ``checkpoints_corrupt/`` with a warning and the previous step is tried. A target whose
+  shapes differ from the checkpoint's is a config error and raises instead (never discards).
+  Detected: missing or truncated files (tested). Not detected: flipped bytes inside an
+  intact file (orbax/tensorstore keep no checksums of the array data).
+* Preemption: single-process, a SIGTERM handler sets a flag that ``should_stop`` reports, the
+  loop then saves (``force=True``), waits and exits 0. Multi-process, ``should_stop`` asks
+  orbax's ``reached_preemption`` (JAX's preemption sync service, which owns SIGTERM there), so
+  every host stops at the same step.
+* Best tracking (stage 2): a second manager under ``best/`` with ``max_to_keep=1`` and orbax's
+  ``best_fn`` on the stored metrics; ``save_best`` writes only when the metric improves on the
+  best stored so far (read back from disk on resume), so it costs one params write per record.
+  Only params are kept there: the best checkpoint is for export/evaluation, resume uses
+  ``checkpoints/``.
+
+No pickle anywhere: orbax StandardSave/StandardRestore (arrays) and JSON.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import threading
+import time
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from rmjax.sharding import path_str
+from rmjax.train.state import TrainState
+
+STATE_ITEM = "state"
+DATA_ITEM = "data"
+PARAMS_ITEM = "params"
+
+
+class Checkpointer:
+    """Save / resume / best-tracking for one run directory.
+
+    Args:
+      workdir: the run directory (local path or a path orbax understands, e.g. gs://).
+      save_every: save period in steps (``save`` with ``force=False`` skips other steps).
+      keep: number of regular checkpoints kept (older ones deleted).
+      async_save: write in the background (default True).
+      best_metric: name of an evaluation metric to track in ``best/`` (None: no tracking).
+      best_mode: ``"max"`` or ``"min"``: which direction of ``best_metric`` is better.
+      handle_sigterm: install the single-process SIGTERM handler (default True).
+    """
+
+    def __init__(
+        self,
+        workdir: str,
+        *,
+        save_every: int,
+        keep: int = 3,
+        async_save: bool = True,
+        best_metric: str | None = None,
+        best_mode: str = "max",
+        handle_sigterm: bool = True,
+    ):
+        if save_every <= 0 or keep <= 0:
+            raise ValueError(f"save_every={save_every} and keep={keep} must be positive")
+        if best_mode not in ("max", "min"):
+            raise ValueError(f"best_mode must be 'max' or 'min', got {best_mode!r}")
+        self.save_every = save_every
+        self.directory = os.path.join(workdir, "checkpoints")
+        self.corrupt_directory = os.path.join(workdir, "checkpoints_corrupt")
+        self._manager = ocp.CheckpointManager(
+            self.directory,
+            item_handlers={
+                STATE_ITEM: ocp.StandardCheckpointHandler(),
+                DATA_ITEM: ocp.JsonCheckpointHandler(),
+            },
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=keep,
+                enable_async_checkpointing=async_save,
+                cleanup_tmp_directories=True,  # writes interrupted by a kill
+            ),
+        )
+        self.best_metric = best_metric
+        self.best_mode = best_mode
+        self._best_manager = None
+        if best_metric is not None:
+            self._best_manager = ocp.CheckpointManager(
+                os.path.join(workdir, "best"),
+                item_handlers={PARAMS_ITEM: ocp.StandardCheckpointHandler()},
+                options=ocp.CheckpointManagerOptions(
+                    max_to_keep=1,
+                    best_fn=lambda metrics: float(metrics[best_metric]),
+                    best_mode=best_mode,
+                    keep_checkpoints_without_metrics=False,
+                    enable_async_checkpointing=async_save,
+                ),
+            )
+        self._best = self._stored_best() if self._best_manager is not None else None
+        self._stop_requested = False
+        self._previous_sigterm_handler = None
+        in_main_thread = threading.current_thread() is threading.main_thread()
+        if handle_sigterm and jax.process_count() == 1 and in_main_thread:
+            self._previous_sigterm_handler = signal.signal(signal.SIGTERM, self._on_sigterm)
+
+    # -- preemption ---------------------------------------------------------------------------
+
+    def _on_sigterm(self, signum, frame):
+        del frame
+        logging.warning("received signal %d: saving a checkpoint and stopping", signum)
+        self._stop_requested = True
+
+    def should_stop(self, step: int) -> bool:
+        """True when the run was asked to stop (SIGTERM / preemption); same on every host."""
+        if jax.process_count() > 1:
+            return self._manager.reached_preemption(step)
+        return self._stop_requested
+
+    # -- regular checkpoints ------------------------------------------------------------------
+
+    def save(
+        self, step: int, state: TrainState, data_state: dict[str, Any], *, force: bool = False
+    ) -> bool:
+        """Saves ``state`` and the JSON ``data_state`` at ``step`` if due (or ``force``).
+
+        Returns whether a save started. Safe to call every step.
+        """
+        # The period is decided here, not by orbax (whose policy also saves the first step).
+        if not (force or step % self.save_every == 0) or step in self._manager.all_steps():
+            return False
+        saved = self._manager.save(
+            step,
+            args=ocp.args.Composite(
+                **{
+                    STATE_ITEM: ocp.args.StandardSave(state),
+                    DATA_ITEM: ocp.args.JsonSave(dict(data_state)),
+                }
+            ),
+            force=True,
+        )
+        if saved:
+            logging.info("checkpoint: saving step %d to %s", step, self.directory)
+        return saved
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def restore_latest(self, target: TrainState) -> tuple[TrainState, dict[str, Any]] | None:
+        """Restores the newest readable checkpoint, or returns None when there is none.
+
+        Args:
+          target: the abstract state (``state.abstract_train_state``: ShapeDtypeStructs with
+            shardings), so every host reads only its shards.
+        Returns:
+          ``(state, data_state)`` or None.
+        """
+        self._manager.wait_until_finished()
+        for step in sorted(self._manager.all_steps(), reverse=True):
+            self._check_shapes(step, target)
+            try:
+                restored = self._manager.restore(
+                    step,
+                    args=ocp.args.Composite(
+                        **{
+                            STATE_ITEM: ocp.args.StandardRestore(target),
+                            DATA_ITEM: ocp.args.JsonRestore(),
+                        }
+                    ),
+                )
+            except Exception as error:  # noqa: BLE001 - any read failure means a damaged step
+                logging.warning(
+                    "checkpoint step %d in %s could not be restored (%s: %s); moving it to %s "
+                    "and falling back to the previous checkpoint",
+                    step, self.directory, type(error).__name__, str(error)[:300], self.corrupt_directory,
+                )
+                self._move_aside(step)
+                continue
+            logging.info("checkpoint: resumed from step %d in %s", step, self.directory)
+            return restored[STATE_ITEM], dict(restored[DATA_ITEM])
+        return None
+
+    def _check_shapes(self, step: int, target: TrainState) -> None:
+        """Raises ValueError when the stored tree does not fit ``target`` (a config change)."""
+        try:
+            metadata = self._manager.item_metadata(step)[STATE_ITEM]
+            stored = {path: tuple(leaf.shape) for path, leaf in _flatten_with_paths(metadata)}
+        except Exception:  # noqa: BLE001 - unreadable metadata is a damaged step: restore reports it
+            return
+        expected = {path: tuple(leaf.shape) for path, leaf in _flatten_with_paths(target)}
+        if stored == expected:
+            return
+        differences = [
+            f"{path}: checkpoint {stored.get(path, 'absent')} "
+            f"vs this config {expected.get(path, 'absent')}"
+            for path in sorted(set(stored) | set(expected))
+            if stored.get(path) != expected.get(path)
+        ]
+        raise ValueError(
+            f"checkpoint {self.directory}/{step} does not fit the model/optimizer of this config "
+            f"(changed config? use a new workdir): " + "; ".join(differences[:8])
+        )
+
+    def _move_aside(self, step: int) -> None:
+        if jax.process_index() == 0:
+            os.makedirs(self.corrupt_directory, exist_ok=True)
+            destination = os.path.join(self.corrupt_directory, f"{step}-{int(time.time())}")
+            shutil.move(os.path.join(self.directory, str(step)), destination)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices(f"rmjax_checkpoint_move_aside_{step}")
+        self._manager.reload()
+
+    # -- best checkpoint ----------------------------------------------------------------------
+
+    def best_value(self) -> float | None:
+        """The tracked metric of the best checkpoint so far (None when there is none)."""
+        if self._best_manager is None:
+            raise ValueError("Checkpointer was built without best_metric")
+        return self._best
+
+    def _stored_best(self) -> float | None:
+        best_step = self._best_manager.best_step()
+        if best_step is None:
+            return None
+        return float(self._best_manager.metrics(best_step)[self.best_metric])
+
+    def save_best(self, step: int, params, metrics: dict[str, Any]) -> bool:
+        """Keeps ``params`` under ``best/`` if ``metrics[best_metric]`` beats the best so far."""
+        if self._best_manager is None:
+            raise ValueError("Checkpointer was built without best_metric")
+        if self.best_metric not in metrics:
+            raise KeyError(f"save_best: metrics have no {self.best_metric!r} (got {sorted(metrics)})")
+        value = float(np.asarray(metrics[self.best_metric]))
+        if not np.isfinite(value):
+            logging.warning(
+                "save_best: %s=%s at step %d is not finite; skipped", self.best_metric, value, step
+            )
+            return False
+        if self._best is not None:
+            improved = value > self._best if self.best_mode == "max" else value < self._best
+            if not improved:
+                return False
+        if step in self._best_manager.all_steps():
+            return False
+        logging.info("checkpoint: new best %s=%.6g at step %d", self.best_metric, value, step)
+        saved = self._best_manager.save(
+            step,
+            args=ocp.args.Composite(**{PARAMS_ITEM: ocp.args.StandardSave(params)}),
+            metrics={name: float(np.asarray(v)) for name, v in metrics.items()},
+            force=True,
+        )
+        if saved:
+            self._best = value
+        return saved
+
+    def restore_best(self, params_target) -> tuple[int, Any] | None:
+        """``(step, params)`` of the best checkpoint, restored into ``params_target``."""
+        if self._best_manager is None:
+            raise ValueError("Checkpointer was built without best_metric")
+        self._best_manager.wait_until_finished()
+        best_step = self._best_manager.best_step()
+        if best_step is None:
+            return None
+        restored = self._best_manager.restore(
+            best_step,
+            args=ocp.args.Composite(**{PARAMS_ITEM: ocp.args.StandardRestore(params_target)}),
+        )
+        return best_step, restored[PARAMS_ITEM]
+
+    # -- lifetime -----------------------------------------------------------------------------
+
+    def wait_until_finished(self) -> None:
+        """Blocks until background writes are committed (call before exiting)."""
+        self._manager.wait_until_finished()
+        if self._best_manager is not None:
+            self._best_manager.wait_until_finished()
+
+    def close(self) -> None:
+        """Finishes pending writes and restores the previous SIGTERM handler."""
+        if self._previous_sigterm_handler is not None:
+            signal.signal(signal.SIGTERM, self._previous_sigterm_handler)
+            self._previous_sigterm_handler = None
+        self._manager.close()
+        if self._best_manager is not None:
+            self._best_manager.close()
+
+
+def _flatten_with_paths(tree) -> list[tuple[str, Any]]:
+    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return [(path_str(path), leaf) for path, leaf in leaves]
