@@ -1,0 +1,119 @@
+"""Input-pipeline throughput: Temporal SFT windows/s, pre-training examples/s, generation steps/s.
+
+Reference, measured in the same process: the raw decode rate of plain tfds
+(``builder.as_dataset`` decoding every frame of every episode), in frames/s. Each pipeline is
+reported in examples/s and as decoded frames/s relative to that reference (a ratio near 1
+means the pipeline costs about what decoding its frames costs).
+
+  OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python benchmarks/input_pipeline.py \
+      [--dataset DIR --cameras a,b,c] [--image-size 128] [--batches 20] [--generation-episodes 2]
+
+Without ``--dataset`` it writes a synthetic dataset (3 cameras, 128 px, 8 x 60 steps) to a
+temporary directory. Generation steps/s comes from
+``data_pipelines.metaworld.generate.generate_corpus(write=False)`` on the first episodes of
+the tiny preset, when that module imports (0 episodes skips it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import tempfile
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import tensorflow_datasets as tfds  # noqa: E402
+
+from rmjax.data.config import DataConfig  # noqa: E402
+from rmjax.data.pipeline import make_pretrain_iterator, make_sft_iterator  # noqa: E402
+
+
+def raw_decode_rate(dataset_dir: str, split: str, max_episodes: int) -> float:
+    """Frames/s of plain tfds decoding whole episodes (all cameras)."""
+    dataset = tfds.builder_from_directory(dataset_dir).as_dataset(split=split).take(max_episodes)
+    start, frames = time.perf_counter(), 0
+    for episode in tfds.as_numpy(dataset):
+        for step in episode["steps"]:
+            frames += sum(1 for key in step["observation"] if key.startswith("image"))
+    return frames / (time.perf_counter() - start)
+
+
+def iterator_rate(make, config: DataConfig, batches: int) -> tuple[float, float]:
+    """(examples/s, seconds to build the iterator incl. the scan) after one warm-up batch."""
+    start = time.perf_counter()
+    iterator = make(config)
+    next(iterator)
+    build = time.perf_counter() - start
+    start = time.perf_counter()
+    for _ in range(batches):
+        next(iterator)
+    return batches * config.batch_size / (time.perf_counter() - start), build
+
+
+def generation_rate(episodes: int) -> float | None:
+    try:
+        from data_pipelines.metaworld import generate
+    except ImportError as error:
+        print(f"generation: skipped ({error})")
+        return None
+    plans = generate.plan_corpora("tiny")
+    corpus = next(iter(plans))
+    split = next(iter(plans[corpus]))
+    sliced = {corpus: {split: plans[corpus][split][:episodes]}}
+    report = generate.generate_corpus(tempfile.mkdtemp(), "tiny", corpora=[corpus], write=False, plans=sliced)
+    return float(report["steps_per_second"])
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", default=None)
+    parser.add_argument("--cameras", default="")
+    parser.add_argument("--split", default="train")
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--batches", type=int, default=20)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--generation-episodes", type=int, default=2)
+    args = parser.parse_args()
+
+    if args.dataset is None:
+        sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+        from data_utils import make_synthetic_episodes, write_synthetic_dataset
+
+        cameras = ("corner", "corner4", "behindGripper")
+        episodes = make_synthetic_episodes(8, T=60, cameras=cameras, image_size=args.image_size, seed=0)
+        dataset_dir = write_synthetic_dataset(tempfile.mkdtemp(), episodes, cameras=cameras,
+                                              image_size=args.image_size, name="benchmark")
+    else:
+        dataset_dir, cameras = args.dataset, tuple(c for c in args.cameras.split(",") if c)
+    config = DataConfig(dataset_dir, split=args.split, cameras=cameras or None, image_size=args.image_size,
+                        window=8, context_delta=4, tau_max=8, batch_size=args.batch_size, augment=True)
+    num_cameras = len(config.camera_names)
+
+    reference = raw_decode_rate(dataset_dir, args.split, max_episodes=8)
+    print(f"reference: plain tfds decode {reference:.0f} frames/s ({num_cameras} cameras, {args.image_size} px)")
+    sft, sft_build = iterator_rate(make_sft_iterator, config, args.batches)
+    sft_frames = sft * (config.window + config.context_delta) * num_cameras
+    print(f"sft windows: {sft:.1f} windows/s (H={config.window}, delta={config.context_delta}, pairs, augment) = "
+          f"{sft_frames:.0f} frames/s, ratio to reference {sft_frames / reference:.2f} (build {sft_build:.1f} s)")
+    pre, pre_build = iterator_rate(make_pretrain_iterator, config, args.batches)
+    pre_frames = pre * 4 * num_cameras
+    print(f"pretrain examples: {pre:.1f} examples/s = {pre_frames:.0f} frames/s, ratio to reference "
+          f"{pre_frames / reference:.2f} (build {pre_build:.1f} s)")
+    no_aug = dataclasses.replace(config, augment=False, pairs=False)
+    plain, _ = iterator_rate(make_sft_iterator, no_aug, args.batches)
+    print(f"sft windows without pairs/augmentation: {plain:.1f} windows/s")
+    if args.generation_episodes > 0:
+        steps = generation_rate(args.generation_episodes)
+        if steps is not None:
+            print(f"generation: {steps:.1f} steps/s (Meta-World tiny, {args.generation_episodes} episodes, "
+                  "rendering all cameras, 2 workers)")
+
+
+
+if __name__ == "__main__":
+    main()

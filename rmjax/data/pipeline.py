@@ -1,0 +1,368 @@
+"""tf.data input pipelines of both training stages and of evaluation, as NumPy batches for JAX.
+
+Three iterators, built from a ``DataConfig`` (H = ``window``, D = ``context_delta``, C
+cameras, ``(h, w)`` = ``image_size``, B = per-host batch):
+
+``make_pretrain_iterator`` (stage 1, predictive pre-training)::
+
+  context_images uint8 [B, 2, C, h, w, 3]  frames t - D, t
+  future_images  uint8 [B, 2, C, h, w, 3]  frames t + tau - D, t + tau
+  state          f32   [B, S]              s_t (normalised)
+  actions        f32   [B, tau_max, A]     a_t .. a_{t+tau-1} (normalised), 0 past tau
+  action_mask    bool  [B, tau_max]        True for the tau valid commands
+  tau            int32 [B]                 in [tau_min, tau_max]
+  episode_id bytes [B], time int32 [B]
+
+``make_sft_iterator`` (stage 2, Temporal SFT) and ``make_eval_iterator`` (every timestep of
+every episode, in order, one pass)::
+
+  frames          uint8 [B, H + D, C, h, w, 3]  timesteps t-H-D+1 .. t (each frame once);
+                        window position i (timestep j = t-H+1+i) is frames[:, D + i] and its
+                        context pair (j - D, j) is frames[:, i], frames[:, D + i]
+  frame_pad_mask  bool  [B, H + D]  False before the episode start (those hold frame 0)
+  pad_mask        bool  [B, H]      = frame_pad_mask[:, D:]
+  phase, failure, completion int32 [B, H]  labels (0 at padded steps)
+  label_mask      bool  [B, H]      labelled & not padded (& valid)
+  timestep        int32 [B, H]      j (negative at padded steps)
+  instruction, episode_id  bytes [B]
+  valid           bool  [B]         False for evaluation padding rows (always True in training)
+
+With ``config.pairs`` (training only) rows come in pairs of overlapping windows of one
+episode: row 2k is window a (ending at t_a), row 2k+1 window b (ending at t_a + s,
+1 <= s < H), both with the same augmentation. For ``rmjax.losses.monitor``::
+
+  overlap_partner        int32 [B]       global batch row of the other window of the pair
+  overlap_index          int32 [B, H-1]  positions of the shared timesteps in this window
+  overlap_partner_index  int32 [B, H-1]  the same timesteps' positions in the partner
+  overlap_mask           bool  [B, H-1]  True for real shared, non-padded timesteps; set on
+                                         row a only, so each pair counts once
+
+Every iterator has ``get_state()`` (``{"batches_consumed": k}``) and ``set_state`` (resumes
+at batch k without reading earlier data), ``report`` (episodes skipped, see
+``reader.ScanReport``), ``table`` (the episodes used), ``statistics`` (the state/action
+statistics used to normalise; save them with the model) and ``num_batches`` (evaluation).
+``global_batch`` turns a host batch into global ``jax.Array``s for a sharding.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Iterator
+
+import jax
+import numpy as np
+import tensorflow as tf
+
+from rmjax.data import schema
+from rmjax.data.budgets import load_budget
+from rmjax.data.config import DataConfig, DatasetSpec
+from rmjax.data.reader import EpisodeSource, parse_spec, resolve_spec, scan_split
+from rmjax.data.sampling import PRETRAIN_COLUMNS, SFT_COLUMNS, ExamplePlan, eval_rows, pretrain_epoch, sft_epoch
+from rmjax.data.statistics import STD_EPS, load_statistics
+from rmjax.data.validation import image_hw
+
+class DataIterator:
+    """Host-local NumPy batches with a resumable position (the number of batches consumed)."""
+
+    def __init__(self, build: Callable[[int], tf.data.Dataset], postprocess: Callable[[dict], dict], *,
+                 context: "_Context", num_batches: int | None, start_batch: int = 0):
+        self._build = build
+        self._postprocess = postprocess
+        self.report = context.table.report
+        self.table = context.table
+        self.statistics = context.statistics  # state/action statistics used to normalise (save with the model)
+        self.num_batches = num_batches
+        self.set_state({"batches_consumed": start_batch})
+
+    def get_state(self) -> dict:
+        return {"batches_consumed": self._consumed}
+
+    def set_state(self, state: dict) -> None:
+        """Continues at batch ``state["batches_consumed"]`` of the uninterrupted stream."""
+        self._consumed = int(state["batches_consumed"])
+        self._numpy = iter(self._build(self._consumed).as_numpy_iterator())
+
+    def __iter__(self) -> Iterator[dict]:
+        return self
+
+    def __next__(self) -> dict:
+        batch = next(self._numpy)
+        self._consumed += 1
+        return self._postprocess(batch)
+
+
+def global_batch(batch: dict, sharding: jax.sharding.Sharding) -> dict:
+    """Host batch -> global ``jax.Array``s along the batch axis (byte strings stay NumPy).
+
+    ``sharding``: e.g. ``NamedSharding(mesh, PartitionSpec(("data", "fsdp")))``; each host
+    passes its own rows (``jax.make_array_from_process_local_data``).
+    """
+    return {key: value if value.dtype.kind in "SOU" else jax.make_array_from_process_local_data(sharding, value)
+            for key, value in batch.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# Shared set-up: scan, statistics, record reading.
+
+
+class _Context:
+    """Everything a pipeline needs that is computed once: source, spec, table, statistics."""
+
+    def __init__(self, config: DataConfig, *, min_steps: int, need_state: bool, need_labels: bool):
+        self.config = config
+        self.source = EpisodeSource(config.dataset_dir, config.split)
+        self.cameras = config.camera_names
+        self.spec: DatasetSpec = resolve_spec(config.spec, config.cameras, self.source)
+        if need_labels and not self.spec.labelled:
+            raise ValueError(f"{config.dataset_dir} split {config.split!r} has no labels (phase/failure/completion); "
+                             "Temporal SFT and evaluation need a labelled dataset")
+        if need_state and self.spec.state_key is None:
+            raise ValueError("pre-training needs robot state: the DatasetSpec has state_key=None")
+        budget = None if config.label_budget is None else load_budget(config.dataset_dir, config.label_budget)
+        self.table = scan_split(self.source, self.spec, self.cameras, min_steps=min_steps, budget=budget,
+                                skip_bad_episodes=config.skip_bad_episodes)
+        self.parse = parse_spec(self.spec, self.source.example_spec, self.cameras, with_text=False)
+        self.image_size = image_hw(config.image_size)
+        self.statistics = self._statistics()
+        self.episode_ids = tf.constant(self.table.episode_ids)
+        self.instructions = tf.constant(self.table.instructions)
+
+    def _statistics(self) -> dict:
+        path = os.path.join(self.config.dataset_dir, schema.STATISTICS_FILE)
+        if os.path.exists(path):
+            return load_statistics(self.config.dataset_dir)
+        logging.info("%s has no %s: normalising with statistics of the scanned split", self.config.dataset_dir,
+                     schema.STATISTICS_FILE)
+        return self.table.statistics
+
+    def records(self, rows: Iterator[np.ndarray]) -> Iterator[tuple[bytes, np.ndarray]]:
+        """(serialized episode, row) for each plan row."""
+        for row in rows:  # column 0 is the episode in every plan
+            yield self.source.read(int(self.table.record_index[row[0]])), row
+
+    def dataset(self, plan: ExamplePlan, start_batch: int, num_columns: int, example_fn) -> tf.data.Dataset:
+        dataset = tf.data.Dataset.from_generator(
+            lambda: self.records(plan.host_rows(start_batch)),
+            output_signature=(tf.TensorSpec([], tf.string), tf.TensorSpec([num_columns], tf.int64)),
+        )
+        dataset = dataset.map(example_fn, num_parallel_calls=self.config.num_parallel_calls, deterministic=True)
+        dataset = dataset.batch(plan.local_batch_size, drop_remainder=True)
+        options = tf.data.Options()
+        options.experimental_optimization.map_parallelization = True
+        options.threading.private_threadpool_size = max(1, self.config.num_parallel_calls)
+        return dataset.with_options(options).prefetch(self.config.prefetch)
+
+    def normaliser(self, key: str) -> Callable[[tf.Tensor], tf.Tensor]:
+        if not self.config.normalize:
+            return lambda values: values
+        stats = self.statistics[key]
+        mean = tf.constant(stats["mean"], tf.float32)
+        std = tf.constant(np.maximum(np.asarray(stats["std"], np.float32), STD_EPS))
+        return lambda values: (values - mean) / std
+
+    def frames(self, parsed: dict, times: tf.Tensor, aug_seed: tf.Tensor, augment: bool) -> tf.Tensor:
+        """Decoded frames at ``times`` (clamped into the episode) for every camera.
+
+        Returns uint8 ``[len(times), C, h, w, 3]``.
+        """
+        num_steps = tf.shape(parsed[self.spec.action_key], out_type=tf.int64)[0]
+        index = tf.clip_by_value(times, 0, num_steps - 1)
+        per_camera = []
+        for camera in self.cameras:
+            encoded = tf.gather(parsed[self.spec.image_keys[camera]], index)
+            decoded = tf.map_fn(_decode_image, encoded, fn_output_signature=tf.TensorSpec([None, None, 3], tf.uint8))
+            per_camera.append(_resize_and_augment(decoded, self.image_size, aug_seed, augment, self.config))
+        return tf.stack(per_camera, axis=1)
+
+
+def _decode_image(encoded: tf.Tensor) -> tf.Tensor:
+    return tf.io.decode_image(encoded, channels=3, expand_animations=False)
+
+
+def _resize_and_augment(frames: tf.Tensor, size: tuple[int, int], seed: tf.Tensor, augment: bool,
+                        config: DataConfig) -> tf.Tensor:
+    """``frames uint8 [N, h0, w0, 3] -> [N, h, w, 3]``: one crop/brightness for all N frames."""
+    if augment:
+        shape = tf.shape(frames)
+        crop_h = tf.cast(tf.round(tf.cast(shape[1], tf.float32) * config.crop_scale), tf.int32)
+        crop_w = tf.cast(tf.round(tf.cast(shape[2], tf.float32) * config.crop_scale), tf.int32)
+        uniform = tf.random.stateless_uniform([3], seed=seed)
+        top = tf.cast(uniform[0] * tf.cast(shape[1] - crop_h + 1, tf.float32), tf.int32)
+        left = tf.cast(uniform[1] * tf.cast(shape[2] - crop_w + 1, tf.float32), tf.int32)
+        frames = frames[:, top:top + crop_h, left:left + crop_w]
+        resized = _resize(frames, size) + (2.0 * uniform[2] - 1.0) * config.brightness * 255.0
+        return tf.cast(tf.round(tf.clip_by_value(resized, 0.0, 255.0)), tf.uint8)
+    shape = tf.shape(frames)
+    same = tf.logical_and(tf.equal(shape[1], size[0]), tf.equal(shape[2], size[1]))
+    frames = tf.cond(same, lambda: frames,
+                     lambda: tf.cast(tf.round(tf.clip_by_value(_resize(frames, size), 0.0, 255.0)), tf.uint8))
+    return tf.ensure_shape(frames, [None, size[0], size[1], 3])
+
+
+def _resize(frames: tf.Tensor, size: tuple[int, int]) -> tf.Tensor:
+    """Bilinear resize to ``size`` (float32); antialiased only when it shrinks by > 1.25x
+    (antialiasing costs ~3x and changes nothing when enlarging)."""
+    shape = tf.shape(frames)
+    shrinks = tf.logical_or(4 * shape[1] > 5 * size[0], 4 * shape[2] > 5 * size[1])
+    return tf.cond(shrinks, lambda: tf.image.resize(frames, size, antialias=True),
+                   lambda: tf.image.resize(frames, size))
+
+
+def _host(process_index, process_count):
+    return (jax.process_index() if process_index is None else process_index,
+            jax.process_count() if process_count is None else process_count)
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 2 and evaluation: causal windows.
+
+
+def _window_example_fn(context: _Context, *, augment: bool, pairs: bool):
+    config, spec = context.config, context.spec
+    window, delta = config.window, config.context_delta
+    column = {name: index for index, name in enumerate(SFT_COLUMNS)}
+    num_overlap = window - 1
+
+    def example(serialized, row):
+        parsed = tf.io.parse_single_example(serialized, context.parse)
+        end = row[column["end"]]
+        times = end - (window + delta) + 1 + tf.range(window + delta, dtype=tf.int64)   # [H + D]
+        frame_pad_mask = times >= 0
+        seed = tf.stack([tf.constant(config.seed, tf.int64), row[column["aug_id"]]])
+        window_times = times[delta:]                                                      # [H]
+        pad_mask = frame_pad_mask[delta:]
+        num_steps = tf.shape(parsed[spec.action_key], out_type=tf.int64)[0]
+        label_index = tf.clip_by_value(window_times, 0, num_steps - 1)
+        out = {
+            "frames": context.frames(parsed, times, seed, augment),
+            "frame_pad_mask": frame_pad_mask,
+            "pad_mask": pad_mask,
+            "timestep": tf.cast(window_times, tf.int32),
+            "episode_id": tf.gather(context.episode_ids, row[column["episode"]]),
+            "instruction": tf.gather(context.instructions, row[column["episode"]]),
+            "valid": tf.cast(row[column["valid"]], tf.bool),
+        }
+        labels = {name: tf.gather(parsed[key], label_index) for name, key in spec.label_keys.items()}
+        for name in schema.LABEL_KEYS:
+            values = tf.cast(labels.get(name, tf.zeros_like(window_times)), tf.int32)
+            out[name] = tf.where(pad_mask, values, 0)
+        labelled = tf.cast(labels.get(schema.LABEL_MASK_KEY, tf.ones_like(window_times)), tf.bool)
+        out["label_mask"] = labelled & pad_mask & out["valid"]
+        if pairs:
+            shift = tf.abs(row[column["partner_end"]] - end)           # s
+            k = tf.range(num_overlap, dtype=tf.int64)
+            is_a = tf.equal(row[column["role"]], 0)
+            zero = tf.zeros_like(shift)
+            own_offset = tf.where(is_a, shift, zero)                    # a sees the shared steps from s on
+            partner_offset = tf.where(is_a, zero, shift)
+            shared = k < window - shift
+            own_index = tf.where(shared, own_offset + k, zero)
+            out["overlap_index"] = tf.cast(own_index, tf.int32)
+            out["overlap_partner_index"] = tf.cast(tf.where(shared, partner_offset + k, zero), tf.int32)
+            real = tf.logical_and(shared, tf.gather(pad_mask, own_index))
+            out["overlap_mask"] = tf.logical_and(real, is_a)
+        return out
+
+    return example
+
+
+def _window_iterator(config: DataConfig, *, evaluation: bool, start_batch: int, process_index, process_count):
+    process_index, process_count = _host(process_index, process_count)
+    context = _Context(config, min_steps=config.window, need_state=False, need_labels=True)
+    num_steps = context.table.num_steps
+    pairs = config.pairs and not evaluation
+    if evaluation:
+        rows = eval_rows(num_steps)
+
+        def epoch_fn(epoch):  # one pass
+            del epoch
+            return rows
+    else:
+
+        def epoch_fn(epoch):
+            return sft_epoch(num_steps, window=config.window, seed=config.seed, epoch=epoch, shuffle=config.shuffle,
+                             pairs=pairs)
+
+    plan = ExamplePlan(epoch_fn, batch_size=config.batch_size, process_index=process_index,
+                       process_count=process_count, repeat=not evaluation, pair_rows=pairs)
+    example_fn = _window_example_fn(context, augment=config.augment and not evaluation, pairs=pairs)
+    row_offset = process_index * plan.local_batch_size
+
+    def postprocess(batch):
+        if pairs:
+            batch["overlap_partner"] = (row_offset + (np.arange(plan.local_batch_size) ^ 1)).astype(np.int32)
+        return batch
+
+    return DataIterator(lambda k: context.dataset(plan, k, len(SFT_COLUMNS), example_fn), postprocess,
+                        context=context, num_batches=plan.num_batches, start_batch=start_batch)
+
+
+def make_sft_iterator(config: DataConfig, *, start_batch: int = 0, process_index: int | None = None,
+                      process_count: int | None = None) -> DataIterator:
+    """Infinite Temporal SFT batches (layout in the module docstring)."""
+    return _window_iterator(config, evaluation=False, start_batch=start_batch, process_index=process_index,
+                            process_count=process_count)
+
+
+def make_eval_iterator(config: DataConfig, *, start_batch: int = 0, process_index: int | None = None,
+                       process_count: int | None = None) -> DataIterator:
+    """One ordered pass over every timestep of every episode (windows ending at each t).
+
+    The last batch is padded with ``valid = False`` rows; no shuffling, pairs or augmentation.
+    """
+    return _window_iterator(config, evaluation=True, start_batch=start_batch, process_index=process_index,
+                            process_count=process_count)
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 1: predictive pre-training examples.
+
+
+def _pretrain_example_fn(context: _Context):
+    config, spec = context.config, context.spec
+    delta, tau_max = config.context_delta, config.tau_max
+    column = {name: index for index, name in enumerate(PRETRAIN_COLUMNS)}
+    normalise_state, normalise_action = context.normaliser("state"), context.normaliser("action")
+
+    def example(serialized, row):
+        parsed = tf.io.parse_single_example(serialized, context.parse)
+        time, tau = row[column["time"]], row[column["tau"]]
+        seed = tf.stack([tf.constant(config.seed, tf.int64), row[column["aug_id"]]])
+        times = tf.stack([time - delta, time, time + tau - delta, time + tau])
+        frames = context.frames(parsed, times, seed, config.augment)                  # [4, C, h, w, 3]
+        actions = parsed[spec.action_key]
+        steps = tf.range(tau_max, dtype=tf.int64)
+        action_mask = steps < tau
+        index = tf.clip_by_value(time + steps, 0, tf.shape(actions, out_type=tf.int64)[0] - 1)
+        window_actions = normalise_action(tf.gather(actions, index))
+        return {
+            "context_images": frames[:2],
+            "future_images": frames[2:],
+            "state": normalise_state(tf.gather(parsed[spec.state_key], time)),
+            "actions": tf.where(action_mask[:, None], window_actions, 0.0),
+            "action_mask": action_mask,
+            "tau": tf.cast(tau, tf.int32),
+            "time": tf.cast(time, tf.int32),
+            "episode_id": tf.gather(context.episode_ids, row[column["episode"]]),
+        }
+
+    return example
+
+
+def make_pretrain_iterator(config: DataConfig, *, start_batch: int = 0, process_index: int | None = None,
+                           process_count: int | None = None) -> DataIterator:
+    """Infinite pre-training batches (layout in the module docstring)."""
+    process_index, process_count = _host(process_index, process_count)
+    min_steps = config.context_delta + config.tau_min + 1
+    context = _Context(config, min_steps=min_steps, need_state=True, need_labels=False)
+
+    def epoch_fn(epoch):
+        return pretrain_epoch(context.table.num_steps, delta=config.context_delta, tau_min=config.tau_min,
+                              tau_max=config.tau_max, seed=config.seed, epoch=epoch, shuffle=config.shuffle)
+
+    plan = ExamplePlan(epoch_fn, batch_size=config.batch_size, process_index=process_index,
+                       process_count=process_count, repeat=True)
+    example_fn = _pretrain_example_fn(context)
+    return DataIterator(lambda k: context.dataset(plan, k, len(PRETRAIN_COLUMNS), example_fn), lambda b: b,
+                        context=context, num_batches=None, start_batch=start_batch)

@@ -1,0 +1,164 @@
+"""Bad input: every defect gets an error naming the episode and field, or is skipped and counted."""
+
+import dataclasses
+import glob
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from data_utils import make_synthetic_episodes, write_synthetic_dataset, write_unchecked_dataset
+from rmjax.data.budgets import write_budget_manifest
+from rmjax.data.config import DataConfig
+from rmjax.data.pipeline import make_pretrain_iterator, make_sft_iterator
+from rmjax.data.validation import EpisodeError, validate_episode
+
+CAMERAS = ("front",)
+SIZE = 16
+LAYOUT = dict(cameras=CAMERAS, image_size=SIZE, state_dim=8, action_dim=4, labelled=True)
+
+
+def _episode(seed=0, T=8):
+    return make_synthetic_episodes(1, T=T, cameras=CAMERAS, image_size=SIZE, seed=seed, id_prefix=f"bad{seed}")[0]
+
+
+def _nan_state(e):
+    e.state[3, 1] = np.nan
+
+
+def _inf_action(e):
+    e.action[5, 0] = np.inf
+
+
+def _bad_phase(e):
+    e.phase[2] = 9
+
+
+def _empty_instruction(e):
+    e.instruction = "  "
+
+
+def _wrong_size(e):
+    e.images["front"] = np.zeros((e.num_steps, SIZE // 2, SIZE // 2, 3), np.uint8)
+
+
+def _missing_camera(e):
+    e.images = {"top": e.images["front"]}
+
+
+# defect -> (mutation, field named in the error, words in the error)
+DEFECTS = {
+    "nan_state": (_nan_state, "steps/observation/state", "non-finite.*step 3"),
+    "inf_action": (_inf_action, "steps/action", "non-finite.*step 5"),
+    "bad_phase": (_bad_phase, "steps/phase", "label 9 at step 2 is outside"),
+    "empty_instruction": (_empty_instruction, "steps/language_instruction", "is empty"),
+    "wrong_size": (_wrong_size, "steps/observation/image_front", r"shape \(8, 8, 8, 3\)"),
+    "missing_camera": (_missing_camera, "steps/observation", r"missing \['front'\]"),
+}
+
+
+@pytest.mark.parametrize("defect", sorted(DEFECTS))
+def test_writer_validation_names_episode_and_field(defect):
+    mutate, field, words = DEFECTS[defect]
+    episode = _episode()
+    mutate(episode)
+    with pytest.raises(EpisodeError, match=words) as info:
+        validate_episode(episode, **LAYOUT)
+    assert info.value.episode_id == episode.episode_id and info.value.field == field
+    assert episode.episode_id in str(info.value) and field in str(info.value)
+
+
+def test_writer_refuses_a_short_episode():
+    with pytest.raises(EpisodeError, match="1 steps, fewer than the 4"):
+        validate_episode(_episode(T=1), **LAYOUT, min_steps=4)
+
+
+# Defects a reader meets in data it did not write (the writer would refuse them): each is one
+# episode of a dataset written without checks; `image_size=None` lets a wrong-size frame in.
+READ_DEFECTS = {
+    "nan_state": ("steps/observation/state", "non-finite"),
+    "inf_action": ("steps/action", "non-finite"),
+    "bad_phase": ("steps/phase", "outside"),
+    "empty_instruction": ("steps/language_instruction", "is empty"),
+    "wrong_size": ("steps/observation/image_front", "image at step 4 is 8x8, expected 16x16"),
+    "short": ("steps", "3 steps, fewer than the 4"),
+}
+
+
+@pytest.fixture(scope="module")
+def bad_dataset(tmp_path_factory):
+    episodes = [_episode(seed=0), _episode(seed=1)]
+    for seed, defect in enumerate(sorted(READ_DEFECTS), start=2):
+        episode = _episode(seed=seed, T=3 if defect == "short" else 8)
+        if defect == "wrong_size":  # one small frame inside the episode
+            frames = list(episode.images["front"])
+            frames[4] = frames[4][: SIZE // 2, : SIZE // 2]
+            episode.images["front"] = frames
+        elif defect != "short":
+            DEFECTS[defect][0](episode)
+        episode.episode_id = defect
+        episodes.append(episode)
+    path = write_unchecked_dataset(tmp_path_factory.mktemp("bad"), episodes, cameras=CAMERAS, image_size=None)
+    write_budget_manifest(path, {defect: [defect] for defect in READ_DEFECTS})
+    return path
+
+
+def _config(path, **overrides):
+    return dataclasses.replace(DataConfig(path, cameras=CAMERAS, image_size=SIZE, window=4, context_delta=1,
+                                          batch_size=2), **overrides)
+
+
+def test_reader_skips_and_counts_every_bad_episode(bad_dataset):
+    iterator = make_sft_iterator(_config(bad_dataset, skip_bad_episodes=True))
+    assert iterator.table.episode_ids == ["bad0_0_0000", "bad1_1_0000"]
+    skipped = {episode: (field, problem) for episode, field, problem in iterator.report.skipped}
+    assert sorted(skipped) == sorted(READ_DEFECTS)
+    for defect, (field, words) in READ_DEFECTS.items():
+        assert skipped[defect][0] == field and words in skipped[defect][1], (defect, skipped[defect])
+    assert "6 skipped" in iterator.report.summary()
+    next(iterator)  # the good episodes still stream
+
+
+@pytest.mark.parametrize("defect", sorted(READ_DEFECTS))
+def test_reader_raises_naming_episode_and_field(bad_dataset, defect):
+    field, words = READ_DEFECTS[defect]
+    with pytest.raises(EpisodeError, match=words) as info:
+        make_sft_iterator(_config(bad_dataset, label_budget=defect))  # the budget selects the one episode
+    assert (info.value.episode_id, info.value.field) == (defect, field)
+
+
+def test_missing_camera_in_dataset_names_the_key(bad_dataset):
+    with pytest.raises(KeyError, match="image_top"):
+        make_pretrain_iterator(_config(bad_dataset, cameras=("front", "top")))
+
+
+def _corrupted_copy(src, dst, damage):
+    shutil.copytree(src, dst)
+    (record_file,) = glob.glob(os.path.join(dst, "*-train.tfrecord-*"))
+    with open(record_file, "r+b") as f:
+        damage(f, os.path.getsize(record_file))
+    return str(dst)
+
+
+def _flip_middle_byte(f, size):
+    f.seek(size // 2)
+    byte = f.read(1)
+    f.seek(size // 2)
+    f.write(bytes([byte[0] ^ 0xFF]))
+
+
+@pytest.mark.parametrize("damage, words, lost", [
+    (_flip_middle_byte, "corrupt record", 1),
+    (lambda f, size: f.truncate(size - 100), "truncated record", 1),
+])
+def test_corrupt_and_truncated_records(tmp_path, damage, words, lost):
+    episodes = make_synthetic_episodes(3, T=8, cameras=CAMERAS, image_size=SIZE, seed=9)
+    clean = write_synthetic_dataset(tmp_path / "clean", episodes, cameras=CAMERAS, image_size=SIZE)
+    path = _corrupted_copy(clean, tmp_path / "damaged", damage)
+    with pytest.raises(EpisodeError, match=words) as info:
+        make_sft_iterator(_config(path))
+    assert info.value.field == "record" and info.value.episode_id.startswith("train[")
+    iterator = make_sft_iterator(_config(path, skip_bad_episodes=True))
+    assert iterator.report.num_skipped == lost and iterator.report.num_used == 3 - lost
+    assert words in iterator.report.skipped[0][2]
