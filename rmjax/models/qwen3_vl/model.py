@@ -100,11 +100,15 @@ class Qwen3VL(nn.Module):
           deepstack_features)`` with the last two laid out as in :class:`Qwen3VLOutput`.
         """
         grid = _checked_grid(pixel_values, image_grid_thw, self.config.vision)
-        sizes = grid.prod(-1)
-        offsets = np.concatenate([[0], np.cumsum(sizes)])
         groups: dict[tuple[int, int], list[int]] = {}
         for index, (_, h, w) in enumerate(grid.tolist()):
             groups.setdefault((h, w), []).append(index)
+        if len(groups) == 1:  # fixed-size images: one [num_images, S, C*T*P*P] batch
+            ((h, w),) = groups
+            merged, deepstack = self.visual(pixel_values.reshape(len(grid), h * w, -1), (h, w))
+            flat_deepstack = tuple(d.reshape(-1, d.shape[-1]) for d in deepstack)
+            return merged.reshape(-1, merged.shape[-1]), flat_deepstack, merged, deepstack
+        offsets = np.concatenate([[0], np.cumsum(grid.prod(-1))])
         per_image: list[Any] = [None] * len(grid)
         for (h, w), members in groups.items():
             patches = jnp.stack([pixel_values[offsets[i]:offsets[i + 1]] for i in members])
@@ -114,12 +118,8 @@ class Qwen3VL(nn.Module):
         flat = jnp.concatenate([m for m, _ in per_image])
         levels = len(per_image[0][1])
         flat_deepstack = tuple(jnp.concatenate([d[k] for _, d in per_image]) for k in range(levels))
-        if len(groups) == 1:
-            image_embeds = jnp.stack([m for m, _ in per_image])
-            deepstack_features = tuple(jnp.stack([d[k] for _, d in per_image]) for k in range(levels))
-        else:
-            image_embeds = tuple(m for m, _ in per_image)
-            deepstack_features = tuple(tuple(d[k] for _, d in per_image) for k in range(levels))
+        image_embeds = tuple(m for m, _ in per_image)
+        deepstack_features = tuple(tuple(d[k] for _, d in per_image) for k in range(levels))
         return flat, flat_deepstack, image_embeds, deepstack_features
 
     def __call__(
@@ -209,10 +209,9 @@ class Qwen3VL(nn.Module):
         if compute_logits:
             logits = self.language_model.attend(hidden) if cfg.tie_word_embeddings else self.lm_head(hidden)
             logits = nn.with_logical_constraint(logits, ("act_batch", "act_length", "act_vocab"))
-        if count_ok is not None:
-            poison = lambda x: jnp.where(count_ok, x, jnp.nan)  # noqa: E731
-            hidden = poison(hidden)
-            logits = None if logits is None else poison(logits)
+        if count_ok is not None:  # traced ids: a wrong image-token count poisons the outputs
+            hidden = jnp.where(count_ok, hidden, jnp.nan)
+            logits = None if logits is None else jnp.where(count_ok, logits, jnp.nan)
         return Qwen3VLOutput(logits=logits, hidden_states=hidden, image_embeds=image_embeds,
                              deepstack_features=deepstack_features)
 

@@ -186,19 +186,22 @@ class Qwen3TextModel(nn.Module):
         x = self.embed_tokens(input_ids)
         for token_id, row in (token_embedding_overrides or {}).items():
             x = jnp.where((input_ids == int(token_id))[..., None], row.astype(dtype), x)
-        gather = None
         if visual_embeds is not None:
-            flat_mask = visual_mask.reshape(-1)
-            source = jnp.clip(jnp.cumsum(flat_mask) - 1, 0, visual_embeds.shape[0] - 1)
-            gather = lambda table: jnp.take(table.astype(dtype), source, axis=0).reshape(batch, length, -1)  # noqa: E731
-            x = jnp.where(visual_mask[..., None], gather(visual_embeds), x)
+            # Row r of the flattened sequence reads visual row (number of visual tokens before r).
+            source = jnp.clip(jnp.cumsum(visual_mask.reshape(-1)) - 1, 0, visual_embeds.shape[0] - 1)
+
+            def at_visual_positions(table, fill):
+                rows = jnp.take(table.astype(dtype), source, axis=0).reshape(batch, length, -1)
+                return jnp.where(visual_mask[..., None], rows, fill)
+
+            x = at_visual_positions(visual_embeds, x)
         x = nn.with_logical_constraint(x.astype(dtype), ("act_batch", "act_length", "act_embed"))
         cos, sin = text_rotary(position_ids, self.config)
         mask = attention_mask_4d(attention_mask, batch, length)
         for index, layer in enumerate(self.layers):
             x = layer(x, cos, sin, mask)
-            if gather is not None and index < len(deepstack_embeds):
-                x = x + jnp.where(visual_mask[..., None], gather(deepstack_embeds[index]), 0).astype(dtype)
+            if visual_embeds is not None and index < len(deepstack_embeds):
+                x = x + at_visual_positions(deepstack_embeds[index], jnp.zeros((), dtype))
         return self.norm(x)
 
     def attend(self, hidden: jax.Array) -> jax.Array:
