@@ -86,20 +86,12 @@ class CheckpointMismatchError(ValueError):
 def abstract_params(config) -> dict:
     """The model's abstract params: nested dict of ``nn.LogicallyPartitioned(ShapeDtypeStruct)``.
 
-    Built with ``jax.eval_shape`` over ``Qwen3VL(config).init``, so no memory is allocated
-    and the tree is exactly the one the model's ``apply`` expects.
+    ``jax.eval_shape`` over the model's own ``init_variables``, so no memory is allocated and
+    the tree is exactly the one the model's ``apply`` expects.
     """
-    from rmjax.models.qwen3_vl import Qwen3VL
+    from rmjax.models.qwen3_vl import init_variables
 
-    # One image of one merged token reaches every vision param; untied configs add lm_head.
-    side = config.vision.patch_size * config.vision.spatial_merge_size
-    images = np.zeros((1, 1, side, side, 3), np.float32)
-    input_ids = np.full((1, 1), config.image_token_id, np.int32)  # NumPy: concrete under eval_shape
-
-    def init():
-        return Qwen3VL(config).init(jax.random.key(0), input_ids, images=images)["params"]
-
-    return jax.eval_shape(init)
+    return jax.eval_shape(lambda: init_variables(config, jax.random.key(0)))["params"]
 
 
 def _flat(tree: Mapping) -> dict[str, Any]:
