@@ -1,0 +1,1 @@
+"""Labelled Meta-World benchmark generator (see README.md and generate.py)."""

@@ -1,0 +1,372 @@
+"""Generates the labelled Meta-World benchmark as RLDS datasets (CLI and `generate_corpus`).
+
+    MUJOCO_GL=egl python -m data_pipelines.metaworld.generate --preset tiny --out /tmp/mw
+
+writes, under --out, one RLDS dataset per corpus (each `tfds.builder_from_directory`-readable,
+with `dataset_statistics.json` beside the data):
+
+  pretrain/1.0.0  unlabelled, 12 tasks (10 in `tiny`): video, state, actions; no labels.
+  monitor/1.0.0   labelled, 4 tasks; split `train` (nested label budgets listed in
+                  `label_budgets.json`, e.g. 13 and 25 episodes per task) and `validation`
+                  (checkpoint selection).
+  test/1.0.0      labelled held-out benchmark: nominal runs, every failure type, transient
+                  faults, control rates 80/40/26.7 Hz (action repeat 1-3).
+
+and `generation_report.json` (counts, steps/s, phase agreement with the expert's branches).
+Episodes are a pure function of (preset, --seed): the same seed gives identical arrays with
+any number of workers. Presets: `tiny` (64 px, ~1,000 frames, under 2 minutes on 2 cores) and
+`paper` (128 px, 100 labelled + 16 validation + 66 test episodes, 240 pre-training episodes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import json
+import logging
+import multiprocessing
+import multiprocessing.util
+import os
+import time
+from collections.abc import Iterable, Iterator, Sequence
+
+import numpy as np
+import tqdm
+
+from data_pipelines.metaworld import render
+from data_pipelines.metaworld import rollout
+from data_pipelines.metaworld.tasks import MONITOR_TASKS, PRETRAIN_TASKS, TASKS, get_task
+from rmjax.data import schema
+
+render.ensure_headless_gl()
+
+CORPORA = ("pretrain", "monitor", "test")
+REPORT_FILE = "generation_report.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """Sizes of one benchmark build.
+
+    Attributes:
+      image_size: default square image size (pixels).
+      pretrain_tasks, pretrain_per_task: pre-training corpus.
+      budgets: nested per-task label budgets of the monitor train split (small to large).
+      validation_per_task: monitor validation episodes per task.
+      test_per_task: held-out test episodes per monitor task.
+      post_success_steps: recorded steps kept after the first success.
+      post_failure_steps: recorded steps kept after a failure onset.
+      pretrain_action_repeats: control rates cycled through in pre-training.
+      labelled_action_repeats: control rates cycled through in the labelled corpora.
+    """
+
+    image_size: int
+    pretrain_tasks: tuple[str, ...]
+    pretrain_per_task: int
+    budgets: tuple[int, ...]
+    validation_per_task: int
+    test_per_task: dict[str, int]
+    post_success_steps: int
+    post_failure_steps: int
+    pretrain_action_repeats: tuple[int, ...] = (1, 2, 3)
+    labelled_action_repeats: tuple[int, ...] = (1, 2, 3)
+
+
+PRESETS = {
+    "tiny": Preset(image_size=64, pretrain_tasks=PRETRAIN_TASKS[:10], pretrain_per_task=1,
+                   budgets=(1, 2), validation_per_task=1,
+                   test_per_task={t: 3 for t in MONITOR_TASKS}, post_success_steps=4,
+                   post_failure_steps=12, pretrain_action_repeats=(3,),
+                   labelled_action_repeats=(2, 3)),
+    "paper": Preset(image_size=128, pretrain_tasks=PRETRAIN_TASKS, pretrain_per_task=20,
+                    budgets=(13, 25), validation_per_task=4,
+                    test_per_task={"pick-place": 17, "peg-insert-side": 17, "push": 16,
+                                   "button-press-topdown": 16},
+                    post_success_steps=8, post_failure_steps=24),
+}
+
+_CORPUS_CODES = {"pretrain": 0, "monitor": 1, "validation": 2, "test": 3}
+_TASK_CODES = {name: i for i, name in enumerate(sorted(TASKS))}
+
+
+def episode_seed(base_seed: int, corpus: str, task: str, index: int) -> int:
+    """Seed of one episode: distinct per (seed, corpus, task, index), so layouts differ
+    between the pre-training, monitor and test corpora."""
+    state = np.random.SeedSequence([base_seed, _CORPUS_CODES[corpus], _TASK_CODES[task], index])
+    return int(state.generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def _train_mix(index: int, failures: Sequence[str]) -> str:
+    """Failure type of the index-th labelled train/validation episode of a task.
+
+    Every prefix is stratified (so a small budget holds failures too): half nominal, 3/8
+    failures cycling through the task's types, 1/8 transient.
+    """
+    def is_failure(i):
+        return i % 2 == 1 and i % 8 != 3
+
+    if index % 2 == 0:
+        return "none"
+    if index % 8 == 3:
+        return "transient"
+    return failures[sum(map(is_failure, range(index))) % len(failures)]
+
+
+def _test_mix(task_index: int, count: int, failures: Sequence[str]) -> list[str]:
+    """Failure types of a task's test episodes: nominal runs, every failure type, transients,
+    then nominal/failures again. With 3 episodes: nominal + two failure types, rotated per task
+    so that the 4 tasks together cover all types."""
+    shift = task_index % len(failures)
+    rotated = list(failures[shift:]) + list(failures[:shift])
+    if count <= 3:
+        return (["none"] + rotated)[:count]
+    order = ["none"] * 3 + rotated + ["transient"] * 2
+    refill = ["none"] + rotated
+    while len(order) < count:
+        order.append(refill[(len(order) - 3) % len(refill)])
+    return order[:count]
+
+
+def plan_corpora(preset: str | Preset,
+                 seed: int = 0) -> dict[str, dict[str, list[rollout.EpisodeSpec]]]:
+    """corpus -> split -> episode specs (deterministic for a seed)."""
+    cfg = PRESETS[preset] if isinstance(preset, str) else preset
+    post = cfg.post_success_steps
+    repeats = cfg.labelled_action_repeats
+    plans: dict[str, dict[str, list[rollout.EpisodeSpec]]] = {}
+
+    pretrain = []
+    for task in cfg.pretrain_tasks:
+        for i in range(cfg.pretrain_per_task):
+            pretrain_repeats = cfg.pretrain_action_repeats
+            pretrain.append(rollout.EpisodeSpec(
+                f"{task}-pretrain-{i:03d}", task, episode_seed(seed, "pretrain", task, i),
+                failure_type="action_noise" if i % 4 == 3 else "none",
+                action_repeat=pretrain_repeats[i % len(pretrain_repeats)],
+                post_success_steps=post))
+    plans["pretrain"] = {"train": pretrain}
+
+    def labelled(corpus, task, i, failure):
+        return rollout.EpisodeSpec(f"{task}-{corpus}-{i:03d}", task,
+                                   episode_seed(seed, corpus, task, i), failure_type=failure,
+                                   action_repeat=repeats[i % len(repeats)], labelled=True,
+                                   post_success_steps=post,
+                                   post_failure_steps=cfg.post_failure_steps)
+
+    train, validation, test = [], [], []
+    for task_index, task in enumerate(MONITOR_TASKS):
+        failures = get_task(task).failures
+        for i in range(cfg.budgets[-1]):
+            train.append(labelled("monitor", task, i, _train_mix(i, failures)))
+        for i in range(cfg.validation_per_task):
+            # Offset 3: the first validation episode is a transient fault.
+            validation.append(labelled("validation", task, i, _train_mix(i + 3, failures)))
+        for i, failure in enumerate(_test_mix(task_index, cfg.test_per_task[task], failures)):
+            test.append(labelled("test", task, i, failure))
+    plans["monitor"] = {"train": train, "validation": validation}
+    plans["test"] = {"test": test}
+    return plans
+
+
+def label_budgets(preset: str | Preset,
+                  train: Sequence[rollout.EpisodeSpec]) -> dict[str, list[str]]:
+    """Budget name (episodes per task) -> episode ids: the first n train episodes of each task
+    (so every smaller budget lies inside every larger one)."""
+    cfg = PRESETS[preset] if isinstance(preset, str) else preset
+    per_task = collections.defaultdict(list)
+    for spec in train:
+        per_task[spec.task].append(spec.episode_id)
+    return {str(n): [i for ids in per_task.values() for i in ids[:n]] for n in cfg.budgets}
+
+
+# --- episode workers ---------------------------------------------------------------------
+
+_WORKER: dict = {}
+
+
+def _worker_init(cameras: tuple[str, ...], image_size: int) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    render.ensure_headless_gl()
+    import warnings
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+    _WORKER.clear()
+    _WORKER.update(cameras=cameras, image_size=image_size, envs={})
+    # Close the EGL renderers when a pool worker exits (atexit does not run there).
+    multiprocessing.util.Finalize(None, _close_worker, exitpriority=10)
+
+
+def _episode(spec: rollout.EpisodeSpec) -> tuple[schema.Episode, dict]:
+    envs = _WORKER["envs"]
+    if spec.task not in envs:
+        task_env = rollout.TaskEnv(get_task(spec.task))
+        envs[spec.task] = (task_env, render.CameraRig(task_env.model, task_env.data,
+                                                      _WORKER["cameras"], _WORKER["image_size"]))
+    task_env, rig = envs[spec.task]
+    episode, info = rollout.run_episode(spec, task_env, rig)
+    if "expert_phase" in info:
+        nominal = spec.failure_type == "none"
+        info["agree"] = (int(np.sum(info.pop("expert_phase") == episode.phase)) if nominal else 0,
+                         episode.num_steps if nominal else 0)
+    return episode, info
+
+
+def _close_worker() -> None:
+    for _, rig in _WORKER.get("envs", {}).values():
+        rig.close()
+    _WORKER.clear()
+
+
+def iter_episodes(specs: Sequence[rollout.EpisodeSpec],
+                  pool=None) -> Iterator[tuple[schema.Episode, dict]]:
+    """Yields (episode, info) for each spec, in order: in `pool` (initialised with
+    `_worker_init`), or in-process when `pool` is None (after `_worker_init` here)."""
+    if pool is None:
+        yield from map(_episode, specs)
+    else:
+        yield from pool.imap(_episode, specs, chunksize=1)
+
+
+class _Progress:
+    """tqdm bar over episodes with the frames/s rate; accumulates the report numbers."""
+
+    def __init__(self, total: int):
+        self.bar = tqdm.tqdm(total=total, desc="episodes", unit="ep", dynamic_ncols=True)
+        self.start = time.perf_counter()
+        self.frames = 0
+        self.agree = np.zeros(2, np.int64)
+        self.per_corpus = collections.defaultdict(lambda: collections.Counter())
+
+    def update(self, corpus: str, episode: schema.Episode, info: dict) -> None:
+        self.frames += episode.num_steps
+        self.agree += info.get("agree", (0, 0))
+        counts = self.per_corpus[corpus]
+        counts["episodes"] += 1
+        counts["steps"] += episode.num_steps
+        counts["successes"] += int(episode.success)
+        counts[f"failure_type/{episode.failure_type}"] += 1
+        counts[f"action_repeat/{episode.action_repeat}"] += 1
+        if episode.labelled:
+            counts["failure_steps"] += int(episode.failure.sum())
+        self.bar.update(1)
+        self.bar.set_postfix(steps_per_s=f"{self.steps_per_second:.1f}")
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.frames / max(time.perf_counter() - self.start, 1e-9)
+
+
+def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | None = None,
+                    cameras: Sequence[str] = render.DEFAULT_CAMERAS, workers: int = 2,
+                    seed: int = 0, corpora: Sequence[str] = CORPORA, write: bool = True,
+                    plans: dict | None = None) -> dict:
+    """Generates (and, with `write`, writes as RLDS under `out_dir`) the benchmark corpora.
+
+    Args:
+      out_dir: parent directory; corpus `c` lands in `out_dir/c/1.0.0`.
+      preset: 'tiny' or 'paper' (see PRESETS).
+      image_size: square image size (default: the preset's).
+      cameras: camera names (render.KNOWN_CAMERAS).
+      workers: processes (spawn); 1 runs in this process.
+      seed: base seed; the arrays are a pure function of (preset, seed).
+      corpora: subset of CORPORA to build.
+      write: False only simulates and renders (benchmarks).
+      plans: override `plan_corpora(preset, seed)` (e.g. a slice of it).
+
+    With workers > 1 the episodes run in spawned processes: call this from under
+    `if __name__ == "__main__":` in scripts.
+
+    Returns:
+      The report (also written to `out_dir/generation_report.json` when writing): dataset
+      paths, counts per corpus, frames, seconds, steps/s (frames with all cameras rendered),
+      and the agreement of state-derived phases with the expert's branches on nominal runs.
+    """
+    from data_pipelines.rlds_writer import write_rlds_dataset
+    from rmjax.data.budgets import write_budget_manifest
+
+    cameras = render.check_cameras(cameras)
+    unknown = set(corpora) - set(CORPORA)
+    if unknown:
+        raise ValueError(f"unknown corpora {sorted(unknown)}; choose from {CORPORA}")
+    image_size = image_size or PRESETS[preset].image_size
+    plans = plans or plan_corpora(preset, seed)
+    total = sum(len(specs) for c in corpora for specs in plans[c].values())
+    progress = _Progress(total)
+    report = {"preset": preset, "seed": seed, "image_size": image_size, "cameras": list(cameras),
+              "workers": workers, "datasets": {}}
+
+    pool = None
+    if workers > 1:
+        pool = multiprocessing.get_context("spawn").Pool(
+            workers, initializer=_worker_init, initargs=(cameras, image_size))
+    else:
+        _worker_init(cameras, image_size)
+    try:
+        for corpus in corpora:
+            def split_episodes(specs, corpus=corpus) -> Iterable[schema.Episode]:
+                for episode, info in iter_episodes(specs, pool):
+                    progress.update(corpus, episode, info)
+                    yield episode
+
+            splits = {name: split_episodes(specs) for name, specs in plans[corpus].items()}
+            if not write:
+                for episodes in splits.values():
+                    collections.deque(episodes, maxlen=0)
+                continue
+            path = write_rlds_dataset(
+                out_dir, splits=splits, name=corpus, cameras=cameras, image_size=image_size,
+                state_dim=rollout.STATE_DIM, action_dim=rollout.ACTION_DIM,
+                labelled=corpus != "pretrain", overwrite=True,
+                description=f"rmjax Meta-World benchmark, corpus {corpus!r} (preset {preset})")
+            if corpus == "monitor":
+                budgets = label_budgets(preset, plans["monitor"]["train"])
+                write_budget_manifest(path, budgets, nested=list(budgets))
+            report["datasets"][corpus] = path
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+        else:
+            _close_worker()
+        progress.bar.close()
+
+    seconds = time.perf_counter() - progress.start
+    report.update(
+        episodes={c: dict(v) for c, v in progress.per_corpus.items()},
+        frames=progress.frames, seconds=round(seconds, 2),
+        steps_per_second=round(progress.frames / seconds, 2),
+        phase_agreement_nominal=(round(float(progress.agree[0] / progress.agree[1]), 4)
+                                 if progress.agree[1] else None),
+        phase_agreement_steps=int(progress.agree[1]))
+    if write:
+        os.makedirs(out_dir, exist_ok=True)
+        with open(os.path.join(out_dir, REPORT_FILE), "w") as f:
+            json.dump(report, f, indent=1)
+    logging.info("generation report: %s", json.dumps(report))
+    return report
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--image_size", type=int, default=None,
+                        help="square image size (default: 64 for tiny, 128 for paper)")
+    parser.add_argument("--cameras", default=",".join(render.DEFAULT_CAMERAS),
+                        help=f"comma-separated, from {','.join(render.KNOWN_CAMERAS)}")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--corpora", default=",".join(CORPORA))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    report = generate_corpus(args.out, args.preset, image_size=args.image_size,
+                             cameras=tuple(args.cameras.split(",")), workers=args.workers,
+                             seed=args.seed, corpora=tuple(args.corpora.split(",")))
+    print(json.dumps({k: report[k] for k in ("frames", "seconds", "steps_per_second",
+                                              "phase_agreement_nominal", "datasets")}, indent=1))
+    return report
+
+
+if __name__ == "__main__":
+    main()
