@@ -1,0 +1,227 @@
+"""Stage-1 training through launch/pretrain.py and rmjax.train: over-fitting, frozen params,
+1-device vs 8-device mesh, and kill -9 + resume.
+
+Data: a small synthetic RLDS dataset (tests/data_utils.py: 2 cameras at 64 px, state 8,
+action 4) with ``train`` and ``val`` splits. Model: the ``tiny`` config with one layer per
+module. Tolerances: mesh comparison 1e-5 (loss and every updated param); resume: exact
+(bit-equal metrics on CPU: same code and XLA, the data stream and RNG restored at the step).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import flax.linen as nn
+import jax
+import numpy as np
+import optax
+import pytest
+
+from configs import pretrain as pretrain_configs
+from data_utils import make_synthetic_episodes, write_synthetic_dataset
+from launch import pretrain as launch
+from rmjax import sharding
+from rmjax.data.pipeline import make_pretrain_iterator
+from rmjax.train import metrics_writer, step
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COMPARED = ("loss", "loss_future", "loss_inv", "loss_mask", "grad_norm", "learning_rate")
+TEST_OVERRIDES = {  # the tiny config, one layer per module (CPU time is scarce here)
+    "qwen.vision_config.depth": 1,
+    "model.context_layers": 1,
+    "model.predictor_layers": 1,
+    "batch_size": 8,
+    "optim.warmup_steps": 1,
+    "tensorboard": False,
+    "progress": False,
+}
+
+
+def _config(data_path, **overrides):
+    config = pretrain_configs.get_config("tiny")
+    for name, value in {**TEST_OVERRIDES, "data.path": data_path, **overrides}.items():
+        *parents, leaf = name.split(".")
+        node = config
+        for parent in parents:
+            node = node[parent]
+        node[leaf] = value
+    return config
+
+
+@pytest.fixture(scope="module")
+def data_path(tmp_path_factory):
+    splits = {
+        "train": make_synthetic_episodes(6, T=16, image_size=64, labelled=False, seed=0),
+        "val": make_synthetic_episodes(2, T=16, image_size=64, labelled=False, seed=1, id_prefix="val"),
+    }
+    return write_synthetic_dataset(tmp_path_factory.mktemp("rlds"), splits=splits, image_size=64, labelled=False)
+
+
+def _build(config, mesh):
+    """(run, initial TrainState, compiled train step) on ``mesh``; call under mesh + rules."""
+    data = make_pretrain_iterator(launch.data_config(config, "train", shuffle=True))
+    run = launch.setup(config, mesh, launch.model_batch(next(data)))
+    train_state = launch.initial_state(config, run)
+    loss_fn = launch.pretrain.make_loss_fn(run.model, run.rules)
+    return run, train_state, step.make_train_step(loss_fn, run.optimizer, run.shardings, run.batch_sharding)
+
+
+@pytest.fixture(scope="module")
+def one_batch(data_path):
+    config = _config(data_path)
+    data = make_pretrain_iterator(launch.data_config(config, "train", shuffle=True))
+    return launch.model_batch(next(data))
+
+
+@pytest.fixture(scope="module")
+def single_device(data_path):
+    """The 1-device run; ``["state"]`` is the current state (train steps donate the old one)."""
+    config = _config(data_path)
+    mesh = sharding.make_mesh({"data": 1}, devices=jax.devices()[:1])
+    with jax.set_mesh(mesh), nn.logical_axis_rules(sharding.rules_from_config(config.sharding.rules)):
+        run, train_state, train_step = _build(config, mesh)
+    return {"config": config, "mesh": mesh, "run": run, "state": train_state, "train_step": train_step}
+
+
+def _run_steps(setup, batch, num_steps):
+    """``num_steps`` updates on ``batch`` (advances ``setup["state"]``); per-step metrics."""
+    history = []
+    rules = sharding.rules_from_config(setup["config"].sharding.rules)
+    with jax.set_mesh(setup["mesh"]), nn.logical_axis_rules(rules):
+        global_batch = step.shard_batch(batch, setup["run"].batch_sharding)
+        for _ in range(num_steps):
+            setup["state"], metrics = setup["train_step"](setup["state"], global_batch)
+            history.append(jax.device_get(metrics))
+    return history
+
+
+def test_one_step_on_1_and_8_device_meshes_agree(data_path, single_device, one_batch):
+    config = single_device["config"]
+    initial_1 = jax.device_get(single_device["state"].params)
+    metrics_1 = _run_steps(single_device, one_batch, 1)
+    after_1 = jax.device_get(single_device["state"].params)
+
+    mesh_8 = sharding.make_mesh({"data": 2, "fsdp": 4})
+    with jax.set_mesh(mesh_8), nn.logical_axis_rules(sharding.rules_from_config(config.sharding.rules)):
+        run_8, state_8, step_8 = _build(config, mesh_8)
+    sharded = [leaf.sharding.spec for leaf in jax.tree.leaves(state_8.params) if leaf.ndim == 2]
+    assert any("fsdp" in str(spec) for spec in sharded), "some kernels must be sharded over fsdp"
+    jax.tree.map(np.testing.assert_array_equal, initial_1, jax.device_get(state_8.params))
+    eight_devices = {"config": config, "mesh": mesh_8, "run": run_8, "state": state_8, "train_step": step_8}
+    metrics_8 = _run_steps(eight_devices, one_batch, 1)
+    np.testing.assert_allclose(metrics_8[0]["loss"], metrics_1[0]["loss"], rtol=1e-5, atol=1e-5)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5),
+                 jax.device_get(eight_devices["state"].params), after_1)
+
+
+def test_overfitting_one_batch_lowers_the_loss_and_frozen_params_stay(single_device, one_batch):
+    run = single_device["run"]
+    before = jax.device_get(single_device["state"].params)
+    history = _run_steps(single_device, one_batch, 24)
+    train_state = single_device["state"]
+    losses = [float(m["loss"]) for m in history]
+    assert losses[-1] < 0.7 * losses[0], losses
+    for name in ("loss_future", "loss_inv", "loss_mask"):
+        assert history[-1][name] < history[0][name], (name, history[0][name], history[-1][name])
+    after = jax.device_get(train_state.params)
+    mask = run.optimizer.trainable_mask
+    frozen, trained = 0, 0
+    for (path, old), new, trains in zip(jax.tree_util.tree_flatten_with_path(before)[0],
+                                        jax.tree.leaves(after), jax.tree.leaves(mask)):
+        name = sharding.path_str(path)
+        if trains:
+            trained += int(not np.array_equal(old, new))
+        else:
+            frozen += 1
+            np.testing.assert_array_equal(old, new, err_msg=f"frozen {name} changed")
+            assert not name.endswith(("lora_a", "lora_b")), f"LoRA leaf {name} must train"
+    assert frozen > 0 and trained > 0
+    # no Adam moments for frozen leaves
+    moments = [leaf for leaf in jax.tree.leaves(train_state.opt_state,
+                                                is_leaf=lambda x: isinstance(x, optax.MaskedNode))
+               if isinstance(leaf, optax.MaskedNode)]
+    assert len(moments) >= 2 * frozen
+
+
+def _start(workdir, data_path, cache_dir, **overrides):
+    """``python -m launch.pretrain`` in a subprocess; the runs share a persistent XLA cache
+    (the same program compiles once, not three times)."""
+    flags = [f"--config.{name}={value}" for name, value in {
+        **TEST_OVERRIDES, "data.path": data_path, **overrides}.items()]
+    env = dict(os.environ, PYTHONPATH=REPO, JAX_COMPILATION_CACHE_DIR=str(cache_dir),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    with open(os.path.join(workdir, "stderr.txt"), "a") as stderr:
+        return subprocess.Popen(
+            [sys.executable, "-m", "launch.pretrain", "--config=configs/pretrain.py:tiny",
+             f"--workdir={workdir}", *flags],
+            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=stderr,
+        )
+
+
+def _finish(process, workdir, timeout_s=300) -> int:
+    try:
+        return process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        raise AssertionError((workdir / "stderr.txt").read_text()[-3000:])
+
+
+def _logged(workdir) -> dict[int, dict]:
+    path = os.path.join(workdir, metrics_writer.METRICS_FILE)
+    records = metrics_writer.read_metrics(path) if os.path.exists(path) else []
+    steps = [r["step"] for r in records]
+    assert steps == sorted(set(steps)), f"duplicated or unordered steps: {steps}"
+    return {r["step"]: r for r in records}
+
+
+def test_kill_9_then_resume_gives_the_uninterrupted_losses(data_path, tmp_path):
+    total_steps = 12
+    run_flags = dict(total_steps=total_steps, checkpoint_every=2, log_every=1, eval_every=4,
+                     eval_batches=1, num_devices=1)
+    cache_dir = tmp_path / "xla_cache"
+    killed_dir, reference_dir = tmp_path / "killed", tmp_path / "reference"
+    killed_dir.mkdir()
+    reference_dir.mkdir()
+    assert _finish(_start(reference_dir, data_path, cache_dir, **run_flags), reference_dir) == 0
+
+    process = _start(killed_dir, data_path, cache_dir, **run_flags)
+    deadline = time.monotonic() + 240
+    while not ((killed_dir / "checkpoints" / "2").exists() and max(_logged(killed_dir), default=0) >= 3):
+        assert process.poll() is None, (killed_dir / "stderr.txt").read_text()[-3000:]
+        assert time.monotonic() < deadline, "timed out waiting for checkpoint 2 and step 3"
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    killed_at = max(_logged(killed_dir))
+    assert process.returncode == -signal.SIGKILL and killed_at < total_steps, killed_at
+
+    assert _finish(_start(killed_dir, data_path, cache_dir, **run_flags), killed_dir) == 0
+    assert "resumed from step" in (killed_dir / "stderr.txt").read_text()
+    reference, resumed_records = _logged(reference_dir), _logged(killed_dir)
+    assert sorted(resumed_records) == sorted(reference) == list(range(1, total_steps + 1))
+    for step_number, expected in reference.items():
+        for name in COMPARED + ("eval_loss",):
+            if name in expected:
+                assert resumed_records[step_number][name] == expected[name], (step_number, name)
+    assert all("eval_loss" in reference[s] for s in (4, 8, 12))
+    for workdir in (killed_dir, reference_dir):
+        branch = launch.pretrain.load_pretrained_branch(str(workdir / "export"))
+        assert branch.metadata["step"] == total_steps
+
+
+def test_config_variants_and_arguments():
+    tiny = pretrain_configs.get_config("tiny,total_steps=20,lr=0.01")
+    assert tiny.total_steps == 20 and tiny.optim.lr == 0.01 and tiny.variant == "tiny"
+    big = pretrain_configs.get_config("qwen3vl_4b,hf_dir=/ckpt")
+    assert big.init.hf_dir == "/ckpt" and big.qwen.vision_config.depth == 24
+    assert big.mesh.fsdp == -1 and big.dtype == "bfloat16"
+    with pytest.raises(ValueError, match="unknown variant"):
+        pretrain_configs.get_config("huge")
+    with pytest.raises(ValueError, match="unknown config argument"):
+        pretrain_configs.get_config("tiny,steps=3")
+    with pytest.raises(ValueError, match="config.data.path is empty"):
+        launch.data_config(pretrain_configs.get_config("tiny"), "train", shuffle=True)
