@@ -141,9 +141,11 @@ def init_lora(params: Mapping[str, Any], config: LoRAConfig, rng: jax.Array) -> 
             lora_a = lora_a.astype(value.dtype)
             lora_b = jnp.zeros((config.rank, fan_out), value.dtype)
             if isinstance(kernel, nn.Partitioned):
+                # Same box type as the kernel (``LogicallyPartitioned`` for logical names), so
+                # the rules table maps LoRA leaves like every other param.
                 in_axis, out_axis = kernel.names
-                lora_a = nn.Partitioned(lora_a, names=(in_axis, "lora_rank"), mesh=kernel.mesh)
-                lora_b = nn.Partitioned(lora_b, names=("lora_rank", out_axis), mesh=kernel.mesh)
+                lora_a = kernel.replace(value=lora_a, names=(in_axis, "lora_rank"))
+                lora_b = kernel.replace(value=lora_b, names=("lora_rank", out_axis))
             out["lora_a"], out["lora_b"] = lora_a, lora_b
         return out
 

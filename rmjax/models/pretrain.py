@@ -621,20 +621,8 @@ def init_params(model: PretrainModel, rng, batch):
     args, grid_hw = model_inputs(model, batch, mask_rng)
     params = model.init(init_rng, *args, grid_hw=grid_hw)["params"]
     if model.visual.lora is not None:
-        params = _logically_boxed(init_lora(params, model.visual.lora, lora_rng))
+        params = init_lora(params, model.visual.lora, lora_rng)
     return params
-
-
-def _logically_boxed(tree):
-    """``init_lora`` boxes LoRA leaves in plain ``nn.Partitioned`` although their names are
-    logical (``embed``, ``lora_rank``); re-box them as ``nn.LogicallyPartitioned`` so that
-    unboxing under a mesh maps them through the rules like every other param."""
-    def rebox(leaf):
-        if type(leaf) is nn.Partitioned:
-            return nn.LogicallyPartitioned(leaf.value, leaf.names, mesh=leaf.mesh)
-        return leaf
-
-    return jax.tree.map(rebox, tree, is_leaf=lambda leaf: isinstance(leaf, nn.Partitioned))
 
 
 def make_loss_fn(model: PretrainModel, rules=None):
