@@ -1,0 +1,77 @@
+#!/usr/bin/env bash
+# rmjax end to end on a fresh CPU machine (target: under 20 minutes on 2 cores):
+#   1. set up ./.venv (scripts/setup_env.sh)
+#   2. generate the tiny labelled Meta-World benchmark (pre-training, monitor and test sets)
+#   3. stage 1: predictive pre-training of the tiny model
+#   4. stage 2: Temporal SFT of the tiny monitor from the stage-1 export
+#   5. evaluate on the held-out test set: metrics table, report.json, one timeline PNG per episode
+#
+# Usage: ./demo.sh            (outputs in runs/demo; DEMO_DIR=... to choose another place)
+#        DEMO_FRESH=1 ./demo.sh   (delete DEMO_DIR first and redo every stage)
+# Re-running skips every stage that already finished (a stage writes DEMO_DIR/.done_<stage>
+# when it succeeds); an interrupted stage is redone (pre-training and SFT resume from their
+# checkpoints).
+set -euo pipefail
+cd "$(dirname "$0")"
+DEMO_DIR=${DEMO_DIR:-runs/demo}
+export OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 MUJOCO_GL=egl TOKENIZERS_PARALLELISM=false
+
+if [ "${DEMO_FRESH:-0}" = "1" ]; then
+  echo "[demo] DEMO_FRESH=1: removing $DEMO_DIR"
+  rm -rf "$DEMO_DIR"
+fi
+mkdir -p "$DEMO_DIR"
+demo_start=$SECONDS
+
+# stage NAME COMMAND...: runs COMMAND unless DEMO_DIR/.done_NAME exists; prints its duration.
+stage() {
+  local name=$1
+  shift
+  if [ -f "$DEMO_DIR/.done_$name" ]; then
+    echo "[demo] $name: done before ($DEMO_DIR/.done_$name), skipped"
+    return
+  fi
+  echo "[demo] $name: $*"
+  local start=$SECONDS
+  "$@"
+  echo "$((SECONDS - start)) s" > "$DEMO_DIR/.done_$name"
+  echo "[demo] $name: finished in $((SECONDS - start)) s"
+}
+
+echo "[demo] setup: bash scripts/setup_env.sh"
+bash scripts/setup_env.sh   # idempotent: only re-checks an existing .venv
+PY=.venv/bin/python
+
+DATA=$DEMO_DIR/data
+# Two of the generator's cameras; the tiny configs take two (config lists are overridden item by item).
+CAM0=corner4 CAM1=behindGripper
+CAMERAS=("--config.data.cameras[0]=$CAM0" "--config.data.cameras[1]=$CAM1")
+stage data "$PY" -m data_pipelines.metaworld.generate --preset tiny --out "$DATA" --cameras "$CAM0,$CAM1"
+
+# Stage 1 on the unlabelled corpus (it has one split: its held-out loss is logged on train).
+# Meta-World's robot state is 4-D (hand xyz + gripper opening).
+stage pretrain "$PY" -m launch.pretrain --config=configs/pretrain.py:tiny \
+  --workdir="$DEMO_DIR/pretrain" --config.data.path="$DATA/pretrain/1.0.0" "${CAMERAS[@]}" \
+  --config.data.eval_split=train --config.model.state_dim=4
+
+# Stage 2: RoboMonitor = the stage-1 export + Temporal SFT on the labelled monitor set.
+stage sft "$PY" -m launch.sft --config=configs/sft.py:tiny \
+  --workdir="$DEMO_DIR/sft" --config.data.path="$DATA/monitor/1.0.0" "${CAMERAS[@]}" \
+  --config.init.pretrained_branch="$DEMO_DIR/pretrain/export"
+
+stage evaluate "$PY" -m launch.evaluate --checkpoint="$DEMO_DIR/sft" --data="$DATA/test/1.0.0" \
+  --out="$DEMO_DIR/eval"
+
+echo
+echo "[demo] Table I layout for this run ($DEMO_DIR/table1.md):"
+"$PY" -m launch.evaluate --table --out="$DEMO_DIR" "$DEMO_DIR/eval" 2>/dev/null
+echo "[demo] every metric on the held-out test set ($DEMO_DIR/eval/report.json):"
+"$PY" - "$DEMO_DIR/eval" <<'PY'
+import sys
+from rmjax.evaluation import report
+print(report.summary_markdown(report.load_report(sys.argv[1])))
+PY
+echo "[demo] timelines (one PNG per test episode):"
+ls -1 "$DEMO_DIR"/eval/timelines/*.png
+echo "[demo] stage times: $(for s in data pretrain sft evaluate; do printf '%s=%s ' "$s" "$(cat "$DEMO_DIR/.done_$s")"; done)"
+echo "[demo] total $((SECONDS - demo_start)) s this run"

@@ -1,0 +1,123 @@
+r"""Offline evaluation of a fine-tuned monitor on the held-out benchmark, and Table I over runs.
+
+One run (paper "Offline Evaluation": the monitor runs causally over every window; the final
+readout of the window ending at t is the prediction at t)::
+
+  python -m launch.evaluate --checkpoint=SFT_WORKDIR --data=TEST_RLDS_DIR --out=DIR \
+      [--split=test] [--threshold=0.5] [--batch_size=N] [--method=robomonitor --budget=13 --seed=0]
+
+``--checkpoint`` is a ``launch.sft`` workdir (its best-by-validation params are used) or one
+of its checkpoint directories. Writes ``DIR/report.json`` (metrics in percent, counts,
+provenance), ``DIR/predictions.csv`` and ``DIR/timelines/<episode>.png``, and prints the
+metrics. ``--method/--budget/--seed`` label the run for Table I (default: read from the
+training config).
+
+Table I over runs (rows: budget x method, mean +- std over seeds, best mean in bold)::
+
+  python -m launch.evaluate --table --out=DIR RUN_EVAL_DIR [RUN_EVAL_DIR ...]
+
+reads each ``RUN_EVAL_DIR/report.json`` and writes ``DIR/table1.md`` (also printed).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from absl import app, flags, logging
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("checkpoint", None, "launch.sft workdir, or one checkpoint directory inside it.")
+flags.DEFINE_string("data", None, "Held-out RLDS dataset directory (e.g. <generate --out>/test/1.0.0).")
+flags.DEFINE_string("split", "test", "Split of --data to evaluate.")
+flags.DEFINE_string("out", None, "Output directory.")
+flags.DEFINE_float("threshold", 0.5, "p_fail alarm threshold (failure-detection metrics, plots).")
+flags.DEFINE_integer("batch_size", 0, "Evaluation batch size (0: the training config's).")
+flags.DEFINE_string("method", None, "Table I method label (default: from the training config).")
+flags.DEFINE_string("budget", None, "Table I label budget (default: the training config's data.label_budget).")
+flags.DEFINE_string("seed", None, "Table I seed label (default: the training config's seed).")
+flags.DEFINE_bool("plots", True, "Write one timeline PNG per episode.")
+flags.DEFINE_bool("table", False, "Build Table I from the report.json of the run directories given as arguments.")
+
+
+def write_table(run_dirs, out_dir: str) -> str:
+    """Table I over ``run_dirs`` (each holding a report.json) -> ``out_dir/table1.md``; returns the path."""
+    from rmjax.evaluation import report
+
+    if not run_dirs:
+        raise app.UsageError("--table needs at least one run directory (holding report.json)")
+    table = report.table_markdown([report.load_report(path) for path in run_dirs])
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, report.TABLE_FILE)
+    with open(path, "w") as f:
+        f.write(table)
+    print(table)
+    print(f"Table I: {path}")
+    return path
+
+
+def sft_workdir(checkpoint: str) -> str:
+    """The ``launch.sft`` workdir of ``checkpoint``: the workdir itself or its ``best[/<step>]``."""
+    from rmjax.models import monitor
+
+    path = os.path.abspath(checkpoint)
+    for candidate in (path, os.path.dirname(path), os.path.dirname(os.path.dirname(path))):
+        if os.path.exists(os.path.join(candidate, monitor.CONFIG_FILE)):
+            if os.path.relpath(path, candidate).split(os.sep)[0] not in (".", "best"):
+                raise ValueError(f"--checkpoint {checkpoint}: evaluation uses the best-by-validation params; pass "
+                                 f"the workdir {candidate} (or its best/ directory)")
+            return candidate
+    raise FileNotFoundError(f"--checkpoint {checkpoint}: no {monitor.CONFIG_FILE} there or above it; pass a "
+                            "launch.sft workdir")
+
+
+def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):
+    """Loads the monitor of ``checkpoint``, evaluates it on ``data`` and prints the results."""
+    from launch import sft
+    from rmjax.evaluation import offline, report
+    from rmjax.models import monitor
+
+    workdir = sft_workdir(checkpoint)
+    loaded = monitor.load_monitor(workdir)
+    config = loaded.config
+    provenance = {"checkpoint": workdir, "step": loaded.step, "config": f"configs/sft.py:{config.variant}",
+                  "method": loaded.method, "budget": config.data.label_budget or "all", "seed": int(config.seed),
+                  "best_metric": config.best_metric}
+    for key in ("method", "budget", "seed"):
+        given = getattr(FLAGS, key)
+        if given is not None:
+            provenance[key] = int(given) if key == "seed" and given.lstrip("-").isdigit() else given
+    if provenance["method"] != loaded.method:
+        logging.warning("--method=%s labels a run whose config is %s", provenance["method"], loaded.method)
+    logging.info("evaluating %s (step %d, %s) on %s[%s]", workdir, loaded.step, loaded.method, data, FLAGS.split)
+    data_config = offline.eval_data_config(sft.data_config(config, training=False), dataset_dir=data,
+                                           split=FLAGS.split, batch_size=FLAGS.batch_size or None)
+    output = offline.evaluate_split(loaded.predict_fn, data_config, out_dir, threshold=FLAGS.threshold,
+                                    provenance=provenance, plot=FLAGS.plots)
+    print(report.summary_markdown(output.report))
+    print(f"report: {output.report_path}\npredictions: {output.predictions_path}")
+    if output.timeline_paths:
+        print(f"timelines ({len(output.timeline_paths)}): {os.path.dirname(output.timeline_paths[0])}/")
+        for path in output.timeline_paths:
+            print(f"  {path}")
+    return output
+
+
+def main(argv):
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    if not FLAGS.out:
+        raise app.UsageError("--out is required")
+    if FLAGS.table:
+        write_table(argv[1:], FLAGS.out)
+        return
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments {argv[1:]} (run directories go with --table)")
+    if not FLAGS.checkpoint or not FLAGS.data:
+        raise app.UsageError("--checkpoint and --data are required (or --table RUN_DIRS...)")
+    if not os.path.exists(FLAGS.checkpoint):
+        sys.exit(f"--checkpoint {FLAGS.checkpoint} does not exist")
+    evaluate_checkpoint(FLAGS.checkpoint, FLAGS.data, FLAGS.out)
+
+
+if __name__ == "__main__":
+    app.run(main)

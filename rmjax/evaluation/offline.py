@@ -1,0 +1,82 @@
+"""One offline evaluation end to end: held-out split -> predictions -> report, CSV and plots.
+
+``evaluate_split(predict_fn, data_config, out_dir)`` is what ``python -m launch.evaluate``
+runs once it has built the monitor's ``predict_fn`` from a checkpoint; tests call it with a
+fake predictor. It writes into ``out_dir``::
+
+  report.json       the paper's metrics (percent), counts, threshold, provenance
+  predictions.csv   one row per (episode, t)
+  timelines/<episode>.png   one timeline per episode
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+from collections.abc import Mapping
+from typing import Any
+
+from rmjax import metrics
+from rmjax.data.config import DataConfig
+from rmjax.data.pipeline import make_eval_iterator
+from rmjax.evaluation import plots, report, runner
+
+TIMELINES_DIR = "timelines"
+
+
+def eval_data_config(base: DataConfig, *, dataset_dir: str, split: str, batch_size: int | None = None) -> DataConfig:
+    """The training run's data config pointed at the held-out split: same window, delta,
+    cameras and image size; one ordered pass, no pairs, no augmentation, no label budget."""
+    return dataclasses.replace(base, dataset_dir=dataset_dir, split=split, shuffle=False, pairs=False, augment=False,
+                               label_budget=None, batch_size=batch_size or base.batch_size)
+
+
+@dataclasses.dataclass
+class EvaluationOutput:
+    """What ``evaluate_split`` wrote: the report dict and the files' paths."""
+
+    report: dict[str, Any]
+    report_path: str
+    predictions_path: str
+    timeline_paths: list[str]
+
+
+def evaluate_split(
+    predict_fn: runner.PredictFn,
+    data_config: DataConfig,
+    out_dir: str,
+    *,
+    threshold: float = 0.5,
+    provenance: Mapping[str, Any] | None = None,
+    plot: bool = True,
+    progress: bool = True,
+) -> EvaluationOutput:
+    """Runs the monitor causally over every window of ``data_config``'s split and writes the results.
+
+    Args:
+      predict_fn: eval batch -> ``phase_probs [B, H, K], p_fail [B, H], p_comp [B, H]``.
+      data_config: the held-out split (see ``eval_data_config``).
+      out_dir: created if missing; existing files of the same names are replaced.
+      threshold: p_fail alarm threshold for the detection metrics and the plots.
+      provenance: checkpoint, step, config, method, budget, seed (stored in report.json).
+      plot: write one timeline PNG per episode.
+    """
+    iterator = make_eval_iterator(data_config)
+    if iterator.report.num_skipped:
+        logging.warning("evaluation split: %s", iterator.report.summary())
+    lengths = dict(zip(iterator.table.episode_ids, iterator.table.num_steps.tolist()))
+    results = runner.collect_episodes(iterator, predict_fn, episode_lengths=lengths, progress=progress)
+    values = metrics.compute_report([result.predictions for result in results], threshold=threshold)
+    values["num_windows"] = sum(result.num_steps for result in results)
+    values["num_skipped_episodes"] = iterator.report.num_skipped
+    full_provenance = {"data": data_config.dataset_dir, "split": data_config.split, "window": data_config.window,
+                       **(provenance or {})}
+    built = report.build_report(values, threshold=threshold, provenance=full_provenance)
+    os.makedirs(out_dir, exist_ok=True)
+    report_path = report.write_report(os.path.join(out_dir, report.REPORT_FILE), built)
+    predictions_path = report.write_predictions_csv(os.path.join(out_dir, report.PREDICTIONS_FILE), results)
+    timeline_paths = (plots.plot_timelines(results, os.path.join(out_dir, TIMELINES_DIR), threshold=threshold,
+                                           cameras=data_config.camera_names) if plot else [])
+    logging.info("wrote %s, %s and %d timelines", report_path, predictions_path, len(timeline_paths))
+    return EvaluationOutput(built, report_path, predictions_path, timeline_paths)

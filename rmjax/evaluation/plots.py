@@ -1,0 +1,101 @@
+"""Timeline PNG of one evaluated episode: what the monitor said at every timestep.
+
+Three panels sharing the time axis: true vs predicted phase (step plots over the PHASES
+labels), p_fail and p_comp with the alarm threshold and the true failure onset, and a strip of
+camera frames (every camera stacked per column) at evenly spaced timesteps. Rendered with
+matplotlib's Agg backend (no display needed).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from rmjax import metrics  # noqa: E402
+from rmjax.data.schema import PHASES  # noqa: E402
+from rmjax.evaluation.runner import EpisodeResult  # noqa: E402
+
+DPI = 100
+
+
+def safe_filename(episode_id: str) -> str:
+    """An episode id as a file name: anything outside ``[A-Za-z0-9._-]`` becomes ``_``."""
+    return re.sub(r"[^A-Za-z0-9._-]", "_", episode_id) or "episode"
+
+
+def _strip_image(strip: dict[int, np.ndarray]) -> np.ndarray | None:
+    """uint8 [C * h, n * w, 3]: the strip's frames side by side, cameras stacked vertically."""
+    if not strip:
+        return None
+    columns = [np.concatenate(list(strip[t]), axis=0) for t in sorted(strip)]  # each [C*h, w, 3]
+    return np.concatenate(columns, axis=1)
+
+
+def plot_timeline(result: EpisodeResult, path: str, *, threshold: float = 0.5, cameras=()) -> str:
+    """Writes the timeline PNG of ``result`` to ``path``; returns the path. ``cameras``: the
+    strip's camera names, top to bottom (for its title)."""
+    e = result.predictions
+    steps = np.arange(result.num_steps)
+    strip = _strip_image(result.strip)
+    fig, axes = plt.subplots(3 if strip is not None else 2, 1, figsize=(10, 7.5 if strip is not None else 5),
+                             gridspec_kw={"height_ratios": [1.2, 1.0, 1.1][: 3 if strip is not None else 2]})
+    phase_axis, prob_axis = axes[0], axes[1]
+
+    true_phase = np.where(e.label_mask, e.true_phase, np.nan)
+    phase_axis.step(steps, true_phase, where="post", color="black", linewidth=2.5, alpha=0.6, label="true")
+    phase_axis.step(steps, e.pred_phase, where="post", color="tab:red", linewidth=1.2, label="predicted")
+    phase_axis.set_yticks(range(len(PHASES)), PHASES)
+    phase_axis.set_ylim(-0.5, len(PHASES) - 0.5)
+    phase_axis.set_ylabel("phase")
+    accuracy = 100.0 * np.mean(e.pred_phase[e.label_mask] == e.true_phase[e.label_mask]) if e.label_mask.any() \
+        else float("nan")
+    phase_axis.set_title(f"{result.episode_id}  ({'nominal' if e.is_nominal else 'failure'}, "
+                         f"phase accuracy {accuracy:.1f}%)\n{result.instruction}", fontsize=9)
+    phase_axis.legend(loc="upper left", fontsize=8)
+
+    prob_axis.plot(steps, e.p_fail, color="tab:red", label="p_fail")
+    prob_axis.plot(steps, e.p_comp, color="tab:green", label="p_comp")
+    prob_axis.step(steps, np.where(e.label_mask, e.true_fail, np.nan), where="post", color="tab:red",
+                   linestyle=":", alpha=0.6, label="true failure")
+    prob_axis.step(steps, np.where(e.label_mask, e.true_comp, np.nan), where="post", color="tab:green",
+                   linestyle=":", alpha=0.6, label="true completion")
+    prob_axis.axhline(threshold, color="grey", linestyle="--", linewidth=1, label=f"threshold {threshold:g}")
+    onset = metrics.failure_onset(e.true_fail, e.label_mask)
+    if onset is not None:
+        prob_axis.axvline(onset, color="black", linestyle="-.", linewidth=1, label=f"failure onset t={onset}")
+    prob_axis.set_ylim(-0.05, 1.05)
+    prob_axis.set_ylabel("probability")
+    prob_axis.legend(loc="upper left", fontsize=7, ncol=3)
+    for axis in (phase_axis, prob_axis):
+        axis.set_xlim(0, max(result.num_steps - 1, 1))
+        axis.grid(alpha=0.3)
+    prob_axis.set_xlabel("timestep t")
+
+    if strip is not None:
+        frame_axis = axes[2]
+        frame_axis.imshow(strip)
+        width = strip.shape[1] / len(result.strip)
+        frame_axis.set_xticks((np.arange(len(result.strip)) + 0.5) * width, [f"t={t}" for t in sorted(result.strip)],
+                              fontsize=8)
+        frame_axis.set_yticks([])
+        frame_axis.set_title(f"camera frames (top to bottom: {', '.join(cameras) or 'cameras in dataset order'})",
+                             fontsize=8)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def plot_timelines(results, out_dir: str, *, threshold: float = 0.5, cameras=()) -> list[str]:
+    """One ``<out_dir>/<episode id>.png`` per episode; returns the paths."""
+    return [plot_timeline(result, os.path.join(out_dir, safe_filename(result.episode_id) + ".png"),
+                          threshold=threshold, cameras=cameras)
+            for result in tqdm(list(results), desc="timelines", unit="plot")]

@@ -1,0 +1,224 @@
+"""What an evaluation writes (report.json, predictions.csv) and Table I over a set of runs.
+
+``report.json`` is flat: the metric names of ``rmjax.metrics.compute_report`` as keys (rates
+in percent, the delay in steps, false alarms per nominal episode as a count), the episode
+and step counts, ``threshold``, and ``provenance`` (checkpoint, step, config, method, budget,
+seed). NaN (a metric with nothing to average) is written as JSON ``null`` and read back as
+NaN.
+
+``table_markdown(reports)`` lays runs out as the paper's Table I: one row per (label budget,
+method), columns Phase Accuracy, Phase Macro Recall, Completion AP, Failure AP, Spurious
+Switch Rate; each cell is the mean +- sample standard deviation (ddof=1) over the seeds of
+that row ("93.09 ± 0.29"; a single seed shows its value alone); the best mean of each budget
+is bold (the lowest for the switch rate; ties, at the printed precision, are all bold); a
+metric undefined for every seed shows "--".
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from rmjax.data.schema import PHASES
+from rmjax.evaluation.runner import EpisodeResult
+
+REPORT_FILE = "report.json"
+PREDICTIONS_FILE = "predictions.csv"
+TABLE_FILE = "table1.md"
+
+# (report key, Table I column header); the switch rate is the one where lower is better.
+TABLE_COLUMNS = (
+    ("phase_accuracy", "Phase Accuracy"),
+    ("phase_macro_recall", "Phase Macro Recall"),
+    ("completion_ap", "Completion AP"),
+    ("failure_ap", "Failure AP"),
+    ("spurious_switch_rate", "Spurious Switch Rate ↓"),
+)
+LOWER_IS_BETTER = frozenset({"spurious_switch_rate"})
+# Methods of the study in the paper's row order, with their Table I names.
+METHOD_NAMES = {
+    "robomonitor": "RoboMonitor (Ours)",
+    "qwen_temporal": "Qwen3-VL + Temporal SFT",
+    "qwen_pointwise": "Qwen3-VL + Pointwise SFT",
+}
+MISSING = "--"
+
+
+# ----------------------------------------------------------------------------- report.json
+
+
+def _nan_to_none(value):
+    if isinstance(value, Mapping):
+        return {key: _nan_to_none(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_nan_to_none(item) for item in value]
+    if isinstance(value, (float, np.floating)):
+        return None if math.isnan(value) else float(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def build_report(metric_values: Mapping[str, float], *, threshold: float,
+                 provenance: Mapping[str, Any]) -> dict[str, Any]:
+    """``compute_report``'s dict + ``threshold`` + ``provenance`` (one flat dict)."""
+    report = dict(metric_values)
+    report["threshold"] = float(threshold)
+    report["provenance"] = dict(provenance)
+    return report
+
+
+def write_report(path: str, report: Mapping[str, Any]) -> str:
+    """Writes ``report`` as JSON (NaN -> null); returns the path."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(_nan_to_none(report), f, indent=1, allow_nan=False)
+        f.write("\n")
+    return path
+
+
+def load_report(path: str) -> dict[str, Any]:
+    """A report.json (or the run directory holding ``REPORT_FILE``); null metrics become NaN."""
+    if os.path.isdir(path):
+        path = os.path.join(path, REPORT_FILE)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path} does not exist (run `python -m launch.evaluate` on that run first)")
+    with open(path) as f:
+        report = json.load(f)
+    if not isinstance(report, dict) or not isinstance(report.get("provenance"), dict):
+        raise ValueError(f"{path}: not an rmjax report (expected a JSON object with a 'provenance' object)")
+    for key, _ in TABLE_COLUMNS:
+        if key not in report:
+            raise ValueError(f"{path}: lacks the metric {key!r}")
+        report[key] = float("nan") if report[key] is None else float(report[key])
+    report["provenance"]["path"] = path
+    return report
+
+
+def write_predictions_csv(path: str, results: Iterable[EpisodeResult]) -> str:
+    """One row per (episode, t): true/predicted phase (names), labels, p_fail, p_comp."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["episode", "t", "true_phase", "pred_phase", "p_fail", "true_fail", "p_comp", "true_comp",
+                         "label_mask"])
+        for result in results:
+            e = result.predictions
+            for t in range(result.num_steps):
+                writer.writerow([result.episode_id, t, PHASES[e.true_phase[t]], PHASES[e.pred_phase[t]],
+                                 f"{e.p_fail[t]:.6f}", int(e.true_fail[t]), f"{e.p_comp[t]:.6f}",
+                                 int(e.true_comp[t]), int(e.label_mask[t])])
+    return path
+
+
+# Every metric of one report with its unit, in the order ``summary_markdown`` prints them.
+SUMMARY_METRICS = (
+    ("phase_accuracy", "%"), ("phase_macro_recall", "%"), ("completion_ap", "%"), ("failure_ap", "%"),
+    ("spurious_switch_rate", "%"), ("edit_score", "%"), ("f1@10", "%"), ("f1@25", "%"), ("f1@50", "%"),
+    ("failure_detection_recall", "%"), ("failure_detection_delay", "steps"),
+    ("false_alarms_per_nominal_episode", "per episode"),
+)
+
+
+def summary_markdown(report_values: Mapping[str, Any]) -> str:
+    """One run's metrics as a two-column Markdown table (NaN / missing as "--")."""
+    lines = ["| metric | value |", "| --- | ---: |"]
+    for key, unit in SUMMARY_METRICS:
+        value = report_values.get(key)
+        shown = MISSING if value is None or not np.isfinite(value) else f"{value:.2f} {unit}"
+        lines.append(f"| {key} | {shown} |")
+    counts = ", ".join(f"{key[4:]}={report_values[key]}" for key in report_values if key.startswith("num_"))
+    return "\n".join(lines) + (f"\n\n{counts}\n" if counts else "\n")
+
+
+# ----------------------------------------------------------------------------- Table I
+
+
+def _sort_key(text: str):
+    """Numeric budgets in numeric order, then the rest alphabetically."""
+    try:
+        return (0, float(text), "")
+    except ValueError:
+        return (1, 0.0, text)
+
+
+def _method_order(method: str):
+    order = list(METHOD_NAMES)
+    return (order.index(method), "") if method in order else (len(order), method)
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float, int]:
+    """(mean, sample std (ddof=1; 0 for one value), n) over the finite values; NaN, NaN, 0 if none."""
+    finite = np.asarray([v for v in values if v is not None and np.isfinite(v)], np.float64)
+    if finite.size == 0:
+        return float("nan"), float("nan"), 0
+    std = float(np.std(finite, ddof=1)) if finite.size > 1 else 0.0
+    return float(np.mean(finite)), std, int(finite.size)
+
+
+def format_cell(mean: float, std: float, n: int, bold: bool = False) -> str:
+    """``"93.09 ± 0.29"`` (n > 1), ``"74.67"`` (n == 1), ``"--"`` (n == 0); ``**...**`` when bold."""
+    if n == 0:
+        return MISSING
+    text = f"{mean:.2f} ± {std:.2f}" if n > 1 else f"{mean:.2f}"
+    return f"**{text}**" if bold else text
+
+
+def group_reports(reports: Iterable[Mapping[str, Any]]) -> dict[tuple[str, str], list[Mapping[str, Any]]]:
+    """(budget, method) -> that row's reports (one per seed); a repeated (budget, method, seed) raises."""
+    groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    seen: dict[tuple[str, str, str], str] = {}
+    for report in reports:
+        provenance = report.get("provenance", {})
+        missing = [key for key in ("method", "budget", "seed") if provenance.get(key) is None]
+        if missing:
+            raise ValueError(f"report {provenance.get('path', '?')}: provenance lacks {missing}")
+        budget, method, seed = str(provenance["budget"]), str(provenance["method"]), str(provenance["seed"])
+        where = provenance.get("path", "?")
+        if (budget, method, seed) in seen:
+            raise ValueError(f"two reports for budget {budget}, method {method}, seed {seed}: "
+                             f"{seen[budget, method, seed]} and {where}")
+        seen[budget, method, seed] = where
+        groups.setdefault((budget, method), []).append(report)
+    return groups
+
+
+def table_markdown(reports: Iterable[Mapping[str, Any]], method_names: Mapping[str, str] | None = None) -> str:
+    """Table I in Markdown from report dicts (``load_report``), grouped by budget x method.
+
+    Rows are ordered by budget (numeric) and then method (the paper's order); the budget is
+    printed on the first row of its group. See the module docstring for the cell format.
+    """
+    names = dict(METHOD_NAMES, **(method_names or {}))
+    groups = group_reports(reports)
+    if not groups:
+        raise ValueError("table_markdown: no reports")
+    header = ["Label budget", "Method", *(title for _, title in TABLE_COLUMNS), "Seeds"]
+    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(["---", "---"] + ["---:"] * len(TABLE_COLUMNS)
+                                                                     + ["---:"]) + " |"]
+    budgets = sorted({budget for budget, _ in groups}, key=_sort_key)
+    for budget in budgets:
+        methods = sorted((m for b, m in groups if b == budget), key=_method_order)
+        stats = {method: {key: mean_std([r[key] for r in groups[budget, method]]) for key, _ in TABLE_COLUMNS}
+                 for method in methods}
+        best = {}
+        for key, _ in TABLE_COLUMNS:
+            means = [round(stats[m][key][0], 2) for m in methods if stats[m][key][2]]
+            best[key] = (min(means) if key in LOWER_IS_BETTER else max(means)) if means else None
+        for index, method in enumerate(methods):
+            cells = []
+            for key, _ in TABLE_COLUMNS:
+                mean, std, count = stats[method][key]
+                cells.append(format_cell(mean, std, count, bold=count > 0 and round(mean, 2) == best[key]))
+            seeds = len(groups[budget, method])
+            lines.append("| " + " | ".join([budget if index == 0 else "", names.get(method, method), *cells,
+                                             str(seeds)]) + " |")
+    logging.info("Table I over %d runs in %d rows", sum(len(v) for v in groups.values()), len(groups))
+    return "\n".join(lines) + "\n"

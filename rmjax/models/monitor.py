@@ -1,0 +1,521 @@
+"""Stage 2: the causal execution monitor (paper "Causal Monitor Fine-Tuning": the causal
+readouts, eq. ``monitor_fusion`` and eq. ``monitor_predictions``).
+
+A Qwen3-VL decoder reads the instruction and the H-step window of multi-camera frames laid
+out by ``rmjax.models.prompt`` (a ``<|state_reward|>`` readout token after the images of every
+timestep, causal attention, MRoPE positions from ``get_rope_index``) and returns readouts
+``r_j [B, H, D]``. With a stage-1 export, a frozen copy of E_theta + C_phi encodes the pair
+(j - delta, j) into ``H_j [B, H, 2CN, d]`` and ``z_j [B, H, d]``, and for h in {prog, fail}
+
+    r~_j^h = r_j + A_h(z_j) + R_h(r_j, H_j)
+
+(``ContextFusion``; both residual output projections are zero-initialised, so r~ == r at
+init). Heads: ``F_phase`` (K phase logits, softmax over ``schema.PHASES``) and ``F_comp`` on
+r~^prog, ``F_fail`` on r~^fail (sigmoid). Without an export (the "Qwen3-VL + Temporal /
+Pointwise SFT" baselines, ``MonitorConfig.use_branch=False``) branch and fusion are absent
+and the heads read r_j.
+
+Batch (``rmjax.data.pipeline`` SFT/eval layout after ``PromptEncoder.device_batch``)::
+
+  frames          uint8 [B, H + D, C, h, w, 3]  each frame once (window = frames[:, D:])
+  input_ids       int32 [B, L]; attention_mask int32 [B, L]; position_ids int32 [B, 3, L]
+
+Each frame is encoded once per branch: the VLM's tower sees the H window frames (one image
+per camera and step, in sequence order), the frozen tower sees all H + D frames and C_phi
+takes the pairs (frames[:, i], frames[:, D + i]) from those tokens. Padded timesteps (before
+the episode start) are masked out of the VLM's attention by the prompt encoder; the branch
+needs no mask (a padded frame is a copy of frame 0 and its readout is never supervised).
+
+Params: ``vlm/{visual, language_model}`` (Qwen3-VL, + LoRA leaves), ``readout_embedding``,
+``branch_visual`` and ``context_encoder`` (frozen stage-1 copy), ``fusion_prog`` /
+``fusion_fail``, ``phase_head`` / ``comp_head`` / ``fail_head``.
+
+Public API::
+
+  MonitorConfig, MonitorModel(config, qwen_config, layout, branch_vision, branch_pretrain)
+  init_monitor_params(model, rng, batch) -> boxed params (+ stage-2 LoRA, B = 0)
+  load_pretrained_into(params, branch) / load_vlm_into(params, vlm_params)
+  monitor_loss(params, batch, model, weights) -> (loss, metrics)
+  make_loss_fn(model, weights, rules) -> (params, batch, rng) -> (loss, metrics)
+  predict(params, batch, model) -> {phase_probs [B,H,K], p_fail [B,H], p_comp [B,H]}
+  make_predict_fn(model, encoder, rules) -> predict(params, host_batch)
+  monitor_from_config(config, branch_document=None) -> (MonitorModel, PromptEncoder)
+  load_monitor(workdir) -> LoadedMonitor (best-by-validation params + predict_fn)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rmjax import sharding
+from rmjax.data import schema
+from rmjax.data.validation import image_hw
+from rmjax.lora import LORA_KEYS, Dense, init_lora, merge_lora, strip_lora
+from rmjax.losses.monitor import MonitorLossWeights, monitor_objective
+from rmjax.models.pretrain import ContextEncoder, PretrainConfig, qwen_config_from
+from rmjax.models.prompt import PromptEncoder, PromptLayout, layout_for, make_tokenizer
+from rmjax.models.qwen3_vl.config import Qwen3VLConfig, Qwen3VLVisionConfig
+from rmjax.models.qwen3_vl.model import Qwen3VL
+from rmjax.models.qwen3_vl.preprocess import images_to_patches
+from rmjax.models.qwen3_vl.vision import Qwen3VisionModel
+
+# Keys of the device batch the model reads (see the module docstring).
+MODEL_INPUT_KEYS = ("frames", "input_ids", "attention_mask", "position_ids")
+FUSION_TARGETS = ("prog", "fail")
+
+_zeros = nn.initializers.zeros_init()
+
+
+@dataclasses.dataclass(frozen=True)
+class MonitorConfig:
+    """Sizes of the monitor's own modules (the VLM's live in ``Qwen3VLConfig``).
+
+    Attributes:
+      num_cameras: C.  window: H.  context_delta: delta of the branch's pair (j - delta, j).
+      num_phases: K (``len(schema.PHASES)``).
+      use_branch: frozen stage-1 branch + fusion (RoboMonitor) or not (Qwen3-VL baselines).
+      fusion_heads: heads of R_h's attention (must divide the VLM hidden size).
+      adapter_hidden: hidden width of A_h's MLP (0: the VLM hidden size).
+    """
+
+    num_cameras: int
+    window: int
+    context_delta: int
+    num_phases: int = schema.NUM_PHASES
+    use_branch: bool = True
+    fusion_heads: int = 4
+    adapter_hidden: int = 0
+
+    def __post_init__(self):
+        for name in ("num_cameras", "window", "context_delta", "num_phases", "fusion_heads"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"MonitorConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "MonitorConfig":
+        known = {field.name for field in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"MonitorConfig: unknown fields {unknown}; known: {sorted(known)}")
+        return cls(**dict(values))
+
+
+def _dense(features: int, axes: tuple[str | None, str | None], name: str, *, zero: bool = False) -> Dense:
+    """A float32 Dense with logical ``axes`` on its kernel; ``zero`` initialises it to 0."""
+    init = _zeros if zero else nn.initializers.xavier_uniform()
+    return Dense(features, axes, use_bias=True, kernel_init=init, name=name)
+
+
+def _readout_constraint(x):
+    """``x: [B, H, D]`` per-readout features."""
+    return nn.with_logical_constraint(x, ("act_batch", "act_length", "act_embed"))
+
+
+class ContextFusion(nn.Module):
+    """r~ = r + A(z) + R(r, H) for one target h; both output projections start at 0.
+
+    ``readout [B, H, D]``, ``summary [B, H, d]`` (z_j), ``context_tokens [B, H, M, d]`` (H_j)
+    -> ``[B, H, D]`` float32.
+    A: MLP d -> hidden -> D.  R: multi-head attention with one query from r_j over the M
+    context tokens of its own timestep j.
+    """
+
+    num_heads: int
+    adapter_hidden: int = 0
+
+    @nn.compact
+    def __call__(self, readout, summary, context_tokens):
+        batch, steps, width = readout.shape
+        if width % self.num_heads:
+            raise ValueError(f"ContextFusion: readout width {width} not divisible by {self.num_heads} heads")
+        head_dim = width // self.num_heads
+        readout = readout.astype(jnp.float32)
+        hidden = nn.gelu(_dense(self.adapter_hidden or width, ("embed", "mlp"), "adapter_in")(summary))
+        hidden = nn.with_logical_constraint(hidden, ("act_batch", "act_length", "act_mlp"))
+        adapted = _dense(width, ("mlp", "embed"), "adapter_out", zero=True)(hidden)
+
+        def heads(name, x):
+            y = _dense(width, ("embed", "heads"), name)(x)
+            return y.reshape(*y.shape[:-1], self.num_heads, head_dim)
+
+        query = heads("query", readout).reshape(batch * steps, 1, self.num_heads, head_dim)
+        tokens = context_tokens.reshape(batch * steps, context_tokens.shape[2], context_tokens.shape[3])
+        key, value = heads("key", tokens), heads("value", tokens)
+        key = nn.with_logical_constraint(key, ("act_batch", "act_length", "act_heads", None))
+        value = nn.with_logical_constraint(value, ("act_batch", "act_length", "act_heads", None))
+        attended = jax.nn.dot_product_attention(query, key, value).reshape(batch, steps, width)
+        attended = _dense(width, ("heads", "embed"), "attention_out", zero=True)(attended)
+        return _readout_constraint(readout + adapted + attended)
+
+
+class MonitorModel(nn.Module):
+    """The monitor (see the module docstring).
+
+    Attributes:
+      config: ``MonitorConfig``.
+      qwen_config: the VLM (its ``lora`` is stage 2's visual + language LoRA).
+      layout: the token layout (``rmjax.models.prompt.PromptLayout``).
+      branch_vision: vision config of the frozen stage-1 E_theta (with ``use_branch``).
+      branch_pretrain: the stage-1 ``PretrainConfig`` (C_phi sizes), with ``use_branch``.
+    """
+
+    config: MonitorConfig
+    qwen_config: Qwen3VLConfig
+    layout: PromptLayout
+    branch_vision: Qwen3VLVisionConfig | None = None
+    branch_pretrain: PretrainConfig | None = None
+
+    def setup(self):
+        config, qwen = self.config, self.qwen_config
+        if config.window != self.layout.num_steps or config.num_cameras != self.layout.num_cameras:
+            raise ValueError(f"MonitorModel: layout has H={self.layout.num_steps}, C={self.layout.num_cameras} but "
+                             f"the config H={config.window}, C={config.num_cameras}")
+        self.vlm = Qwen3VL(qwen)
+        self.readout_embedding = self.param(
+            "readout_embedding", nn.with_logical_partitioning(nn.initializers.normal(0.02), ("embed",)),
+            (qwen.text.hidden_size,), jnp.dtype(qwen.param_dtype))
+        if config.use_branch:
+            if self.branch_vision is None or self.branch_pretrain is None:
+                raise ValueError("MonitorConfig.use_branch needs branch_vision and branch_pretrain (a stage-1 export)")
+            if self.branch_pretrain.num_cameras != config.num_cameras:
+                raise ValueError(f"stage-1 branch has {self.branch_pretrain.num_cameras} cameras, monitor "
+                                 f"{config.num_cameras}")
+            self.branch_visual = Qwen3VisionModel(self.branch_vision, dtype=qwen.dtype, param_dtype=qwen.param_dtype)
+            self.context_encoder = ContextEncoder(self.branch_pretrain)
+            self.fusion = {target: ContextFusion(config.fusion_heads, config.adapter_hidden)
+                           for target in FUSION_TARGETS}  # params fusion_prog / fusion_fail
+        self.phase_head = _dense(config.num_phases, ("embed", None), "phase_head")
+        self.comp_head = _dense(1, ("embed", None), "comp_head")
+        self.fail_head = _dense(1, ("embed", None), "fail_head")
+
+    def readouts(self, frames, input_ids, attention_mask, position_ids):
+        """VLM readouts ``r [B, H, D]`` float32 (arguments as in ``__call__``)."""
+        config, layout = self.config, self.layout
+        batch = frames.shape[0]
+        window = frames[:, config.context_delta:]
+        images = window.reshape(batch, config.window * config.num_cameras, *window.shape[3:])
+        output = self.vlm(
+            input_ids, attention_mask=attention_mask, images=images,
+            position_ids=jnp.swapaxes(position_ids, 0, 1),
+            token_embedding_overrides={layout.readout_token_id: self.readout_embedding},
+            compute_logits=False,
+        )
+        readout = output.hidden_states[:, np.asarray(layout.readout_positions)]
+        return _readout_constraint(readout.astype(jnp.float32))
+
+    def context(self, frames):
+        """Frozen E_theta + C_phi: ``frames [B, H + D, C, h, w, 3]`` -> (H_j ``[B, H, 2CN, d]``,
+        z_j ``[B, H, d]``) for the pairs (j - delta, j); no gradient flows into the branch."""
+        config = self.config
+        batch, num_frames, cameras = frames.shape[:3]
+        patches, grid_hw = images_to_patches(frames, self.branch_vision)       # [B, T, C, S, P]
+        merged, _ = self.branch_visual(patches.reshape(-1, *patches.shape[-2:]), tuple(int(n) for n in grid_hw))
+        tokens = merged.reshape(batch, num_frames, cameras, *merged.shape[-2:])  # each frame once
+        pairs = jnp.stack([tokens[:, :config.window], tokens[:, config.context_delta:]], axis=2)
+        pairs = pairs.reshape(batch * config.window, 2, cameras, *merged.shape[-2:])
+        context_tokens, summary = self.context_encoder(pairs)
+        context_tokens = context_tokens.reshape(batch, config.window, *context_tokens.shape[1:])
+        summary = summary.reshape(batch, config.window, -1)
+        return jax.lax.stop_gradient(context_tokens), jax.lax.stop_gradient(summary)
+
+    def __call__(self, frames, input_ids, attention_mask, position_ids):
+        """Runs the monitor.
+
+        Args:
+          frames: ``[B, H + D, C, h, w, 3]`` uint8 (``rmjax.data`` SFT layout).
+          input_ids: ``[B, L]`` int32; attention_mask: ``[B, L]``; position_ids: ``[B, 3, L]``
+            (``PromptEncoder``).
+        Returns:
+          dict: ``phase_logits [B, H, K]``, ``fail_logits [B, H]``, ``comp_logits [B, H]``,
+          ``readout [B, H, D]`` (r), ``fused_prog`` / ``fused_fail [B, H, D]`` (r~).
+        """
+        config = self.config
+        expected = config.window + config.context_delta
+        if frames.ndim != 6 or frames.shape[1] != expected or frames.shape[2] != config.num_cameras:
+            raise ValueError(f"frames must be [B, H + delta = {expected}, C = {config.num_cameras}, h, w, 3], "
+                             f"got {tuple(frames.shape)}")
+        if input_ids.shape != (frames.shape[0], self.layout.length):
+            raise ValueError(f"input_ids must be [B, L = {self.layout.length}] (PromptEncoder), got "
+                             f"{tuple(input_ids.shape)}")
+        readout = self.readouts(frames, input_ids, attention_mask, position_ids)
+        fused = {target: readout for target in FUSION_TARGETS}
+        if config.use_branch:
+            context_tokens, summary = self.context(frames)
+            fused = {target: self.fusion[target](readout, summary, context_tokens) for target in FUSION_TARGETS}
+        return {
+            "phase_logits": self.phase_head(fused["prog"]),
+            "comp_logits": self.comp_head(fused["prog"])[..., 0],
+            "fail_logits": self.fail_head(fused["fail"])[..., 0],
+            "readout": readout,
+            "fused_prog": fused["prog"],
+            "fused_fail": fused["fail"],
+        }
+
+
+def model_inputs(batch: Mapping[str, Any]) -> tuple:
+    """The positional arguments of ``MonitorModel.__call__`` from a device batch."""
+    missing = [key for key in MODEL_INPUT_KEYS if key not in batch]
+    if missing:
+        raise KeyError(f"monitor batch is missing {missing} (run PromptEncoder.device_batch); has {sorted(batch)}")
+    return tuple(batch[key] for key in MODEL_INPUT_KEYS)
+
+
+def init_monitor_params(model: MonitorModel, rng: jax.Array, batch: Mapping[str, Any]):
+    """Random params for ``batch``'s shapes, boxed with logical axes; stage-2 LoRA added to
+    ``vlm`` (B = 0: the adapted VLM starts equal to its base). Works under ``jax.eval_shape``."""
+    init_rng, lora_rng = jax.random.split(rng)
+    params = dict(model.init(init_rng, *model_inputs(batch))["params"])
+    if model.qwen_config.lora is not None:
+        params["vlm"] = init_lora(params["vlm"], model.qwen_config.lora, lora_rng)
+    return params
+
+
+def _replace_leaves(target, source, where: str):
+    """``source``'s arrays in ``target``'s structure (boxes kept); shapes must match exactly."""
+    source_flat = dict(jax.tree_util.tree_flatten_with_path(source)[0])
+    is_box = lambda x: isinstance(x, nn.Partitioned)  # noqa: E731
+
+    def swap(path, leaf):
+        name = sharding.path_str(path)
+        if path not in source_flat:
+            raise ValueError(f"{where}: no value for {name}")
+        value = source_flat[path]
+        old = leaf.value if is_box(leaf) else leaf
+        if tuple(old.shape) != tuple(value.shape):
+            raise ValueError(f"{where}: {name} has shape {tuple(value.shape)}, the monitor expects {tuple(old.shape)}")
+        value = jnp.asarray(value, old.dtype)
+        return leaf.replace_boxed(value) if is_box(leaf) else value
+
+    stripped = jax.tree.map(lambda x: x.value if is_box(x) else x, target, is_leaf=is_box)
+    extra = set(dict(jax.tree_util.tree_flatten_with_path(source)[0])) - \
+        set(dict(jax.tree_util.tree_flatten_with_path(stripped)[0]))
+    if extra:
+        raise ValueError(f"{where}: unexpected params {sorted(sharding.path_str(p) for p in extra)[:5]}")
+    return jax.tree_util.tree_map_with_path(swap, target, is_leaf=is_box)
+
+
+def load_vlm_into(params, vlm_params):
+    """Puts converted Qwen3-VL params (``rmjax.convert``; ``lm_head`` dropped) under ``vlm``,
+    keeping the stage-2 LoRA leaves. Call before adding LoRA or after: LoRA leaves stay."""
+    params = dict(params)
+    vlm = {key: value for key, value in vlm_params.items() if key != "lm_head"}
+    params["vlm"] = _merge_base(params["vlm"], vlm, "converted Qwen3-VL -> vlm")
+    return params
+
+
+def _merge_base(target, source, where):
+    """``target`` with every non-LoRA leaf taken from ``source`` (LoRA leaves of target kept)."""
+    replaced = _replace_leaves(strip_lora(target), source, where)
+
+    def graft(target_node, replaced_node):
+        if not isinstance(target_node, Mapping):
+            return replaced_node
+        return {key: graft(child, replaced_node[key]) if key not in LORA_KEYS else child
+                for key, child in target_node.items()}
+
+    return graft(target, replaced)
+
+
+def load_pretrained_into(params, branch):
+    """RoboMonitor init from a stage-1 export (``rmjax.models.pretrain.PretrainedBranch``).
+
+    The stage-1 E_theta (base + stage-1 LoRA merged) initialises the VLM's vision tower
+    (``vlm/visual``, its stage-2 LoRA leaves kept) and the frozen copy ``branch_visual``;
+    the exported C_phi becomes ``context_encoder``.
+    """
+    lora = branch.qwen_config.lora
+    visual = merge_lora(branch.params["visual"], lora) if lora is not None else branch.params["visual"]
+    params = dict(params)
+    params["vlm"] = dict(params["vlm"])
+    params["vlm"]["visual"] = _merge_base(params["vlm"]["visual"], visual, "stage-1 E_theta -> vlm/visual")
+    params["branch_visual"] = _replace_leaves(params["branch_visual"], visual, "stage-1 E_theta -> branch_visual")
+    params["context_encoder"] = _replace_leaves(params["context_encoder"], branch.params["context_encoder"],
+                                                "stage-1 C_phi -> context_encoder")
+    return params
+
+
+def phase_accuracy_counts(phase_logits, phase, label_mask):
+    """Final-readout phase accuracy as sums ``(correct, count)`` over the rows labelled there.
+
+    phase_logits [B, H, K], phase [B, H] int, label_mask [B, H] bool -> two float32 scalars.
+    """
+    labelled = label_mask[:, -1]
+    correct = (jnp.argmax(phase_logits[:, -1], axis=-1) == phase[:, -1]) & labelled
+    return jnp.sum(correct.astype(jnp.float32)), jnp.sum(labelled.astype(jnp.float32))
+
+
+def monitor_loss(params, batch, model: MonitorModel, weights: MonitorLossWeights):
+    """L_mon of one batch (``rmjax.losses.monitor.monitor_objective``) plus the final-readout
+    ``phase_correct`` / ``phase_count`` sums (validation accuracy = their ratio)."""
+    outputs = model.apply({"params": params}, *model_inputs(batch))
+    loss, metrics = monitor_objective(outputs, batch, weights)
+    metrics = dict(metrics)
+    metrics["phase_correct"], metrics["phase_count"] = phase_accuracy_counts(
+        outputs["phase_logits"], batch["phase"], batch["label_mask"])
+    return loss, metrics
+
+
+def make_loss_fn(model: MonitorModel, weights: MonitorLossWeights, rules=None):
+    """``(params, batch, rng) -> (loss, metrics)`` under the logical-axis ``rules``, as
+    ``rmjax.train.step`` expects (the monitor is deterministic: ``rng`` is unused)."""
+    rules = sharding.rules_from_config(rules)
+
+    def loss_fn(params, batch, rng):
+        del rng
+        with nn.logical_axis_rules(rules):
+            return monitor_loss(params, batch, model, weights)
+
+    return loss_fn
+
+
+def predict(params, batch, model: MonitorModel) -> dict[str, jax.Array]:
+    """Probabilities at every readout: ``phase_probs [B, H, K]``, ``p_fail [B, H]``, ``p_comp [B, H]``.
+
+    Deployment uses the final readout (index H-1) of the window ending at the current step.
+    """
+    outputs = model.apply({"params": params}, *model_inputs(batch))
+    return {
+        "phase_probs": jax.nn.softmax(outputs["phase_logits"].astype(jnp.float32), axis=-1),
+        "p_fail": jax.nn.sigmoid(outputs["fail_logits"].astype(jnp.float32)),
+        "p_comp": jax.nn.sigmoid(outputs["comp_logits"].astype(jnp.float32)),
+    }
+
+
+def make_predict_fn(model: MonitorModel, encoder, rules=None):
+    """``predict(params, host_batch) -> dict of NumPy arrays`` for the evaluator.
+
+    ``host_batch`` is a ``rmjax.data.pipeline`` batch (with ``instruction`` bytes); it is
+    encoded on the host by ``encoder`` (``PromptEncoder``) and run through one jitted
+    forward (compiled once per batch shape).
+    """
+    rules = sharding.rules_from_config(rules)
+
+    @jax.jit
+    def forward(params, inputs):
+        with nn.logical_axis_rules(rules):
+            return predict(params, inputs, model)
+
+    def predict_fn(params, host_batch):
+        device = encoder.device_batch(host_batch)
+        outputs = forward(params, {key: device[key] for key in MODEL_INPUT_KEYS})
+        return jax.tree.map(np.asarray, outputs)
+
+    return predict_fn
+
+
+# --------------------------------------------------------------------------------------------
+# Building from a configs/sft.py config, and loading a trained run for evaluation
+# --------------------------------------------------------------------------------------------
+
+CONFIG_FILE = "config.json"            # the run's ConfigDict (launch.sft writes it)
+BRANCH_DOCUMENT_FILE = "stage1_branch.json"   # copy of the stage-1 export's config.json
+
+
+def monitor_from_config(config, branch_document: Mapping[str, Any] | None = None):
+    """``(MonitorModel, PromptEncoder)`` of a ``configs/sft.py`` config.
+
+    ``branch_document``: the stage-1 export's ``config.json`` (``rmjax.models.pretrain``
+    ``export_pretrained_branch``) for RoboMonitor, or None for the Qwen3-VL baselines.
+    """
+    qwen_config = qwen_config_from(config)
+    tokenizer = make_tokenizer(qwen_config, config.init.get("tokenizer_dir") or config.init.get("hf_dir") or None)
+    cameras = list(config.data.cameras)
+    layout = layout_for(qwen_config, tokenizer, num_steps=int(config.data.window), num_cameras=len(cameras),
+                        image_size=image_hw(config.data.image_size),
+                        max_instruction_tokens=int(config.model.max_instruction_tokens))
+    monitor_config = MonitorConfig(
+        num_cameras=len(cameras), window=int(config.data.window), context_delta=int(config.data.delta),
+        use_branch=branch_document is not None, fusion_heads=int(config.model.fusion_heads),
+        adapter_hidden=int(config.model.adapter_hidden))
+    branch_vision = branch_pretrain = None
+    if branch_document is not None:
+        branch_vision = Qwen3VLConfig.from_hf_dict(branch_document["qwen3_vl"]).vision
+        branch_pretrain = PretrainConfig.from_dict(branch_document["pretrain"])
+        if branch_vision != qwen_config.vision:
+            raise ValueError("the stage-1 branch's vision tower differs from config.qwen.vision_config: "
+                             f"{branch_vision} vs {qwen_config.vision}")
+    model = MonitorModel(monitor_config, qwen_config, layout, branch_vision, branch_pretrain)
+    return model, PromptEncoder(layout, tokenizer, qwen_config)
+
+
+def example_batch(model: MonitorModel, frame_hw: tuple[int, int], batch_size: int = 1) -> dict[str, np.ndarray]:
+    """Zero model inputs of the right shapes (for ``jax.eval_shape`` of the params)."""
+    config, layout = model.config, model.layout
+    return {
+        "frames": np.zeros((batch_size, config.window + config.context_delta, config.num_cameras, *frame_hw, 3),
+                           np.uint8),
+        "input_ids": np.tile(layout.template_ids(), (batch_size, 1)),
+        "attention_mask": np.ones((batch_size, layout.length), np.int32),
+        "position_ids": np.zeros((batch_size, 3, layout.length), np.int32),
+    }
+
+
+@dataclasses.dataclass
+class LoadedMonitor:
+    """A trained monitor (``load_monitor``); ``predict_fn(host_batch)`` uses its params.
+
+    Attributes: model, encoder (``PromptEncoder``), params, step (of the best checkpoint),
+    config (the run's ConfigDict), method (``robomonitor`` / ``qwen_temporal`` / ``qwen_pointwise``).
+    """
+
+    model: MonitorModel
+    encoder: PromptEncoder
+    params: Any
+    step: int
+    config: Any
+    method: str
+
+    def __post_init__(self):
+        self._predict = make_predict_fn(self.model, self.encoder, self.config.sharding.rules)
+
+    def predict_fn(self, host_batch) -> dict[str, np.ndarray]:
+        """``rmjax.data`` eval batch -> ``phase_probs [B, H, K]``, ``p_fail``, ``p_comp [B, H]``."""
+        return self._predict(self.params, host_batch)
+
+
+def load_monitor(workdir: str) -> LoadedMonitor:
+    """Loads a ``launch.sft`` run: its config, the model and the best-by-validation params
+    (``WORKDIR/best``), onto the first device."""
+    import ml_collections
+
+    from configs.sft import method_name
+    from rmjax.train import checkpoint
+    from rmjax.train.state import unboxed
+
+    workdir = os.path.abspath(workdir)
+    config_path = os.path.join(workdir, CONFIG_FILE)
+    if not os.path.exists(config_path):
+        raise FileNotFoundError(f"{config_path} not found: {workdir} is not a launch.sft workdir")
+    with open(config_path) as f:
+        config = ml_collections.ConfigDict(json.load(f))
+    branch_document = None
+    branch_path = os.path.join(workdir, BRANCH_DOCUMENT_FILE)
+    if os.path.exists(branch_path):
+        with open(branch_path) as f:
+            branch_document = json.load(f)
+    model, encoder = monitor_from_config(config, branch_document)
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    example = example_batch(model, image_hw(config.data.image_size))
+    abstract = jax.eval_shape(lambda rng: unboxed(init_monitor_params(model, rng, example)), jax.random.PRNGKey(0))
+    target = jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device), abstract)
+    ckpt = checkpoint.Checkpointer(workdir, save_every=1, best_metric=config.best_metric, handle_sigterm=False)
+    try:
+        restored = ckpt.restore_best(target)
+    finally:
+        ckpt.close()
+    if restored is None:
+        raise FileNotFoundError(f"{workdir}/best holds no checkpoint (did the run reach an evaluation?)")
+    step, params = restored
+    return LoadedMonitor(model, encoder, params, int(step), config, method_name(config))

@@ -1,0 +1,383 @@
+"""A self-contained serving bundle of a trained monitor: export and verified loading.
+
+``export_bundle`` writes (``BUNDLE/``)::
+
+  metadata.json       format, versions (jax, jaxlib, flax, rmjax), source checkpoint, platforms,
+                      each function's input/output signature, sha256 of every other file
+  config.json         the training config, the stage-1 branch document, MonitorConfig, Qwen3-VL
+                      (HF dict), method and step
+  phases.json         the phase vocabulary (``schema.PHASES``, index order of phase_probs)
+  preprocess.json     cameras (order), frame size, dtype/value range, normalisation mean/std,
+                      patch/merge sizes, window H and context delta
+  prompt.json         the token layout (``PromptLayout``) and the tokenizer kind
+  tokenizer/          HF tokenizer files (kind "hf"), absent for the byte-level fallback
+  params/             orbax: the monitor's params with the stage-2 LoRA merged into the kernels
+  functions/<name>.jaxexport   ``jax.export``-serialised ``rmjax.serve.steps`` functions
+  hf/                 optional (``hf=True``): the VLM (merged) as HF safetensors
+
+``load_bundle(BUNDLE)`` checks every checksum first (a changed, missing or unlisted file is a
+``BundleError`` naming it), deserialises the functions, restores the params into the
+functions' own input signature and rebuilds the host-side prompt encoder. It never builds the
+Flax model: everything computed on device runs through the deserialised functions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+import threading
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import numpy as np
+
+from rmjax.data import schema
+from rmjax.models.prompt import ByteTokenizer, HFTokenizer, PromptEncoder, PromptLayout
+from rmjax.models.qwen3_vl.config import Qwen3VLConfig
+from rmjax.models.qwen3_vl.preprocess import QWEN3_VL_IMAGE_MEAN, QWEN3_VL_IMAGE_STD
+
+BUNDLE_FORMAT = "rmjax.serve.bundle/1"
+METADATA_FILE = "metadata.json"
+CONFIG_FILE = "config.json"
+PHASES_FILE = "phases.json"
+PREPROCESS_FILE = "preprocess.json"
+PROMPT_FILE = "prompt.json"
+TOKENIZER_DIR = "tokenizer"
+PARAMS_DIR = "params"
+FUNCTIONS_DIR = "functions"
+HF_DIR = "hf"
+FUNCTION_SUFFIX = ".jaxexport"
+
+
+class BundleError(ValueError):
+    """A bundle that is missing, tampered with or inconsistent (the message names the file)."""
+
+
+def _rmjax_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("rmjax")
+    except Exception:  # not installed as a distribution (a source checkout)
+        import rmjax
+
+        return getattr(rmjax, "__version__", "unknown")
+
+
+def versions() -> dict[str, str]:
+    import flax
+    import jaxlib
+
+    return {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "flax": flax.__version__,
+            "rmjax": _rmjax_version(), "bundle_format": BUNDLE_FORMAT}
+
+
+def sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _bundle_files(root: str) -> list[str]:
+    """Every file under ``root`` except metadata.json, as sorted ``/``-joined relative paths."""
+    found = []
+    for directory, _, names in os.walk(root):
+        for name in names:
+            relative = os.path.relpath(os.path.join(directory, name), root).replace(os.sep, "/")
+            if relative != METADATA_FILE:
+                found.append(relative)
+    return sorted(found)
+
+
+def _aval_text(aval) -> str:
+    return f"{np.dtype(aval.dtype).name}{list(aval.shape)}"
+
+
+def _signature(exported) -> dict[str, Any]:
+    """Human-readable input/output signature of an ``Exported`` (params summarised)."""
+    args, _ = jax.tree.unflatten(exported.in_tree, exported.in_avals)
+    params_leaves = jax.tree.leaves(args[0])
+    inputs = [jax.tree.map(_aval_text, arg) for arg in args[1:]]
+    outputs = jax.tree.map(_aval_text, jax.tree.unflatten(exported.out_tree, exported.out_avals))
+    return {"params": {"leaves": len(params_leaves), "elements": int(sum(np.prod(a.shape) for a in params_leaves))},
+            "inputs": inputs, "outputs": outputs, "platforms": list(exported.platforms)}
+
+
+def _plain(value):
+    return value.to_dict() if hasattr(value, "to_dict") else value
+
+
+def _image_hw(image_size) -> tuple[int, int]:
+    if isinstance(image_size, int):
+        return image_size, image_size
+    return tuple(int(n) for n in image_size)
+
+
+def _write_json(path: str, value) -> None:
+    with open(path, "w") as f:
+        json.dump(value, f, indent=1, sort_keys=True)
+
+
+def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config, branch_document=None,
+                  step: int | None = None, source: str = "", tokenizer_dir: str | None = None, hf: bool = False,
+                  platforms=None, overwrite: bool = False) -> str:
+    """Writes the bundle of a monitor (layout in the module docstring); returns its absolute path.
+
+    Args:
+      model, encoder: ``rmjax.models.monitor.monitor_from_config(config, branch_document)``.
+      params: the monitor's unboxed params (with stage-2 LoRA leaves; they are merged here).
+      config: the training ConfigDict (``configs/sft.py``).
+      branch_document: the stage-1 export's config.json (RoboMonitor), or None.
+      step, source: provenance (the checkpoint's step and path).
+      tokenizer_dir: HF tokenizer files to copy (None: the byte-level fallback).
+      hf: also write the merged VLM as HF safetensors under ``hf/``.
+      platforms: ``jax.export`` platforms, e.g. ``("cpu", "cuda")`` (None: the default backend).
+      overwrite: replace an existing ``out_dir``.
+    """
+    import orbax.checkpoint as ocp
+
+    from configs.sft import method_name
+    from rmjax.serve import steps
+
+    out_dir = os.path.abspath(out_dir)
+    if os.path.exists(out_dir) and os.listdir(out_dir) and not overwrite:
+        raise FileExistsError(f"{out_dir} exists and is not empty (pass overwrite=True / --overwrite)")
+    image_hw = _image_hw(config.data.image_size)
+    merged_model, merged_params = steps.merged_monitor(model, params)
+    merged_params = jax.tree.map(np.asarray, merged_params)
+    logging.info("exporting the monitor's step functions (jax.export, platforms %s)", platforms or "default")
+    exported = steps.export_functions(merged_model, merged_params, image_hw, platforms=platforms)
+
+    parent = os.path.dirname(out_dir)
+    os.makedirs(parent, exist_ok=True)
+    staging = tempfile.mkdtemp(prefix=".bundle-", dir=parent)  # renamed into place when complete
+    try:
+        os.makedirs(os.path.join(staging, FUNCTIONS_DIR))
+        for name, function in exported.items():
+            with open(os.path.join(staging, FUNCTIONS_DIR, name + FUNCTION_SUFFIX), "wb") as f:
+                f.write(function.serialize())
+        with ocp.StandardCheckpointer() as checkpointer:
+            checkpointer.save(os.path.join(staging, PARAMS_DIR), merged_params)
+            checkpointer.wait_until_finished()
+
+        qwen = merged_model.qwen_config
+        vision = qwen.vision
+        _write_json(os.path.join(staging, CONFIG_FILE), {
+            "training_config": _plain(config), "branch_document": branch_document,
+            "monitor": merged_model.config.to_dict(), "qwen3_vl": qwen.to_hf_dict(), "dtype": qwen.dtype,
+            "method": method_name(config),
+            "step": step,
+        })
+        _write_json(os.path.join(staging, PHASES_FILE), {"phases": list(schema.PHASES)})
+        _write_json(os.path.join(staging, PREPROCESS_FILE), {
+            "cameras": list(config.data.cameras), "image_hw": list(image_hw), "channels": "RGB", "dtype": "uint8",
+            "value_range": [0, 255], "rescale": 1.0 / 255.0, "image_mean": list(QWEN3_VL_IMAGE_MEAN),
+            "image_std": list(QWEN3_VL_IMAGE_STD), "patch_size": vision.patch_size,
+            "temporal_patch_size": vision.temporal_patch_size, "spatial_merge_size": vision.spatial_merge_size,
+            "window": merged_model.config.window, "context_delta": merged_model.config.context_delta,
+            "resize": "frames must arrive at image_hw; training resized with tf.image.resize(antialias=True)",
+            "padding": "before the episode start the window holds copies of frame 0 (masked out of the VLM)",
+        })
+        layout = dataclasses.asdict(encoder.layout)
+        tokenizer_kind = "byte" if isinstance(encoder.tokenizer, ByteTokenizer) else "hf"
+        if tokenizer_kind == "hf":
+            from rmjax.convert import tokenizer_files
+
+            if not tokenizer_dir:
+                raise ValueError("the encoder uses a HF tokenizer: pass tokenizer_dir (its files go into the bundle)")
+            os.makedirs(os.path.join(staging, TOKENIZER_DIR))
+            for path in tokenizer_files(tokenizer_dir):
+                shutil.copy(path, os.path.join(staging, TOKENIZER_DIR, os.path.basename(path)))
+        _write_json(os.path.join(staging, PROMPT_FILE), {"layout": layout, "tokenizer": tokenizer_kind})
+        if hf:
+            from rmjax.convert import save_hf_qwen3_vl
+
+            save_hf_qwen3_vl(qwen, merged_params["vlm"], os.path.join(staging, HF_DIR))
+
+        files = {relative: sha256(os.path.join(staging, relative)) for relative in _bundle_files(staging)}
+        _write_json(os.path.join(staging, METADATA_FILE), {
+            "format": BUNDLE_FORMAT, "versions": versions(),
+            "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "source": {"checkpoint": source, "step": step},
+            "functions": {name: {"file": f"{FUNCTIONS_DIR}/{name}{FUNCTION_SUFFIX}", **_signature(function)}
+                          for name, function in exported.items()},
+            "files": files,
+        })
+        if os.path.exists(out_dir):
+            shutil.rmtree(out_dir)
+        os.replace(staging, out_dir)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    logging.info("wrote bundle %s (%d files)", out_dir, len(files) + 1)
+    return out_dir
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------------
+
+
+def _read_json(root: str, name: str):
+    path = os.path.join(root, name)
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as error:
+        raise BundleError(f"{path} is not valid JSON: {error}") from None
+
+
+def verify_bundle(root: str) -> dict:
+    """Checks ``root/metadata.json`` and every checksum in it; returns the metadata.
+
+    Raises ``BundleError`` naming the first missing, changed or unlisted file.
+    """
+    root = os.path.abspath(root)
+    metadata_path = os.path.join(root, METADATA_FILE)
+    if not os.path.isfile(metadata_path):
+        raise BundleError(f"{metadata_path} not found: {root} is not an rmjax serving bundle "
+                          "(write one with python -m launch.export)")
+    metadata = _read_json(root, METADATA_FILE)
+    if not isinstance(metadata, dict) or metadata.get("format") != BUNDLE_FORMAT:
+        found = metadata.get("format") if isinstance(metadata, dict) else type(metadata).__name__
+        raise BundleError(f"{metadata_path}: format {found!r}, this loader reads {BUNDLE_FORMAT!r}")
+    listed = metadata.get("files")
+    if not isinstance(listed, dict) or not listed:
+        raise BundleError(f"{metadata_path} lists no file checksums")
+    for relative, digest in sorted(listed.items()):
+        path = os.path.join(root, relative)
+        if not os.path.isfile(path):
+            raise BundleError(f"bundle file {relative} is missing from {root}")
+        if sha256(path) != digest:
+            raise BundleError(f"bundle file {relative} fails its sha256 check (changed since export): {path}")
+    unlisted = sorted(set(_bundle_files(root)) - set(listed))
+    if unlisted:
+        raise BundleError(f"bundle {root} holds files that metadata.json does not list: {unlisted[:5]}")
+    exported_with = metadata.get("versions", {}).get("jax")
+    if exported_with != jax.__version__:
+        logging.warning("bundle %s was exported with jax %s, loading with jax %s", root, exported_with,
+                        jax.__version__)
+    return metadata
+
+
+@dataclasses.dataclass
+class Bundle:
+    """A loaded bundle: device params, the deserialised step functions and the prompt encoder.
+
+    ``call(name, *inputs)`` runs one function (jitted, under ``lock``: one model call at a time
+    across threads); ``call_with(key, fn, *inputs)`` runs ``jax.jit(fn)(params, *inputs)`` for a
+    composition of them (e.g. stacking cached tokens and ``readout_step`` in one dispatch),
+    compiled once per bundle and shared by every session. From the bundle's JSON files:
+    ``cameras``, ``image_hw``, ``window`` (H), ``context_delta`` (D), ``phases``, ``use_branch``.
+    """
+
+    path: str
+    metadata: dict
+    config: dict
+    preprocess: dict
+    phases: tuple[str, ...]
+    encoder: PromptEncoder
+    params: Any
+    exported: dict[str, Any]
+    lock: threading.Lock = dataclasses.field(default_factory=threading.Lock, repr=False)
+
+    def __post_init__(self):
+        self._jitted = {name: jax.jit(function.call) for name, function in self.exported.items()}
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(self.preprocess["cameras"])
+
+    @property
+    def image_hw(self) -> tuple[int, int]:
+        return tuple(int(n) for n in self.preprocess["image_hw"])
+
+    @property
+    def window(self) -> int:
+        return int(self.preprocess["window"])
+
+    @property
+    def context_delta(self) -> int:
+        return int(self.preprocess["context_delta"])
+
+    @property
+    def use_branch(self) -> bool:
+        return "encode_pair" in self.exported
+
+    def input_avals(self, name: str) -> tuple:
+        """The input avals of function ``name`` after the params (its exported signature)."""
+        args, _ = jax.tree.unflatten(self.exported[name].in_tree, self.exported[name].in_avals)
+        return tuple(args[1:])
+
+    def call(self, name: str, *inputs):
+        with self.lock:
+            return self._jitted[name](self.params, *inputs)
+
+    def call_with(self, key: str, fn, *inputs):
+        with self.lock:
+            if key not in self._jitted:
+                self._jitted[key] = jax.jit(fn)
+            return self._jitted[key](self.params, *inputs)
+
+
+def _prompt_encoder(root: str, prompt: Mapping[str, Any], qwen_config: Qwen3VLConfig) -> PromptEncoder:
+    layout = PromptLayout(**prompt["layout"])
+    if prompt["tokenizer"] == "hf":
+        from rmjax.convert import load_tokenizer
+
+        tokenizer = HFTokenizer(load_tokenizer(os.path.join(root, TOKENIZER_DIR)), qwen_config)
+    elif prompt["tokenizer"] == "byte":
+        tokenizer = ByteTokenizer(qwen_config)
+    else:
+        raise BundleError(f"{os.path.join(root, PROMPT_FILE)}: unknown tokenizer kind {prompt['tokenizer']!r}")
+    if tokenizer.readout_token_id != layout.readout_token_id:
+        raise BundleError(f"{root}: the tokenizer's readout id {tokenizer.readout_token_id} differs from the "
+                          f"layout's {layout.readout_token_id} (prompt.json / tokenizer/ mismatch)")
+    return PromptEncoder(layout, tokenizer, qwen_config)
+
+
+def load_bundle(path: str, *, device: jax.Device | None = None) -> Bundle:
+    """Verifies and loads the bundle at ``path`` onto ``device`` (default: the first device)."""
+    import orbax.checkpoint as ocp
+
+    root = os.path.abspath(path)
+    metadata = verify_bundle(root)
+    exported = {}
+    for name, entry in metadata["functions"].items():
+        with open(os.path.join(root, entry["file"]), "rb") as f:
+            try:
+                exported[name] = jax.export.deserialize(bytearray(f.read()))
+            except Exception as error:  # a checksum-valid file from an incompatible jax
+                raise BundleError(f"{entry['file']}: jax {jax.__version__} cannot deserialise it "
+                                  f"({type(error).__name__}: {error})") from error
+    for name in ("encode_frame", "readout_step"):
+        if name not in exported:
+            raise BundleError(f"{root}/metadata.json lists no {name!r} function")
+    config = _read_json(root, CONFIG_FILE)
+    qwen_config = Qwen3VLConfig.from_hf_dict(config["qwen3_vl"])
+    encoder = _prompt_encoder(root, _read_json(root, PROMPT_FILE), qwen_config)
+
+    device = device or jax.devices()[0]
+    placement = jax.sharding.SingleDeviceSharding(device)
+    args, _ = jax.tree.unflatten(exported["readout_step"].in_tree, exported["readout_step"].in_avals)
+    target = jax.tree.map(lambda aval: jax.ShapeDtypeStruct(aval.shape, aval.dtype, sharding=placement), args[0])
+    with ocp.StandardCheckpointer() as checkpointer:
+        try:
+            params = checkpointer.restore(os.path.join(root, PARAMS_DIR), target)
+        except Exception as error:
+            raise BundleError(f"{root}/{PARAMS_DIR}: the params do not match the exported functions' signature "
+                              f"({type(error).__name__}: {error})") from error
+    phases = tuple(_read_json(root, PHASES_FILE)["phases"])
+    if phases != schema.PHASES:
+        logging.warning("bundle %s has phases %s; this rmjax has %s (the bundle's are reported)", root, phases,
+                        schema.PHASES)
+    return Bundle(root, metadata, config, _read_json(root, PREPROCESS_FILE), phases, encoder, params, exported)

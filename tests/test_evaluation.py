@@ -1,0 +1,265 @@
+"""Offline evaluation: the causal runner, report.json / predictions.csv, Table I and the timeline PNG.
+
+The runner is driven by fake predictors over a small synthetic RLDS test split; its output is
+checked against the episodes as generated (not as read back by the pipeline).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from rmjax.data import schema
+from rmjax.data.config import DataConfig
+from rmjax.data.pipeline import make_eval_iterator
+from rmjax.evaluation import offline, plots, report, runner
+from rmjax.metrics import compute_report
+from tests.data_utils import make_synthetic_episodes, write_synthetic_dataset
+
+CAMERAS = ("front", "wrist")
+WINDOW, DELTA, BATCH = 4, 2, 5
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    episodes = make_synthetic_episodes(3, T=(9, 13), cameras=CAMERAS, image_size=32, seed=3)
+    path = write_synthetic_dataset(tmp_path_factory.mktemp("eval_data"), splits={"test": episodes},
+                                   cameras=CAMERAS, image_size=32)
+    config = DataConfig(dataset_dir=path, split="test", cameras=CAMERAS, image_size=32, window=WINDOW,
+                        context_delta=DELTA, batch_size=BATCH, shuffle=False, pairs=False)
+    return {episode.episode_id: episode for episode in episodes}, config
+
+
+def perfect_predictor(batch):
+    """Reads the labels of every window position: a monitor that is always right."""
+    return {"phase_probs": np.eye(schema.NUM_PHASES, dtype=np.float32)[batch["phase"]],
+            "p_fail": batch["failure"].astype(np.float32), "p_comp": batch["completion"].astype(np.float32)}
+
+
+def final_readout_probe(batch):
+    """Right only at the final readout H-1; p_fail encodes the window's end t, p_comp its episode row."""
+    phase = np.array(batch["phase"])
+    phase[:, :-1] = (phase[:, :-1] + 1) % schema.NUM_PHASES
+    p_fail = np.zeros(phase.shape, np.float32)
+    p_fail[:, -1] = batch["timestep"][:, -1] / 100.0
+    return {"phase_probs": np.eye(schema.NUM_PHASES, dtype=np.float32)[phase], "p_fail": p_fail,
+            "p_comp": np.full(phase.shape, 0.25, np.float32)}
+
+
+def runner_report(results):
+    return compute_report([r.predictions for r in results])
+
+
+def collect(config, predict_fn, **kwargs):
+    iterator = make_eval_iterator(config)
+    lengths = dict(zip(iterator.table.episode_ids, iterator.table.num_steps.tolist()))
+    return runner.collect_episodes(iterator, predict_fn, episode_lengths=lengths, progress=False, **kwargs)
+
+
+def test_runner_covers_every_timestep_once_in_order_with_a_perfect_predictor(dataset):
+    episodes, config = dataset
+    results = collect(config, perfect_predictor)
+    assert [r.episode_id for r in results] == list(episodes)  # dataset order
+    for result in results:
+        truth = episodes[result.episode_id]
+        e = result.predictions
+        assert result.num_steps == truth.num_steps
+        np.testing.assert_array_equal(e.true_phase, truth.phase)
+        np.testing.assert_array_equal(e.true_fail, truth.failure)
+        np.testing.assert_array_equal(e.true_comp, truth.completion)
+        np.testing.assert_array_equal(e.pred_phase, truth.phase)
+        assert e.is_nominal == (truth.failure_type == "none")
+        assert result.phase_probs.shape == (truth.num_steps, schema.NUM_PHASES)
+        # Strip frames: the frame at t of every camera, as generated.
+        assert sorted(result.strip) == runner.strip_timesteps(truth.num_steps).tolist()
+        for t, frame in result.strip.items():
+            np.testing.assert_array_equal(frame, np.stack([truth.images[c][t] for c in CAMERAS]))
+    values = runner_report(results)
+    for key in ("phase_accuracy", "phase_macro_recall", "completion_ap", "failure_ap", "edit_score", "f1@50"):
+        assert values[key] == pytest.approx(100.0), key
+    assert values["spurious_switch_rate"] == 0.0
+    assert values["num_labelled_steps"] == sum(e.num_steps for e in episodes.values())
+
+
+def test_runner_takes_the_final_readout_of_the_window_ending_at_t(dataset):
+    episodes, config = dataset
+    results = collect(config, final_readout_probe)
+    for result in results:
+        truth = episodes[result.episode_id]
+        np.testing.assert_array_equal(result.predictions.pred_phase, truth.phase)
+        np.testing.assert_allclose(result.predictions.p_fail, np.arange(truth.num_steps) / 100.0, atol=1e-6)
+
+
+def test_constant_predictor_accuracy_matches_a_count_over_the_generated_labels(dataset):
+    episodes, config = dataset
+    reach = schema.PHASE_TO_INDEX["reach"]
+
+    def always_reach(batch):
+        shape = batch["phase"].shape
+        return {"phase_probs": np.broadcast_to(np.eye(schema.NUM_PHASES)[reach], shape + (schema.NUM_PHASES,)),
+                "p_fail": np.zeros(shape), "p_comp": np.zeros(shape)}
+
+    values = runner_report(collect(config, always_reach))
+    phases = np.concatenate([e.phase for e in episodes.values()])
+    assert values["phase_accuracy"] == pytest.approx(100.0 * np.mean(phases == reach))
+    assert values["phase_macro_recall"] == pytest.approx(100.0 / len(np.unique(phases)))
+
+
+def test_runner_rejects_bad_batches_and_predictions(dataset):
+    _, config = dataset
+    batches = list(make_eval_iterator(config))
+    with pytest.raises(ValueError, match="exactly once, in order"):
+        runner.collect_episodes([batches[1], batches[0]] + batches[2:], perfect_predictor, progress=False)
+    with pytest.raises(ValueError, match="incompletely"):
+        lengths = dict(zip(make_eval_iterator(config).table.episode_ids, [99, 99, 99]))
+        runner.collect_episodes(batches, perfect_predictor, episode_lengths=lengths, progress=False)
+    with pytest.raises(ValueError, match=r"p_fail .* shape \(5,\)"):
+        runner.collect_episodes(batches, lambda b: dict(perfect_predictor(b), p_fail=np.zeros(BATCH)),
+                                progress=False)
+    with pytest.raises(KeyError, match="p_comp"):
+        runner.collect_episodes(batches, lambda b: {"phase_probs": perfect_predictor(b)["phase_probs"],
+                                                    "p_fail": b["failure"] * 1.0}, progress=False)
+    with pytest.raises(ValueError, match="p_fail must be finite"):
+        runner.collect_episodes(batches, lambda b: dict(perfect_predictor(b), p_fail=np.full(b["phase"].shape, np.nan)),
+                                progress=False)
+
+
+def test_evaluate_split_writes_report_csv_and_timelines(dataset, tmp_path):
+    episodes, config = dataset
+    out = offline.evaluate_split(final_readout_probe, config, str(tmp_path / "eval"), threshold=0.05,
+                                 provenance={"checkpoint": "ckpt", "step": 7, "method": "robomonitor",
+                                             "budget": "13", "seed": 0}, progress=False)
+    with open(out.report_path) as f:
+        saved = json.load(f)
+    total = sum(e.num_steps for e in episodes.values())
+    assert saved["num_windows"] == saved["num_labelled_steps"] == total
+    assert saved["phase_accuracy"] == pytest.approx(100.0)
+    assert saved["threshold"] == 0.05
+    assert saved["provenance"]["step"] == 7 and saved["provenance"]["split"] == "test"
+    # p_comp is constant 0.25: completion AP is the positive rate; NaN-free here, but failure
+    # metrics exist because one synthetic episode fails.
+    assert saved["num_failure_episodes"] == sum(e.failure_type != "none" for e in episodes.values())
+    with open(out.predictions_path) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == total
+    first = episodes[rows[0]["episode"]]
+    assert [int(r["t"]) for r in rows[:first.num_steps]] == list(range(first.num_steps))
+    assert rows[3]["true_phase"] == schema.PHASES[first.phase[3]] == rows[3]["pred_phase"]
+    assert float(rows[3]["p_fail"]) == pytest.approx(0.03)
+    assert len(out.timeline_paths) == len(episodes)
+    for path in out.timeline_paths:
+        with Image.open(path) as image:
+            pixels = np.asarray(image.convert("RGB"))
+        assert pixels.shape == (750, 1000, 3)
+        assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 100  # lines, text and the frame strip
+        assert (pixels < 128).mean() > 0.01  # not a blank canvas
+
+
+def test_timeline_without_frames_has_two_panels(dataset, tmp_path):
+    _, config = dataset
+    iterator = make_eval_iterator(config)
+    result = runner.collect_episodes(iterator, perfect_predictor, progress=False)[0]
+    assert result.strip == {}
+    path = plots.plot_timeline(result, str(tmp_path / "t.png"))
+    with Image.open(path) as image:
+        assert image.size == (1000, 500)
+
+
+# ----------------------------------------------------------------------------- report / Table I
+
+
+def make_report(method, budget, seed, **values):
+    metrics = {"phase_accuracy": 90.0, "phase_macro_recall": 80.0, "completion_ap": 70.0, "failure_ap": 60.0,
+               "spurious_switch_rate": 5.0}
+    metrics.update(values)
+    return {**metrics, "provenance": {"method": method, "budget": budget, "seed": seed}}
+
+
+def table_rows(markdown):
+    lines = markdown.strip().splitlines()
+    return [[cell.strip() for cell in line.strip("|").split("|")] for line in lines[2:]], lines[0]
+
+
+def test_table_markdown_mean_std_bold_and_missing():
+    reports = [
+        make_report("robomonitor", "13", 0, phase_accuracy=93.0, spurious_switch_rate=6.0),
+        make_report("robomonitor", "13", 1, phase_accuracy=94.0, spurious_switch_rate=5.0),
+        make_report("qwen_temporal", "13", 0, phase_accuracy=86.0, spurious_switch_rate=4.0, failure_ap=float("nan")),
+        make_report("qwen_temporal", "13", 1, phase_accuracy=88.0, spurious_switch_rate=5.0, failure_ap=float("nan")),
+        make_report("qwen_pointwise", "13", 0, phase_accuracy=85.0, spurious_switch_rate=15.0),
+        make_report("robomonitor", "25", 0, phase_accuracy=95.0),
+        make_report("qwen_temporal", "25", 0, phase_accuracy=91.0, completion_ap=71.0),
+    ]
+    rows, header = table_rows(report.table_markdown(reports[::-1]))  # input order must not matter
+    assert header.split("|")[3].strip() == "Phase Accuracy" and "Spurious Switch Rate" in header
+    assert [row[:2] for row in rows] == [["13", "RoboMonitor (Ours)"], ["", "Qwen3-VL + Temporal SFT"],
+                                         ["", "Qwen3-VL + Pointwise SFT"], ["25", "RoboMonitor (Ours)"],
+                                         ["", "Qwen3-VL + Temporal SFT"]]
+    std = np.std([93.0, 94.0], ddof=1)
+    assert rows[0][2] == f"**93.50 ± {std:.2f}**"         # best accuracy of budget 13
+    assert rows[1][2] == f"87.00 ± {np.std([86, 88], ddof=1):.2f}"
+    assert rows[2][2] == "85.00"                            # one seed: no ±
+    assert rows[1][5] == "--"                               # failure AP NaN for every seed
+    assert rows[0][5] == "**60.00 ± 0.00**" and rows[2][5] == "**60.00**"   # ties are all bold
+    assert rows[1][6] == f"**4.50 ± {np.std([4, 5], ddof=1):.2f}**"        # lowest switch rate is best
+    assert rows[0][6] == f"5.50 ± {std:.2f}"
+    assert rows[4][4] == "**71.00**" and rows[3][4] == "70.00"              # bolding is per budget
+    assert [row[-1] for row in rows] == ["2", "2", "1", "1", "1"]
+
+
+def test_table_rejects_duplicate_and_unlabelled_runs():
+    with pytest.raises(ValueError, match="two reports for budget 13, method robomonitor, seed 0"):
+        report.table_markdown([make_report("robomonitor", "13", 0), make_report("robomonitor", "13", 0)])
+    with pytest.raises(ValueError, match="provenance lacks"):
+        report.table_markdown([{"phase_accuracy": 1.0, "provenance": {"method": "x"}}])
+
+
+def test_report_json_writes_nan_as_null_and_reads_it_back(tmp_path):
+    built = report.build_report(dict(make_report("robomonitor", "13", 0), failure_ap=float("nan")), threshold=0.5,
+                                provenance={"method": "robomonitor", "budget": "13", "seed": 0})
+    path = report.write_report(str(tmp_path / "run" / report.REPORT_FILE), built)
+    with open(path) as f:
+        assert '"failure_ap": null' in f.read()
+    loaded = report.load_report(str(tmp_path / "run"))
+    assert math.isnan(loaded["failure_ap"]) and loaded["phase_accuracy"] == 90.0
+    with pytest.raises(FileNotFoundError, match="launch.evaluate"):
+        report.load_report(str(tmp_path / "missing"))
+
+
+def test_table_cli_writes_table1_from_run_dirs(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    run_dirs = []
+    for seed, accuracy in ((0, 80.0), (1, 82.0)):
+        run_dir = tmp_path / f"robomonitor_b13_s{seed}" / "eval"
+        report.write_report(str(run_dir / report.REPORT_FILE), report.build_report(
+            make_report("robomonitor", "13", seed, phase_accuracy=accuracy), threshold=0.5,
+            provenance={"method": "robomonitor", "budget": "13", "seed": seed}))
+        run_dirs.append(str(run_dir))
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    subprocess.run([sys.executable, "-m", "launch.evaluate", "--table", f"--out={tmp_path}", *run_dirs], cwd=repo,
+                   check=True, capture_output=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    rows, _ = table_rows((tmp_path / report.TABLE_FILE).read_text())
+    assert rows == [["13", "RoboMonitor (Ours)", f"**81.00 ± {np.std([80, 82], ddof=1):.2f}**", "**80.00 ± 0.00**",
+                     "**70.00 ± 0.00**", "**60.00 ± 0.00**", "**5.00 ± 0.00**", "2"]]
+
+
+def test_checkpoint_argument_resolves_to_the_sft_workdir(tmp_path):
+    from launch import evaluate
+
+    (tmp_path / "best" / "150").mkdir(parents=True)
+    (tmp_path / "checkpoints" / "100").mkdir(parents=True)
+    (tmp_path / "config.json").write_text("{}")
+    assert evaluate.sft_workdir(str(tmp_path)) == str(tmp_path)
+    assert evaluate.sft_workdir(str(tmp_path / "best" / "150")) == str(tmp_path)
+    with pytest.raises(ValueError, match="best-by-validation"):
+        evaluate.sft_workdir(str(tmp_path / "checkpoints" / "100"))
+    with pytest.raises(FileNotFoundError, match="launch.sft workdir"):
+        evaluate.sft_workdir(str(tmp_path / "best" / "150" / "x" / "y"))

@@ -1,0 +1,190 @@
+"""Serving bundle: contents, LoRA folded in, checksums that catch tampering, loading without
+training code, and ``launch.export`` from a ``launch.sft`` workdir / step directory."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+from flax import traverse_util
+
+from rmjax.data import schema
+from rmjax.serve import BundleError, load_bundle
+from rmjax.serve import bundle as bundle_lib
+from rmjax.serve.tiny import shared_tiny_bundle
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def tiny_and_path():
+    return shared_tiny_bundle()
+
+
+def _flat(tree):
+    return traverse_util.flatten_dict(jax.tree.map(np.asarray, tree), sep="/")
+
+
+def test_bundle_contents(tiny_and_path):
+    tiny, path = tiny_and_path
+    metadata = json.load(open(os.path.join(path, bundle_lib.METADATA_FILE)))
+    assert metadata["format"] == bundle_lib.BUNDLE_FORMAT
+    assert metadata["versions"]["jax"] == jax.__version__ and metadata["versions"]["rmjax"]
+    files = sorted(metadata["files"])
+    assert files == bundle_lib._bundle_files(path)  # every file but metadata.json is checksummed
+    assert {name + bundle_lib.FUNCTION_SUFFIX for name in metadata["functions"]} == \
+        {os.path.basename(f) for f in files if f.startswith(bundle_lib.FUNCTIONS_DIR + "/")}
+    signature = metadata["functions"]["encode_frame"]
+    assert signature["inputs"] == [f"uint8[{len(tiny.config.data.cameras)}, 32, 32, 3]"]
+    assert json.load(open(os.path.join(path, bundle_lib.PHASES_FILE)))["phases"] == list(schema.PHASES)
+    preprocess = json.load(open(os.path.join(path, bundle_lib.PREPROCESS_FILE)))
+    assert preprocess["cameras"] == list(tiny.config.data.cameras) and preprocess["image_hw"] == [32, 32]
+    assert preprocess["window"] == tiny.config.data.window and preprocess["image_mean"] == [0.5] * 3
+    prompt = json.load(open(os.path.join(path, bundle_lib.PROMPT_FILE)))
+    assert prompt["tokenizer"] == "byte"
+    assert prompt["layout"]["readout_token_id"] == tiny.encoder.layout.readout_token_id
+    config = json.load(open(os.path.join(path, bundle_lib.CONFIG_FILE)))
+    assert config["method"] == "robomonitor" and config["monitor"]["window"] == tiny.config.data.window
+
+
+def test_bundle_params_have_lora_folded_in(tiny_and_path):
+    tiny, path = tiny_and_path
+    bundle = load_bundle(path)
+    assert bundle.encoder.layout == tiny.encoder.layout
+    loaded = _flat(bundle.params)
+    original = _flat(tiny.params)
+    assert not [key for key in loaded if "lora" in key]
+    assert set(loaded) == {key for key in original if "lora" not in key}
+    lora = tiny.model.qwen_config.lora
+    checked = 0
+    for key, value in loaded.items():
+        prefix = key[: -len("kernel")]
+        if key.endswith("kernel") and prefix + "lora_a" in original:
+            expected = original[key] + lora.scale * original[prefix + "lora_a"] @ original[prefix + "lora_b"]
+            np.testing.assert_allclose(value, expected, rtol=1e-6, atol=1e-6)
+            assert np.abs(expected - original[key]).max() > 1e-4  # the update is not a no-op
+            checked += 1
+        else:
+            np.testing.assert_array_equal(value, original[key])
+    assert checked == len([key for key in original if key.endswith("lora_a")]) > 0
+
+
+@pytest.mark.parametrize("damage", ["flip_function", "flip_params", "remove_file", "add_file", "no_metadata",
+                                    "bad_format"])
+def test_tampered_bundle_is_refused(tiny_and_path, tmp_path, damage):
+    _, path = tiny_and_path
+    copy = shutil.copytree(path, tmp_path / "bundle")
+    metadata_path = copy / bundle_lib.METADATA_FILE
+    metadata = json.loads(metadata_path.read_text())
+    params_file = next(name for name in sorted(metadata["files"]) if name.startswith("params/") and "/d/" in name)
+    if damage == "flip_function":
+        target, message = copy / "functions/readout_step.jaxexport", "functions/readout_step.jaxexport fails"
+    elif damage == "flip_params":
+        target, message = copy / params_file, f"{params_file} fails its sha256"
+    if damage in ("flip_function", "flip_params"):
+        data = bytearray(target.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        target.write_bytes(bytes(data))
+    elif damage == "remove_file":
+        os.remove(copy / "prompt.json")
+        message = "prompt.json is missing"
+    elif damage == "add_file":
+        (copy / "functions" / "extra.jaxexport").write_bytes(b"x")
+        message = "does not list.*functions/extra.jaxexport"
+    elif damage == "no_metadata":
+        os.remove(metadata_path)
+        message = "not an rmjax serving bundle"
+    else:
+        metadata_path.write_text(json.dumps({**metadata, "format": "other/9"}))
+        message = "format 'other/9'"
+    with pytest.raises(BundleError, match=message):
+        load_bundle(str(copy))
+
+
+def test_loading_needs_no_training_code(tiny_and_path):
+    _, path = tiny_and_path
+    script = textwrap.dedent(f"""
+        import sys
+        import numpy as np
+        from rmjax.serve import StreamingMonitor
+        monitor = StreamingMonitor.load({path!r}, warm_up=False)
+        monitor.reset("lift the block")
+        frame = np.zeros((*monitor.bundle.image_hw, 3), np.uint8)
+        out = monitor.step({{camera: frame for camera in monitor.bundle.cameras}})
+        assert 0.0 <= out["p_fail"] <= 1.0, out
+        training = [name for name in sys.modules if name.startswith(
+            ("rmjax.models.monitor", "rmjax.models.pretrain", "rmjax.serve.steps", "rmjax.serve.tiny",
+             "rmjax.train", "rmjax.losses", "configs", "launch", "optax"))]
+        assert not training, training
+        print("OK", out["phase"])
+    """)
+    env = dict(os.environ, PYTHONPATH=REPO, XLA_FLAGS="", JAX_PLATFORMS="cpu")
+    done = subprocess.run([sys.executable, "-c", script], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0 and "OK" in done.stdout, done.stderr[-3000:]
+
+
+def test_export_cli_from_sft_workdir(tiny_and_path, tmp_path):
+    import optax
+
+    from launch import export
+    from rmjax.models import monitor
+    from rmjax.train import checkpoint, state
+
+    tiny, shared_path = tiny_and_path
+    workdir = tmp_path / "sft"
+    workdir.mkdir()
+    (workdir / monitor.CONFIG_FILE).write_text(tiny.config.to_json(indent=1))
+    (workdir / monitor.BRANCH_DOCUMENT_FILE).write_text(json.dumps(tiny.branch_document))
+    ckpt = checkpoint.Checkpointer(str(workdir), save_every=1, best_metric=tiny.config.best_metric, best_mode="max",
+                                   handle_sigterm=False)
+    ckpt.save_best(7, tiny.params, {tiny.config.best_metric: 0.5})
+    ckpt.save(9, state.TrainState.create(tiny.params, optax.adam(1e-3), jax.random.PRNGKey(0)),
+              {"batches_consumed": 3}, force=True)
+    ckpt.wait_until_finished()
+    ckpt.close()
+
+    with pytest.raises(FileNotFoundError, match="neither a launch.sft workdir"):
+        export.export_checkpoint(str(tmp_path), str(tmp_path / "nope"))
+    reference = _flat(tiny.params)
+    *_, best_params, best_step = export.load_sft_checkpoint(str(workdir))   # the workdir: best/<step>
+    assert best_step == 7 and all(np.array_equal(v, reference[k]) for k, v in _flat(best_params).items())
+    out = tmp_path / "bundle"
+    export.export_checkpoint(str(workdir / "checkpoints" / "9"), str(out))  # one step directory
+    loaded = load_bundle(str(out))
+    assert loaded.metadata["source"]["step"] == 9
+    shared = _flat(load_bundle(shared_path).params)
+    assert all(np.array_equal(value, shared[key]) for key, value in _flat(loaded.params).items())
+    with pytest.raises(FileExistsError, match="overwrite"):
+        export.export_checkpoint(str(workdir), str(out))
+
+
+def test_bundle_with_hf_tokenizer(tmp_path):
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    from rmjax.serve.tiny import export_tiny_bundle, tiny_monitor
+
+    vocab = {word: i for i, word in enumerate(["[UNK]", "[PAD]", "pick", "up", "the", "red", "block"])}
+    backend = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))
+    backend.pre_tokenizer = pre_tokenizers.Whitespace()
+    tokenizer_dir = tmp_path / "tokenizer"
+    PreTrainedTokenizerFast(tokenizer_object=backend, unk_token="[UNK]", pad_token="[PAD]").save_pretrained(
+        tokenizer_dir)
+    tiny = tiny_monitor(tokenizer_dir=str(tokenizer_dir))
+    assert type(tiny.encoder.tokenizer).__name__ == "HFTokenizer"
+    path = export_tiny_bundle(str(tmp_path / "bundle"), tiny, tokenizer_dir=str(tokenizer_dir))
+    assert any(name.startswith("tokenizer/") for name in json.load(open(os.path.join(path, "metadata.json")))["files"])
+    loaded = load_bundle(path)
+    assert loaded.encoder.layout == tiny.encoder.layout
+    for text in ("pick up the red block", "the block"):
+        np.testing.assert_array_equal(loaded.encoder.instruction_ids(text)[0], tiny.encoder.instruction_ids(text)[0])
+    with pytest.raises(ValueError, match="tokenizer_dir"):
+        export_tiny_bundle(str(tmp_path / "no_tokenizer"), tiny)

@@ -1,0 +1,198 @@
+"""StreamingMonitor over a tiny bundle: equal to the offline evaluator, one encode per frame, atomic errors.
+
+Tolerance: 1e-5 (absolute) on every probability. The reference runs the training-side monitor
+(``rmjax.models.monitor.make_predict_fn``, un-merged LoRA params) over the evaluator's windows
+(``rmjax.evaluation.runner.collect_episodes``); the bundle runs the merged, exported functions
+on one frame at a time, so the comparison covers the LoRA merge, the export and the caching.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+
+import numpy as np
+import pytest
+
+from rmjax.serve import FrameError, SessionError, StreamingMonitor
+from rmjax.serve.replay import read_rlds_episode
+from rmjax.serve.tiny import shared_loaded_tiny_bundle, shared_tiny_bundle
+
+ATOL = 1e-5
+
+
+@pytest.fixture(scope="module")
+def tiny_and_bundle():
+    return shared_tiny_bundle()[0], shared_loaded_tiny_bundle()
+
+
+def _random_frames(bundle, count, seed):
+    rng = np.random.default_rng(seed)
+    return [{camera: rng.integers(0, 256, (*bundle.image_hw, 3), dtype=np.uint8) for camera in bundle.cameras}
+            for _ in range(count)]
+
+
+def test_streaming_equals_offline_evaluator(tiny_and_bundle, tmp_path):
+    from tests import data_utils
+
+    from rmjax.data.config import DataConfig
+    from rmjax.data.pipeline import make_eval_iterator
+    from rmjax.evaluation.runner import collect_episodes
+    from rmjax.models.monitor import make_predict_fn
+
+    tiny, bundle = tiny_and_bundle
+    cameras, size = bundle.cameras, bundle.image_hw[0]
+    episodes = data_utils.make_synthetic_episodes(2, T=(7, 9), cameras=cameras, image_size=size, seed=3)
+    dataset = data_utils.write_synthetic_dataset(tmp_path, splits={"test": episodes}, cameras=cameras,
+                                                 image_size=size)
+    data_config = DataConfig(dataset_dir=dataset, split="test", cameras=cameras, image_size=size,
+                             window=bundle.window, context_delta=bundle.context_delta, batch_size=4, shuffle=False,
+                             pairs=False, normalize=False)
+    predict = make_predict_fn(tiny.model, tiny.encoder)
+    offline = collect_episodes(make_eval_iterator(data_config), lambda batch: predict(tiny.params, batch),
+                               progress=False)
+    assert [result.episode_id for result in offline] == [episode.episode_id for episode in episodes]
+
+    monitor = StreamingMonitor(bundle)
+    for index, expected in enumerate(offline):
+        recorded = read_rlds_episode(dataset, "test", index, cameras)
+        assert recorded.episode_id == expected.episode_id and recorded.instruction == expected.instruction
+        monitor.reset(recorded.instruction)
+        steps = [monitor.step({camera: recorded.frames[camera][t] for camera in cameras})
+                 for t in range(recorded.num_steps)]
+        assert [step["timestep"] for step in steps] == list(range(expected.num_steps))
+        np.testing.assert_allclose([step["phase_probs"] for step in steps], expected.phase_probs, atol=ATOL, rtol=0)
+        np.testing.assert_allclose([step["p_fail"] for step in steps], expected.predictions.p_fail, atol=ATOL,
+                                   rtol=0)
+        np.testing.assert_allclose([step["p_comp"] for step in steps], expected.predictions.p_comp, atol=ATOL,
+                                   rtol=0)
+        assert [bundle.phases.index(step["phase"]) for step in steps] == expected.predictions.pred_phase.tolist()
+        assert all(step["latency_ms"] > 0 for step in steps)
+    # The predictions are not constant (the comparison above could not pass by accident).
+    assert np.ptp(np.concatenate([result.predictions.p_fail for result in offline])) > 1e-3
+
+
+class _Counting:
+    """Wraps a jitted function and counts its calls."""
+
+    def __init__(self, function, counts, name):
+        self.function, self.counts, self.name = function, counts, name
+
+    def __call__(self, *args):
+        self.counts[self.name] += 1
+        return self.function(*args)
+
+
+def test_each_frame_is_encoded_once(tiny_and_bundle, monkeypatch):
+    _, bundle = tiny_and_bundle
+    monitor = StreamingMonitor(bundle)  # warm-up first: it compiles and is not counted
+    counts = collections.Counter()
+    for name in list(bundle._jitted):
+        monkeypatch.setitem(bundle._jitted, name, _Counting(bundle._jitted[name], counts, name))
+    frames = _random_frames(bundle, 11, seed=1)
+    monitor.reset("stack the cups")
+    for t, frame in enumerate(frames, start=1):
+        monitor.step(frame)
+        # Both towers once per new frame, C_phi once per new timestep, one LLM pass per step.
+        assert counts == {"encode_frame": t, "encode_pair": t, "streaming_readout": t}
+        assert len(monitor._records) <= max(bundle.window, bundle.context_delta + 1) + 1
+    assert counts["window_step"] == 0
+
+
+def test_bad_frames_raise_and_leave_state_untouched(tiny_and_bundle):
+    _, bundle = tiny_and_bundle
+    frames = _random_frames(bundle, 6, seed=2)
+    reference, monitor = StreamingMonitor(bundle, warm_up=False), StreamingMonitor(bundle, warm_up=False)
+    with pytest.raises(SessionError, match="reset"):
+        monitor.step(frames[0])
+    reference.reset("open the drawer")
+    monitor.reset("open the drawer")
+    for frame in frames[:3]:
+        reference.step(frame)
+        monitor.step(frame)
+    before = monitor.state()
+    camera, other = bundle.cameras
+    height, width = bundle.image_hw
+    bad = {
+        "missing": ({camera: frames[3][camera]}, f"missing \\['{other}'\\]"),
+        "unknown": ({**frames[3], "top": frames[3][camera]}, "unknown \\['top'\\]"),
+        "shape": ({**frames[3], camera: frames[3][camera][: height // 2]}, f"camera '{camera}': shape"),
+        "channels": ({**frames[3], camera: frames[3][camera][..., :1]}, "shape"),
+        "dtype": ({**frames[3], camera: frames[3][camera].astype(np.float32)}, "dtype float32"),
+        "not an array": ({**frames[3], camera: frames[3][camera].tolist()}, "NumPy uint8 array"),
+        "not a dict": ([frames[3][camera]], "must be a dict"),
+    }
+    for name, (payload, message) in bad.items():
+        with pytest.raises(FrameError, match=message):
+            monitor.step(payload)
+        assert monitor.state() == before, name
+    for frame in frames[3:]:
+        expected, got = reference.step(frame), monitor.step(frame)
+        assert got["timestep"] == expected["timestep"]
+        np.testing.assert_allclose(got["phase_probs"], expected["phase_probs"], atol=1e-6, rtol=0)
+        np.testing.assert_allclose([got["p_fail"], got["p_comp"]], [expected["p_fail"], expected["p_comp"]],
+                                   atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="non-empty"):
+        monitor.reset("  ")
+    assert monitor.state()["num_steps"] == len(frames)
+
+
+def test_replay_cli_rlds_and_videos(tiny_and_bundle, tmp_path):
+    import csv
+
+    import cv2
+
+    from launch.replay import replay
+    from rmjax.evaluation import report
+    from tests import data_utils
+
+    _, bundle = tiny_and_bundle
+    cameras, size = bundle.cameras, bundle.image_hw[0]
+    episodes = data_utils.make_synthetic_episodes(1, T=6, cameras=cameras, image_size=size, seed=5)
+    dataset = data_utils.write_synthetic_dataset(tmp_path / "data", splits={"test": episodes}, cameras=cameras,
+                                                 image_size=size)
+    outputs = replay(bundle, str(tmp_path / "rlds"), episode=f"{dataset}:test[0]")
+    with open(outputs["predictions"]) as f:
+        rows = list(csv.DictReader(f))
+    monitor = StreamingMonitor(bundle, warm_up=False)
+    monitor.reset(episodes[0].instruction)
+    expected = [monitor.step({camera: episodes[0].images[camera][t] for camera in cameras}) for t in range(6)]
+    assert [int(row["t"]) for row in rows] == list(range(6))
+    np.testing.assert_allclose([float(row["p_fail"]) for row in rows], [e["p_fail"] for e in expected], atol=2e-6)
+    assert [row["pred_phase"] for row in rows] == [e["phase"] for e in expected]
+    assert [row["true_phase"] for row in rows] == [bundle.phases[p] for p in episodes[0].phase]
+    assert os.path.getsize(outputs["timeline"]) > 1000 and outputs["p95_ms"] >= outputs["p50_ms"] > 0
+    assert os.path.basename(outputs["predictions"]) == report.PREDICTIONS_FILE
+
+    videos = []
+    for camera in cameras:
+        path = str(tmp_path / f"{camera}.avi")
+        writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 10, (size, size))
+        for frame in episodes[0].images[camera]:
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        writer.release()
+        videos.append(f"{camera}={path}")
+    outputs = replay(bundle, str(tmp_path / "videos"), videos=videos, instruction="pick up the square")
+    with open(outputs["predictions"]) as f:
+        assert len(list(csv.DictReader(f))) == 6
+    with pytest.raises(Exception, match="exactly one"):
+        replay(bundle, str(tmp_path / "both"), episode=f"{dataset}:test[0]", videos=videos)
+
+
+def test_baseline_bundle_without_branch(tmp_path):
+    """A Qwen3-VL baseline (no stage-1 branch): no encode_pair, streaming == whole-window recompute."""
+    from rmjax.serve import WindowMonitor, load_bundle
+    from rmjax.serve.tiny import export_tiny_bundle, tiny_monitor
+
+    tiny = tiny_monitor(seed=1, use_branch=False)
+    bundle = load_bundle(export_tiny_bundle(str(tmp_path / "bundle"), tiny))
+    assert not bundle.use_branch and "encode_pair" not in bundle.exported
+    assert bundle.config["method"] == "qwen_temporal"
+    streaming, window = StreamingMonitor(bundle), WindowMonitor(bundle)
+    for monitor in (streaming, window):
+        monitor.reset("turn the faucet")
+    for frame in _random_frames(bundle, bundle.window + 2, seed=4):
+        expected, got = window.step(frame), streaming.step(frame)
+        for key in ("phase_probs", "p_fail", "p_comp"):   # every readout of the window, not only the last
+            np.testing.assert_allclose(streaming.last_window[key], window.last_window[key], atol=ATOL, rtol=0)
+        assert got["phase"] == expected["phase"]
