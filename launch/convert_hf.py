@@ -22,14 +22,18 @@ import shutil
 from absl import app, flags, logging
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("hf_dir", None, "HF checkpoint directory to convert (HF -> rmjax).")
-flags.DEFINE_string("ckpt_dir", None, "rmjax checkpoint directory to export (with --to_hf).")
-flags.DEFINE_string("out", None, "Output directory.", required=True)
-flags.DEFINE_string("dtype", None, "Cast every param to this dtype (default: keep the saved dtype).")
-flags.DEFINE_string("mesh", None, "Mesh to place params on, e.g. 'data=1,fsdp=-1,tensor=1' "
-                    "(default: the first device).")
-flags.DEFINE_bool("to_hf", False, "Export an rmjax checkpoint (--ckpt_dir) to HF safetensors.")
-flags.DEFINE_integer("max_shard_bytes", None, "Largest safetensors file written by --to_hf.")
+
+
+def define_flags():
+    """The command-line flags (defined only when run as a script, so modules import side by side)."""
+    flags.DEFINE_string("hf_dir", None, "HF checkpoint directory to convert (HF -> rmjax).")
+    flags.DEFINE_string("ckpt_dir", None, "rmjax checkpoint directory to export (with --to_hf).")
+    flags.DEFINE_string("out", None, "Output directory.", required=True)
+    flags.DEFINE_string("dtype", None, "Cast every param to this dtype (default: keep the saved dtype).")
+    flags.DEFINE_string("mesh", None, "Mesh to place params on, e.g. 'data=1,fsdp=-1,tensor=1' "
+                        "(default: the first device).")
+    flags.DEFINE_bool("to_hf", False, "Export an rmjax checkpoint (--ckpt_dir) to HF safetensors.")
+    flags.DEFINE_integer("max_shard_bytes", None, "Largest safetensors file written by --to_hf.")
 
 
 def parse_mesh(spec: str | None):
@@ -103,4 +107,5 @@ def main(argv) -> None:
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)

@@ -27,17 +27,21 @@ import sys
 from absl import app, flags, logging
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("checkpoint", None, "launch.sft workdir, or one checkpoint directory inside it.")
-flags.DEFINE_string("data", None, "Held-out RLDS dataset directory (e.g. <generate --out>/test/1.0.0).")
-flags.DEFINE_string("split", "test", "Split of --data to evaluate.")
-flags.DEFINE_string("out", None, "Output directory.")
-flags.DEFINE_float("threshold", 0.5, "p_fail alarm threshold (failure-detection metrics, plots).")
-flags.DEFINE_integer("batch_size", 0, "Evaluation batch size (0: the training config's).")
-flags.DEFINE_string("method", None, "Table I method label (default: from the training config).")
-flags.DEFINE_string("budget", None, "Table I label budget (default: the training config's data.label_budget).")
-flags.DEFINE_string("seed", None, "Table I seed label (default: the training config's seed).")
-flags.DEFINE_bool("plots", True, "Write one timeline PNG per episode.")
-flags.DEFINE_bool("table", False, "Build Table I from the report.json of the run directories given as arguments.")
+
+
+def define_flags():
+    """The command-line flags (defined only when run as a script, so modules import side by side)."""
+    flags.DEFINE_string("checkpoint", None, "launch.sft workdir, or one checkpoint directory inside it.")
+    flags.DEFINE_string("data", None, "Held-out RLDS dataset directory (e.g. <generate --out>/test/1.0.0).")
+    flags.DEFINE_string("split", "test", "Split of --data to evaluate.")
+    flags.DEFINE_string("out", None, "Output directory.")
+    flags.DEFINE_float("threshold", 0.5, "p_fail alarm threshold (failure-detection metrics, plots).")
+    flags.DEFINE_integer("batch_size", 0, "Evaluation batch size (0: the training config's).")
+    flags.DEFINE_string("method", None, "Table I method label (default: from the training config).")
+    flags.DEFINE_string("budget", None, "Table I label budget (default: the training config's data.label_budget).")
+    flags.DEFINE_string("seed", None, "Table I seed label (default: the training config's seed).")
+    flags.DEFINE_bool("plots", True, "Write one timeline PNG per episode.")
+    flags.DEFINE_bool("table", False, "Build Table I from the report.json of the run directories given as arguments.")
 
 
 def write_table(run_dirs, out_dir: str) -> str:
@@ -120,4 +124,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)

@@ -14,11 +14,8 @@ HF safetensors (``BUNDLE/hf``). ``--platforms`` lowers the functions for several
 
 from __future__ import annotations
 
-import json
 import logging
 import os
-
-import numpy as np
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -37,74 +34,34 @@ def define_flags():
     flags.DEFINE_bool("overwrite", False, "Replace an existing --out directory.")
 
 
-STEP_DIRS = ("best", "checkpoints")   # WORKDIR/<one of these>/<step>
-
-
-def _resolve(checkpoint: str) -> tuple[str, str | None]:
-    """``(workdir, step directory or None for best)`` of a ``--checkpoint`` path."""
+def _resolve(checkpoint: str) -> tuple[str, str | None, int | None]:
+    """``(workdir, "best" / "checkpoints" or None, step or None)`` of a ``--checkpoint`` path."""
     from rmjax.models import monitor
 
     path = os.path.abspath(checkpoint)
     if os.path.isfile(os.path.join(path, monitor.CONFIG_FILE)):
-        return path, None
+        return path, None, None
     parent, step = os.path.split(path)
     workdir, kind = os.path.split(parent)
-    if step.isdigit() and kind in STEP_DIRS and os.path.isfile(os.path.join(workdir, monitor.CONFIG_FILE)):
-        return workdir, path
+    if step.isdigit() and kind in (monitor.BEST_DIR, monitor.CHECKPOINTS_DIR) and \
+            os.path.isfile(os.path.join(workdir, monitor.CONFIG_FILE)):
+        return workdir, kind, int(step)
     raise FileNotFoundError(f"{checkpoint} is neither a launch.sft workdir (with {monitor.CONFIG_FILE}) nor "
-                            "WORKDIR/best/<step> or WORKDIR/checkpoints/<step>")
+                            f"WORKDIR/{monitor.BEST_DIR}/<step> or WORKDIR/{monitor.CHECKPOINTS_DIR}/<step>")
 
 
 def load_sft_checkpoint(checkpoint: str):
-    """``(config, branch_document, model, encoder, params, step)`` of ``checkpoint`` on the first device.
-
-    The workdir (or its ``best/<step>``, the only best kept) goes through
-    ``rmjax.models.monitor.load_monitor``; a ``checkpoints/<step>`` directory's TrainState is
-    restored here and its params taken (``load_monitor`` reads only ``best/``).
-    """
-    import jax
-    import orbax.checkpoint as ocp
-
-    from rmjax.models import monitor
-    from rmjax.train.checkpoint import STATE_ITEM
-    from rmjax.train.state import unboxed
-
-    workdir, step_dir = _resolve(checkpoint)
-    branch_document = None
-    branch_path = os.path.join(workdir, monitor.BRANCH_DOCUMENT_FILE)
-    if os.path.exists(branch_path):
-        with open(branch_path) as f:
-            branch_document = json.load(f)
-    if step_dir is None or os.path.basename(os.path.dirname(step_dir)) == "best":
-        loaded = monitor.load_monitor(workdir)
-        if step_dir is not None and int(os.path.basename(step_dir)) != loaded.step:
-            raise FileNotFoundError(f"{step_dir}: {workdir}/best keeps only step {loaded.step}")
-        return loaded.config, branch_document, loaded.model, loaded.encoder, loaded.params, loaded.step
-    loaded_config = _read_config(workdir)
-    model, encoder = monitor.monitor_from_config(loaded_config, branch_document)
-    example = monitor.example_batch(model, tuple(np.broadcast_to(loaded_config.data.image_size, 2).tolist()))
-    abstract = jax.eval_shape(lambda key: unboxed(monitor.init_monitor_params(model, key, example)),
-                              jax.random.PRNGKey(0))
-    item = os.path.join(step_dir, STATE_ITEM)
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    with ocp.StandardCheckpointer() as checkpointer:
-        saved = checkpointer.metadata(item).item_metadata.tree
-        target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), saved)
-        params = checkpointer.restore(item, target)["params"]
-    expected = jax.tree.map(lambda a: (tuple(a.shape), str(a.dtype)), abstract)
-    if jax.tree.map(lambda a: (tuple(a.shape), str(a.dtype)), params) != expected:
-        raise ValueError(f"{item}: the saved params do not match the model of {workdir}/{monitor.CONFIG_FILE}")
-    logging.info("restored the params of %s", item)
-    return loaded_config, branch_document, model, encoder, params, int(os.path.basename(step_dir))
-
-
-def _read_config(workdir: str):
-    import ml_collections
-
+    """``(config, branch_document, model, encoder, params, step)`` of ``checkpoint`` on the first device,
+    through ``rmjax.models.monitor.load_monitor`` (the workdir or ``best/<step>``, the only best
+    kept: the best params; ``checkpoints/<step>``: that TrainState's params)."""
     from rmjax.models import monitor
 
-    with open(os.path.join(workdir, monitor.CONFIG_FILE)) as f:
-        return ml_collections.ConfigDict(json.load(f))
+    workdir, kind, step = _resolve(checkpoint)
+    loaded = monitor.load_monitor(workdir, step if kind == monitor.CHECKPOINTS_DIR else None)
+    if kind == monitor.BEST_DIR and step != loaded.step:
+        raise FileNotFoundError(f"{checkpoint}: {workdir}/{monitor.BEST_DIR} keeps only step {loaded.step}")
+    logging.info("loaded the params of %s (step %d)", checkpoint, loaded.step)
+    return loaded.config, loaded.branch_document, loaded.model, loaded.encoder, loaded.params, loaded.step
 
 
 def export_checkpoint(checkpoint: str, out: str, *, hf: bool = False, platforms=None, overwrite: bool = False) -> str:

@@ -188,13 +188,17 @@ def run_sequentially(runs: Sequence[Run], root: str, python: str = sys.executabl
 
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("sweep", None, "Sweep file with get_hyper(hyper), e.g. configs/study.py.")
-flags.DEFINE_string("workdir", None, "Root directory; run <name> goes to ROOT/<name>.")
-flags.DEFINE_multi_string("var", [], "name=value filling {name} in the sweep's strings (repeatable).")
-flags.DEFINE_bool("run", False, "Run the commands here, one after another.")
-flags.DEFINE_bool("dry_run", False, "Only print the commands (the default without --run).")
-flags.DEFINE_string("python", None, "Interpreter of the commands (default: `python` when printing, this "
-                    "interpreter with --run).")
+
+
+def define_flags():
+    """The command-line flags (defined only when run as a script, so modules import side by side)."""
+    flags.DEFINE_string("sweep", None, "Sweep file with get_hyper(hyper), e.g. configs/study.py.")
+    flags.DEFINE_string("workdir", None, "Root directory; run <name> goes to ROOT/<name>.")
+    flags.DEFINE_multi_string("var", [], "name=value filling {name} in the sweep's strings (repeatable).")
+    flags.DEFINE_bool("run", False, "Run the commands here, one after another.")
+    flags.DEFINE_bool("dry_run", False, "Only print the commands (the default without --run).")
+    flags.DEFINE_string("python", None, "Interpreter of the commands (default: `python` when printing, this "
+                        "interpreter with --run).")
 
 
 def parse_vars(items: Sequence[str]) -> dict[str, str]:
@@ -226,4 +230,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)

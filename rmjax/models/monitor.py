@@ -33,14 +33,19 @@ Params: ``vlm/{visual, language_model}`` (Qwen3-VL, + LoRA leaves), ``readout_em
 Public API::
 
   MonitorConfig, MonitorModel(config, qwen_config, layout, branch_vision, branch_pretrain)
+      methods (model.apply(..., method=name); __call__ is their composition, serving calls
+      them one at a time): vlm_image_tokens, branch_image_tokens, encode_frame, encode_pair,
+      context, readouts_from_tokens, readouts, heads
   init_monitor_params(model, rng, batch) -> boxed params (+ stage-2 LoRA, B = 0)
   load_pretrained_into(params, branch) / load_vlm_into(params, vlm_params)
   monitor_loss(params, batch, model, weights) -> (loss, metrics)
   make_loss_fn(model, weights, rules) -> (params, batch, rng) -> (loss, metrics)
+  probabilities(outputs) -> {phase_probs, p_fail, p_comp} (softmax / sigmoid of the logits)
   predict(params, batch, model) -> {phase_probs [B,H,K], p_fail [B,H], p_comp [B,H]}
   make_predict_fn(model, encoder, rules) -> predict(params, host_batch)
   monitor_from_config(config, branch_document=None) -> (MonitorModel, PromptEncoder)
-  load_monitor(workdir) -> LoadedMonitor (best-by-validation params + predict_fn)
+  load_monitor(workdir, step=None) -> LoadedMonitor (best-by-validation or checkpoints/<step>
+      params + predict_fn)
 """
 
 from __future__ import annotations
@@ -160,8 +165,32 @@ class ContextFusion(nn.Module):
         return _readout_constraint(readout + adapted + attended)
 
 
+def _tower_tokens(tower, vision_config: Qwen3VLVisionConfig, frames):
+    """One vision tower on every image of ``frames [..., h, w, 3]`` uint8, each image on its own.
+
+    Returns ``(merged [..., N, D], deepstack tuple of [..., N, D])`` (leading dims kept).
+    """
+    patches, grid_hw = images_to_patches(frames, vision_config)              # [..., S, P]
+    lead = patches.shape[:-2]
+    merged, deepstack = tower(patches.reshape(-1, *patches.shape[-2:]), tuple(int(n) for n in grid_hw))
+    unflatten = lambda x: x.reshape(*lead, *x.shape[-2:])  # noqa: E731
+    return unflatten(merged), tuple(unflatten(level) for level in deepstack)
+
+
 class MonitorModel(nn.Module):
     """The monitor (see the module docstring).
+
+    ``__call__`` is the composition of the per-frame, per-pair and per-window pieces below,
+    which a streaming monitor (``rmjax.serve.steps``) calls one at a time on cached
+    encodings (``model.apply(..., method=name)``)::
+
+      vlm_image_tokens(frames [..., C, h, w, 3])  -> (tokens [..., C, N, D], deepstack k x [..., C, N, D])
+      branch_image_tokens(frames [..., C, h, w, 3]) -> [..., C, N, Do]          frozen E_theta
+      encode_frame(frames [..., C, h, w, 3])      -> both, as a dict
+      encode_pair(earlier [..., C, N, Do], tokens [..., C, N, Do]) -> H_j, z_j  frozen C_phi
+      readouts_from_tokens(vlm tokens [B, H, C, N, D], deepstack, input_ids, attention_mask,
+                           position_ids)          -> r [B, H, D]                LLM pass
+      heads(r [B, H, D], summary [B, H, d], context_tokens [B, H, M, d]) -> logits  fusion + heads
 
     Attributes:
       config: ``MonitorConfig``.
@@ -200,46 +229,127 @@ class MonitorModel(nn.Module):
         self.comp_head = _dense(1, ("embed", None), "comp_head")
         self.fail_head = _dense(1, ("embed", None), "fail_head")
 
-    def readouts(self, frames, input_ids, attention_mask, position_ids):
-        """VLM readouts ``r [B, H, D]`` float32 (arguments as in ``__call__``)."""
-        config, layout = self.config, self.layout
-        batch = frames.shape[0]
-        window = frames[:, config.context_delta:]
-        images = window.reshape(batch, config.window * config.num_cameras, *window.shape[3:])
-        output = self.vlm(
-            input_ids, attention_mask=attention_mask, images=images,
-            position_ids=jnp.swapaxes(position_ids, 0, 1),
-            token_embedding_overrides={layout.readout_token_id: self.readout_embedding},
-            compute_logits=False,
-        )
-        readout = output.hidden_states[:, np.asarray(layout.readout_positions)]
-        return _readout_constraint(readout.astype(jnp.float32))
+    # -- per frame ------------------------------------------------------------------------------
+
+    def vlm_image_tokens(self, frames):
+        """The VLM's (trainable) tower: ``frames [..., C, h, w, 3]`` uint8 -> ``(tokens [..., C, N, D],
+        deepstack tuple of [..., C, N, D])``, every image encoded on its own."""
+        return _tower_tokens(self.vlm.visual, self.qwen_config.vision, frames)
+
+    def branch_image_tokens(self, frames):
+        """The frozen stage-1 E_theta: ``frames [..., C, h, w, 3]`` uint8 -> ``[..., C, N, Do]`` merged tokens."""
+        return _tower_tokens(self.branch_visual, self.branch_vision, frames)[0]
+
+    def encode_frame(self, frames):
+        """Both towers on ``frames [..., C, h, w, 3]`` uint8 (one timestep's cameras, or more).
+
+        Returns ``{"vlm_tokens" [..., C, N, D], "vlm_deepstack" (k x [..., C, N, D]),
+        "branch_tokens" [..., C, N, Do]}`` (``branch_tokens`` with ``use_branch`` only).
+        """
+        vlm_tokens, vlm_deepstack = self.vlm_image_tokens(frames)
+        encoded = {"vlm_tokens": vlm_tokens, "vlm_deepstack": vlm_deepstack}
+        if self.config.use_branch:
+            encoded["branch_tokens"] = self.branch_image_tokens(frames)
+        return encoded
+
+    # -- per pair (j - delta, j) ----------------------------------------------------------------
+
+    def encode_pair(self, earlier_tokens, tokens):
+        """Frozen C_phi on E_theta tokens of the frames j - delta (``earlier_tokens``) and j (``tokens``),
+        both ``[..., C, N, Do]`` -> ``{"context_tokens" [..., 2CN, d] (H_j), "summary" [..., d] (z_j)}``;
+        no gradient flows into the branch."""
+        if earlier_tokens.shape != tokens.shape:
+            raise ValueError(f"encode_pair: earlier_tokens {tuple(earlier_tokens.shape)} and tokens "
+                             f"{tuple(tokens.shape)} must have one shape [..., C, N, Do]")
+        lead = tokens.shape[:-3]
+        pairs = jnp.stack([earlier_tokens, tokens], axis=-4).reshape(-1, 2, *tokens.shape[-3:])
+        context_tokens, summary = self.context_encoder(pairs)
+        return {"context_tokens": jax.lax.stop_gradient(context_tokens.reshape(*lead, *context_tokens.shape[1:])),
+                "summary": jax.lax.stop_gradient(summary.reshape(*lead, summary.shape[-1]))}
 
     def context(self, frames):
-        """Frozen E_theta + C_phi: ``frames [B, H + D, C, h, w, 3]`` -> (H_j ``[B, H, 2CN, d]``,
-        z_j ``[B, H, d]``) for the pairs (j - delta, j); no gradient flows into the branch."""
+        """Frozen E_theta + C_phi over a window: ``frames [B, H + D, C, h, w, 3]`` -> ``encode_pair`` of
+        the pairs (j - delta, j): ``{"context_tokens" [B, H, 2CN, d], "summary" [B, H, d]}``."""
         config = self.config
-        batch, num_frames, cameras = frames.shape[:3]
-        patches, grid_hw = images_to_patches(frames, self.branch_vision)       # [B, T, C, S, P]
-        merged, _ = self.branch_visual(patches.reshape(-1, *patches.shape[-2:]), tuple(int(n) for n in grid_hw))
-        tokens = merged.reshape(batch, num_frames, cameras, *merged.shape[-2:])  # each frame once
-        pairs = jnp.stack([tokens[:, :config.window], tokens[:, config.context_delta:]], axis=2)
-        pairs = pairs.reshape(batch * config.window, 2, cameras, *merged.shape[-2:])
-        context_tokens, summary = self.context_encoder(pairs)
-        context_tokens = context_tokens.reshape(batch, config.window, *context_tokens.shape[1:])
-        summary = summary.reshape(batch, config.window, -1)
-        return jax.lax.stop_gradient(context_tokens), jax.lax.stop_gradient(summary)
+        tokens = self.branch_image_tokens(frames)                                # each frame once
+        return self.encode_pair(tokens[:, :config.window], tokens[:, config.context_delta:])
+
+    # -- per window -----------------------------------------------------------------------------
+
+    def readouts_from_tokens(self, vlm_tokens, vlm_deepstack, input_ids, attention_mask, position_ids):
+        """The LLM pass over cached image tokens -> readouts ``r [B, H, D]`` float32.
+
+        Args:
+          vlm_tokens: ``[B, H, C, N, D]`` (``vlm_image_tokens`` of the window's frames).
+          vlm_deepstack: tuple of ``[B, H, C, N, D]``, one per deepstack level.
+          input_ids, attention_mask: ``[B, L]``; position_ids: ``[B, 3, L]`` (``PromptEncoder``).
+        """
+        config, layout, qwen = self.config, self.layout, self.qwen_config
+        batch, width = input_ids.shape[0], vlm_tokens.shape[-1]
+        expected = (batch, config.window, config.num_cameras, layout.tokens_per_image)
+        if tuple(vlm_tokens.shape[:-1]) != expected:
+            raise ValueError(f"vlm_tokens must be [B, H, C, N, D] = [{', '.join(map(str, expected))}, D], got "
+                             f"{tuple(vlm_tokens.shape)}")
+        visual_mask = input_ids == qwen.image_token_id
+        hidden = self.vlm.language_model(
+            input_ids, jnp.swapaxes(position_ids, 0, 1), attention_mask,
+            visual_mask=visual_mask,
+            visual_embeds=vlm_tokens.reshape(-1, width),             # sequence order: row, step, camera, token
+            deepstack_embeds=tuple(level.reshape(-1, width) for level in vlm_deepstack),
+            token_embedding_overrides={layout.readout_token_id: self.readout_embedding},
+        )
+        readout = hidden[:, np.asarray(layout.readout_positions)].astype(jnp.float32)
+        # Ids with another image-token count than the layout's would misplace the image tokens
+        # silently: concrete ids raise, traced ids poison the readouts (as Qwen3VL.__call__ does).
+        images_per_row = config.window * config.num_cameras * layout.tokens_per_image
+        if not isinstance(visual_mask, jax.core.Tracer):
+            found = np.sum(np.asarray(visual_mask), axis=-1)
+            if np.any(found != images_per_row):
+                raise ValueError(f"input_ids hold {found.tolist()} image tokens per row, the layout "
+                                 f"{images_per_row} (encode prompts with PromptEncoder)")
+        readout = jnp.where(jnp.all(jnp.sum(visual_mask, axis=-1) == images_per_row), readout, jnp.nan)
+        return _readout_constraint(readout)
+
+    def readouts(self, frames, input_ids, attention_mask, position_ids):
+        """VLM readouts ``r [B, H, D]`` float32 of a window (arguments as in ``__call__``)."""
+        vlm_tokens, vlm_deepstack = self.vlm_image_tokens(frames[:, self.config.context_delta:])
+        return self.readouts_from_tokens(vlm_tokens, vlm_deepstack, input_ids, attention_mask, position_ids)
+
+    def heads(self, readout, summary=None, context_tokens=None):
+        """Fusion (with ``use_branch``) and the heads F_phase, F_comp (on r~^prog), F_fail (on r~^fail).
+
+        Args:
+          readout: ``[B, H, D]`` r_j.
+          summary: ``[B, H, d]`` z_j; context_tokens: ``[B, H, M, d]`` H_j (``encode_pair``);
+            read with ``use_branch`` only.
+        Returns:
+          dict: ``phase_logits [B, H, K]``, ``fail_logits [B, H]``, ``comp_logits [B, H]``,
+          ``readout [B, H, D]`` (r), ``fused_prog`` / ``fused_fail [B, H, D]`` (r~).
+        """
+        fused = {target: readout for target in FUSION_TARGETS}
+        if self.config.use_branch:
+            if summary is None or context_tokens is None:
+                raise ValueError("MonitorModel.heads: a monitor with the stage-1 branch needs summary and "
+                                 "context_tokens (encode_pair)")
+            fused = {target: self.fusion[target](readout, summary, context_tokens) for target in FUSION_TARGETS}
+        return {
+            "phase_logits": self.phase_head(fused["prog"]),
+            "comp_logits": self.comp_head(fused["prog"])[..., 0],
+            "fail_logits": self.fail_head(fused["fail"])[..., 0],
+            "readout": readout,
+            "fused_prog": fused["prog"],
+            "fused_fail": fused["fail"],
+        }
 
     def __call__(self, frames, input_ids, attention_mask, position_ids):
-        """Runs the monitor.
+        """Runs the monitor: ``heads(readouts(...), **context(frames))``.
 
         Args:
           frames: ``[B, H + D, C, h, w, 3]`` uint8 (``rmjax.data`` SFT layout).
           input_ids: ``[B, L]`` int32; attention_mask: ``[B, L]``; position_ids: ``[B, 3, L]``
             (``PromptEncoder``).
         Returns:
-          dict: ``phase_logits [B, H, K]``, ``fail_logits [B, H]``, ``comp_logits [B, H]``,
-          ``readout [B, H, D]`` (r), ``fused_prog`` / ``fused_fail [B, H, D]`` (r~).
+          the dict of ``heads``.
         """
         config = self.config
         expected = config.window + config.context_delta
@@ -250,18 +360,8 @@ class MonitorModel(nn.Module):
             raise ValueError(f"input_ids must be [B, L = {self.layout.length}] (PromptEncoder), got "
                              f"{tuple(input_ids.shape)}")
         readout = self.readouts(frames, input_ids, attention_mask, position_ids)
-        fused = {target: readout for target in FUSION_TARGETS}
-        if config.use_branch:
-            context_tokens, summary = self.context(frames)
-            fused = {target: self.fusion[target](readout, summary, context_tokens) for target in FUSION_TARGETS}
-        return {
-            "phase_logits": self.phase_head(fused["prog"]),
-            "comp_logits": self.comp_head(fused["prog"])[..., 0],
-            "fail_logits": self.fail_head(fused["fail"])[..., 0],
-            "readout": readout,
-            "fused_prog": fused["prog"],
-            "fused_fail": fused["fail"],
-        }
+        context = self.context(frames) if config.use_branch else {}
+        return self.heads(readout, **context)
 
 
 def model_inputs(batch: Mapping[str, Any]) -> tuple:
@@ -380,17 +480,22 @@ def make_loss_fn(model: MonitorModel, weights: MonitorLossWeights, rules=None):
     return loss_fn
 
 
-def predict(params, batch, model: MonitorModel) -> dict[str, jax.Array]:
-    """Probabilities at every readout: ``phase_probs [B, H, K]``, ``p_fail [B, H]``, ``p_comp [B, H]``.
-
-    Deployment uses the final readout (index H-1) of the window ending at the current step.
-    """
-    outputs = model.apply({"params": params}, *model_inputs(batch))
+def probabilities(outputs: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+    """Logits of ``MonitorModel.heads`` -> ``phase_probs [..., K]`` (softmax over ``schema.PHASES``),
+    ``p_fail`` and ``p_comp [...]`` (sigmoid), float32."""
     return {
         "phase_probs": jax.nn.softmax(outputs["phase_logits"].astype(jnp.float32), axis=-1),
         "p_fail": jax.nn.sigmoid(outputs["fail_logits"].astype(jnp.float32)),
         "p_comp": jax.nn.sigmoid(outputs["comp_logits"].astype(jnp.float32)),
     }
+
+
+def predict(params, batch, model: MonitorModel) -> dict[str, jax.Array]:
+    """Probabilities at every readout: ``phase_probs [B, H, K]``, ``p_fail [B, H]``, ``p_comp [B, H]``.
+
+    Deployment uses the final readout (index H-1) of the window ending at the current step.
+    """
+    return probabilities(model.apply({"params": params}, *model_inputs(batch)))
 
 
 def make_predict_fn(model: MonitorModel, encoder, rules=None):
@@ -421,6 +526,8 @@ def make_predict_fn(model: MonitorModel, encoder, rules=None):
 
 CONFIG_FILE = "config.json"            # the run's ConfigDict (launch.sft writes it)
 BRANCH_DOCUMENT_FILE = "stage1_branch.json"   # copy of the stage-1 export's config.json
+BEST_DIR = "best"                      # WORKDIR/best/<step>: best-by-validation params (rmjax.train.checkpoint)
+CHECKPOINTS_DIR = "checkpoints"        # WORKDIR/checkpoints/<step>: TrainState checkpoints
 
 
 def monitor_from_config(config, branch_document: Mapping[str, Any] | None = None):
@@ -466,8 +573,9 @@ def example_batch(model: MonitorModel, frame_hw: tuple[int, int], batch_size: in
 class LoadedMonitor:
     """A trained monitor (``load_monitor``); ``predict_fn(host_batch)`` uses its params.
 
-    Attributes: model, encoder (``PromptEncoder``), params, step (of the best checkpoint),
-    config (the run's ConfigDict), method (``robomonitor`` / ``qwen_temporal`` / ``qwen_pointwise``).
+    Attributes: model, encoder (``PromptEncoder``), params, step (of the restored checkpoint),
+    config (the run's ConfigDict), method (``robomonitor`` / ``qwen_temporal`` / ``qwen_pointwise``),
+    branch_document (the stage-1 export's config.json, RoboMonitor only).
     """
 
     model: MonitorModel
@@ -476,6 +584,7 @@ class LoadedMonitor:
     step: int
     config: Any
     method: str
+    branch_document: dict | None = None
 
     def __post_init__(self):
         self._predict = make_predict_fn(self.model, self.encoder, self.config.sharding.rules)
@@ -485,13 +594,61 @@ class LoadedMonitor:
         return self._predict(self.params, host_batch)
 
 
-def load_monitor(workdir: str) -> LoadedMonitor:
-    """Loads a ``launch.sft`` run: its config, the model and the best-by-validation params
-    (``WORKDIR/best``), onto the first device."""
+def _restore_best(workdir: str, config, target) -> tuple[int, Any]:
+    """``(step, params)`` of ``WORKDIR/best`` restored into ``target``."""
+    from rmjax.train import checkpoint
+
+    ckpt = checkpoint.Checkpointer(workdir, save_every=1, best_metric=config.best_metric, handle_sigterm=False)
+    try:
+        restored = ckpt.restore_best(target)
+    finally:
+        ckpt.close()
+    if restored is None:
+        raise FileNotFoundError(f"{workdir}/{BEST_DIR} holds no checkpoint (did the run reach an evaluation?)")
+    return int(restored[0]), restored[1]
+
+
+def _shapes_and_dtypes(tree) -> dict[str, tuple]:
+    """``{param path: (shape, dtype name)}`` of a tree of arrays or ShapeDtypeStructs."""
+    return {sharding.path_str(path): (tuple(leaf.shape), str(leaf.dtype))
+            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def _restore_step_params(workdir: str, step: int, target):
+    """The params of the TrainState saved at ``WORKDIR/checkpoints/<step>``, checked against ``target``."""
+    import orbax.checkpoint as ocp
+
+    from rmjax.train.checkpoint import STATE_ITEM
+
+    item = os.path.join(workdir, CHECKPOINTS_DIR, str(step), STATE_ITEM)
+    if not os.path.isdir(item):
+        directory = os.path.join(workdir, CHECKPOINTS_DIR)
+        steps = sorted(int(n) for n in os.listdir(directory) if n.isdigit()) if os.path.isdir(directory) else []
+        raise FileNotFoundError(f"{item} not found: {workdir} has checkpoints at steps {steps}")
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    with ocp.StandardCheckpointer() as checkpointer:
+        saved = checkpointer.metadata(item).item_metadata.tree
+        if "params" not in saved:
+            raise ValueError(f"{item} holds no params (keys {sorted(saved)}): not a TrainState checkpoint")
+        abstract_state = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), saved)
+        params = checkpointer.restore(item, abstract_state)["params"]
+    saved_signature, expected = _shapes_and_dtypes(params), _shapes_and_dtypes(target)
+    if saved_signature != expected:
+        differences = [f"{path}: saved {saved_signature.get(path, 'absent')} vs model {expected.get(path, 'absent')}"
+                       for path in sorted(set(saved_signature) | set(expected))
+                       if saved_signature.get(path) != expected.get(path)]
+        raise ValueError(f"{item}: the saved params do not match the model of {workdir}/{CONFIG_FILE}: "
+                         + "; ".join(differences[:5]))
+    return params
+
+
+def load_monitor(workdir: str, step: int | None = None) -> LoadedMonitor:
+    """Loads a ``launch.sft`` run onto the first device: its config, the model, and the params of
+    ``WORKDIR/best`` (``step`` None: best by validation) or of ``WORKDIR/checkpoints/<step>``
+    (the params of that TrainState)."""
     import ml_collections
 
     from configs.sft import method_name
-    from rmjax.train import checkpoint
     from rmjax.train.state import unboxed
 
     workdir = os.path.abspath(workdir)
@@ -510,12 +667,8 @@ def load_monitor(workdir: str) -> LoadedMonitor:
     example = example_batch(model, image_hw(config.data.image_size))
     abstract = jax.eval_shape(lambda rng: unboxed(init_monitor_params(model, rng, example)), jax.random.PRNGKey(0))
     target = jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device), abstract)
-    ckpt = checkpoint.Checkpointer(workdir, save_every=1, best_metric=config.best_metric, handle_sigterm=False)
-    try:
-        restored = ckpt.restore_best(target)
-    finally:
-        ckpt.close()
-    if restored is None:
-        raise FileNotFoundError(f"{workdir}/best holds no checkpoint (did the run reach an evaluation?)")
-    step, params = restored
-    return LoadedMonitor(model, encoder, params, int(step), config, method_name(config))
+    if step is None:
+        step, params = _restore_best(workdir, config, target)
+    else:
+        params = _restore_step_params(workdir, int(step), target)
+    return LoadedMonitor(model, encoder, params, int(step), config, method_name(config), branch_document)
