@@ -24,6 +24,9 @@ Arguments: ``total_steps``, ``batch_size``, ``lr``, ``data_path``, ``hf_dir``.
 
 from __future__ import annotations
 
+import json
+import pathlib
+
 import ml_collections
 
 from configs import common
@@ -65,26 +68,9 @@ TINY_QWEN3_VL = {
     "vision_end_token_id": 253, "tie_word_embeddings": True,
 }
 
-# Qwen3-VL-4B-Instruct (config.json of the release, /work/shared/notes/qwen3_vl_4b_config.json).
-QWEN3_VL_4B = {
-    "model_type": "qwen3_vl",
-    "vision_config": {
-        "depth": 24, "hidden_size": 1024, "intermediate_size": 4096, "num_heads": 16,
-        "patch_size": 16, "temporal_patch_size": 2, "spatial_merge_size": 2, "in_channels": 3,
-        "out_hidden_size": 2560, "num_position_embeddings": 2304,
-        "deepstack_visual_indexes": [5, 11, 17], "hidden_act": "gelu_pytorch_tanh",
-    },
-    "text_config": {
-        "vocab_size": 151936, "hidden_size": 2560, "intermediate_size": 9728,
-        "num_hidden_layers": 36, "num_attention_heads": 32, "num_key_value_heads": 8,
-        "head_dim": 128, "rms_norm_eps": 1e-6, "max_position_embeddings": 262144,
-        "rope_scaling": {"rope_type": "default", "mrope_section": [24, 20, 20],
-                         "mrope_interleaved": True},
-        "rope_theta": 5000000,
-    },
-    "image_token_id": 151655, "video_token_id": 151656, "vision_start_token_id": 151652,
-    "vision_end_token_id": 151653, "tie_word_embeddings": True,
-}
+# Qwen3-VL-4B-Instruct: the release's config.json, kept verbatim beside this file.
+QWEN3_VL_4B_CONFIG_FILE = pathlib.Path(__file__).with_name("qwen3_vl_4b_config.json")
+QWEN3_VL_4B = json.loads(QWEN3_VL_4B_CONFIG_FILE.read_text())
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:

@@ -23,7 +23,7 @@ from rmjax import sharding
 from rmjax.models.qwen3_vl import Qwen3VL, Qwen3VLConfig, get_rope_index
 from rmjax.models.qwen3_vl.model import init_variables
 
-CONFIG_4B = pathlib.Path("/work/shared/notes/qwen3_vl_4b_config.json")
+CONFIG_4B = pathlib.Path(__file__).parents[1] / "configs" / "qwen3_vl_4b_config.json"  # the release config.json
 
 
 def count(tree) -> int:
@@ -32,8 +32,6 @@ def count(tree) -> int:
 
 @pytest.fixture(scope="module")
 def abstract_4b():
-    if not CONFIG_4B.is_file():
-        pytest.skip(f"{CONFIG_4B} not available")
     config = Qwen3VLConfig.from_hf_dict(json.loads(CONFIG_4B.read_text()))
     return config, jax.eval_shape(lambda: init_variables(config, jax.random.key(0)))["params"]
 
