@@ -18,6 +18,7 @@ import time
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -236,3 +237,17 @@ def test_metrics_writer_truncates_on_resume_and_writes_tensorboard(tmp_path):
         for value in event.summary.value
     }
     assert {("loss", 1), ("loss", 6), ("learning_rate", 5), ("examples_per_s", 5)} <= tags
+
+
+def test_relative_workdir_is_accepted(tmp_path, monkeypatch):
+    """``--workdir=runs/x`` (relative, as the README's commands use) saves and restores."""
+    monkeypatch.chdir(tmp_path)
+    ckpt = checkpoint.Checkpointer("runs/relative", save_every=1, keep=1, handle_sigterm=False)
+    train_state = {"w": jnp.arange(4.0)}
+    assert ckpt.save(1, train_state, {"next_batch": 1}, force=True)
+    ckpt.wait_until_finished()
+    restored, data_state = ckpt.restore_latest(jax.eval_shape(lambda: train_state))
+    np.testing.assert_array_equal(np.asarray(restored["w"]), np.arange(4.0))
+    assert data_state == {"next_batch": 1}
+    assert (tmp_path / "runs" / "relative" / "checkpoints" / "1").is_dir()
+    ckpt.close()

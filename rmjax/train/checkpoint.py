@@ -82,6 +82,7 @@ class Checkpointer:
         if best_mode not in ("max", "min"):
             raise ValueError(f"best_mode must be 'max' or 'min', got {best_mode!r}")
         self.save_every = save_every
+        workdir = os.path.abspath(workdir)  # orbax refuses relative paths
         self.directory = os.path.join(workdir, "checkpoints")
         self.corrupt_directory = os.path.join(workdir, "checkpoints_corrupt")
         self._manager = ocp.CheckpointManager(
