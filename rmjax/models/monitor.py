@@ -62,6 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rmjax import sharding
+from rmjax.config_dataclass import DictConfig
 from rmjax.data import schema
 from rmjax.data.validation import image_hw
 from rmjax.lora import LORA_KEYS, Dense, init_lora, merge_lora, strip_lora
@@ -81,7 +82,7 @@ _zeros = nn.initializers.zeros_init()
 
 
 @dataclasses.dataclass(frozen=True)
-class MonitorConfig:
+class MonitorConfig(DictConfig):
     """Sizes of the monitor's own modules (the VLM's live in ``Qwen3VLConfig``).
 
     Attributes:
@@ -105,16 +106,6 @@ class MonitorConfig:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"MonitorConfig.{name} must be >= 1, got {getattr(self, name)}")
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> "MonitorConfig":
-        known = {field.name for field in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"MonitorConfig: unknown fields {unknown}; known: {sorted(known)}")
-        return cls(**dict(values))
 
 
 def _dense(features: int, axes: tuple[str | None, str | None], name: str, *, zero: bool = False) -> Dense:

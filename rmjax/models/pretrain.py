@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 from rmjax import sharding
+from rmjax.config_dataclass import DictConfig
 from rmjax.lora import LoRAConfig, init_lora, strip_lora
 from rmjax.losses import pretrain as pretrain_losses
 from rmjax.models.qwen3_vl.config import Qwen3VLConfig
@@ -62,7 +63,7 @@ _zeros = nn.initializers.zeros_init()
 
 
 @dataclasses.dataclass(frozen=True)
-class PretrainConfig:
+class PretrainConfig(DictConfig):
     """Sizes and weights of the stage-1 heads (E_theta's sizes live in the vision config).
 
     Attributes:
@@ -121,16 +122,6 @@ class PretrainConfig:
     def compute_dtype(self):
         return jnp.dtype(self.dtype)
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> "PretrainConfig":
-        known = {field.name for field in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"PretrainConfig: unknown fields {unknown}; known: {sorted(known)}")
-        return cls(**dict(values))
 
 
 # --------------------------------------------------------------------------------------------
