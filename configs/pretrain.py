@@ -114,8 +114,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
     # Stage-1 heads (rmjax.models.pretrain.PretrainConfig); cameras/dims follow the data.
     num_cameras = 2 if tiny else 3
+    # state_dim: 8 = the synthetic test data; 4 = the Meta-World benchmark's robot state (hand
+    # xyz + gripper opening). Set it to your robot's state size for other data.
     config.model = ml_collections.ConfigDict(dict(
-        num_cameras=num_cameras, state_dim=8 if tiny else 39, action_dim=4, tau_max=4 if tiny else 16,
+        num_cameras=num_cameras, state_dim=8 if tiny else 4, action_dim=4, tau_max=4 if tiny else 16,
         width=32 if tiny else 1024, num_heads=2 if tiny else 16, mlp_dim=64 if tiny else 4096,
         context_layers=2 if tiny else 4,
         predictor_width=32 if tiny else 512, predictor_heads=2 if tiny else 8,
