@@ -48,13 +48,13 @@ CAM0=corner4 CAM1=behindGripper
 CAMERAS=("--config.data.cameras[0]=$CAM0" "--config.data.cameras[1]=$CAM1")
 stage data "$PY" -m data_pipelines.metaworld.generate --preset tiny --out "$DATA" --cameras "$CAM0,$CAM1"
 
-# Stage 1 on the unlabelled corpus (it has one split: its held-out loss is logged on train).
+# Stage 1 on the unlabelled corpus (held-out loss on its validation split).
 # Meta-World's robot state is 4-D (hand xyz + gripper opening).
 # Step counts: the tiny configs' defaults are sized for tests; the demo trains longer (about
 # 1.5 + 4 minutes on 2 idle cores; with 150 SFT steps the test phase accuracy was 63.7%, with 1000 73.4%).
 stage pretrain "$PY" -m launch.pretrain --config=configs/pretrain.py:tiny,total_steps=600 \
   --workdir="$DEMO_DIR/pretrain" --config.data.path="$DATA/pretrain/1.0.0" "${CAMERAS[@]}" \
-  --config.data.eval_split=train --config.model.state_dim=4
+  --config.model.state_dim=4
 
 # Stage 2: RoboMonitor = the stage-1 export + Temporal SFT on the labelled monitor set.
 stage sft "$PY" -m launch.sft --config=configs/sft.py:tiny,total_steps=1000 \

@@ -56,7 +56,7 @@ def _config(data_path, **overrides):
 def data_path(tmp_path_factory):
     splits = {
         "train": make_synthetic_episodes(6, T=16, image_size=64, labelled=False, seed=0),
-        "val": make_synthetic_episodes(2, T=16, image_size=64, labelled=False, seed=1, id_prefix="val"),
+        "validation": make_synthetic_episodes(2, T=16, image_size=64, labelled=False, seed=1, id_prefix="val"),
     }
     return write_synthetic_dataset(tmp_path_factory.mktemp("rlds"), splits=splits, image_size=64, labelled=False)
 

@@ -52,6 +52,8 @@ class Preset:
     Attributes:
       image_size: default square image size (pixels).
       pretrain_tasks, pretrain_per_task: pre-training corpus.
+      pretrain_validation_tasks: the first n pre-training tasks contribute one held-out
+        episode each to the pre-training corpus's ``validation`` split (the eval loss).
       budgets: nested per-task label budgets of the monitor train split (small to large).
       validation_per_task: monitor validation episodes per task.
       test_per_task: held-out test episodes per monitor task.
@@ -69,6 +71,7 @@ class Preset:
     test_per_task: dict[str, int]
     post_success_steps: int
     post_failure_steps: int
+    pretrain_validation_tasks: int = 2
     pretrain_action_repeats: tuple[int, ...] = (1, 2, 3)
     labelled_action_repeats: tuple[int, ...] = (1, 2, 3)
 
@@ -83,10 +86,11 @@ PRESETS = {
                     budgets=(13, 25), validation_per_task=4,
                     test_per_task={"pick-place": 17, "peg-insert-side": 17, "push": 16,
                                    "button-press-topdown": 16},
-                    post_success_steps=8, post_failure_steps=24),
+                    post_success_steps=8, post_failure_steps=24,
+                    pretrain_validation_tasks=len(PRETRAIN_TASKS)),
 }
 
-_CORPUS_CODES = {"pretrain": 0, "monitor": 1, "validation": 2, "test": 3}
+_CORPUS_CODES = {"pretrain": 0, "monitor": 1, "validation": 2, "test": 3, "pretrain_validation": 4}
 _TASK_CODES = {name: i for i, name in enumerate(sorted(TASKS))}
 
 
@@ -136,16 +140,19 @@ def plan_corpora(preset: str | Preset,
     repeats = cfg.labelled_action_repeats
     plans: dict[str, dict[str, list[rollout.EpisodeSpec]]] = {}
 
-    pretrain = []
-    for task in cfg.pretrain_tasks:
-        for i in range(cfg.pretrain_per_task):
-            pretrain_repeats = cfg.pretrain_action_repeats
-            pretrain.append(rollout.EpisodeSpec(
-                f"{task}-pretrain-{i:03d}", task, episode_seed(seed, "pretrain", task, i),
-                failure_type="action_noise" if i % 4 == 3 else "none",
-                action_repeat=pretrain_repeats[i % len(pretrain_repeats)],
-                post_success_steps=post))
-    plans["pretrain"] = {"train": pretrain}
+    def unlabelled(corpus, task, i):
+        pretrain_repeats = cfg.pretrain_action_repeats
+        return rollout.EpisodeSpec(
+            f"{task}-{corpus}-{i:03d}", task, episode_seed(seed, corpus, task, i),
+            failure_type="action_noise" if i % 4 == 3 else "none",
+            action_repeat=pretrain_repeats[i % len(pretrain_repeats)],
+            post_success_steps=post)
+
+    pretrain = [unlabelled("pretrain", task, i)
+                for task in cfg.pretrain_tasks for i in range(cfg.pretrain_per_task)]
+    pretrain_validation = [unlabelled("pretrain_validation", task, 0)
+                           for task in cfg.pretrain_tasks[:cfg.pretrain_validation_tasks]]
+    plans["pretrain"] = {"train": pretrain, "validation": pretrain_validation}
 
     def labelled(corpus, task, i, failure):
         return rollout.EpisodeSpec(f"{task}-{corpus}-{i:03d}", task,
