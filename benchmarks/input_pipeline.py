@@ -29,6 +29,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import tensorflow_datasets as tfds  # noqa: E402
 
+from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
 from rmjax.data.pipeline import make_pretrain_iterator, make_sft_iterator  # noqa: E402
 
@@ -56,7 +57,7 @@ def iterator_rate(make, config: DataConfig, batches: int) -> tuple[float, float]
 
 
 def generation_rate(episodes: int) -> float | None:
-    try:
+    try:  # optional: Meta-World and MuJoCo come with the [sim] extra
         from data_pipelines.metaworld import generate
     except ImportError as error:
         print(f"generation: skipped ({error})")
@@ -81,9 +82,6 @@ def main():
     args = parser.parse_args()
 
     if args.dataset is None:
-        sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-        from data_utils import make_synthetic_episodes, write_synthetic_dataset
-
         cameras = ("corner", "corner4", "behindGripper")
         episodes = make_synthetic_episodes(8, T=60, cameras=cameras, image_size=args.image_size, seed=0)
         dataset_dir = write_synthetic_dataset(tempfile.mkdtemp(), episodes, cameras=cameras,

@@ -25,6 +25,17 @@ import subprocess
 import sys
 import time
 
+# Each device count runs this module in its own process with XLA_FLAGS already set (see _child).
+import flax.linen as nn
+import jax
+import numpy as np
+
+from configs import pretrain as pretrain_configs
+from launch import pretrain as launch
+from rmjax import sharding
+from rmjax.models import pretrain
+from rmjax.train import step
+
 H100_BF16_PEAK_FLOPS = 989e12
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -36,8 +47,6 @@ def mfu(flops_per_example: float, examples_per_s: float, num_devices: int,
 
 
 def _random_batch(config, batch_size: int):
-    import numpy as np
-
     rng = np.random.default_rng(0)
     model, data = config.model, config.data
     shape = (batch_size, 2, model.num_cameras, data.image_size, data.image_size, 3)
@@ -54,16 +63,6 @@ def _random_batch(config, batch_size: int):
 
 def measure(num_devices: int, steps: int, batch_size: int) -> dict:
     """Runs in the child process: compile + ``steps`` timed train steps on ``num_devices``."""
-    import flax.linen as nn
-    import jax
-    import numpy as np
-
-    from configs import pretrain as pretrain_configs
-    from launch import pretrain as launch
-    from rmjax import sharding
-    from rmjax.models import pretrain
-    from rmjax.train import step
-
     config = pretrain_configs.get_config(f"tiny,batch_size={batch_size}")
     config.optim.warmup_steps = 1
     mesh = sharding.make_mesh({"data": -1} if num_devices == 1 else {"data": 2, "fsdp": num_devices // 2},

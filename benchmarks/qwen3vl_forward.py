@@ -1,6 +1,6 @@
 """Qwen3-VL forward: HF torch eager (1 thread) vs rmjax (jit, warmed up), one process.
 
-The ``bench`` config of ``tests/hf_tiny.py`` (vision depth 4 / hidden 256, text 4 layers /
+The ``bench`` config of ``data_pipelines/synthetic_hf.py`` (vision depth 4 / hidden 256, text 4 layers /
 hidden 512), batch 2, 8 images of 128x128 (4 per sample, 16 merged tokens each), fp32.
 Prints the median of ``--runs`` (>= 5) forwards for each, their ratio, and the max abs
 difference of the logits (a sanity check that both compute the same thing).
@@ -55,21 +55,22 @@ def main() -> None:
     if args.single_thread_jax:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                    " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
-    sys.path.insert(0, str(ROOT / "tests"))
     sys.path.insert(0, str(ROOT))
 
+    # Imported after XLA_FLAGS is set from --single_thread_jax (JAX reads it once, at import).
     import jax
     import jax.numpy as jnp
     import numpy as np
     import torch
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-    import hf_tiny
+    from data_pipelines import synthetic_hf
     from rmjax import convert
     from rmjax.models.qwen3_vl import Qwen3VL, get_rope_index
 
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
-        hf_dir, torch_model = hf_tiny.make_tiny_hf_model(tmp, "bench", attn_implementation="sdpa")
+        hf_dir, torch_model = synthetic_hf.make_tiny_hf_model(tmp, "bench", attn_implementation="sdpa")
         config, params = convert.load_hf_qwen3_vl(hf_dir)
 
     rng = np.random.default_rng(0)
@@ -81,8 +82,6 @@ def main() -> None:
     position_ids, _ = get_rope_index(ids, grid, None, config)
 
     # HF inputs through HF's own processor path (same pixels as the JAX preprocessing).
-    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
-
     processor = Qwen2VLImageProcessorPil(patch_size=16, temporal_patch_size=2, merge_size=2,
                                          image_mean=[0.5] * 3, image_std=[0.5] * 3,
                                          min_pixels=32 * 32, max_pixels=512 * 512)

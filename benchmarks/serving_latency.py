@@ -9,8 +9,9 @@ outputs are compared (max abs difference printed). Prints p50 / p95 per step and
   OMP_NUM_THREADS=1 python benchmarks/serving_latency.py [--bundle BUNDLE] [--steps 60]
       [--image_size 64] [--window 4] [--delta 2]
 
-Without ``--bundle`` it exports the random ``configs/sft.py:tiny`` monitor (64 px, H = 4,
-delta = 2, 2 cameras: ``rmjax.serve.tiny``) into a temporary directory. ~1-2 minutes on this
+Without ``--bundle`` it exports the ``configs/sft.py:tiny`` monitor with random params and a random
+stage-1 branch (``rmjax.serve.untrained``; 64 px, H = 4, delta = 2, 2 cameras) into a temporary
+directory. ~1-2 minutes on this
 2-core CPU, most of it compiling.
 """
 
@@ -26,6 +27,15 @@ import time
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from configs import pretrain as pretrain_configs  # noqa: E402
+from configs import sft  # noqa: E402
+from rmjax.serve import StreamingMonitor, WindowMonitor, load_bundle  # noqa: E402
+from rmjax.serve.untrained import export_random_bundle, random_monitor  # noqa: E402
 
 
 def parse_args():
@@ -42,21 +52,23 @@ def parse_args():
     return args
 
 
+def random_tiny_bundle(out_dir: str, image_size: int, window: int, delta: int) -> str:
+    """``configs/sft.py:tiny`` at ``image_size``/``window``/``delta`` with random params and the
+    heads of ``configs/pretrain.py:tiny`` as its stage-1 branch, exported to ``out_dir``."""
+    config = sft.get_config("tiny")
+    config.data.image_size, config.data.window, config.data.delta = image_size, window, delta
+    config.model.max_instruction_tokens = 64
+    config.init.pretrained_branch = "random stage-1 branch (benchmarks/serving_latency.py)"
+    untrained = random_monitor(config, pretrain_configs.get_config("tiny").model.to_dict())
+    return export_random_bundle(out_dir, untrained)
+
+
 def main():
     args = parse_args()
-    sys.path.insert(0, str(ROOT))
-    import numpy as np
-
-    from rmjax.serve import StreamingMonitor, WindowMonitor, load_bundle
-
     with tempfile.TemporaryDirectory() as scratch:
         path = args.bundle
         if not path:
-            from rmjax.serve.tiny import export_tiny_bundle, tiny_monitor
-
-            tiny = tiny_monitor(image_size=args.image_size, window=args.window, delta=args.delta,
-                                max_instruction_tokens=64)
-            path = export_tiny_bundle(os.path.join(scratch, "bundle"), tiny)
+            path = random_tiny_bundle(os.path.join(scratch, "bundle"), args.image_size, args.window, args.delta)
         bundle = load_bundle(path)
         start = time.perf_counter()
         monitors = {"streaming": StreamingMonitor(bundle), "window": WindowMonitor(bundle)}
@@ -77,8 +89,6 @@ def main():
             stream, window = outputs["streaming"], outputs["window"]
             max_diff = max(max_diff, float(np.max(np.abs(np.subtract(stream["phase_probs"], window["phase_probs"])))),
                            abs(stream["p_fail"] - window["p_fail"]), abs(stream["p_comp"] - window["p_comp"]))
-
-    import jax
 
     print(f"bundle: {args.bundle or 'tiny random (configs/sft.py:tiny)'}  cameras {list(bundle.cameras)}  "
           f"frames {bundle.image_hw}  H={bundle.window}  delta={bundle.context_delta}  device {jax.devices()[0]}")

@@ -1,4 +1,4 @@
-"""Hugging Face Qwen3-VL <-> rmjax parameter conversion, orbax checkpoints and the tokenizer.
+"""Hugging Face Qwen3-VL <-> rmjax parameter conversion and orbax checkpoints.
 
 Every tensor goes through the one key table in ``rmjax/models/qwen3_vl/checkpoint_keys.py``
 (HF key regex -> rmjax path + layout). The expected rmjax tree (paths, shapes, logical axis
@@ -18,7 +18,6 @@ Public API:
   load_hf_qwen3_vl(hf_dir, *, dtype=None, mesh=None, rules=None) -> (config, params)
   save_hf_qwen3_vl(config, params, out_dir, *, dtype=None, max_shard_bytes=...) -> out_dir
   save_params(path, params, config) / load_params(path, *, mesh=None, rules=None)
-  load_tokenizer(hf_dir)
   abstract_params(config) -> boxed abstract params (``nn.LogicallyPartitioned`` leaves)
 """
 
@@ -38,12 +37,15 @@ import jax
 import jax.numpy as jnp
 import ml_dtypes
 import numpy as np
+import orbax.checkpoint as ocp
 from flax import traverse_util
+from safetensors.numpy import save_file
 from tqdm import tqdm
 
 from rmjax import sharding as rm_sharding
 from rmjax.lora import LORA_KEYS
-from rmjax.models.qwen3_vl import checkpoint_keys
+from rmjax.models.qwen3_vl import Qwen3VLConfig, checkpoint_keys, init_variables
+from rmjax.models.tokenizer import TOKENIZER_FILES
 
 log = logging.getLogger(__name__)
 
@@ -55,15 +57,6 @@ LM_HEAD_KEY = "lm_head.weight"
 EMBED_KEY = "model.language_model.embed_tokens.weight"
 DEFAULT_MAX_SHARD_BYTES = 2 * 1024**3
 # Files of the tokenizer / processor that travel with a checkpoint (copied by the CLI).
-TOKENIZER_FILES = (
-    "tokenizer.json",
-    "tokenizer_config.json",
-    "special_tokens_map.json",
-    "added_tokens.json",
-    "vocab.json",
-    "merges.txt",
-    "tokenizer.model",
-)
 SIDE_FILES = TOKENIZER_FILES + (
     "chat_template.jinja",
     "chat_template.json",
@@ -89,8 +82,6 @@ def abstract_params(config) -> dict:
     ``jax.eval_shape`` over the model's own ``init_variables``, so no memory is allocated and
     the tree is exactly the one the model's ``apply`` expects.
     """
-    from rmjax.models.qwen3_vl import init_variables
-
     return jax.eval_shape(lambda: init_variables(config, jax.random.key(0)))["params"]
 
 
@@ -337,8 +328,6 @@ def load_hf_qwen3_vl(hf_dir, *, dtype=None, mesh=None, rules=None):
         (checked from the safetensors headers before any tensor is read), or a tied
         ``lm_head.weight`` that differs from the embedding.
     """
-    from rmjax.models.qwen3_vl import Qwen3VLConfig
-
     hf_dir = pathlib.Path(hf_dir)
     config = Qwen3VLConfig.from_hf_dict(_read_hf_config(hf_dir))
     abstract = abstract_params(config)
@@ -438,8 +427,6 @@ def save_hf_qwen3_vl(
     Returns the output directory. Params are fetched to the host one tensor at a time while
     the shard holding them is written, so host memory peaks at about one shard.
     """
-    from safetensors.numpy import save_file
-
     flat_params = _flat(nn.meta.unbox(params))
     _check_no_lora(flat_params)
     _check_params(flat_params, abstract_params(config), source="params do not match the config")
@@ -520,8 +507,6 @@ def save_params(path, params, config) -> pathlib.Path:
     The config is JSON (``config.to_hf_dict()``), so ``Qwen3VLConfig.from_hf_dict`` reads it
     back; no pickle. ``path/params`` must not exist yet.
     """
-    import orbax.checkpoint as ocp
-
     path = pathlib.Path(path).absolute()
     params_dir = path / PARAMS_SUBDIR
     if params_dir.exists():
@@ -543,10 +528,6 @@ def load_params(path, *, mesh=None, rules=None):
     model's logical names under ``rules``; otherwise onto ``jax.devices()[0]``. Dtypes are
     the saved ones. The saved tree is checked against the config's model first.
     """
-    import orbax.checkpoint as ocp
-
-    from rmjax.models.qwen3_vl import Qwen3VLConfig
-
     path = pathlib.Path(path).absolute()
     config_path, params_dir = path / CONFIG_FILE, path / PARAMS_SUBDIR
     if not config_path.is_file() or not params_dir.is_dir():
@@ -564,30 +545,3 @@ def load_params(path, *, mesh=None, rules=None):
         }
         restored = checkpointer.restore(params_dir, traverse_util.unflatten_dict(target, sep="/"))
     return config, restored
-
-
-# ---------------------------------------------------------------------------------------
-# Tokenizer
-# ---------------------------------------------------------------------------------------
-
-
-def tokenizer_files(hf_dir) -> list[pathlib.Path]:
-    """The tokenizer files present in ``hf_dir`` (see ``TOKENIZER_FILES``)."""
-    hf_dir = pathlib.Path(hf_dir)
-    return [hf_dir / n for n in TOKENIZER_FILES if (hf_dir / n).is_file()]
-
-
-def load_tokenizer(hf_dir):
-    """The tokenizer saved in a local directory, through ``transformers`` (never the network,
-    never remote code)."""
-    from transformers import AutoTokenizer
-
-    hf_dir = pathlib.Path(hf_dir)
-    if not hf_dir.is_dir():
-        raise FileNotFoundError(f"tokenizer directory {hf_dir} does not exist")
-    if not tokenizer_files(hf_dir):
-        raise FileNotFoundError(
-            f"{hf_dir} has no tokenizer files (looked for {', '.join(TOKENIZER_FILES)}); copy the "
-            "tokenizer of the original Hugging Face checkpoint into it"
-        )
-    return AutoTokenizer.from_pretrained(str(hf_dir), local_files_only=True, trust_remote_code=False)

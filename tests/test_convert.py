@@ -1,6 +1,6 @@
 """Tests of the HF <-> rmjax converter (``rmjax/convert.py``) and its CLI (``launch/convert_hf.py``).
 
-Tiny random HF Qwen3-VL models come from ``tests/hf_tiny.py`` (two variants: ``gqa_tied``
+Tiny random HF Qwen3-VL models come from ``data_pipelines/synthetic_hf.py`` (two variants: ``gqa_tied``
 saved sharded, ``mha_untied`` saved in bf16). Round trips are checked bitwise against the
 original safetensors; every error path checks that the message names every bad key.
 The tokenizer tests use a small WordLevel tokenizer built locally with ``tokenizers``.
@@ -26,9 +26,10 @@ from jax.sharding import NamedSharding
 from safetensors.numpy import save_file as save_numpy_file
 from safetensors.torch import load_file as load_torch_file
 
-from hf_tiny import make_tiny_hf_model
+from data_pipelines.synthetic_hf import make_tiny_hf_model
 from launch import convert_hf
 from rmjax import convert, lora, sharding
+from rmjax.models.tokenizer import load_tokenizer
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 SHARD_SIZE = "40KB"  # several shards for the tiny gqa_tied model
@@ -49,7 +50,7 @@ def _save_tiny_tokenizer(out_dir) -> None:
 def tiny(tmp_path_factory):
     """``{name: (hf_dir, torch_model)}``: gqa_tied (fp32, sharded files + tokenizer),
     mha_untied (bf16 single file + tokenizer), and gqa_tied_single / mha_untied_fp32 (fp32
-    single files as saved by hf_tiny)."""
+    single files as saved by synthetic_hf)."""
     root = tmp_path_factory.mktemp("tiny_hf")
     out = {}
     base_dir, tied_model = make_tiny_hf_model(root, "gqa_tied")
@@ -141,7 +142,7 @@ def test_cli_round_trip_is_bitwise_and_transformers_loads_it(tiny, tmp_path, nam
         assert torch.equal(value, reference[key]), key
 
     for out_dir in (rmjax_dir, back_dir):
-        tokenizer = convert.load_tokenizer(out_dir)
+        tokenizer = load_tokenizer(out_dir)
         assert tokenizer("pick up the blue block")["input_ids"] == [2, 3, 4, 0, 6]
 
 
@@ -298,6 +299,6 @@ def test_bad_directories_get_clear_errors(tiny, tmp_path):
                        match=r"model\.safetensors: tensor .* spans bytes .*truncated or corrupt"):
         convert.load_hf_qwen3_vl(truncated)
     with pytest.raises(FileNotFoundError, match="has no tokenizer files"):
-        convert.load_tokenizer(src_dir)
+        load_tokenizer(src_dir)
     with pytest.raises(FileNotFoundError, match="is not an rmjax checkpoint"):
         convert.load_params(src_dir)

@@ -7,11 +7,15 @@ import shutil
 
 import numpy as np
 import pytest
+import tensorflow as tf
 
-from data_utils import make_synthetic_episodes, write_synthetic_dataset, write_unchecked_dataset
+from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset, write_unchecked_dataset
 from rmjax.data.budgets import write_budget_manifest
 from rmjax.data.config import DataConfig
-from rmjax.data.pipeline import make_pretrain_iterator, make_sft_iterator
+from rmjax.data.index import INDEX_DIR
+from rmjax.data.pipeline import make_eval_iterator, make_pretrain_iterator, make_sft_iterator
+from rmjax.data.reader import EpisodeSource
+from rmjax.data.records import example_layout
 from rmjax.data.validation import EpisodeError, validate_episode
 
 CAMERAS = ("front",)
@@ -133,32 +137,55 @@ def test_missing_camera_in_dataset_names_the_key(bad_dataset):
         make_pretrain_iterator(_config(bad_dataset, cameras=("front", "top")))
 
 
-def _corrupted_copy(src, dst, damage):
+def _corrupted_copy(src, dst, damage, *, keep_index=True):
     shutil.copytree(src, dst)
+    if not keep_index:
+        shutil.rmtree(os.path.join(dst, INDEX_DIR))
     (record_file,) = glob.glob(os.path.join(dst, "*-train.tfrecord-*"))
     with open(record_file, "r+b") as f:
         damage(f, os.path.getsize(record_file))
     return str(dst)
 
 
-def _flip_middle_byte(f, size):
-    f.seek(size // 2)
+def _flip_byte(f, position):
+    f.seek(position)
     byte = f.read(1)
-    f.seek(size // 2)
+    f.seek(position)
     f.write(bytes([byte[0] ^ 0xFF]))
 
 
+@pytest.fixture(scope="module")
+def clean_dataset(tmp_path_factory):
+    episodes = make_synthetic_episodes(3, T=8, cameras=CAMERAS, image_size=SIZE, seed=9)
+    return write_synthetic_dataset(tmp_path_factory.mktemp("clean"), episodes, cameras=CAMERAS, image_size=SIZE)
+
+
+@pytest.mark.parametrize("index", ["verified", "absent"])
 @pytest.mark.parametrize("damage, words, lost", [
-    (_flip_middle_byte, "corrupt record", 1),
+    (lambda f, size: _flip_byte(f, size // 2), "corrupt record", 1),
     (lambda f, size: f.truncate(size - 100), "truncated record", 1),
 ])
-def test_corrupt_and_truncated_records(tmp_path, damage, words, lost):
-    episodes = make_synthetic_episodes(3, T=8, cameras=CAMERAS, image_size=SIZE, seed=9)
-    clean = write_synthetic_dataset(tmp_path / "clean", episodes, cameras=CAMERAS, image_size=SIZE)
-    path = _corrupted_copy(clean, tmp_path / "damaged", damage)
+def test_corrupt_and_truncated_records(clean_dataset, tmp_path, damage, words, lost, index):
+    """The start-up scan (no index, or verify_episodes) finds damaged records, names them, can skip them."""
+    path = _corrupted_copy(clean_dataset, tmp_path / "damaged", damage, keep_index=index == "verified")
+    verify = index == "verified"
     with pytest.raises(EpisodeError, match=words) as info:
-        make_sft_iterator(_config(path))
+        make_sft_iterator(_config(path, verify_episodes=verify))
     assert info.value.field == "record" and info.value.episode_id.startswith("train[")
-    iterator = make_sft_iterator(_config(path, skip_bad_episodes=True))
+    iterator = make_sft_iterator(_config(path, skip_bad_episodes=True, verify_episodes=verify))
     assert iterator.report.num_skipped == lost and iterator.report.num_used == 3 - lost
     assert words in iterator.report.skipped[0][2]
+
+
+def test_corrupt_frame_found_when_read_through_the_index(clean_dataset, tmp_path):
+    """Without a scan, the CRC32C of every byte range an example reads is checked."""
+    source = EpisodeSource(clean_dataset, "train")
+    key = "steps/observation/image_front"
+    frame_start, _ = example_layout(source.read(0), [key])[key].values[0]
+    position = int(source.index.columns["offset"][0]) + frame_start + 3  # inside episode 0's first frame
+    path = _corrupted_copy(clean_dataset, tmp_path / "damaged", lambda f, size: _flip_byte(f, position))
+    iterator = make_eval_iterator(_config(path))  # starts: nothing is read at start-up
+    with pytest.raises(tf.errors.OpError, match=r"train\[0\].*corrupt data \(CRC mismatch\)"):
+        next(iterator)  # its first window shows frame 0 of episode 0
+    with pytest.raises(EpisodeError, match="corrupt record"):
+        make_sft_iterator(_config(path, verify_episodes=True))

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from data_utils import make_synthetic_episodes, write_synthetic_dataset
+from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
 from rmjax.data import statistics as stats_lib
 from rmjax.data.budgets import write_budget_manifest
 from rmjax.data.config import DataConfig

@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
 from rmjax.data import schema
 from rmjax.data.config import DataConfig
 from rmjax.data.pipeline import make_eval_iterator
 from rmjax.evaluation import offline, plots, report, runner
 from rmjax.metrics import compute_report
-from tests.data_utils import make_synthetic_episodes, write_synthetic_dataset
 
 CAMERAS = ("front", "wrist")
 WINDOW, DELTA, BATCH = 4, 2, 5

@@ -17,7 +17,7 @@ from PIL import Image
 
 from rmjax.serve import StreamingMonitor
 from rmjax.serve.http import make_server
-from rmjax.serve.tiny import shared_loaded_tiny_bundle
+from tiny_monitor import shared_loaded_tiny_bundle
 
 TIMEOUT_S = 60
 

@@ -12,7 +12,7 @@ from data_pipelines.ingest import recordings
 from data_pipelines.ingest.annotations import labels_from_annotations
 from data_pipelines.ingest.dataset_specs import load_dataset_spec, suggest_spec
 from data_pipelines.rlds_writer import write_tfds
-from data_utils import make_synthetic_episodes
+from data_pipelines.synthetic import make_synthetic_episodes
 from rmjax.data import schema
 from rmjax.data.config import DataConfig
 from rmjax.data.pipeline import make_pretrain_iterator, make_sft_iterator

@@ -4,12 +4,13 @@ Every import of every ``.py`` file under ``SCANNED`` is checked, function bodies
 
   * no import points up ``LAYERS`` (a module may import its own layer and the ones below);
   * launch scripts and benchmarks never import each other (``ENTRY_POINTS``);
-  * an import inside a function body needs a comment on its line or the line before that says
-    why (an optional heavy dependency such as torch, metaworld, mujoco or cv2).
+  * an import inside a function body needs a comment that says why (an optional heavy
+    dependency such as torch, metaworld, mujoco or cv2) on its line or the line before; a
+    comment above a block of imports (consecutive but for blank lines) covers the block.
 
 Failures name ``file:line``. A module is placed by the longest prefix in ``LAYERS`` that
 matches its dotted name; modules of ``tests/`` are imported by their bare names
-(``import hf_tiny``), so those names count as ``tests`` too. Third-party imports are not
+(``import tiny_monitor``), so those names count as ``tests`` too. Third-party imports are not
 layered (only the function-body rule applies to them).
 """
 
@@ -96,15 +97,28 @@ def _comment_lines(source: str) -> set[int]:
     return {tok.start[0] for tok in tokens if tok.type == tokenize.COMMENT}
 
 
-def _function_body_imports(tree: ast.AST) -> set[int]:
-    """Line numbers of the imports inside any function (methods and nested functions too)."""
-    lines = set()
+def _function_body_imports(tree: ast.AST, lines: list[str]) -> dict[int, int]:
+    """``{line: first line of its block}`` of the imports inside any function (methods and nested
+    functions too); a block is a run of import statements with nothing but blank lines between."""
+    spans = {}
     for func in ast.walk(tree):
         if isinstance(func, (ast.FunctionDef, ast.AsyncFunctionDef)):
             for node in ast.walk(func):
                 if isinstance(node, (ast.Import, ast.ImportFrom)):
-                    lines.add(node.lineno)
-    return lines
+                    spans[node.lineno] = node.end_lineno
+    first = {}
+    for line in sorted(spans):
+        above = line - 1
+        while above >= 1 and not lines[above - 1].strip():
+            above -= 1
+        previous = [start for start, end in spans.items() if end == above]
+        first[line] = first[previous[0]] if previous else line
+    return first
+
+
+def _explained(line: int, block_start: int, comments: set[int]) -> bool:
+    """A comment on the import's line, on an earlier line of its block, or on the line above the block."""
+    return any(block_start - 1 <= number <= line for number in comments)
 
 
 def violations(path: pathlib.Path, source: str) -> list[str]:
@@ -113,7 +127,7 @@ def violations(path: pathlib.Path, source: str) -> list[str]:
     own = layer_of(module)
     assert own is not None, f"{path}: not in LAYERS"
     tree = ast.parse(source, filename=str(path))
-    in_function = _function_body_imports(tree)
+    in_function = _function_body_imports(tree, source.splitlines())
     comments = _comment_lines(source) if in_function else set()
     where = path.relative_to(ROOT)
     found = []
@@ -129,7 +143,7 @@ def violations(path: pathlib.Path, source: str) -> list[str]:
                                            f"({LAYERS[layer][0]}), a higher layer"))
             elif module.split(".")[0] in ENTRY_POINTS and target.split(".")[0] in ENTRY_POINTS:
                 found.append((node.lineno, f"entry point {module} imports entry point {target}"))
-        if node.lineno in in_function and not ({node.lineno, node.lineno - 1} & comments):
+        if node.lineno in in_function and not _explained(node.lineno, in_function[node.lineno], comments):
             found.append((node.lineno, "import inside a function without a comment saying why "
                                        "(move it to the top of the module)"))
     return [f"{where}:{line}: {message}" for line, message in sorted(found, key=lambda item: item[0])]
@@ -156,8 +170,11 @@ def test_every_scanned_folder_has_python_files():
       "import inside a function without a comment"]),
     ("def f():\n    import torch  # optional heavy dependency\n", []),
     ("def f():\n    # optional heavy dependency\n    import torch\n", []),
+    ("def f():\n    # optional heavy dependencies\n    import torch\n    from transformers import (\n        A,\n    )\n"
+     "\n    import cv2\n", []),
+    ("def f():\n    import torch  # optional\n    x = 1\n    import cv2\n", ["import inside a function"]),
     ("def f():\n    import numpy\n", ["import inside a function without a comment"]),
-    ("import hf_tiny\n", ["imports hf_tiny (tests), a higher layer"]),
+    ("import tiny_monitor\n", ["imports tiny_monitor (tests), a higher layer"]),
     ("from . import checkpoint\nfrom ..models import monitor\n", []),
     ("from ..serve import steps\n", ["imports rmjax.serve.steps"]),
     ("import jax\nfrom rmjax import sharding\n", []),

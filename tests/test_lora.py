@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import hf_tiny
+from data_pipelines import synthetic_hf
 from rmjax import lora
 from rmjax.models.qwen3_vl import Qwen3VL, Qwen3VLConfig, get_rope_index
 
@@ -30,8 +30,8 @@ LORA = lora.LoRAConfig(rank=4, alpha=8.0, targets=TARGETS)
 
 @pytest.fixture(scope="module")
 def setup():
-    config = Qwen3VLConfig.from_hf_dict(hf_tiny.tiny_hf_config_dict("mha_untied"), lora=LORA)
-    abstract, params = hf_tiny.random_rmjax_params(config)
+    config = Qwen3VLConfig.from_hf_dict(synthetic_hf.tiny_hf_config_dict("mha_untied"), lora=LORA)
+    abstract, params = synthetic_hf.random_rmjax_params(config)
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (2, 1, 32, 64, 3), dtype=np.uint8)
     image = [config.vision_start_token_id] + [config.image_token_id] * 2 + [config.vision_end_token_id]

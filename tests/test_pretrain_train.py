@@ -1,7 +1,7 @@
 """Stage-1 training through launch/pretrain.py and rmjax.train: over-fitting, frozen params,
 1-device vs 8-device mesh, and kill -9 + resume.
 
-Data: a small synthetic RLDS dataset (tests/data_utils.py: 2 cameras at 64 px, state 8,
+Data: a small synthetic RLDS dataset (data_pipelines/synthetic.py: 2 cameras at 64 px, state 8,
 action 4) with ``train`` and ``val`` splits. Model: the ``tiny`` config with one layer per
 module. Tolerances: mesh comparison 1e-5 (loss and every updated param); resume: exact
 (bit-equal metrics on CPU: same code and XLA, the data stream and RNG restored at the step).
@@ -22,7 +22,7 @@ import optax
 import pytest
 
 from configs import pretrain as pretrain_configs
-from data_utils import make_synthetic_episodes, write_synthetic_dataset
+from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
 from launch import pretrain as launch
 from rmjax import sharding
 from rmjax.data.pipeline import make_pretrain_iterator

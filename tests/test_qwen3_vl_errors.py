@@ -8,14 +8,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import hf_tiny
+from data_pipelines import synthetic_hf
 from rmjax.models.qwen3_vl import Qwen3VisionModel, Qwen3VL, Qwen3VLConfig, get_rope_index
 
 
 @pytest.fixture(scope="module")
 def tiny():
-    config = Qwen3VLConfig.from_hf_dict(hf_tiny.tiny_hf_config_dict("mha_untied"))
-    _, params = hf_tiny.random_rmjax_params(config)
+    config = Qwen3VLConfig.from_hf_dict(synthetic_hf.tiny_hf_config_dict("mha_untied"))
+    _, params = synthetic_hf.random_rmjax_params(config)
     return config, params
 
 
@@ -87,7 +87,7 @@ def test_rope_index_errors(tiny):
 
 
 def test_unknown_config_fields():
-    base = hf_tiny.tiny_hf_config_dict("gqa_tied")
+    base = synthetic_hf.tiny_hf_config_dict("gqa_tied")
     with pytest.raises(ValueError, match=r"unknown fields in config: \['sliding_window'\]"):
         Qwen3VLConfig.from_hf_dict({**base, "sliding_window": 4})
     with pytest.raises(ValueError, match=r"unknown fields in vision_config: \['fullatt_block_indexes'\]"):
@@ -115,8 +115,8 @@ def test_unknown_config_fields():
 def test_rope_forms_and_hf_round_trip():
     from transformers import Qwen3VLConfig as HFConfig
 
-    new = hf_tiny.tiny_hf_config_dict("gqa_tied")
-    old = hf_tiny.tiny_hf_config_dict("gqa_tied")
+    new = synthetic_hf.tiny_hf_config_dict("gqa_tied")
+    old = synthetic_hf.tiny_hf_config_dict("gqa_tied")
     rope = old["text_config"].pop("rope_parameters")
     old["text_config"]["rope_theta"] = rope.pop("rope_theta")
     old["text_config"]["rope_scaling"] = rope

@@ -1,6 +1,6 @@
 """rmjax Qwen3-VL vs HF PyTorch (fp32, 1 thread) on tiny random checkpoints.
 
-Two variants (``tests/hf_tiny.py``: GQA 2:1 + tied head + deepstack [0, 2] vs MHA + untied
+Two variants (``data_pipelines/synthetic_hf.py``: GQA 2:1 + tied head + deepstack [0, 2] vs MHA + untied
 head + deepstack [1], different widths/depths/position grids), one converted through
 ``rmjax.convert.load_hf_qwen3_vl`` and one through the ``launch.convert_hf`` CLI. A batch of
 3 with no / left / right padding, several images per sequence and non-square, mixed grids.
@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-import hf_tiny
+from data_pipelines import synthetic_hf
 from rmjax import convert
 from rmjax.models.qwen3_vl import Qwen3VisionModel, Qwen3VL, Qwen3VLConfig, get_rope_index, preprocess
 
@@ -42,7 +42,7 @@ def hf_image_processor():
 def tiny(request, tmp_path_factory):
     """(config, params, torch_model); gqa_tied via load_hf_qwen3_vl, mha_untied via the CLI."""
     tmp = tmp_path_factory.mktemp(request.param)
-    hf_dir, torch_model = hf_tiny.make_tiny_hf_model(tmp, request.param)
+    hf_dir, torch_model = synthetic_hf.make_tiny_hf_model(tmp, request.param)
     cpu = jax.devices()[:1]
     if request.param == "gqa_tied":
         config, params = convert.load_hf_qwen3_vl(hf_dir)
@@ -177,7 +177,7 @@ def test_images_path_matches_hf(tiny):
 
 @pytest.mark.parametrize("size", [(64, 96), (128, 128)])
 def test_preprocess_equals_hf_processor(size):
-    config = Qwen3VLConfig.from_hf_dict(hf_tiny.tiny_hf_config_dict("gqa_tied"))
+    config = Qwen3VLConfig.from_hf_dict(synthetic_hf.tiny_hf_config_dict("gqa_tied"))
     image = np.random.default_rng(2).integers(0, 256, (*size, 3), dtype=np.uint8)
     processed = hf_image_processor()(images=[image], return_tensors="np")
     patches, (h, w) = preprocess.images_to_patches(image, config.vision)

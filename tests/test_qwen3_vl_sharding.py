@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import hf_tiny
+from data_pipelines import synthetic_hf
 from rmjax import sharding
 from rmjax.models.qwen3_vl import Qwen3VL, Qwen3VLConfig, get_rope_index
 from rmjax.models.qwen3_vl.model import init_variables
@@ -68,8 +68,8 @@ def test_4b_default_rules_shard_every_large_param(abstract_4b):
 
 
 def test_tiny_forward_on_mesh_equals_single_device():
-    config = Qwen3VLConfig.from_hf_dict(hf_tiny.tiny_hf_config_dict("mha_untied"))
-    abstract, params = hf_tiny.random_rmjax_params(config)
+    config = Qwen3VLConfig.from_hf_dict(synthetic_hf.tiny_hf_config_dict("mha_untied"))
+    abstract, params = synthetic_hf.random_rmjax_params(config)
     rng = np.random.default_rng(0)
     batch = 8
     images = rng.integers(0, 256, (batch, 1, 32, 64, 3), dtype=np.uint8)
@@ -103,8 +103,8 @@ def test_tiny_forward_on_mesh_equals_single_device():
 def test_remat_keeps_values_and_gradients():
     """Per-block remat changes memory, not math: one checkpoint per vision block and decoder
     layer in the traced graph, and the same logits and gradients (<= 1e-5) as without."""
-    config = Qwen3VLConfig.from_hf_dict(hf_tiny.tiny_hf_config_dict("mha_untied"))
-    _, params = hf_tiny.random_rmjax_params(config)
+    config = Qwen3VLConfig.from_hf_dict(synthetic_hf.tiny_hf_config_dict("mha_untied"))
+    _, params = synthetic_hf.random_rmjax_params(config)
     images = np.random.default_rng(0).integers(0, 256, (1, 1, 32, 64, 3), dtype=np.uint8)
     image = [config.vision_start_token_id] + [config.image_token_id] * 2 + [config.vision_end_token_id]
     ids = np.array([[3] + image + [4, 5]])

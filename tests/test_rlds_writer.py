@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-from data_utils import make_synthetic_episodes, write_synthetic_dataset
+from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
 from rmjax.data import schema
 from rmjax.data.validation import EpisodeError
 

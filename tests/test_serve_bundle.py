@@ -18,7 +18,7 @@ from flax import traverse_util
 from rmjax.data import schema
 from rmjax.serve import BundleError, load_bundle
 from rmjax.serve import bundle as bundle_lib
-from rmjax.serve.tiny import shared_tiny_bundle
+from tiny_monitor import export_tiny_bundle, shared_tiny_bundle, tiny_monitor
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -120,7 +120,7 @@ def test_loading_needs_no_training_code(tiny_and_path):
         out = monitor.step({{camera: frame for camera in monitor.bundle.cameras}})
         assert 0.0 <= out["p_fail"] <= 1.0, out
         training = [name for name in sys.modules if name.startswith(
-            ("rmjax.models.monitor", "rmjax.models.pretrain", "rmjax.serve.steps", "rmjax.serve.tiny",
+            ("rmjax.models.monitor", "rmjax.models.pretrain", "rmjax.serve.steps", "rmjax.serve.untrained",
              "rmjax.train", "rmjax.losses", "configs", "launch", "optax"))]
         assert not training, training
         print("OK", out["phase"])
@@ -169,8 +169,6 @@ def test_export_cli_from_sft_workdir(tiny_and_path, tmp_path):
 def test_bundle_with_hf_tokenizer(tmp_path):
     from tokenizers import Tokenizer, models, pre_tokenizers
     from transformers import PreTrainedTokenizerFast
-
-    from rmjax.serve.tiny import export_tiny_bundle, tiny_monitor
 
     vocab = {word: i for i, word in enumerate(["[UNK]", "[PAD]", "pick", "up", "the", "red", "block"])}
     backend = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))

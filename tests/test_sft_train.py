@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from configs import sft as sft_configs
-from data_utils import make_synthetic_episodes, write_synthetic_dataset
+from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
 from launch import sft
 from rmjax.data.pipeline import make_eval_iterator
 from rmjax.models import monitor

@@ -9,14 +9,18 @@ on one frame at a time, so the comparison covers the LoRA merge, the export and 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import os
 
+import jax
 import numpy as np
 import pytest
 
+from data_pipelines import synthetic
 from rmjax.serve import FrameError, SessionError, StreamingMonitor
+from rmjax.serve.streaming import InstructionError
 from rmjax.serve.replay import read_rlds_episode
-from rmjax.serve.tiny import shared_loaded_tiny_bundle, shared_tiny_bundle
+from tiny_monitor import export_tiny_bundle, shared_loaded_tiny_bundle, shared_tiny_bundle, tiny_monitor
 
 ATOL = 1e-5
 
@@ -33,7 +37,6 @@ def _random_frames(bundle, count, seed):
 
 
 def test_streaming_equals_offline_evaluator(tiny_and_bundle, tmp_path):
-    from tests import data_utils
 
     from rmjax.data.config import DataConfig
     from rmjax.data.pipeline import make_eval_iterator
@@ -42,8 +45,8 @@ def test_streaming_equals_offline_evaluator(tiny_and_bundle, tmp_path):
 
     tiny, bundle = tiny_and_bundle
     cameras, size = bundle.cameras, bundle.image_hw[0]
-    episodes = data_utils.make_synthetic_episodes(2, T=(7, 9), cameras=cameras, image_size=size, seed=3)
-    dataset = data_utils.write_synthetic_dataset(tmp_path, splits={"test": episodes}, cameras=cameras,
+    episodes = synthetic.make_synthetic_episodes(2, T=(7, 9), cameras=cameras, image_size=size, seed=3)
+    dataset = synthetic.write_synthetic_dataset(tmp_path, splits={"test": episodes}, cameras=cameras,
                                                  image_size=size)
     data_config = DataConfig(dataset_dir=dataset, split="test", cameras=cameras, image_size=size,
                              window=bundle.window, context_delta=bundle.context_delta, batch_size=4, shuffle=False,
@@ -72,31 +75,58 @@ def test_streaming_equals_offline_evaluator(tiny_and_bundle, tmp_path):
     assert np.ptp(np.concatenate([result.predictions.p_fail for result in offline])) > 1e-3
 
 
-class _Counting:
-    """Wraps a jitted function and counts its calls."""
-
-    def __init__(self, function, counts, name):
-        self.function, self.counts, self.name = function, counts, name
-
-    def __call__(self, *args):
-        self.counts[self.name] += 1
-        return self.function(*args)
-
-
-def test_each_frame_is_encoded_once(tiny_and_bundle, monkeypatch):
+def test_one_device_call_per_step(tiny_and_bundle, monkeypatch):
     _, bundle = tiny_and_bundle
     monitor = StreamingMonitor(bundle)  # warm-up first: it compiles and is not counted
     counts = collections.Counter()
-    for name in list(bundle._jitted):
-        monkeypatch.setitem(bundle._jitted, name, _Counting(bundle._jitted[name], counts, name))
+    for name in ("_stream", "_window"):
+        function = getattr(bundle, name)
+        monkeypatch.setattr(bundle, name, lambda *args, f=function, n=name: counts.update([n]) or f(*args))
     frames = _random_frames(bundle, 11, seed=1)
     monitor.reset("stack the cups")
+    shapes = jax.tree.map(np.shape, bundle.initial_state)
     for t, frame in enumerate(frames, start=1):
         monitor.step(frame)
-        # Both towers once per new frame, C_phi once per new timestep, one LLM pass per step.
-        assert counts == {"encode_frame": t, "encode_pair": t, "streaming_readout": t}
-        assert len(monitor._records) <= max(bundle.window, bundle.context_delta + 1) + 1
-    assert counts["window_step"] == 0
+        # Both towers on the new frame, C_phi on its pair and the decoder: one device call per step,
+        # and the session's device state keeps its size.
+        assert counts == {"_stream": t}
+        assert jax.tree.map(np.shape, monitor._state) == shapes
+
+
+def test_any_frame_size_is_resized_as_the_training_pipeline(tiny_and_bundle, tmp_path):
+    """480x640 camera frames: the served monitor resizes each exactly as the training pipeline
+    does (1e-6 on the pixels), and predicts what it predicts on the pipeline's frames."""
+    from rmjax.data.config import DataConfig
+    from rmjax.data.pipeline import make_eval_iterator
+    from rmjax.serve.streaming import check_frames
+
+    _, bundle = tiny_and_bundle
+    cameras, steps = bundle.cameras, 5
+    rng = np.random.default_rng(8)
+    big = {camera: rng.integers(0, 256, (steps, 480, 640, 3), dtype=np.uint8) for camera in cameras}
+    big["front"][:, 100:300, 200:400] = 255   # structure, so the antialiasing filter matters
+    episode = dataclasses.replace(synthetic.make_synthetic_episodes(1, T=steps, cameras=cameras, seed=8)[0],
+                                  images=big)
+    dataset = synthetic.write_synthetic_dataset(tmp_path, splits={"test": [episode]}, cameras=cameras,
+                                                image_size=(480, 640))
+    config = DataConfig(dataset_dir=dataset, split="test", cameras=cameras, image_size=bundle.image_hw[0],
+                        window=bundle.window, context_delta=bundle.context_delta, batch_size=steps, shuffle=False,
+                        pairs=False, normalize=False)
+    (batch,) = list(make_eval_iterator(config))
+    assert batch["timestep"][:, -1].tolist() == list(range(steps))
+    pipeline_frames = batch["frames"][:, -1]                              # [T, C, h, w, 3], timestep t
+    served = np.stack([check_frames({camera: big[camera][t] for camera in cameras}, cameras, bundle.image_hw)
+                       for t in range(steps)])
+    assert served.shape == pipeline_frames.shape
+    np.testing.assert_allclose(served.astype(np.float32), pipeline_frames.astype(np.float32), atol=1e-6, rtol=0)
+    monitors = [StreamingMonitor(bundle, warm_up=False) for _ in range(2)]
+    for monitor in monitors:
+        monitor.reset(episode.instruction)
+    for t in range(steps):
+        got = monitors[0].step({camera: big[camera][t] for camera in cameras})
+        expected = monitors[1].step(dict(zip(cameras, pipeline_frames[t])))
+        np.testing.assert_allclose(got["phase_probs"], expected["phase_probs"], atol=1e-6, rtol=0)
+        assert got["p_fail"] == pytest.approx(expected["p_fail"], abs=1e-6)
 
 
 def test_bad_frames_raise_and_leave_state_untouched(tiny_and_bundle):
@@ -112,12 +142,12 @@ def test_bad_frames_raise_and_leave_state_untouched(tiny_and_bundle):
         monitor.step(frame)
     before = monitor.state()
     camera, other = bundle.cameras
-    height, width = bundle.image_hw
     bad = {
         "missing": ({camera: frames[3][camera]}, f"missing \\['{other}'\\]"),
         "unknown": ({**frames[3], "top": frames[3][camera]}, "unknown \\['top'\\]"),
-        "shape": ({**frames[3], camera: frames[3][camera][: height // 2]}, f"camera '{camera}': shape"),
-        "channels": ({**frames[3], camera: frames[3][camera][..., :1]}, "shape"),
+        "channels": ({**frames[3], camera: frames[3][camera][..., :1]}, f"camera '{camera}': shape"),
+        "rank": ({**frames[3], camera: frames[3][camera][0]}, "shape"),
+        "empty": ({**frames[3], camera: frames[3][camera][:0]}, "shape"),
         "dtype": ({**frames[3], camera: frames[3][camera].astype(np.float32)}, "dtype float32"),
         "not an array": ({**frames[3], camera: frames[3][camera].tolist()}, "NumPy uint8 array"),
         "not a dict": ([frames[3][camera]], "must be a dict"),
@@ -132,8 +162,13 @@ def test_bad_frames_raise_and_leave_state_untouched(tiny_and_bundle):
         np.testing.assert_allclose(got["phase_probs"], expected["phase_probs"], atol=1e-6, rtol=0)
         np.testing.assert_allclose([got["p_fail"], got["p_comp"]], [expected["p_fail"], expected["p_comp"]],
                                    atol=1e-6, rtol=0)
-    with pytest.raises(ValueError, match="non-empty"):
+    with pytest.raises(InstructionError, match="non-empty"):
         monitor.reset("  ")
+    limit = bundle.encoder.layout.max_instruction_tokens
+    with pytest.raises(InstructionError, match=f"at most {limit} \\(max_instruction_tokens\\)"):
+        monitor.reset("x" * (limit + 1))      # never silently truncated
+    with pytest.raises(InstructionError, match="characters"):
+        monitor.reset("x" * 100_000)
     assert monitor.state()["num_steps"] == len(frames)
 
 
@@ -144,12 +179,11 @@ def test_replay_cli_rlds_and_videos(tiny_and_bundle, tmp_path):
 
     from launch.replay import replay
     from rmjax.evaluation import report
-    from tests import data_utils
 
     _, bundle = tiny_and_bundle
     cameras, size = bundle.cameras, bundle.image_hw[0]
-    episodes = data_utils.make_synthetic_episodes(1, T=6, cameras=cameras, image_size=size, seed=5)
-    dataset = data_utils.write_synthetic_dataset(tmp_path / "data", splits={"test": episodes}, cameras=cameras,
+    episodes = synthetic.make_synthetic_episodes(1, T=6, cameras=cameras, image_size=size, seed=5)
+    dataset = synthetic.write_synthetic_dataset(tmp_path / "data", splits={"test": episodes}, cameras=cameras,
                                                  image_size=size)
     outputs = replay(bundle, str(tmp_path / "rlds"), episode=f"{dataset}:test[0]")
     with open(outputs["predictions"]) as f:
@@ -182,17 +216,17 @@ def test_replay_cli_rlds_and_videos(tiny_and_bundle, tmp_path):
 def test_baseline_bundle_without_branch(tmp_path):
     """A Qwen3-VL baseline (no stage-1 branch): no encode_pair, streaming == whole-window recompute."""
     from rmjax.serve import WindowMonitor, load_bundle
-    from rmjax.serve.tiny import export_tiny_bundle, tiny_monitor
 
     tiny = tiny_monitor(seed=1, use_branch=False)
     bundle = load_bundle(export_tiny_bundle(str(tmp_path / "bundle"), tiny))
-    assert not bundle.use_branch and "encode_pair" not in bundle.exported
+    assert not bundle.use_branch and "branch_history" not in bundle.initial_state
     assert bundle.config["method"] == "qwen_temporal"
     streaming, window = StreamingMonitor(bundle), WindowMonitor(bundle)
     for monitor in (streaming, window):
         monitor.reset("turn the faucet")
     for frame in _random_frames(bundle, bundle.window + 2, seed=4):
         expected, got = window.step(frame), streaming.step(frame)
-        for key in ("phase_probs", "p_fail", "p_comp"):   # every readout of the window, not only the last
-            np.testing.assert_allclose(streaming.last_window[key], window.last_window[key], atol=ATOL, rtol=0)
+        np.testing.assert_allclose(got["phase_probs"], expected["phase_probs"], atol=ATOL, rtol=0)
+        np.testing.assert_allclose([got["p_fail"], got["p_comp"]], [expected["p_fail"], expected["p_comp"]],
+                                   atol=ATOL, rtol=0)
         assert got["phase"] == expected["phase"]

@@ -29,6 +29,7 @@ import multiprocessing
 import multiprocessing.util
 import os
 import time
+import warnings
 from collections.abc import Iterable, Iterator, Sequence
 
 import numpy as np
@@ -195,7 +196,6 @@ _WORKER: dict = {}
 def _worker_init(cameras: tuple[str, ...], image_size: int) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     render.ensure_headless_gl()
-    import warnings
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     _WORKER.clear()
     _WORKER.update(cameras=cameras, image_size=image_size, envs={})
@@ -288,6 +288,7 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
       paths, counts per corpus, frames, seconds, steps/s (frames with all cameras rendered),
       and the agreement of state-derived phases with the expert's branches on nominal runs.
     """
+    # Lazy: TensorFlow (datasets) is only needed to write, and every spawned worker imports this module.
     from data_pipelines.rlds_writer import write_rlds_dataset
     from rmjax.data.budgets import write_budget_manifest
 

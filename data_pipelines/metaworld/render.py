@@ -42,7 +42,7 @@ class CameraRig:
     """
 
     def __init__(self, model, data, cameras: tuple[str, ...], image_size: int):
-        import mujoco
+        import mujoco  # optional ([sim] extra), and MUJOCO_GL must be set (ensure_headless_gl) first
 
         self._mujoco = mujoco
         self.cameras = check_cameras(cameras)

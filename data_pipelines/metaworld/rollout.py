@@ -88,6 +88,7 @@ class TaskEnv:
     """One Meta-World environment with its scripted expert (one per task per process)."""
 
     def __init__(self, task: TaskSpec):
+        # Optional heavy dependencies (the [sim] extra), imported once MUJOCO_GL is set.
         import mujoco
         from metaworld import _env_dict, policies
 

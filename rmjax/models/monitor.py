@@ -44,6 +44,7 @@ Public API::
   predict(params, batch, model) -> {phase_probs [B,H,K], p_fail [B,H], p_comp [B,H]}
   make_predict_fn(model, encoder, rules) -> predict(params, host_batch)
   monitor_from_config(config, branch_document=None) -> (MonitorModel, PromptEncoder)
+  method_name(config) -> "robomonitor" | "qwen_temporal" | "qwen_pointwise"
   load_monitor(workdir, step=None) -> LoadedMonitor (best-by-validation or checkpoints/<step>
       params + predict_fn)
 """
@@ -521,6 +522,14 @@ BEST_DIR = "best"                      # WORKDIR/best/<step>: best-by-validation
 CHECKPOINTS_DIR = "checkpoints"        # WORKDIR/checkpoints/<step>: TrainState checkpoints
 
 
+def method_name(config) -> str:
+    """The study method a stage-2 config trains: ``robomonitor`` (with a stage-1 branch),
+    ``qwen_pointwise`` or ``qwen_temporal`` (the Qwen3-VL baselines, by ``config.loss.pointwise``)."""
+    if config.init.pretrained_branch:
+        return "robomonitor"
+    return "qwen_pointwise" if config.loss.pointwise else "qwen_temporal"
+
+
 def monitor_from_config(config, branch_document: Mapping[str, Any] | None = None):
     """``(MonitorModel, PromptEncoder)`` of a ``configs/sft.py`` config.
 
@@ -639,7 +648,6 @@ def load_monitor(workdir: str, step: int | None = None) -> LoadedMonitor:
     (the params of that TrainState)."""
     import ml_collections
 
-    from configs.sft import method_name
     from rmjax.train.state import unboxed
 
     workdir = os.path.abspath(workdir)

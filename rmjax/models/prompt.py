@@ -47,6 +47,7 @@ import numpy as np
 
 from rmjax.models.qwen3_vl.config import Qwen3VLConfig
 from rmjax.models.qwen3_vl.rope_index import get_rope_index
+from rmjax.models.tokenizer import load_tokenizer
 
 READOUT_TOKEN = "<|state_reward|>"
 IM_START = "<|im_start|>"
@@ -93,7 +94,7 @@ class ByteTokenizer:
 
 
 class HFTokenizer:
-    """A local Hugging Face tokenizer (``rmjax.convert.load_tokenizer``) plus the readout id."""
+    """A local Hugging Face tokenizer (``rmjax.models.tokenizer.load_tokenizer``) plus the readout id."""
 
     def __init__(self, tokenizer, qwen_config: Qwen3VLConfig):
         self.tokenizer = tokenizer
@@ -112,8 +113,6 @@ class HFTokenizer:
 def make_tokenizer(qwen_config: Qwen3VLConfig, tokenizer_dir: str | None = None):
     """The HF tokenizer saved in ``tokenizer_dir``, or the :class:`ByteTokenizer` fallback."""
     if tokenizer_dir:
-        from rmjax.convert import load_tokenizer
-
         return HFTokenizer(load_tokenizer(tokenizer_dir), qwen_config)
     return ByteTokenizer(qwen_config)
 

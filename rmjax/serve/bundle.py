@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import hashlib
+import importlib.metadata
 import json
 import logging
 import os
@@ -35,13 +36,19 @@ import threading
 from collections.abc import Mapping
 from typing import Any
 
+import flax
 import jax
+import jaxlib
 import numpy as np
+import orbax.checkpoint as ocp
 
+import rmjax
+from rmjax.convert import save_hf_qwen3_vl
 from rmjax.data import schema
 from rmjax.models.prompt import ByteTokenizer, HFTokenizer, PromptEncoder, PromptLayout
 from rmjax.models.qwen3_vl.config import Qwen3VLConfig
 from rmjax.models.qwen3_vl.preprocess import QWEN3_VL_IMAGE_MEAN, QWEN3_VL_IMAGE_STD
+from rmjax.models.tokenizer import load_tokenizer, tokenizer_files
 
 BUNDLE_FORMAT = "rmjax.serve.bundle/1"
 METADATA_FILE = "metadata.json"
@@ -62,19 +69,12 @@ class BundleError(ValueError):
 
 def _rmjax_version() -> str:
     try:
-        from importlib.metadata import version
-
-        return version("rmjax")
+        return importlib.metadata.version("rmjax")
     except Exception:  # not installed as a distribution (a source checkout)
-        import rmjax
-
         return getattr(rmjax, "__version__", "unknown")
 
 
 def versions() -> dict[str, str]:
-    import flax
-    import jaxlib
-
     return {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "flax": flax.__version__,
             "rmjax": _rmjax_version(), "bundle_format": BUNDLE_FORMAT}
 
@@ -143,10 +143,9 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
       platforms: ``jax.export`` platforms, e.g. ``("cpu", "cuda")`` (None: the default backend).
       overwrite: replace an existing ``out_dir``.
     """
-    import orbax.checkpoint as ocp
-
-    from configs.sft import method_name
-    from rmjax.serve import steps
+    # Export only: loading a bundle imports no training code (rmjax.serve.steps, rmjax.models.monitor).
+    from rmjax.models.monitor import method_name
+    from rmjax.serve import steps  # export only, see above
 
     out_dir = os.path.abspath(out_dir)
     if os.path.exists(out_dir) and os.listdir(out_dir) and not overwrite:
@@ -190,8 +189,6 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
         layout = dataclasses.asdict(encoder.layout)
         tokenizer_kind = "byte" if isinstance(encoder.tokenizer, ByteTokenizer) else "hf"
         if tokenizer_kind == "hf":
-            from rmjax.convert import tokenizer_files
-
             if not tokenizer_dir:
                 raise ValueError("the encoder uses a HF tokenizer: pass tokenizer_dir (its files go into the bundle)")
             os.makedirs(os.path.join(staging, TOKENIZER_DIR))
@@ -199,8 +196,6 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
                 shutil.copy(path, os.path.join(staging, TOKENIZER_DIR, os.path.basename(path)))
         _write_json(os.path.join(staging, PROMPT_FILE), {"layout": layout, "tokenizer": tokenizer_kind})
         if hf:
-            from rmjax.convert import save_hf_qwen3_vl
-
             save_hf_qwen3_vl(qwen, merged_params["vlm"], os.path.join(staging, HF_DIR))
 
         files = {relative: sha256(os.path.join(staging, relative)) for relative in _bundle_files(staging)}
@@ -332,8 +327,6 @@ class Bundle:
 def _prompt_encoder(root: str, prompt: Mapping[str, Any], qwen_config: Qwen3VLConfig) -> PromptEncoder:
     layout = PromptLayout(**prompt["layout"])
     if prompt["tokenizer"] == "hf":
-        from rmjax.convert import load_tokenizer
-
         tokenizer = HFTokenizer(load_tokenizer(os.path.join(root, TOKENIZER_DIR)), qwen_config)
     elif prompt["tokenizer"] == "byte":
         tokenizer = ByteTokenizer(qwen_config)
@@ -347,8 +340,6 @@ def _prompt_encoder(root: str, prompt: Mapping[str, Any], qwen_config: Qwen3VLCo
 
 def load_bundle(path: str, *, device: jax.Device | None = None) -> Bundle:
     """Verifies and loads the bundle at ``path`` onto ``device`` (default: the first device)."""
-    import orbax.checkpoint as ocp
-
     root = os.path.abspath(path)
     metadata = verify_bundle(root)
     exported = {}

@@ -33,6 +33,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from rmjax.serve.bundle import Bundle
 from rmjax.serve.streaming import FrameError, StreamingMonitor
@@ -61,8 +62,6 @@ def decode_frame(camera: str, payload: Any) -> np.ndarray:
     except (binascii.Error, ValueError) as error:
         raise bad(f"invalid base64 ({error})") from None
     if "image" in payload:
-        from PIL import Image, UnidentifiedImageError
-
         try:
             with Image.open(io.BytesIO(raw)) as image:
                 if image.format not in ("PNG", "JPEG"):

@@ -15,10 +15,13 @@ import logging
 import re
 
 import numpy as np
+import tensorflow as tf
 from tqdm import tqdm
 
 from rmjax import metrics
 from rmjax.data import schema
+from rmjax.data.reader import EpisodeSource, parse_spec, resolve_spec
+from rmjax.evaluation.runner import EpisodeResult, strip_timesteps
 
 EPISODE_PATTERN = re.compile(r"^(?P<dir>.+?)(?::(?P<split>[A-Za-z0-9_\-]+)(?:\[(?P<index>\d+)\])?)?$")
 
@@ -47,10 +50,6 @@ def parse_episode_arg(text: str) -> tuple[str, str, int]:
 
 def read_rlds_episode(dataset_dir: str, split: str, index: int, cameras) -> RecordedEpisode:
     """Episode ``index`` of ``split`` of an rmjax RLDS dataset (``data_pipelines.rlds_writer`` layout)."""
-    import tensorflow as tf
-
-    from rmjax.data.reader import EpisodeSource, parse_spec, resolve_spec
-
     source = EpisodeSource(dataset_dir, split)
     if not 0 <= index < len(source):
         raise IndexError(f"{dataset_dir} split {split!r} has {len(source)} episodes; index {index} is out of range")
@@ -71,7 +70,7 @@ def read_rlds_episode(dataset_dir: str, split: str, index: int, cameras) -> Reco
 
 def read_videos(paths: dict[str, str], instruction: str, episode_id: str = "video") -> RecordedEpisode:
     """One video file per camera (RGB frames via OpenCV); cut to the shortest video."""
-    import cv2
+    import cv2  # lazy: OpenCV is only needed to read video files
 
     frames = {}
     for camera, path in paths.items():
@@ -99,8 +98,6 @@ def resize_frames(frames: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
     """uint8 ``[T, h0, w0, 3]`` -> ``[T, h, w, 3]`` as the training pipeline resizes (unchanged if equal)."""
     if tuple(frames.shape[1:3]) == tuple(image_hw):
         return frames
-    import tensorflow as tf
-
     resized = tf.image.resize(frames, image_hw, antialias=True)
     return tf.cast(tf.round(tf.clip_by_value(resized, 0, 255)), tf.uint8).numpy()
 
@@ -111,8 +108,6 @@ def replay_episode(monitor, episode: RecordedEpisode, *, progress: bool = True):
     Returns ``(EpisodeResult, latencies_ms [T])``; without labels the truth columns are 0 and
     ``label_mask`` is False everywhere.
     """
-    from rmjax.evaluation.runner import EpisodeResult, strip_timesteps
-
     bundle = monitor.bundle
     frames = {camera: resize_frames(episode.frames[camera], bundle.image_hw) for camera in bundle.cameras
               if camera in episode.frames}

@@ -44,6 +44,7 @@ from typing import Any
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 
 from rmjax.sharding import path_str
 from rmjax.train.state import TrainState
@@ -222,8 +223,6 @@ class Checkpointer:
             destination = os.path.join(self.corrupt_directory, f"{step}-{int(time.time())}")
             shutil.move(os.path.join(self.directory, str(step)), destination)
         if jax.process_count() > 1:
-            from jax.experimental import multihost_utils
-
             multihost_utils.sync_global_devices(f"rmjax_checkpoint_move_aside_{step}")
         self._manager.reload()
 

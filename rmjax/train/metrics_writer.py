@@ -143,7 +143,7 @@ class MetricsWriter:
 
 def _scalar_summary_metadata():
     """TensorBoard's ``scalars`` plugin tag, so tf.summary.write values show as scalars."""
-    from tensorflow.core.framework import summary_pb2
+    from tensorflow.core.framework import summary_pb2  # lazy, as tensorflow in MetricsWriter.__init__
 
     return summary_pb2.SummaryMetadata(
         plugin_data=summary_pb2.SummaryMetadata.PluginData(plugin_name="scalars")

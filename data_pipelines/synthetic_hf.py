@@ -1,4 +1,4 @@
-"""Tiny random Hugging Face Qwen3-VL models for tests and benchmarks (no network, fp32).
+"""Tiny random Hugging Face Qwen3-VL checkpoints for tests and benchmarks (no network, fp32).
 
 ``make_tiny_hf_model(tmp_path, variant)`` builds a ``Qwen3VLForConditionalGeneration`` from
 a config dict (``Qwen3VLConfig()`` defaults are a much larger model), re-draws every weight
@@ -24,6 +24,12 @@ from __future__ import annotations
 import copy
 import math
 import pathlib
+
+import flax.linen as nn
+import jax
+import numpy as np
+
+from rmjax.models.qwen3_vl.model import init_variables
 
 TINY_TOKEN_IDS = {
     "image_token_id": 250,
@@ -154,7 +160,7 @@ def _redraw_weights(model, seed: int) -> None:
     Linear/conv weights ~ N(0, 1/fan_in), biases ~ N(0, 0.1^2), norm scales ~ 1 + N(0, 0.1^2),
     norm biases ~ N(0, 0.1^2), embeddings ~ N(0, 1). Tied weights are drawn once.
     """
-    import torch
+    import torch  # optional heavy dependency (the [dev] extra), as transformers below
 
     generator = torch.Generator().manual_seed(seed)
     seen = set()
@@ -178,7 +184,7 @@ def _redraw_weights(model, seed: int) -> None:
 
 def make_tiny_hf_config(variant: str):
     """``transformers.Qwen3VLConfig`` of a tiny variant."""
-    from transformers import Qwen3VLConfig
+    from transformers import Qwen3VLConfig  # optional heavy dependency (the [dev] extra)
 
     return Qwen3VLConfig(**tiny_hf_config_dict(variant))
 
@@ -196,6 +202,7 @@ def make_tiny_hf_model(tmp_path, variant: str, *, seed: int = 0, attn_implementa
       ``(hf_dir, torch_model)``: the ``save_pretrained`` directory (``pathlib.Path``) and the
       model in eval mode, fp32, on CPU.
     """
+    # Optional heavy dependencies (the [dev] extra): torch and transformers' model code.
     import torch
     from transformers import Qwen3VLForConditionalGeneration
 
@@ -216,12 +223,6 @@ def random_rmjax_params(config, seed: int = 0):
     are drawn in NumPy like ``_redraw_weights``. Returns ``(boxed_abstract, params)`` where
     ``boxed_abstract`` keeps the ``nn.Partitioned`` logical names for sharding.
     """
-    import flax.linen as nn
-    import jax
-    import numpy as np
-
-    from rmjax.models.qwen3_vl.model import init_variables
-
     abstract = jax.eval_shape(lambda: init_variables(config, jax.random.key(0)))["params"]
     rng = np.random.default_rng(seed)
 

@@ -1,4 +1,4 @@
-"""Synthetic episodes for everyone's tests: small, deterministic, and with learnable signal.
+"""Synthetic episodes for tests and benchmarks: small, deterministic, and with learnable signal.
 
 Each episode is a scripted "pick and place" of a coloured square: phases run
 reach -> pick -> transport -> place (indices into ``schema.PHASES``); the square's colour is
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from data_pipelines.rlds_writer import episode_to_example, features_dict, write_rlds_dataset, write_tfds
 from rmjax.data import schema
 
 SYNTHETIC_PHASES = ("reach", "pick", "transport", "place")
@@ -117,8 +118,6 @@ def _render(position, phase, image_size, offset):
 def write_synthetic_dataset(out_dir, episodes=None, *, splits=None, name="synthetic", cameras=("front", "wrist"),
                             image_size=32, labelled=True, **kwargs) -> str:
     """Writes synthetic episodes with the rmjax writer; returns the dataset directory."""
-    from data_pipelines.rlds_writer import write_rlds_dataset
-
     first = episodes[0] if episodes is not None else next(iter(splits.values()))[0]
     return write_rlds_dataset(
         str(out_dir), episodes, splits=splits, name=name, cameras=cameras, image_size=image_size,
@@ -132,8 +131,6 @@ def write_unchecked_dataset(out_dir, episodes, *, name="unchecked", cameras=("fr
 
     No statistics file is written (the pipelines then compute statistics from the scan).
     """
-    from data_pipelines.rlds_writer import episode_to_example, features_dict, write_tfds
-
     features = features_dict(cameras=cameras, image_size=image_size, state_dim=episodes[0].state.shape[1],
                              action_dim=episodes[0].action.shape[1], labelled=labelled)
     examples = ((e.episode_id, episode_to_example(e, cameras=cameras, labelled=labelled)) for e in episodes)
