@@ -13,8 +13,9 @@ returns the paper's metrics plus the segmental MS-TCN metrics and failure-detect
   f1@10, f1@25, f1@50    MS-TCN segmental F1: tp/fp/fn summed over episodes, then F1
   failure_detection_delay   mean steps from onset to detection over detected failure episodes
   failure_detection_recall  % of failure episodes detected at or after onset
-  false_alarms_per_nominal_episode   threshold up-crossings of p_fail per nominal episode
+  false_alarms_per_nominal_episode   rising edges of the alarm per nominal episode
                                      (a count, not a percent)
+  false_alarm_episode_rate  % of nominal episodes with at least one false alarm
 
 Rates are percent (0-100); delays are steps. A metric with nothing to average (no positive
 label for an AP, no failure episode, ...) is NaN and logged as a warning.
@@ -25,11 +26,14 @@ Conventions (documented choices):
   "none" included, forms segments (``background_phases`` can exclude some, as MS-TCN does).
 - Segments are half-open [start, end). (MS-TCN's reference code ends an episode's last
   segment at T-1 instead of T, an off-by-one we do not copy.)
+- The alarm of an episode is a bool [T] sequence: ``rmjax.evaluation.calibration.alarm_sequence``
+  (the k-of-n rule of a run's operating point), passed to ``compute_report`` as ``alarms``;
+  without it, ``p_fail >= threshold`` (that rule with k = n = 1).
 - A failure episode is one with at least one labelled step with true_fail = 1; its onset is
-  the first such step. It is detected at the first step t >= onset with p_fail[t] >= threshold
-  (an alarm already raised at the onset gives delay 0); none -> missed.
-- A false alarm is a rising edge of (p_fail >= threshold) in a nominal episode, over all of
-  its steps: the first step counts if it is already above the threshold.
+  the first such step. It is detected at the first step t >= onset with an alarm (an alarm
+  already raised at the onset gives delay 0); none -> missed.
+- A false alarm is a rising edge of the alarm in a nominal episode, over all of its steps: the
+  first step counts if the alarm is already raised there.
 """
 
 from __future__ import annotations
@@ -217,10 +221,10 @@ def spurious_switch_counts(
     return int(switches.sum()), int(pairs.sum())
 
 
-def alarm_onsets(p_fail: np.ndarray, threshold: float) -> np.ndarray:
-    """Indices where (p_fail >= threshold) rises: t with above[t] and (t == 0 or not above[t-1])."""
-    above = np.asarray(p_fail) >= threshold
-    return np.nonzero(above & ~np.r_[False, above[:-1]])[0]
+def alarm_onsets(alarms: np.ndarray) -> np.ndarray:
+    """Indices where the alarm rises: t with alarms[t] and (t == 0 or not alarms[t-1]). alarms: bool [T]."""
+    alarms = np.asarray(alarms, bool)
+    return np.nonzero(alarms & ~np.r_[False, alarms[:-1]])[0]
 
 
 def failure_onset(true_fail: np.ndarray, label_mask: np.ndarray) -> int | None:
@@ -229,45 +233,92 @@ def failure_onset(true_fail: np.ndarray, label_mask: np.ndarray) -> int | None:
     return int(hits[0]) if hits.size else None
 
 
-def detection_delay(p_fail: np.ndarray, onset: int, threshold: float) -> int | None:
-    """Steps from ``onset`` to the first t >= onset with p_fail[t] >= threshold; None if missed."""
-    hits = np.nonzero(np.asarray(p_fail)[onset:] >= threshold)[0]
+def detection_delay(alarms: np.ndarray, onset: int) -> int | None:
+    """Steps from ``onset`` to the first alarm at t >= onset; None if missed. alarms: bool [T]."""
+    hits = np.nonzero(np.asarray(alarms, bool)[onset:])[0]
     return int(hits[0]) if hits.size else None
 
 
 # ----------------------------------------------------------------------------- report
 
 
-def _ratio(numerator: float, denominator: float, name: str) -> float:
+def _ratio(numerator: float, denominator: float, name: str, warn: bool = True) -> float:
     """numerator / denominator, or NaN (with a warning) when there is nothing to average."""
     if denominator == 0:
-        logging.warning("metrics: %s is undefined (nothing to average); reporting NaN", name)
+        if warn:
+            logging.warning("metrics: %s is undefined (nothing to average); reporting NaN", name)
         return float("nan")
     return float(numerator) / float(denominator)
 
 
-def _percent(numerator: float, denominator: float, name: str) -> float:
-    return 100.0 * _ratio(numerator, denominator, name)
+def _percent(numerator: float, denominator: float, name: str, warn: bool = True) -> float:
+    return 100.0 * _ratio(numerator, denominator, name, warn)
+
+
+def failure_detection(
+    episodes: Sequence[EpisodePredictions], alarms: Sequence[np.ndarray], *, warn: bool = True
+) -> dict[str, float]:
+    """The failure-detection metrics of ``episodes`` under their alarm sequences.
+
+    alarms: one bool [T] per episode, in the same order. Returns failure_detection_recall (%),
+    failure_detection_delay (steps, over detected failure episodes),
+    false_alarms_per_nominal_episode (rising edges per nominal episode), false_alarm_episode_rate
+    (% of nominal episodes with any alarm), num_failure_episodes, num_nominal_episodes. NaN where
+    there is nothing to average (a warning unless ``warn`` is False).
+    """
+    if len(alarms) != len(episodes):
+        raise ValueError(f"failure_detection: {len(alarms)} alarm sequences for {len(episodes)} episodes")
+    delays, num_failure_episodes, num_nominal, false_alarms, alarmed_nominal = [], 0, 0, 0, 0
+    for episode, alarm in zip(episodes, alarms):
+        alarm = np.asarray(alarm)
+        if alarm.shape != episode.p_fail.shape or alarm.dtype != np.bool_:
+            raise ValueError(f"episode {episode.episode_id!r}: alarms must be bool {episode.p_fail.shape}, got "
+                             f"{alarm.dtype} {alarm.shape}")
+        if episode.is_nominal:
+            num_nominal += 1
+            onsets = len(alarm_onsets(alarm))
+            false_alarms += onsets
+            alarmed_nominal += onsets > 0
+        onset = failure_onset(episode.true_fail, episode.label_mask)
+        if onset is None:
+            continue
+        num_failure_episodes += 1
+        delay = detection_delay(alarm, onset)
+        if delay is not None:
+            delays.append(delay)
+    return {
+        "failure_detection_recall": _percent(len(delays), num_failure_episodes, "failure_detection_recall", warn),
+        "failure_detection_delay": _ratio(sum(delays), len(delays), "failure_detection_delay", warn),
+        "false_alarms_per_nominal_episode": _ratio(false_alarms, num_nominal, "false_alarms_per_nominal_episode",
+                                                   warn),
+        "false_alarm_episode_rate": _percent(alarmed_nominal, num_nominal, "false_alarm_episode_rate", warn),
+        "num_failure_episodes": num_failure_episodes,
+        "num_nominal_episodes": num_nominal,
+    }
 
 
 def compute_report(
     episodes: Sequence[EpisodePredictions | Mapping[str, Any]],
     threshold: float = 0.5,
     background_phases: Iterable[int] = (),
+    alarms: Sequence[np.ndarray] | None = None,
 ) -> dict[str, float]:
     """All offline metrics over ``episodes`` (see the module docstring for the definitions).
 
+    ``alarms``: one bool [T] alarm sequence per episode (``calibration.alarm_sequence`` at the
+    run's operating point); None: ``p_fail >= threshold``.
+
     Returns a dict with phase_accuracy, phase_macro_recall, completion_ap, failure_ap,
-    spurious_switch_rate, edit_score, f1@10, f1@25, f1@50 (percent),
-    failure_detection_delay (steps), failure_detection_recall (percent),
-    false_alarms_per_nominal_episode (count per episode), and the counts num_episodes,
-    num_labelled_steps, num_failure_episodes, num_nominal_episodes.
+    spurious_switch_rate, edit_score, f1@10, f1@25, f1@50 (percent), the failure-detection
+    metrics of ``failure_detection`` and the counts num_episodes, num_labelled_steps.
     """
     episodes = [as_episode(episode) for episode in episodes]
     if not episodes:
         raise ValueError("compute_report: no episodes")
-    if not 0.0 <= threshold <= 1.0:
-        raise ValueError(f"compute_report: threshold must be in [0, 1], got {threshold}")
+    if alarms is None:
+        if not 0.0 <= threshold <= 1.0:
+            raise ValueError(f"compute_report: threshold must be in [0, 1], got {threshold}")
+        alarms = [episode.p_fail >= threshold for episode in episodes]
     background_phases = tuple(background_phases)
 
     def pooled(name):
@@ -307,23 +358,5 @@ def compute_report(
             counts += segment_f1_counts(pred, true, iou, background_phases)
         report[f"f1@{round(iou * 100)}"] = 100.0 * f1_from_counts(*counts)
 
-    delays, num_failure_episodes = [], 0
-    for episode in episodes:
-        onset = failure_onset(episode.true_fail, episode.label_mask)
-        if onset is None:
-            continue
-        num_failure_episodes += 1
-        delay = detection_delay(episode.p_fail, onset, threshold)
-        if delay is not None:
-            delays.append(delay)
-    report["num_failure_episodes"] = num_failure_episodes
-    report["failure_detection_recall"] = _percent(len(delays), num_failure_episodes,
-                                                  "failure_detection_recall")
-    report["failure_detection_delay"] = _ratio(sum(delays), len(delays),
-                                               "failure_detection_delay")
-    nominal = [e for e in episodes if e.is_nominal]
-    report["num_nominal_episodes"] = len(nominal)
-    alarms = sum(len(alarm_onsets(e.p_fail, threshold)) for e in nominal)
-    report["false_alarms_per_nominal_episode"] = _ratio(alarms, len(nominal),
-                                                        "false_alarms_per_nominal_episode")
+    report.update(failure_detection(episodes, alarms))
     return report

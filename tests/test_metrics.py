@@ -117,14 +117,26 @@ def test_detection_delay_and_false_alarms_by_hand():
         # Nominal, quiet.
         episode([0] * 5, [0] * 5, p_fail=[0.1] * 5),
     ]
-    assert list(metrics.alarm_onsets(np.array([0.6, 0.7, 0.2, 0.55, 0.1, 0.9]), 0.5)) == [0, 3, 5]
+    assert list(metrics.alarm_onsets(np.array([0.6, 0.7, 0.2, 0.55, 0.1, 0.9]) >= 0.5)) == [0, 3, 5]
     assert metrics.failure_onset(np.array([1, 0, 1, 1]), np.array([0, 1, 1, 1], bool)) == 2
-    assert metrics.detection_delay(np.array([0.2, 0.2]), 0, 0.5) is None
+    assert metrics.detection_delay(np.array([False, False]), 0) is None
+    assert metrics.detection_delay(np.array([True, False, False, True]), 1) == 2
     report = metrics.compute_report(episodes, threshold=0.5)
     assert report["num_failure_episodes"] == 3 and report["num_nominal_episodes"] == 2
     assert report["failure_detection_delay"] == pytest.approx((2 + 0) / 2)
     assert report["failure_detection_recall"] == pytest.approx(100 * 2 / 3)
     assert report["false_alarms_per_nominal_episode"] == pytest.approx(3 / 2)
+    assert report["false_alarm_episode_rate"] == pytest.approx(100 * 1 / 2)
+    # Given alarm sequences replace the threshold: only the quiet nominal episode alarms, twice.
+    alarms = [np.zeros(len(e["p_fail"]), bool) for e in episodes]
+    alarms[2][2] = True                                   # failure 3: detected one step after onset
+    alarms[4][[1, 3]] = True
+    report = metrics.compute_report(episodes, threshold=0.5, alarms=alarms)
+    assert report["failure_detection_recall"] == pytest.approx(100 / 3)
+    assert report["failure_detection_delay"] == 1.0
+    assert report["false_alarms_per_nominal_episode"] == 1.0 and report["false_alarm_episode_rate"] == 50.0
+    with pytest.raises(ValueError, match="alarms must be bool"):
+        metrics.compute_report(episodes, alarms=[a.astype(int) for a in alarms])
 
 
 def test_compute_report_by_hand():

@@ -1,0 +1,316 @@
+"""The alarm a robot acts on (k of n steps over a p_fail threshold), chosen on the validation split.
+
+The rule. An ``AlarmRule(threshold, k, n)`` raises an alarm at step t when at least k of the
+last n steps (t-n+1 .. t) have ``p_fail >= threshold``. At the start of an episode, where
+fewer than n steps exist, the window is the t + 1 steps seen so far (the missing steps count
+as below the threshold), so no alarm is possible before step k - 1. Equivalently the alarm
+at t is ``score[t] >= threshold`` for the debounced score ``score[t]`` = the k-th largest
+p_fail of that window (-inf while it holds fewer than k steps): ``debounced_scores``.
+``alarm_sequence`` applies it to a whole episode, ``AlarmState`` one step at a time (the
+streaming monitor); k = n = 1 is the plain ``p_fail >= threshold``. The failure-detection
+metrics (detection, delay, false alarms) are ``rmjax.metrics.failure_detection`` over these
+alarm sequences.
+
+The calibration (``calibrate``, on the VALIDATION split only). For every (k, n) of a small
+grid, the nominal validation episodes give a split-conformal threshold: with m nominal
+episodes and ``M_i`` = the largest debounced score of episode i, sorted ascending, and
+j = ceil((m + 1)(1 - alpha)), the threshold just above ``M_(j)`` gives
+
+    P(a new nominal episode raises any alarm) <= (m + 1 - j) / (m + 1) <= alpha
+
+(``conformal_bound``) when the validation's nominal episodes and the new one are exchangeable
+(for example i.i.d. runs of the same tasks, policy, cameras and monitor); the bound is
+marginal over the draw of the validation set. alpha is ``target_false_alarms_per_episode``.
+The threshold is then raised (over the next order statistics; raising it keeps the bound)
+until the validation's false alarms per nominal episode (rising edges, the metric's count,
+which is >= the indicator) are within the same budget. If m is too small for alpha
+(j > m), the threshold goes just above the largest ``M_i`` (no validation false alarm),
+the bound is 1 / (m + 1) and ``meets_target`` is False. Among the grid, the (k, n) with the
+highest validation failure-detection recall wins (ties: the smaller mean delay, then the
+fewer false alarms, then the smaller n and k). The bound holds for each candidate; since
+the choice looks at the same validation set, the bound for the chosen one is (union bound)
+``conformal_bound_over_grid`` = min(1, grid size x bound).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from rmjax import metrics
+from rmjax.data.config import DataConfig
+from rmjax.data.pipeline import make_eval_iterator
+from rmjax.evaluation import runner
+
+DEFAULT_TARGET_FALSE_ALARMS = 0.1
+# Every (k, n) with 1 <= k <= n <= 4: 10 candidates; a k-of-n alarm lags a jump by k - 1 steps.
+DEFAULT_GRID = tuple((k, n) for n in range(1, 5) for k in range(1, n + 1))
+RULE_TEXT = ("alarm at step t when at least k of the last n steps have p_fail >= threshold; before step n - 1 "
+             "the window is the steps seen so far")
+DETECTION_KEYS = ("failure_detection_recall", "failure_detection_delay", "false_alarms_per_nominal_episode",
+                  "false_alarm_episode_rate")
+
+
+@dataclasses.dataclass(frozen=True)
+class AlarmRule:
+    """Alarm at t when at least ``k`` of the last ``n`` steps have p_fail >= ``threshold``."""
+
+    threshold: float
+    k: int = 1
+    n: int = 1
+
+    def __post_init__(self):
+        if isinstance(self.k, bool) or isinstance(self.n, bool) or int(self.k) != self.k or int(self.n) != self.n:
+            raise ValueError(f"AlarmRule: k and n must be integers, got k={self.k!r}, n={self.n!r}")
+        if not 1 <= self.k <= self.n:
+            raise ValueError(f"AlarmRule: need 1 <= k <= n, got k={self.k}, n={self.n}")
+        if not (isinstance(self.threshold, (int, float, np.floating)) and math.isfinite(self.threshold)
+                and self.threshold >= 0.0):
+            raise ValueError(f"AlarmRule: threshold must be a finite p_fail >= 0, got {self.threshold!r}")
+        object.__setattr__(self, "threshold", float(self.threshold))
+        object.__setattr__(self, "k", int(self.k))
+        object.__setattr__(self, "n", int(self.n))
+
+
+def as_rule(point: AlarmRule | Mapping[str, Any], where: str = "operating point") -> AlarmRule:
+    """An ``AlarmRule`` from itself or an operating-point dict (``threshold``, ``k``, ``n``)."""
+    if isinstance(point, AlarmRule):
+        return point
+    if not isinstance(point, Mapping):
+        raise ValueError(f"{where}: expected a dict with threshold, k, n, got {type(point).__name__}")
+    missing = [key for key in ("threshold", "k", "n") if key not in point]
+    if missing:
+        raise ValueError(f"{where}: lacks {missing} (it has {sorted(point)})")
+    try:
+        return AlarmRule(point["threshold"], point["k"], point["n"])
+    except ValueError as error:
+        raise ValueError(f"{where}: {error}") from None
+
+
+def _p_fail(p_fail) -> np.ndarray:
+    values = np.asarray(p_fail, np.float64)
+    if values.ndim != 1:
+        raise ValueError(f"p_fail must be 1-D [T], got shape {values.shape}")
+    if not np.all(np.isfinite(values)):
+        raise ValueError("p_fail must be finite")
+    return values
+
+
+def debounced_scores(p_fail, k: int, n: int) -> np.ndarray:
+    """score [T] float64: the k-th largest p_fail of steps max(0, t-n+1)..t, -inf where fewer than k.
+
+    ``score[t] >= threshold`` iff at least k of those steps have p_fail >= threshold.
+    p_fail: [T].
+    """
+    AlarmRule(0.0, k, n)  # checks k and n
+    values = _p_fail(p_fail)
+    padded = np.concatenate([np.full(n - 1, -np.inf), values])
+    windows = np.lib.stride_tricks.sliding_window_view(padded, n)  # [T, n], row t = steps t-n+1..t
+    return np.sort(windows, axis=1)[:, n - k]
+
+
+def alarm_sequence(p_fail, point: AlarmRule | Mapping[str, Any]) -> np.ndarray:
+    """bool [T]: the alarm at every step of an episode under ``point`` (module docstring). p_fail: [T]."""
+    rule = as_rule(point)
+    return debounced_scores(p_fail, rule.k, rule.n) >= rule.threshold
+
+
+class AlarmState:
+    """``alarm_sequence`` one step at a time: ``update(p_fail_t) -> bool`` (the alarm at t).
+
+    ``reset()`` starts a new episode. After updates with p_0..p_t the answer equals
+    ``alarm_sequence([p_0..p_t], point)[t]``.
+    """
+
+    def __init__(self, point: AlarmRule | Mapping[str, Any]):
+        self.rule = as_rule(point)
+        self._above: collections.deque[bool] = collections.deque(maxlen=self.rule.n)
+
+    def reset(self) -> None:
+        self._above.clear()
+
+    def update(self, p_fail: float) -> bool:
+        value = float(p_fail)
+        if not math.isfinite(value):
+            raise ValueError(f"AlarmState.update: p_fail must be finite, got {p_fail!r}")
+        self._above.append(value >= self.rule.threshold)
+        return sum(self._above) >= self.rule.k
+
+
+# ----------------------------------------------------------------------------- calibration
+
+
+def conformal_index(num_nominal: int, alpha: float) -> int:
+    """j = ceil((m + 1)(1 - alpha)), at least 1: the order statistic of the split-conformal
+    (1 - alpha) quantile of m calibration scores; j > m means m is too small for alpha."""
+    if num_nominal < 1:
+        raise ValueError("conformal_index: no nominal episode to calibrate on")
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"conformal_index: alpha must be in (0, 1), got {alpha}")
+    # The small slack keeps e.g. (9 + 1) * (1 - 0.1) == 9.000000000000002 at 9.
+    return max(1, math.ceil((num_nominal + 1) * (1.0 - alpha) - 1e-9))
+
+
+def _above(value: float) -> float:
+    """The smallest threshold (>= 0) that ``value`` does not reach: alarms need score >= threshold."""
+    return max(float(np.nextafter(value, np.inf)), 0.0)
+
+
+def conformal_threshold(nominal_max_scores, alpha: float) -> tuple[float, float]:
+    """``(threshold, bound)``: the split-conformal threshold of m nominal calibration scores [m]
+    (each episode's largest debounced score) and its bound on P(score of a new exchangeable
+    episode >= threshold). Too few scores for alpha (j > m): just above the largest, bound 1/(m+1)."""
+    ordered = np.sort(np.asarray(nominal_max_scores, np.float64).ravel())
+    m = ordered.size
+    j = min(conformal_index(m, alpha), m)
+    return _above(ordered[j - 1]), (m + 1 - j) / (m + 1)
+
+
+def _detection(episodes, scores, threshold: float) -> dict[str, float]:
+    return metrics.failure_detection(episodes, [s >= threshold for s in scores], warn=False)
+
+
+def threshold_for_budget(episodes: Sequence[metrics.EpisodePredictions], k: int, n: int,
+                         target_false_alarms_per_episode: float = DEFAULT_TARGET_FALSE_ALARMS) -> dict[str, Any]:
+    """The lowest threshold of the (k, n) rule within the budget (module docstring).
+
+    Returns ``threshold``, ``conformal_bound``, ``meets_target`` (the bound <= the target) and
+    the validation metrics of ``metrics.failure_detection`` at that threshold.
+    """
+    scores = [debounced_scores(e.p_fail, k, n) for e in episodes]
+    nominal_max = np.sort([s.max() for s, e in zip(scores, episodes) if e.is_nominal])
+    if nominal_max.size == 0:
+        raise ValueError("calibration: the validation split holds no nominal episode; the false-alarm budget "
+                         "cannot be calibrated")
+    conformal, bound = conformal_threshold(nominal_max, target_false_alarms_per_episode)
+    higher = [_above(value) for value in nominal_max if _above(value) > conformal]  # ascending
+    for threshold in [conformal, *higher]:  # the last one is above every nominal score: no false alarm
+        detection = _detection(episodes, scores, threshold)
+        if detection["false_alarms_per_nominal_episode"] <= target_false_alarms_per_episode:
+            break
+    return {"threshold": threshold, "conformal_bound": bound, "meets_target": bound <= target_false_alarms_per_episode,
+            **detection}
+
+
+def _finite_or_none(value):
+    return None if isinstance(value, float) and math.isnan(value) else value
+
+
+def _ranking(candidate: Mapping[str, Any]) -> tuple:
+    recall = candidate["failure_detection_recall"]
+    delay = candidate["failure_detection_delay"]
+    return (-(0.0 if math.isnan(recall) else recall), math.inf if math.isnan(delay) else delay,
+            candidate["false_alarms_per_nominal_episode"], candidate["n"], candidate["k"])
+
+
+def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]], *,
+              target_false_alarms_per_episode: float = DEFAULT_TARGET_FALSE_ALARMS,
+              grid: Sequence[tuple[int, int]] = DEFAULT_GRID) -> dict[str, Any]:
+    """The operating point chosen on the validation split's per-episode predictions.
+
+    Args:
+      episodes: the validation episodes (``EpisodePredictions``: p_fail [T], labels, is_nominal).
+      target_false_alarms_per_episode: the budget (alpha of the conformal bound).
+      grid: the (k, n) candidates.
+
+    Returns the ``operating_point.json`` dict: threshold, k, n, target_false_alarms_per_episode,
+    conformal_bound, conformal_bound_over_grid, meets_target, chosen_on ("validation"), rule,
+    num_nominal_episodes, num_failure_episodes, validation (the chosen point's
+    DETECTION_KEYS there) and candidates (every (k, n) with its threshold and metrics). NaN
+    metrics are None (JSON null).
+    """
+    episodes = [metrics.as_episode(e) for e in episodes]
+    if not episodes:
+        raise ValueError("calibrate: no validation episodes")
+    grid = [tuple(int(v) for v in pair) for pair in grid]
+    if not grid:
+        raise ValueError("calibrate: empty (k, n) grid")
+    candidates = [{"k": k, "n": n, **threshold_for_budget(episodes, k, n, target_false_alarms_per_episode)}
+                  for k, n in grid]
+    best = min(candidates, key=_ranking)
+    if not best["num_failure_episodes"]:
+        logging.warning("calibration: the validation split holds no failure episode; (k, n) is chosen by false "
+                        "alarms alone")
+    if not best["meets_target"]:
+        logging.warning("calibration: %d nominal validation episodes cannot bound P(false alarm) by %g; the bound "
+                        "is %.3f (no validation false alarm)", best["num_nominal_episodes"],
+                        target_false_alarms_per_episode, best["conformal_bound"])
+    point = {
+        "threshold": best["threshold"], "k": best["k"], "n": best["n"],
+        "target_false_alarms_per_episode": float(target_false_alarms_per_episode),
+        "conformal_bound": best["conformal_bound"],
+        "conformal_bound_over_grid": min(1.0, len(grid) * best["conformal_bound"]),
+        "meets_target": bool(best["meets_target"]), "chosen_on": "validation", "rule": RULE_TEXT,
+        "num_nominal_episodes": best["num_nominal_episodes"], "num_failure_episodes": best["num_failure_episodes"],
+        "validation": {key: _finite_or_none(best[key]) for key in DETECTION_KEYS},
+        "candidates": [{"k": c["k"], "n": c["n"], "threshold": c["threshold"],
+                        **{key: _finite_or_none(c[key]) for key in DETECTION_KEYS}} for c in candidates],
+    }
+    logging.info("operating point: threshold %.4f, %d of %d; validation recall %s%%, delay %s, %s false alarms per "
+                 "nominal episode; conformal bound %.3f", point["threshold"], point["k"], point["n"],
+                 point["validation"]["failure_detection_recall"], point["validation"]["failure_detection_delay"],
+                 point["validation"]["false_alarms_per_nominal_episode"], point["conformal_bound"])
+    return point
+
+
+def detection_curve(episodes: Sequence[metrics.EpisodePredictions], k: int, n: int, *,
+                    max_points: int = 200) -> dict[str, np.ndarray]:
+    """Recall vs false alarms of the (k, n) rule as its threshold sweeps the episodes' scores.
+
+    Returns ``threshold``, ``failure_detection_recall`` (%), ``false_alarms_per_nominal_episode``,
+    all float64 [P] with P <= max_points + 1, thresholds ascending; the last threshold is above
+    every score (no alarm at all).
+    """
+    scores = [debounced_scores(e.p_fail, k, n) for e in episodes]
+    finite = np.unique(np.concatenate([s[np.isfinite(s)] for s in scores] + [np.zeros(0)]))
+    if finite.size > max_points:
+        finite = finite[np.unique(np.round(np.linspace(0, finite.size - 1, max_points)).astype(np.int64))]
+    thresholds = np.r_[finite, _above(finite[-1]) if finite.size else 0.0]
+    rows = [_detection(episodes, scores, threshold) for threshold in thresholds]
+    return {"threshold": thresholds,
+            **{key: np.array([row[key] for row in rows], np.float64)
+               for key in ("failure_detection_recall", "false_alarms_per_nominal_episode")}}
+
+
+# ----------------------------------------------------------------------------- a monitor's operating point
+
+
+def run_validation_data_config(config, *, batch_size: int | None = None) -> DataConfig:
+    """The validation split a stage-2 run names (``config.data.path`` + ``config.data.val_split``),
+    as one ordered pass with the run's window, delta, cameras and image size."""
+    data = config.data
+    if not data.path:
+        raise ValueError("the run's config.data.path is empty: it names no dataset to calibrate on")
+    return DataConfig(dataset_dir=data.path, split=data.val_split, cameras=tuple(data.cameras),
+                      image_size=data.image_size, window=data.window, context_delta=data.delta,
+                      batch_size=batch_size or config.batch_size, seed=config.seed, shuffle=False, pairs=False,
+                      label_budget=None, augment=False, normalize=False, num_parallel_calls=data.num_parallel_calls)
+
+
+def split_episodes(predict_fn: runner.PredictFn, data_config: DataConfig, *,
+                   progress: bool = False) -> list[metrics.EpisodePredictions]:
+    """The monitor's per-step predictions over every episode of ``data_config``'s split (no frames kept)."""
+    iterator = make_eval_iterator(data_config)
+    lengths = dict(zip(iterator.table.episode_ids, iterator.table.num_steps.tolist()))
+    results = runner.collect_episodes(iterator, predict_fn, episode_lengths=lengths, strip_frames=0,
+                                      progress=progress)
+    return [result.predictions for result in results]
+
+
+def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *,
+                      target_false_alarms_per_episode: float = DEFAULT_TARGET_FALSE_ALARMS,
+                      grid: Sequence[tuple[int, int]] = DEFAULT_GRID, progress: bool = False) -> dict[str, Any]:
+    """``calibrate`` on a monitor's predictions over the validation split ``data_config``; the
+    point's ``provenance`` names the data and split. ``predict_fn`` as in ``runner.collect_episodes``."""
+    if data_config.split == "test":
+        raise ValueError("calibration reads the validation split, never the test split (got split 'test')")
+    episodes = split_episodes(predict_fn, data_config, progress=progress)
+    point = calibrate(episodes, target_false_alarms_per_episode=target_false_alarms_per_episode, grid=grid)
+    point["provenance"] = {"data": data_config.dataset_dir, "split": data_config.split}
+    return point

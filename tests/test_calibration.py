@@ -1,0 +1,331 @@
+"""The k-of-n alarm rule and its calibration (``rmjax.evaluation.calibration``) against plain loops.
+
+Every function is compared with a loop written from its docstring (exact: the loops use the
+same float64 comparisons, so the tolerance is 0), plus properties: k = n = 1 is the plain
+threshold, alarms shrink as the threshold rises, and the split-conformal bound holds on
+synthetic exchangeable nominal episodes (a bounded count of false alarms over many draws).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
+from rmjax import metrics
+from rmjax.data.config import DataConfig
+from rmjax.evaluation import calibration
+
+GRID = calibration.DEFAULT_GRID
+
+
+# ----------------------------------------------------------------------------- plain-loop references
+
+
+def loop_alarms(p_fail, threshold, k, n):
+    """At t: count the steps of p_fail[max(0, t-n+1) : t+1] at or above the threshold; alarm if >= k."""
+    out = []
+    for t in range(len(p_fail)):
+        count = 0
+        for s in range(max(0, t - n + 1), t + 1):
+            if p_fail[s] >= threshold:
+                count += 1
+        out.append(count >= k)
+    return np.array(out, bool)
+
+
+def loop_scores(p_fail, k, n):
+    out = []
+    for t in range(len(p_fail)):
+        window = sorted(p_fail[max(0, t - n + 1): t + 1], reverse=True)
+        out.append(window[k - 1] if len(window) >= k else -math.inf)
+    return np.array(out)
+
+
+def loop_detection(episodes, alarms):
+    """(recall %, mean delay, false alarms per nominal episode) by walking each episode."""
+    detected, delays, failures, rising, nominal = 0, [], 0, 0, 0
+    for e, alarm in zip(episodes, alarms):
+        if e.is_nominal:
+            nominal += 1
+            rising += sum(1 for t in range(len(alarm)) if alarm[t] and (t == 0 or not alarm[t - 1]))
+        onset = next((t for t in range(len(alarm)) if e.label_mask[t] and e.true_fail[t] == 1), None)
+        if onset is None:
+            continue
+        failures += 1
+        hit = next((t for t in range(onset, len(alarm)) if alarm[t]), None)
+        if hit is not None:
+            detected += 1
+            delays.append(hit - onset)
+    recall = 100.0 * detected / failures if failures else math.nan
+    delay = sum(delays) / len(delays) if delays else math.nan
+    return recall, delay, rising / nominal
+
+
+def loop_threshold(episodes, k, n, target):
+    """The lowest threshold, among 'just above a nominal episode's largest score', whose
+    index is at least ceil((m+1)(1-target)) and whose false alarms are within the target."""
+    maxima = sorted(max(loop_scores(e.p_fail, k, n)) for e in episodes if e.is_nominal)
+    m = len(maxima)
+    j = 1
+    while j / (m + 1) < 1 - target - 1e-12:
+        j += 1
+    j = min(j, m)
+    for value in maxima[j - 1:]:
+        threshold = max(float(np.nextafter(value, math.inf)), 0.0)
+        alarms = [loop_alarms(e.p_fail, threshold, k, n) for e in episodes]
+        if loop_detection(episodes, alarms)[2] <= target:
+            return threshold, (m + 1 - j) / (m + 1)
+    raise AssertionError("unreachable: above every nominal score there is no false alarm")
+
+
+def loop_calibrate(episodes, target, grid):
+    best = None
+    for k, n in grid:
+        threshold, bound = loop_threshold(episodes, k, n, target)
+        recall, delay, false_alarms = loop_detection(episodes, [loop_alarms(e.p_fail, threshold, k, n)
+                                                                for e in episodes])
+        key = (-(0 if math.isnan(recall) else recall), math.inf if math.isnan(delay) else delay, false_alarms, n, k)
+        if best is None or key < best[0]:
+            best = (key, {"threshold": threshold, "k": k, "n": n, "conformal_bound": bound})
+    return best[1]
+
+
+# ----------------------------------------------------------------------------- synthetic episodes
+
+
+def episode(p_fail, onset=None, episode_id=""):
+    """A labelled episode; failure from ``onset`` (None: nominal)."""
+    p_fail = np.asarray(p_fail, np.float64)
+    steps = p_fail.size
+    true_fail = np.zeros(steps, np.int64) if onset is None else (np.arange(steps) >= onset).astype(np.int64)
+    return metrics.EpisodePredictions(true_phase=np.zeros(steps, np.int64), pred_phase=np.zeros(steps, np.int64),
+                                      p_fail=p_fail, true_fail=true_fail, p_comp=np.zeros(steps),
+                                      true_comp=np.zeros(steps, np.int64), label_mask=np.ones(steps, bool),
+                                      is_nominal=onset is None, episode_id=episode_id)
+
+
+def noisy_p_fail(rng, steps, level=0.2, spikes=0, rise_at=None, shape=()):
+    """p_fail [*shape, steps] of a smooth-ish monitor: AR(1) noise around ``level``, optional
+    one-step spikes, and a sustained rise to ~0.85 from ``rise_at`` (the last two for shape ())."""
+    steps_noise = rng.normal(scale=0.08, size=(*shape, steps))
+    noise = np.zeros((*shape, steps))
+    for t in range(1, steps):
+        noise[..., t] = 0.6 * noise[..., t - 1] + steps_noise[..., t]
+    p = np.clip(level + noise, 0.0, 1.0)
+    for t in rng.choice(steps, size=spikes, replace=False):
+        p[..., t] = rng.uniform(0.7, 0.95)
+    if rise_at is not None:
+        p[rise_at:] = np.clip(0.85 + rng.normal(scale=0.05, size=steps - rise_at), 0.0, 1.0)
+    return p
+
+
+def validation_set(seed, nominal=20, failures=10, spikes=1):
+    rng = np.random.default_rng(seed)
+    episodes = [episode(noisy_p_fail(rng, int(rng.integers(20, 40)), spikes=spikes), episode_id=f"nom{i}")
+                for i in range(nominal)]
+    for i in range(failures):
+        steps = int(rng.integers(25, 40))
+        onset = int(rng.integers(8, steps - 6))
+        episodes.append(episode(noisy_p_fail(rng, steps, spikes=spikes, rise_at=onset + int(rng.integers(0, 3))),
+                                onset=onset, episode_id=f"fail{i}"))
+    return episodes
+
+
+# ----------------------------------------------------------------------------- the rule
+
+
+@pytest.mark.parametrize("k,n", [(1, 1), (1, 3), (2, 3), (3, 3), (2, 5), (4, 4)])
+def test_alarm_sequence_and_scores_match_plain_loops(k, n):
+    rng = np.random.default_rng(k * 10 + n)
+    for steps in (1, 2, n, 17):
+        p_fail = rng.uniform(size=steps)
+        p_fail[rng.integers(steps)] = 0.5  # a value exactly at the threshold counts as above
+        np.testing.assert_array_equal(calibration.debounced_scores(p_fail, k, n), loop_scores(p_fail, k, n))
+        for threshold in (0.0, 0.3, 0.5, 0.9, 1.0):
+            point = {"threshold": threshold, "k": k, "n": n}
+            expected = loop_alarms(p_fail, threshold, k, n)
+            np.testing.assert_array_equal(calibration.alarm_sequence(p_fail, point), expected)
+            state = calibration.AlarmState(point)
+            np.testing.assert_array_equal([state.update(p) for p in p_fail], expected)
+            state.reset()
+            assert [state.update(p) for p in p_fail[:1]] == list(expected[:1])
+
+
+def test_episode_start_needs_k_steps_and_one_below_keeps_a_k_of_n_alarm():
+    point = {"threshold": 0.5, "k": 2, "n": 3}
+    # Fewer than n steps at the start: the window is the steps so far; step 0 cannot alarm for k = 2.
+    assert calibration.alarm_sequence([0.9, 0.9, 0.1, 0.9, 0.1, 0.1], point).tolist() == [
+        False, True, True, True, False, False]
+    assert calibration.alarm_sequence([0.9], {"threshold": 0.0, "k": 2, "n": 2}).tolist() == [False]
+
+
+def test_k_n_1_is_the_plain_threshold_and_the_metrics_default():
+    rng = np.random.default_rng(0)
+    p_fail = rng.uniform(size=50)
+    for threshold in (0.0, 0.25, 0.5, 1.0):
+        np.testing.assert_array_equal(calibration.alarm_sequence(p_fail, calibration.AlarmRule(threshold)),
+                                      p_fail >= threshold)
+    episodes = validation_set(1, nominal=4, failures=3)
+    alarms = [calibration.alarm_sequence(e.p_fail, {"threshold": 0.6, "k": 1, "n": 1}) for e in episodes]
+    assert metrics.compute_report(episodes, threshold=0.6) == pytest.approx(
+        metrics.compute_report(episodes, alarms=alarms), nan_ok=True)
+
+
+def test_alarms_shrink_as_the_threshold_rises():
+    episodes = validation_set(2, nominal=6, failures=6)
+    thresholds = np.linspace(0.0, 1.0, 41)
+    for k, n in ((1, 1), (2, 3), (3, 4)):
+        previous, recalls, alarmed = None, [], []
+        for threshold in thresholds:
+            alarms = [calibration.alarm_sequence(e.p_fail, {"threshold": threshold, "k": k, "n": n})
+                      for e in episodes]
+            if previous is not None:
+                assert all(np.all(a <= b) for a, b in zip(alarms, previous))  # alarm(t) at a higher threshold implies at a lower
+            previous = alarms
+            detection = metrics.failure_detection(episodes, alarms, warn=False)
+            recalls.append(detection["failure_detection_recall"])
+            alarmed.append(detection["false_alarm_episode_rate"])
+        assert np.all(np.diff(recalls) <= 0) and np.all(np.diff(alarmed) <= 0)
+        assert recalls[0] == 100.0 and recalls[-1] < 100.0
+
+
+def test_bad_rules_raise_naming_the_field():
+    with pytest.raises(ValueError, match="1 <= k <= n"):
+        calibration.AlarmRule(0.5, 3, 2)
+    with pytest.raises(ValueError, match="threshold must be a finite"):
+        calibration.AlarmRule(float("nan"), 1, 1)
+    with pytest.raises(ValueError, match=r"operating point: lacks \['n'\]"):
+        calibration.alarm_sequence([0.1], {"threshold": 0.5, "k": 1})
+    with pytest.raises(ValueError, match="must be integers"):
+        calibration.as_rule({"threshold": 0.5, "k": 1.5, "n": 2})
+    with pytest.raises(ValueError, match=r"p_fail must be 1-D"):
+        calibration.alarm_sequence(np.zeros((2, 2)), calibration.AlarmRule(0.5))
+    with pytest.raises(ValueError, match="finite"):
+        calibration.AlarmState(calibration.AlarmRule(0.5)).update(float("nan"))
+
+
+# ----------------------------------------------------------------------------- conformal bound
+
+
+def test_conformal_index_is_the_finite_sample_quantile():
+    for m in (1, 4, 9, 19, 50):
+        for alpha in (0.05, 0.1, 0.2, 0.5):
+            j = calibration.conformal_index(m, alpha)
+            assert j / (m + 1) >= 1 - alpha - 1e-12 and (j == 1 or (j - 1) / (m + 1) < 1 - alpha - 1e-12)
+    assert calibration.conformal_index(9, 0.1) == 9 and calibration.conformal_index(8, 0.1) == 9  # 9 > m = 8
+    with pytest.raises(ValueError, match="no nominal episode"):
+        calibration.conformal_index(0, 0.1)
+
+
+@pytest.mark.parametrize("k,n", [(1, 1), (2, 3)])
+def test_conformal_bound_holds_on_exchangeable_nominal_episodes(k, n):
+    """Draw 19 calibration + 1 new nominal episode i.i.d., many times: the new one alarms in at
+    most alpha of the draws (up to 3 binomial standard deviations), and not far below
+    alpha - 1/(m+1) (the split-conformal lower edge)."""
+    alpha, m, trials = 0.1, 19, 600
+    rng = np.random.default_rng(7 + k)
+    series = noisy_p_fail(rng, 25, shape=(trials, m + 1))
+    spiked = rng.random((trials, m + 1)) < 0.5   # half the runs have one spike, i.i.d. over runs
+    series[spiked, rng.integers(25, size=spiked.sum())] = rng.uniform(0.7, 0.95, size=spiked.sum())
+    alarms = 0
+    for trial in series:
+        maxima = [calibration.debounced_scores(p, k, n).max() for p in trial[:m]]
+        threshold, bound = calibration.conformal_threshold(maxima, alpha)
+        assert bound == pytest.approx(0.1)
+        alarms += bool(calibration.alarm_sequence(trial[m], {"threshold": threshold, "k": k, "n": n}).any())
+    sigma = math.sqrt(alpha * (1 - alpha) / trials)
+    assert alarms / trials <= alpha + 3 * sigma, alarms
+    assert alarms / trials >= alpha - 1 / (m + 1) - 3 * sigma, alarms
+
+
+def test_conformal_threshold_with_too_few_episodes_goes_above_all_of_them():
+    threshold, bound = calibration.conformal_threshold([0.3, 0.7, 0.5], 0.1)  # j = 4 > m = 3
+    assert threshold == np.nextafter(0.7, 1.0) and bound == 0.25
+    assert calibration.conformal_threshold([-np.inf, -np.inf], 0.5)[0] == 0.0  # episodes shorter than k
+
+
+# ----------------------------------------------------------------------------- calibrate
+
+
+@pytest.mark.parametrize("seed,target", [(3, 0.1), (4, 0.2), (5, 0.05)])
+def test_threshold_for_budget_and_calibrate_match_plain_loops(seed, target):
+    episodes = validation_set(seed, nominal=12, failures=6, spikes=2)
+    for k, n in ((1, 1), (2, 3), (3, 4)):
+        result = calibration.threshold_for_budget(episodes, k, n, target)
+        threshold, bound = loop_threshold(episodes, k, n, target)
+        assert result["threshold"] == threshold and result["conformal_bound"] == pytest.approx(bound, abs=1e-12)
+        recall, delay, false_alarms = loop_detection(
+            episodes, [loop_alarms(e.p_fail, threshold, k, n) for e in episodes])
+        assert result["failure_detection_recall"] == pytest.approx(recall, nan_ok=True)
+        assert result["failure_detection_delay"] == pytest.approx(delay, nan_ok=True)
+        assert result["false_alarms_per_nominal_episode"] == pytest.approx(false_alarms)
+        assert false_alarms <= target
+    point = calibration.calibrate(episodes, target_false_alarms_per_episode=target)
+    expected = loop_calibrate(episodes, target, GRID)
+    assert {key: point[key] for key in expected} == pytest.approx(expected, abs=1e-12)
+    assert point["chosen_on"] == "validation" and point["target_false_alarms_per_episode"] == target
+    assert point["meets_target"] == (point["conformal_bound"] <= target)
+    assert point["conformal_bound_over_grid"] == pytest.approx(min(1.0, len(GRID) * point["conformal_bound"]))
+    assert len(point["candidates"]) == len(GRID)
+    json.dumps(point, allow_nan=False)  # NaN metrics are null
+
+
+def test_debounce_wins_when_nominal_runs_have_one_step_spikes():
+    """Isolated spikes on good runs force the plain threshold above the failures' level; a
+    2-of-n rule ignores them and detects every sustained failure."""
+    episodes = validation_set(6, nominal=20, failures=10, spikes=2)
+    point = calibration.calibrate(episodes, target_false_alarms_per_episode=0.1)
+    plain = calibration.threshold_for_budget(episodes, 1, 1, 0.1)
+    assert plain["failure_detection_recall"] < 100.0
+    assert point["k"] >= 2 and point["validation"]["failure_detection_recall"] == 100.0
+    assert point["validation"]["false_alarms_per_nominal_episode"] <= 0.1
+
+
+def test_calibrate_needs_nominal_episodes_and_flags_an_unreachable_target():
+    failures_only = [episode([0.1, 0.9, 0.9], onset=1)]
+    with pytest.raises(ValueError, match="no nominal episode"):
+        calibration.calibrate(failures_only)
+    few = [episode([0.1, 0.2, 0.3]), episode([0.2, 0.6, 0.2]), episode([0.1, 0.9, 0.95], onset=1)]
+    point = calibration.calibrate(few, target_false_alarms_per_episode=0.1, grid=[(1, 1)])
+    assert not point["meets_target"] and point["conformal_bound"] == pytest.approx(1 / 3)
+    assert point["threshold"] == np.nextafter(0.6, 1.0)
+    assert point["validation"]["failure_detection_recall"] == 100.0
+
+
+def test_detection_curve_matches_the_metrics_at_each_threshold():
+    episodes = validation_set(8, nominal=6, failures=4)
+    curve = calibration.detection_curve(episodes, 2, 3, max_points=30)
+    assert curve["threshold"].size <= 31 and np.all(np.diff(curve["threshold"]) > 0)
+    for index in (0, 7, curve["threshold"].size - 1):
+        threshold = curve["threshold"][index]
+        recall, _, false_alarms = loop_detection(episodes, [loop_alarms(e.p_fail, threshold, 2, 3)
+                                                            for e in episodes])
+        assert curve["failure_detection_recall"][index] == pytest.approx(recall)
+        assert curve["false_alarms_per_nominal_episode"][index] == pytest.approx(false_alarms)
+    assert curve["failure_detection_recall"][-1] == 0.0 and curve["false_alarms_per_nominal_episode"][-1] == 0.0
+
+
+def test_calibrate_monitor_runs_a_predictor_over_the_validation_split(tmp_path):
+    generated = make_synthetic_episodes(6, T=(10, 14), image_size=16, seed=2, id_prefix="val")
+    path = write_synthetic_dataset(tmp_path, splits={"validation": generated}, image_size=16)
+    config = DataConfig(dataset_dir=path, split="validation", cameras=("front", "wrist"), image_size=16, window=3,
+                        context_delta=1, batch_size=4, shuffle=False, pairs=False)
+
+    def labels_as_p_fail(batch):  # a monitor whose p_fail is 0.9 exactly on the failure steps
+        p_fail = 0.05 + 0.85 * batch["failure"].astype(np.float32)
+        return {"phase_probs": np.ones(batch["phase"].shape + (4,), np.float32) / 4, "p_fail": p_fail,
+                "p_comp": np.zeros_like(p_fail)}
+
+    point = calibration.calibrate_monitor(labels_as_p_fail, config, grid=[(1, 1), (2, 2)])
+    assert point["num_failure_episodes"] == sum(e.failure_type != "none" for e in generated) > 0
+    assert point["validation"]["failure_detection_recall"] == 100.0
+    assert point["validation"]["failure_detection_delay"] == 0.0 and (point["k"], point["n"]) == (1, 1)
+    assert point["validation"]["false_alarms_per_nominal_episode"] == 0.0
+    assert point["provenance"] == {"data": path, "split": "validation"}
+    with pytest.raises(ValueError, match="never the test split"):
+        calibration.calibrate_monitor(labels_as_p_fail, dataclasses.replace(config, split="test"))
