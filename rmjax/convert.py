@@ -43,6 +43,7 @@ from safetensors.numpy import save_file
 from tqdm import tqdm
 
 from rmjax import sharding as rm_sharding
+from rmjax import tree as param_tree
 from rmjax.lora import LORA_KEYS
 from rmjax.models.qwen3_vl import Qwen3VLConfig, checkpoint_keys, init_variables
 from rmjax.models.tokenizer import TOKENIZER_FILES
@@ -125,35 +126,18 @@ def _mismatch_report(
     source: str,
     key_of: Mapping[str, str] | None = None,
 ) -> str | None:
-    """One message listing every missing, unexpected and mis-shaped entry (None if none).
-
-    ``expected``/``got`` map rmjax paths to rmjax-layout shapes; each is named with its HF key
-    (``key_of`` or the key table) so a reader can find it in the checkpoint.
-    ``unexpected_extra`` are HF keys the table does not know.
+    """``rmjax.tree.mismatch_report`` with every rmjax path named by its HF key too (``key_of``
+    or the key table), so a reader can find it in the checkpoint. ``expected``/``got`` map
+    rmjax paths to rmjax-layout shapes; ``unexpected_extra`` are HF keys the table does not know.
     """
     key_of = key_of or {}
-    missing = sorted(set(expected) - set(got))
-    unexpected = sorted(unexpected_extra) + sorted(set(got) - set(expected))
-    misshaped = sorted(p for p in set(expected) & set(got) if tuple(expected[p]) != tuple(got[p]))
-    if not (missing or unexpected or misshaped):
-        return None
 
     def name(path: str) -> str:
         mapped = checkpoint_keys.path_to_hf_key(path)
         hf_key = key_of.get(path, mapped[0] if mapped else None)
         return f"{hf_key} (rmjax {path})" if hf_key else path
 
-    lines = [
-        f"{source}: {len(missing)} missing, {len(unexpected)} unexpected, "
-        f"{len(misshaped)} mis-shaped keys:"
-    ]
-    lines += [f"  missing     {name(p)} expected shape {tuple(expected[p])}" for p in missing]
-    lines += [f"  unexpected  {name(p)}" for p in unexpected]
-    lines += [
-        f"  mis-shaped  {name(p)}: expected {tuple(expected[p])}, got {tuple(got[p])}"
-        for p in misshaped
-    ]
-    return "\n".join(lines)
+    return param_tree.mismatch_report(expected, got, source=source, unexpected_extra=unexpected_extra, name=name)
 
 
 def _rmjax_shape(hf_shape: tuple[int, ...], layout: str) -> tuple[int, ...]:

@@ -1,7 +1,7 @@
 """Checkpoints and metrics logs that survive kill -9, SIGTERM and a damaged latest step.
 
-The interrupted runs are ``tests/_toy_train.py`` subprocesses; the uninterrupted reference
-runs in-process through the same ``train`` function. Tolerance of the resume test: exact
+The interrupted runs are ``tests/toy_run.py`` subprocesses (the toy model in the real loop,
+``rmjax.train.loop``); the uninterrupted reference runs in-process through the same ``train``. Tolerance of the resume test: exact
 (bit-equal losses on CPU: same code, same XLA, batches a pure function of the step).
 """
 
@@ -22,11 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import _toy_train as toy
+import toy_run as toy
 from rmjax import sharding
-from rmjax.train import checkpoint, metrics_writer, state
+from rmjax.train import checkpoint, metrics_writer
 
-TOY_SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_toy_train.py")
+TOY_SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "toy_run.py")
 COMPARED = ("loss", "mse", "l1", "grad_norm", "learning_rate", "eval_loss")
 
 
@@ -45,7 +45,7 @@ def _logged_steps(workdir) -> list[int]:
     return [r["step"] for r in metrics_writer.read_metrics(path)] if os.path.exists(path) else []
 
 
-def _wait_for(predicate, process, what: str, timeout_s: float = 90.0):
+def _wait_for(predicate, process, what: str, timeout_s: float = 240.0):
     deadline = time.monotonic() + timeout_s
     while not predicate():
         if process.poll() is not None:
@@ -76,7 +76,7 @@ def test_kill_9_then_resume_reproduces_uninterrupted_run(tmp_path):
     reference_dir, killed_dir = tmp_path / "reference", tmp_path / "killed"
     killed_dir.mkdir()
 
-    process = _start_toy(killed_dir, total_steps=total_steps, save_every=save_every, step_sleep_s=0.3)
+    process = _start_toy(killed_dir, total_steps=total_steps, checkpoint_every=save_every, step_sleep_s=0.3)
     checkpoint_4 = killed_dir / "checkpoints" / "4"
     _wait_for(lambda: checkpoint_4.exists() and max(_logged_steps(killed_dir), default=0) >= 6,
               process, "checkpoint 4 and step 6")
@@ -85,13 +85,13 @@ def test_kill_9_then_resume_reproduces_uninterrupted_run(tmp_path):
     killed_at = max(_logged_steps(killed_dir))
     assert killed_at < total_steps and process.returncode == -signal.SIGKILL
 
-    resumed = _start_toy(killed_dir, total_steps=total_steps, save_every=save_every)
+    resumed = _start_toy(killed_dir, total_steps=total_steps, checkpoint_every=save_every)
     assert _finish(resumed, killed_dir) == 0
     stderr = (killed_dir / "stderr.txt").read_text()
     assert "resumed from step" in stderr
 
     config = toy.get_config()
-    config.total_steps, config.save_every = total_steps, save_every
+    config.total_steps, config.checkpoint_every = total_steps, save_every
     toy.train(config, str(reference_dir))
 
     reference, resumed_records = _records_by_step(reference_dir), _records_by_step(killed_dir)
@@ -103,7 +103,7 @@ def test_kill_9_then_resume_reproduces_uninterrupted_run(tmp_path):
 
 
 def test_sigterm_saves_current_step_and_exits_cleanly(tmp_path):
-    process = _start_toy(tmp_path, total_steps=1000, save_every=100, step_sleep_s=0.2)
+    process = _start_toy(tmp_path, total_steps=1000, checkpoint_every=100, step_sleep_s=0.2)
     _wait_for(lambda: max(_logged_steps(tmp_path), default=0) >= 3, process, "step 3")
     process.send_signal(signal.SIGTERM)
     assert _finish(process, tmp_path) == 0
@@ -122,12 +122,12 @@ def _trained_workdir(tmp_path_factory):
     """One toy run with synchronous checkpoints at steps 4 and 8, and its restore target."""
     workdir = tmp_path_factory.mktemp("trained")
     config = toy.get_config()
-    config.total_steps, config.save_every, config.keep, config.async_save = 8, 4, 3, False
+    config.total_steps, config.checkpoint_every, config.keep_checkpoints, config.async_save = 8, 4, 3, False
     toy.train(config, str(workdir))
     mesh = toy.make_mesh(config)
     with jax.set_mesh(mesh), nn.logical_axis_rules(sharding.rules_from_config(None)):
-        run = toy.setup(config, mesh)
-    return workdir, state.abstract_train_state(run.abstract_params, run.optimizer.tx, run.shardings)
+        run = toy.build(config, mesh).run
+    return workdir, run.abstract_state()
 
 
 @pytest.fixture()
@@ -176,9 +176,32 @@ def test_config_change_is_an_error_not_a_fallback(toy_checkpoints):
     kernel = wider.params["hidden"]["kernel"]
     wider.params["hidden"]["kernel"] = jax.ShapeDtypeStruct((32, 64), kernel.dtype, sharding=kernel.sharding)
     ckpt = checkpoint.Checkpointer(str(workdir), save_every=4, keep=3, handle_sigterm=False)
-    with pytest.raises(ValueError, match=r"params/hidden/kernel: checkpoint \(32, 32\) vs this config \(32, 64\)"):
+    with pytest.raises(ValueError, match=r"(?s)does not fit the model/optimizer of this config.*"
+                                         r"mis-shaped  params/hidden/kernel: expected \(32, 64\), got \(32, 32\)"):
         ckpt.restore_latest(wider)
     assert sorted(os.listdir(workdir / "checkpoints")) == ["4", "8"]  # nothing moved aside
+    ckpt.close()
+
+
+def test_restore_params_reads_one_step_and_names_mismatches(toy_checkpoints):
+    """``restore_params``: the params of ``checkpoints/<step>`` only; another step or tree is named."""
+    workdir, target = toy_checkpoints
+    ckpt = checkpoint.Checkpointer(str(workdir), save_every=4, keep=3, handle_sigterm=False)
+    restored_state, _ = ckpt.restore_latest(target)
+    params = ckpt.restore_params(8, target.params)
+    jax.tree.map(np.testing.assert_array_equal, jax.device_get(params), jax.device_get(restored_state.params))
+    assert not np.array_equal(np.asarray(ckpt.restore_params(4, target.params)["head"]["kernel"]),
+                              np.asarray(params["head"]["kernel"]))
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint at step 5; saved steps: \[4, 8\]"):
+        ckpt.restore_params(5, target.params)
+    wider = jax.tree.map(lambda leaf: leaf, target.params)
+    wider["head"]["kernel"] = jax.ShapeDtypeStruct((32, 9), np.float32)
+    with pytest.raises(ValueError, match=r"(?s)8: the saved params do not match the model.*"
+                                         r"mis-shaped  head/kernel: expected float32\(32, 9\), got float32\(32, 8\)"):
+        ckpt.restore_params(8, wider)
+    assert checkpoint.parse_step_dir(str(workdir / "checkpoints" / "8")) == (str(workdir), "checkpoints", 8)
+    assert checkpoint.parse_step_dir(str(workdir / "best" / "3")) == (str(workdir), "best", 3)
+    assert checkpoint.parse_step_dir(str(workdir)) is None
     ckpt.close()
 
 

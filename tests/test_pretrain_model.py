@@ -17,6 +17,7 @@ from rmjax import sharding
 from rmjax.losses import pretrain as pretrain_losses
 from rmjax.models import pretrain
 from rmjax.models.qwen3_vl import preprocess
+from rmjax.tree import merge_params
 
 B = 2
 
@@ -248,15 +249,16 @@ def test_qwen3vl_4b_config_builds_and_shards():
     assert loss_shape[0].shape == ()
 
 
-def test_with_pretrained_vision_replaces_base_weights_and_keeps_lora(setup):
+def test_merge_params_replaces_base_weights_and_keeps_lora(setup):
     """Init from a converted checkpoint: base tower leaves replaced, LoRA and heads kept."""
     _, _, _, _, params = setup
     loaded = jax.tree.map(lambda x: x + 1.0, pretrain.strip_lora(params["visual"]))
-    merged = pretrain.with_pretrained_vision(params, loaded)
+    merged = {**params, "visual": merge_params(params["visual"], loaded, where="converted -> visual")}
     qkv = merged["visual"]["blocks_0"]["attn"]["qkv"]
     np.testing.assert_array_equal(qkv["kernel"], loaded["blocks_0"]["attn"]["qkv"]["kernel"])
     np.testing.assert_array_equal(qkv["lora_b"], params["visual"]["blocks_0"]["attn"]["qkv"]["lora_b"])
     assert merged["predictor"] is params["predictor"]
     broken = dict(loaded, patch_embed={"kernel": loaded["patch_embed"]["kernel"][:1]})
-    with pytest.raises(ValueError, match="missing patch_embed/bias.*patch_embed/kernel: expected"):
-        pretrain.with_pretrained_vision(params, broken)
+    with pytest.raises(ValueError, match=r"(?s)converted -> visual: .*1 missing, 0 unexpected, 1 mis-shaped.*"
+                                         r"missing     patch_embed/bias.*mis-shaped  patch_embed/kernel: expected"):
+        merge_params(params["visual"], broken, where="converted -> visual")

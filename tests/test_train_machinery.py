@@ -1,6 +1,6 @@
 """rmjax.train: sharded train step, frozen parameters, optimizer, config args, distributed.
 
-Driven through the same calls as the launch scripts (``tests/_toy_train.py``'s ``setup``).
+Driven through the same set-up as the launch scripts (``rmjax.train.setup`` via ``tests/toy_run.py``).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 import optax
 import pytest
 
-import _toy_train as toy
+import toy_run as toy
 from configs import common
 from rmjax import sharding
 from rmjax.train import distributed, optim, state, step
@@ -23,11 +23,10 @@ def _run_steps(config, num_steps: int):
     """(losses, final params as numpy, setup) after ``num_steps`` train steps from init."""
     mesh = toy.make_mesh(config)
     with jax.set_mesh(mesh), nn.logical_axis_rules(sharding.rules_from_config(config.sharding_rules)):
-        run = toy.setup(config, mesh)
-        train_state = state.init_train_state(run.init_params, run.optimizer.tx, run.rng, run.shardings)
-        train_step = step.make_train_step(
-            toy.make_loss_fn(run.model, train=True), run.optimizer, run.shardings, run.batch_sharding
-        )
+        built = toy.build(config, mesh)
+        run = built.run
+        train_state = state.init_train_state(built.init_params, run.optimizer.tx, built.rng, run.shardings)
+        train_step = run.train_step(toy.make_loss_fn(built.model, train=True))
         losses, all_metrics = [], []
         for index in range(num_steps):
             batch = step.shard_batch(toy.toy_batch(index, config.batch_size), run.batch_sharding)
@@ -70,17 +69,18 @@ def test_frozen_params_and_grad_norm():
     config.dropout = 0.0  # deterministic loss, so the step's gradient can be recomputed
     mesh = toy.make_mesh(config)
     with jax.set_mesh(mesh), nn.logical_axis_rules(sharding.rules_from_config(None)):
-        run = toy.setup(config, mesh)
-        train_state = state.init_train_state(run.init_params, run.optimizer.tx, run.rng, run.shardings)
+        built = toy.build(config, mesh)
+        run = built.run
+        train_state = state.init_train_state(built.init_params, run.optimizer.tx, built.rng, run.shardings)
         initial_params = jax.device_get(train_state.params)
-        loss_fn = toy.make_loss_fn(run.model, train=True)
+        loss_fn = toy.make_loss_fn(built.model, train=True)
         batch = step.shard_batch(toy.toy_batch(0, config.batch_size), run.batch_sharding)
         _, step_rng = jax.random.split(train_state.rng)  # the key the train step will use
         grads = jax.device_get(
             jax.jit(lambda params: step.value_and_trainable_grad(
                 loss_fn, params, run.optimizer.trainable_mask, batch, step_rng)[1])(train_state.params)
         )
-        train_step = step.make_train_step(loss_fn, run.optimizer, run.shardings, run.batch_sharding)
+        train_step = run.train_step(loss_fn)
         train_state, first_metrics = train_step(train_state, batch)
         for index in range(1, 4):
             batch = step.shard_batch(toy.toy_batch(index, config.batch_size), run.batch_sharding)
@@ -219,13 +219,14 @@ def test_state_from_given_params_and_eval_step():
     config = toy.get_config()
     mesh = toy.make_mesh(config)
     with jax.set_mesh(mesh), nn.logical_axis_rules(sharding.rules_from_config(None)):
-        run = toy.setup(config, mesh)
-        params = jax.device_get(nn.meta.unbox(run.init_params(jax.random.PRNGKey(7))))
-        train_state = state.train_state_from_params(params, run.optimizer.tx, run.rng, run.shardings)
-        eval_step = step.make_eval_step(toy.make_loss_fn(run.model, train=False), run.shardings, run.batch_sharding)
+        built = toy.build(config, mesh)
+        run = built.run
+        params = jax.device_get(nn.meta.unbox(built.init_params(jax.random.PRNGKey(7))))
+        train_state = state.train_state_from_params(params, run.optimizer.tx, built.rng, run.shardings)
+        eval_step = run.eval_step(toy.make_loss_fn(built.model, train=False))
         batch = toy.toy_batch(0, config.batch_size, held_out=True)
-        metrics = jax.device_get(eval_step(train_state.params, step.shard_batch(batch, run.batch_sharding), run.rng))
-        expected_loss, expected_terms = toy.make_loss_fn(run.model, train=False)(params, batch, run.rng)
+        metrics = jax.device_get(eval_step(train_state.params, step.shard_batch(batch, run.batch_sharding), built.rng))
+        expected_loss, expected_terms = toy.make_loss_fn(built.model, train=False)(params, batch, built.rng)
     assert int(train_state.step) == 0
     for leaf, given in zip(jax.tree.leaves(train_state.params), jax.tree.leaves(params)):
         np.testing.assert_array_equal(np.asarray(leaf), given)

@@ -16,6 +16,7 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from rmjax.config_dataclass import check_fields
 from rmjax.data import schema
 
 
@@ -147,11 +148,21 @@ class DataConfig:
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "DataConfig":
-        """From a plain dict (e.g. ``ConfigDict.to_dict()``); lists become tuples."""
-        values = dict(values)
+        """From a plain dict or a ConfigDict section (``config.data``) using the field names;
+        lists become tuples, a ``spec`` mapping a ``DatasetSpec``. An unknown key is a
+        ValueError naming the closest fields."""
+        values = values.to_dict() if hasattr(values, "to_dict") else dict(values)
+        check_fields(cls, values)
         if isinstance(values.get("spec"), Mapping):
+            check_fields(DatasetSpec, values["spec"])
             values["spec"] = DatasetSpec(**values["spec"])
         for key in ("cameras", "image_size"):
             if isinstance(values.get(key), list):
                 values[key] = tuple(values[key])
         return cls(**values)
+
+    def held_out(self, split: str, **changes) -> "DataConfig":
+        """This pipeline on ``split`` for evaluation: same window, delta, cameras and image size;
+        one ordered pass, no pairs, no augmentation, no label budget (``changes`` on top)."""
+        return dataclasses.replace(self, **{"split": split, "shuffle": False, "pairs": False, "augment": False,
+                                            "label_budget": None, **changes})

@@ -28,8 +28,7 @@ TIMELINES_DIR = "timelines"
 def eval_data_config(base: DataConfig, *, dataset_dir: str, split: str, batch_size: int | None = None) -> DataConfig:
     """The training run's data config pointed at the held-out split: same window, delta,
     cameras and image size; one ordered pass, no pairs, no augmentation, no label budget."""
-    return dataclasses.replace(base, dataset_dir=dataset_dir, split=split, shuffle=False, pairs=False, augment=False,
-                               label_budget=None, batch_size=batch_size or base.batch_size)
+    return base.held_out(split, dataset_dir=dataset_dir, batch_size=batch_size or base.batch_size)
 
 
 @dataclasses.dataclass

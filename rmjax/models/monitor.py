@@ -45,15 +45,13 @@ Public API::
   make_predict_fn(model, encoder, rules) -> predict(params, host_batch)
   monitor_from_config(config, branch_document=None) -> (MonitorModel, PromptEncoder)
   method_name(config) -> "robomonitor" | "qwen_temporal" | "qwen_pointwise"
-  load_monitor(workdir, step=None) -> LoadedMonitor (best-by-validation or checkpoints/<step>
-      params + predict_fn)
+
+Loading a trained run (config, best-by-validation params, predict_fn): ``rmjax.runs.load_monitor``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 from collections.abc import Mapping
 from typing import Any
 
@@ -66,7 +64,7 @@ from rmjax import sharding
 from rmjax.config_dataclass import DictConfig
 from rmjax.data import schema
 from rmjax.data.validation import image_hw
-from rmjax.lora import LORA_KEYS, Dense, init_lora, merge_lora, strip_lora
+from rmjax.lora import Dense, init_lora, merge_lora
 from rmjax.losses.monitor import MonitorLossWeights, monitor_objective
 from rmjax.models.pretrain import ContextEncoder, PretrainConfig, qwen_config_from
 from rmjax.models.prompt import PromptEncoder, PromptLayout, layout_for, make_tokenizer
@@ -74,6 +72,7 @@ from rmjax.models.qwen3_vl.config import Qwen3VLConfig, Qwen3VLVisionConfig
 from rmjax.models.qwen3_vl.model import Qwen3VL
 from rmjax.models.qwen3_vl.preprocess import images_to_patches
 from rmjax.models.qwen3_vl.vision import Qwen3VisionModel
+from rmjax.tree import merge_params
 
 # Keys of the device batch the model reads (see the module docstring).
 MODEL_INPUT_KEYS = ("frames", "input_ids", "attention_mask", "position_ids")
@@ -374,50 +373,23 @@ def init_monitor_params(model: MonitorModel, rng: jax.Array, batch: Mapping[str,
     return params
 
 
-def _replace_leaves(target, source, where: str):
-    """``source``'s arrays in ``target``'s structure (boxes kept); shapes must match exactly."""
-    source_flat = dict(jax.tree_util.tree_flatten_with_path(source)[0])
-    is_box = lambda x: isinstance(x, nn.Partitioned)  # noqa: E731
-
-    def swap(path, leaf):
-        name = sharding.path_str(path)
-        if path not in source_flat:
-            raise ValueError(f"{where}: no value for {name}")
-        value = source_flat[path]
-        old = leaf.value if is_box(leaf) else leaf
-        if tuple(old.shape) != tuple(value.shape):
-            raise ValueError(f"{where}: {name} has shape {tuple(value.shape)}, the monitor expects {tuple(old.shape)}")
-        value = jnp.asarray(value, old.dtype)
-        return leaf.replace_boxed(value) if is_box(leaf) else value
-
-    stripped = jax.tree.map(lambda x: x.value if is_box(x) else x, target, is_leaf=is_box)
-    extra = set(dict(jax.tree_util.tree_flatten_with_path(source)[0])) - \
-        set(dict(jax.tree_util.tree_flatten_with_path(stripped)[0]))
-    if extra:
-        raise ValueError(f"{where}: unexpected params {sorted(sharding.path_str(p) for p in extra)[:5]}")
-    return jax.tree_util.tree_map_with_path(swap, target, is_leaf=is_box)
-
-
 def load_vlm_into(params, vlm_params):
     """Puts converted Qwen3-VL params (``rmjax.convert``; ``lm_head`` dropped) under ``vlm``,
     keeping the stage-2 LoRA leaves. Call before adding LoRA or after: LoRA leaves stay."""
     params = dict(params)
     vlm = {key: value for key, value in vlm_params.items() if key != "lm_head"}
-    params["vlm"] = _merge_base(params["vlm"], vlm, "converted Qwen3-VL -> vlm")
+    params["vlm"] = merge_params(params["vlm"], vlm, where="converted Qwen3-VL -> vlm")
     return params
 
 
-def _merge_base(target, source, where):
-    """``target`` with every non-LoRA leaf taken from ``source`` (LoRA leaves of target kept)."""
-    replaced = _replace_leaves(strip_lora(target), source, where)
-
-    def graft(target_node, replaced_node):
-        if not isinstance(target_node, Mapping):
-            return replaced_node
-        return {key: graft(child, replaced_node[key]) if key not in LORA_KEYS else child
-                for key, child in target_node.items()}
-
-    return graft(target, replaced)
+def load_vision_tower_into(params, visual):
+    """The VLM's vision tower (``vlm/visual``) from plain Qwen3-VL ``visual`` params (e.g.
+    ``rmjax.models.pretrain.load_vision_tower``: the generic pre-training), stage-2 LoRA kept;
+    no frozen branch."""
+    params = dict(params)
+    params["vlm"] = dict(params["vlm"])
+    params["vlm"]["visual"] = merge_params(params["vlm"]["visual"], visual, where="stage-1 E_theta -> vlm/visual")
+    return params
 
 
 def load_pretrained_into(params, branch):
@@ -427,14 +399,11 @@ def load_pretrained_into(params, branch):
     (``vlm/visual``, its stage-2 LoRA leaves kept) and the frozen copy ``branch_visual``;
     the exported C_phi becomes ``context_encoder``.
     """
-    lora = branch.qwen_config.lora
-    visual = merge_lora(branch.params["visual"], lora) if lora is not None else branch.params["visual"]
-    params = dict(params)
-    params["vlm"] = dict(params["vlm"])
-    params["vlm"]["visual"] = _merge_base(params["vlm"]["visual"], visual, "stage-1 E_theta -> vlm/visual")
-    params["branch_visual"] = _replace_leaves(params["branch_visual"], visual, "stage-1 E_theta -> branch_visual")
-    params["context_encoder"] = _replace_leaves(params["context_encoder"], branch.params["context_encoder"],
-                                                "stage-1 C_phi -> context_encoder")
+    visual = branch.vision_tower()
+    params = load_vision_tower_into(params, visual)
+    params["branch_visual"] = merge_params(params["branch_visual"], visual, where="stage-1 E_theta -> branch_visual")
+    params["context_encoder"] = merge_params(params["context_encoder"], branch.params["context_encoder"],
+                                             where="stage-1 C_phi -> context_encoder")
     return params
 
 
@@ -513,13 +482,11 @@ def make_predict_fn(model: MonitorModel, encoder, rules=None):
 
 
 # --------------------------------------------------------------------------------------------
-# Building from a configs/sft.py config, and loading a trained run for evaluation
+# Building from a configs/monitor.py config (a trained run: rmjax.runs.load_monitor)
 # --------------------------------------------------------------------------------------------
 
-CONFIG_FILE = "config.json"            # the run's ConfigDict (launch.sft writes it)
-BRANCH_DOCUMENT_FILE = "stage1_branch.json"   # copy of the stage-1 export's config.json
-BEST_DIR = "best"                      # WORKDIR/best/<step>: best-by-validation params (rmjax.train.checkpoint)
-CHECKPOINTS_DIR = "checkpoints"        # WORKDIR/checkpoints/<step>: TrainState checkpoints
+# Stage-1 objectives named by a method's ablation suffix (rmjax.models.pretrain.OBJECTIVES).
+_ABLATION_SUFFIX = {"future": "_nofuture", "inv": "_noinv", "mask": "_nomask"}
 
 
 def method_name(config) -> str:
@@ -567,107 +534,3 @@ def example_batch(model: MonitorModel, frame_hw: tuple[int, int], batch_size: in
         "attention_mask": np.ones((batch_size, layout.length), np.int32),
         "position_ids": np.zeros((batch_size, 3, layout.length), np.int32),
     }
-
-
-@dataclasses.dataclass
-class LoadedMonitor:
-    """A trained monitor (``load_monitor``); ``predict_fn(host_batch)`` uses its params.
-
-    Attributes: model, encoder (``PromptEncoder``), params, step (of the restored checkpoint),
-    config (the run's ConfigDict), method (``robomonitor`` / ``qwen_temporal`` / ``qwen_pointwise``),
-    branch_document (the stage-1 export's config.json, RoboMonitor only).
-    """
-
-    model: MonitorModel
-    encoder: PromptEncoder
-    params: Any
-    step: int
-    config: Any
-    method: str
-    branch_document: dict | None = None
-
-    def __post_init__(self):
-        self._predict = make_predict_fn(self.model, self.encoder, self.config.sharding.rules)
-
-    def predict_fn(self, host_batch) -> dict[str, np.ndarray]:
-        """``rmjax.data`` eval batch -> ``phase_probs [B, H, K]``, ``p_fail``, ``p_comp [B, H]``."""
-        return self._predict(self.params, host_batch)
-
-
-def _restore_best(workdir: str, config, target) -> tuple[int, Any]:
-    """``(step, params)`` of ``WORKDIR/best`` restored into ``target``."""
-    from rmjax.train import checkpoint
-
-    ckpt = checkpoint.Checkpointer(workdir, save_every=1, best_metric=config.best_metric, handle_sigterm=False)
-    try:
-        restored = ckpt.restore_best(target)
-    finally:
-        ckpt.close()
-    if restored is None:
-        raise FileNotFoundError(f"{workdir}/{BEST_DIR} holds no checkpoint (did the run reach an evaluation?)")
-    return int(restored[0]), restored[1]
-
-
-def _shapes_and_dtypes(tree) -> dict[str, tuple]:
-    """``{param path: (shape, dtype name)}`` of a tree of arrays or ShapeDtypeStructs."""
-    return {sharding.path_str(path): (tuple(leaf.shape), str(leaf.dtype))
-            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
-
-
-def _restore_step_params(workdir: str, step: int, target):
-    """The params of the TrainState saved at ``WORKDIR/checkpoints/<step>``, checked against ``target``."""
-    import orbax.checkpoint as ocp
-
-    from rmjax.train.checkpoint import STATE_ITEM
-
-    item = os.path.join(workdir, CHECKPOINTS_DIR, str(step), STATE_ITEM)
-    if not os.path.isdir(item):
-        directory = os.path.join(workdir, CHECKPOINTS_DIR)
-        steps = sorted(int(n) for n in os.listdir(directory) if n.isdigit()) if os.path.isdir(directory) else []
-        raise FileNotFoundError(f"{item} not found: {workdir} has checkpoints at steps {steps}")
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    with ocp.StandardCheckpointer() as checkpointer:
-        saved = checkpointer.metadata(item).item_metadata.tree
-        if "params" not in saved:
-            raise ValueError(f"{item} holds no params (keys {sorted(saved)}): not a TrainState checkpoint")
-        abstract_state = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), saved)
-        params = checkpointer.restore(item, abstract_state)["params"]
-    saved_signature, expected = _shapes_and_dtypes(params), _shapes_and_dtypes(target)
-    if saved_signature != expected:
-        differences = [f"{path}: saved {saved_signature.get(path, 'absent')} vs model {expected.get(path, 'absent')}"
-                       for path in sorted(set(saved_signature) | set(expected))
-                       if saved_signature.get(path) != expected.get(path)]
-        raise ValueError(f"{item}: the saved params do not match the model of {workdir}/{CONFIG_FILE}: "
-                         + "; ".join(differences[:5]))
-    return params
-
-
-def load_monitor(workdir: str, step: int | None = None) -> LoadedMonitor:
-    """Loads a ``launch.sft`` run onto the first device: its config, the model, and the params of
-    ``WORKDIR/best`` (``step`` None: best by validation) or of ``WORKDIR/checkpoints/<step>``
-    (the params of that TrainState)."""
-    import ml_collections
-
-    from rmjax.train.state import unboxed
-
-    workdir = os.path.abspath(workdir)
-    config_path = os.path.join(workdir, CONFIG_FILE)
-    if not os.path.exists(config_path):
-        raise FileNotFoundError(f"{config_path} not found: {workdir} is not a launch.sft workdir")
-    with open(config_path) as f:
-        config = ml_collections.ConfigDict(json.load(f))
-    branch_document = None
-    branch_path = os.path.join(workdir, BRANCH_DOCUMENT_FILE)
-    if os.path.exists(branch_path):
-        with open(branch_path) as f:
-            branch_document = json.load(f)
-    model, encoder = monitor_from_config(config, branch_document)
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    example = example_batch(model, image_hw(config.data.image_size))
-    abstract = jax.eval_shape(lambda rng: unboxed(init_monitor_params(model, rng, example)), jax.random.PRNGKey(0))
-    target = jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device), abstract)
-    if step is None:
-        step, params = _restore_best(workdir, config, target)
-    else:
-        params = _restore_step_params(workdir, int(step), target)
-    return LoadedMonitor(model, encoder, params, int(step), config, method_name(config), branch_document)

@@ -50,6 +50,7 @@ from rmjax import sharding
 from rmjax.config_dataclass import DictConfig
 from rmjax.lora import LoRAConfig, init_lora, strip_lora
 from rmjax.losses import pretrain as pretrain_losses
+from rmjax.models.blocks import Transformer, dense, tokens_constraint
 from rmjax.models.qwen3_vl.config import Qwen3VLConfig
 from rmjax.models.qwen3_vl.preprocess import images_to_patches
 from rmjax.models.qwen3_vl.vision import Qwen3VisionModel
@@ -57,9 +58,7 @@ from rmjax.models.qwen3_vl.vision import Qwen3VisionModel
 # Batch keys of one pre-training example (see the module docstring).
 BATCH_KEYS = ("context_images", "future_images", "state", "actions", "action_mask", "tau")
 
-_dense_init = nn.initializers.xavier_uniform()
 _embed_init = nn.initializers.normal(stddev=0.02)
-_zeros = nn.initializers.zeros_init()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,99 +123,6 @@ class PretrainConfig(DictConfig):
 
 
 
-# --------------------------------------------------------------------------------------------
-# Building blocks
-# --------------------------------------------------------------------------------------------
-
-
-def _dense(features: int, axes: tuple[str | None, str | None], name: str, dtype) -> nn.Dense:
-    """A Dense whose kernel carries logical ``axes`` ([in, out]) and bias ``(axes[1],)``."""
-    return nn.Dense(
-        features,
-        dtype=dtype,
-        kernel_init=nn.with_logical_partitioning(_dense_init, axes),
-        bias_init=nn.with_logical_partitioning(_zeros, (axes[1],)),
-        name=name,
-    )
-
-
-def _layer_norm(name: str) -> nn.LayerNorm:
-    return nn.LayerNorm(
-        epsilon=1e-6,
-        dtype=jnp.float32,
-        scale_init=nn.with_logical_partitioning(nn.initializers.ones_init(), ("norm",)),
-        bias_init=nn.with_logical_partitioning(_zeros, ("norm",)),
-        name=name,
-    )
-
-
-def _tokens_constraint(x):
-    """Marks ``x: [B, L, D]`` with the activation axes (batch split over data x fsdp)."""
-    return nn.with_logical_constraint(x, ("act_batch", "act_length", "act_embed"))
-
-
-class Attention(nn.Module):
-    """Multi-head attention of ``queries [B, Lq, D]`` over ``inputs [B, Lk, D]``.
-
-    ``mask: [B, 1, Lq, Lk] bool`` (True = attend) or None (all pairs).
-    """
-
-    num_heads: int
-    dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, queries, inputs, mask=None):
-        width = queries.shape[-1]
-        head_dim = width // self.num_heads
-
-        def heads(name, x):
-            y = _dense(width, ("embed", "heads"), name, self.dtype)(x)
-            y = y.reshape(*y.shape[:-1], self.num_heads, head_dim)
-            return nn.with_logical_constraint(y, ("act_batch", "act_length", "act_heads", None))
-
-        q, k, v = heads("query", queries), heads("key", inputs), heads("value", inputs)
-        attended = jax.nn.dot_product_attention(q, k, v, mask=mask)
-        attended = attended.reshape(*attended.shape[:-2], width)
-        return _dense(width, ("heads", "embed"), "out", self.dtype)(attended)
-
-
-class TransformerBlock(nn.Module):
-    """Pre-LN transformer block over ``tokens [B, L, D]`` (self-attention + GELU MLP)."""
-
-    num_heads: int
-    mlp_dim: int
-    dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, tokens, mask=None):
-        normed = _layer_norm("norm1")(tokens).astype(self.dtype)
-        tokens = tokens + Attention(self.num_heads, self.dtype, name="attn")(normed, normed, mask)
-        tokens = _tokens_constraint(tokens)
-        normed = _layer_norm("norm2")(tokens).astype(self.dtype)
-        hidden = _dense(self.mlp_dim, ("embed", "mlp"), "mlp_in", self.dtype)(normed)
-        hidden = nn.with_logical_constraint(nn.gelu(hidden), ("act_batch", "act_length", "act_mlp"))
-        tokens = tokens + _dense(tokens.shape[-1], ("mlp", "embed"), "mlp_out", self.dtype)(hidden)
-        return _tokens_constraint(tokens)
-
-
-class Transformer(nn.Module):
-    """``num_layers`` blocks then a final LayerNorm: ``tokens [B, L, D] -> [B, L, D]`` f32."""
-
-    num_layers: int
-    num_heads: int
-    mlp_dim: int
-    dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, tokens, mask=None):
-        tokens = tokens.astype(self.dtype)
-        for index in range(self.num_layers):
-            tokens = TransformerBlock(
-                self.num_heads, self.mlp_dim, self.dtype, name=f"block_{index}"
-            )(tokens, mask)
-        return _layer_norm("final_norm")(tokens)
-
-
 def _table(module: nn.Module, name: str, rows: int, width: int):
     """A learned ``[rows, width]`` embedding table (camera / position / time / step)."""
     return module.param(
@@ -255,7 +161,7 @@ class ContextEncoder(nn.Module):
                 f"got {visual_tokens.shape}"
             )
         width, dtype = config.width, config.compute_dtype
-        tokens = _dense(width, ("embed", None), "input_projection", dtype)(visual_tokens)
+        tokens = dense(width, ("embed", None), "input_projection", dtype)(visual_tokens)
         time = _table(self, "time_embedding", times, width)
         tokens = tokens + _grid_embeddings(self, "", cameras, num_tokens, width)[None, None]
         tokens = tokens + time[None, :, None, None, :]
@@ -264,7 +170,7 @@ class ContextEncoder(nn.Module):
             "summary_token", nn.with_logical_partitioning(_embed_init, ("embed",)), (width,)
         )
         summary_token = jnp.broadcast_to(summary_token.astype(tokens.dtype), (batch, 1, width))
-        tokens = _tokens_constraint(jnp.concatenate([summary_token, tokens], axis=1))
+        tokens = tokens_constraint(jnp.concatenate([summary_token, tokens], axis=1))
         encoded = Transformer(
             config.context_layers, config.num_heads, config.mlp_dim, dtype, name="transformer"
         )(tokens)
@@ -292,15 +198,15 @@ class FuturePredictor(nn.Module):
         width, dtype = config.predictor_width, config.compute_dtype
         batch = context_tokens.shape[0]
         # "a learned projection of z_t is added to H_t before prediction"
-        context = context_tokens + _dense(
+        context = context_tokens + dense(
             context_tokens.shape[-1], ("embed", None), "summary_to_tokens", dtype
         )(summary)[:, None, :]
-        context = _dense(width, ("embed", None), "context_projection", dtype)(context)
-        summary_token = _dense(width, ("embed", None), "summary_projection", dtype)(summary)[:, None]
-        state_token = _dense(width, (None, "embed"), "state_projection", dtype)(state)[:, None]
+        context = dense(width, ("embed", None), "context_projection", dtype)(context)
+        summary_token = dense(width, ("embed", None), "summary_projection", dtype)(summary)[:, None]
+        state_token = dense(width, (None, "embed"), "state_projection", dtype)(state)[:, None]
         tau_token = _table(self, "tau_embedding", config.tau_max + 1, width)[tau][:, None]
         actions = jnp.where(action_mask[..., None], actions, 0.0)
-        action_tokens = _dense(width, (None, "embed"), "action_projection", dtype)(actions)
+        action_tokens = dense(width, (None, "embed"), "action_projection", dtype)(actions)
         action_tokens = action_tokens + _table(self, "action_step_embedding", config.tau_max, width)
         queries = _table(self, "query_token", 1, width) + _grid_embeddings(
             self, "query_", config.num_cameras, num_tokens, width
@@ -310,7 +216,7 @@ class FuturePredictor(nn.Module):
             [queries.astype(context.dtype), context, summary_token, state_token,
              tau_token.astype(context.dtype), action_tokens], axis=1
         )
-        tokens = _tokens_constraint(tokens)
+        tokens = tokens_constraint(tokens)
         num_queries = queries.shape[1]
         key_valid = jnp.concatenate(
             [jnp.ones((batch, tokens.shape[1] - config.tau_max), bool), action_mask], axis=1
@@ -319,7 +225,7 @@ class FuturePredictor(nn.Module):
         encoded = Transformer(
             config.predictor_layers, config.predictor_heads, 4 * width, dtype, name="transformer"
         )(tokens, mask)
-        predicted = _dense(out_dim, (None, "embed"), "output_projection", jnp.float32)(
+        predicted = dense(out_dim, (None, "embed"), "output_projection", jnp.float32)(
             encoded[:, :num_queries]
         )
         return predicted.reshape(batch, config.num_cameras, num_tokens, out_dim)
@@ -335,11 +241,11 @@ class InverseDynamics(nn.Module):
         config = self.config
         dtype = config.compute_dtype
         tau_features = _table(self, "tau_embedding", config.tau_max + 1, summary_delta.shape[-1])[tau]
-        hidden = _dense(config.inverse_hidden, ("embed", "mlp"), "hidden", dtype)(
+        hidden = dense(config.inverse_hidden, ("embed", "mlp"), "hidden", dtype)(
             summary_delta + tau_features
         )
-        hidden = _dense(config.inverse_hidden, ("mlp", "embed"), "hidden_2", dtype)(nn.gelu(hidden))
-        actions = _dense(config.tau_max * config.action_dim, ("embed", None), "actions", jnp.float32)(
+        hidden = dense(config.inverse_hidden, ("mlp", "embed"), "hidden_2", dtype)(nn.gelu(hidden))
+        actions = dense(config.tau_max * config.action_dim, ("embed", None), "actions", jnp.float32)(
             nn.gelu(hidden)
         )
         return actions.reshape(-1, config.tau_max, config.action_dim)
@@ -359,17 +265,17 @@ class MaskedPresentDecoder(nn.Module):
         config = self.config
         width, dtype = config.predictor_width, config.compute_dtype
         batch, cameras, num_tokens, out_dim = visual_tokens.shape
-        tokens = _dense(width, ("embed", None), "input_projection", dtype)(visual_tokens)
+        tokens = dense(width, ("embed", None), "input_projection", dtype)(visual_tokens)
         marker = self.param(
             "mask_marker", nn.with_logical_partitioning(_embed_init, ("embed",)), (width,)
         )
         tokens = jnp.where(token_mask[..., None], tokens + marker.astype(tokens.dtype), tokens)
         tokens = tokens + _grid_embeddings(self, "", cameras, num_tokens, width)[None]
-        tokens = _tokens_constraint(tokens.reshape(batch, cameras * num_tokens, width))
+        tokens = tokens_constraint(tokens.reshape(batch, cameras * num_tokens, width))
         encoded = Transformer(
             config.decoder_layers, config.predictor_heads, 4 * width, dtype, name="transformer"
         )(tokens)
-        predicted = _dense(out_dim, (None, "embed"), "output_projection", jnp.float32)(encoded)
+        predicted = dense(out_dim, (None, "embed"), "output_projection", jnp.float32)(encoded)
         return predicted.reshape(batch, cameras, num_tokens, out_dim)
 
 
@@ -534,31 +440,6 @@ def _plain(value):
     if isinstance(value, (list, tuple)):
         return [_plain(child) for child in value]
     return value
-
-
-def with_pretrained_vision(params, visual):
-    """``params`` with the base leaves of ``params["visual"]`` replaced by ``visual`` (e.g. a
-    converted Qwen3-VL checkpoint's ``params["visual"]``); LoRA leaves and heads are kept.
-
-    Raises ValueError naming every path whose presence or shape differs.
-    """
-    base = strip_lora(params["visual"])
-    expected = {sharding.path_str(p): x.shape for p, x in jax.tree_util.tree_flatten_with_path(base)[0]}
-    given = {sharding.path_str(p): x.shape for p, x in jax.tree_util.tree_flatten_with_path(visual)[0]}
-    problems = [f"missing {k}" for k in sorted(set(expected) - set(given))]
-    problems += [f"unexpected {k}" for k in sorted(set(given) - set(expected))]
-    problems += [f"{k}: expected {expected[k]}, got {given[k]}"
-                 for k in sorted(set(expected) & set(given)) if tuple(expected[k]) != tuple(given[k])]
-    if problems:
-        raise ValueError("pre-trained vision params do not fit the model: " + "; ".join(problems))
-
-    def merge(node, source):
-        if not isinstance(node, Mapping):
-            return source
-        return {key: child if key not in source else merge(child, source[key])
-                for key, child in node.items()}
-
-    return {**params, "visual": merge(params["visual"], visual)}
 
 
 def _patchify_batch(model: PretrainModel, batch):

@@ -46,13 +46,26 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
-from rmjax.sharding import path_str
+from rmjax import tree as param_tree
 from rmjax.train.state import TrainState
 
 STATE_ITEM = "state"
 DATA_ITEM = "data"
 PARAMS_ITEM = "params"
+CHECKPOINTS_DIR = "checkpoints"
+CORRUPT_DIR = "checkpoints_corrupt"
+BEST_DIR = "best"
+STEP_KINDS = (CHECKPOINTS_DIR, BEST_DIR)
 
+
+def parse_step_dir(path: str) -> tuple[str, str, int] | None:
+    """``(workdir, "checkpoints" or "best", step)`` of a step directory ``WORKDIR/checkpoints/<step>``
+    or ``WORKDIR/best/<step>``; None for any other path. Only the path is read."""
+    parent, name = os.path.split(os.path.abspath(path))
+    workdir, kind = os.path.split(parent)
+    if name.isdigit() and kind in STEP_KINDS:
+        return workdir, kind, int(name)
+    return None
 
 class Checkpointer:
     """Save / resume / best-tracking for one run directory.
@@ -84,8 +97,8 @@ class Checkpointer:
             raise ValueError(f"best_mode must be 'max' or 'min', got {best_mode!r}")
         self.save_every = save_every
         workdir = os.path.abspath(workdir)  # orbax refuses relative paths
-        self.directory = os.path.join(workdir, "checkpoints")
-        self.corrupt_directory = os.path.join(workdir, "checkpoints_corrupt")
+        self.directory = os.path.join(workdir, CHECKPOINTS_DIR)
+        self.corrupt_directory = os.path.join(workdir, CORRUPT_DIR)
         self._manager = ocp.CheckpointManager(
             self.directory,
             item_handlers={
@@ -103,7 +116,7 @@ class Checkpointer:
         self._best_manager = None
         if best_metric is not None:
             self._best_manager = ocp.CheckpointManager(
-                os.path.join(workdir, "best"),
+                os.path.join(workdir, BEST_DIR),
                 item_handlers={PARAMS_ITEM: ocp.StandardCheckpointHandler()},
                 options=ocp.CheckpointManagerOptions(
                     max_to_keep=1,
@@ -199,23 +212,40 @@ class Checkpointer:
     def _check_shapes(self, step: int, target: TrainState) -> None:
         """Raises ValueError when the stored tree does not fit ``target`` (a config change)."""
         try:
-            metadata = self._manager.item_metadata(step)[STATE_ITEM]
-            stored = {path: tuple(leaf.shape) for path, leaf in _flatten_with_paths(metadata)}
+            stored = param_tree.shapes(self._manager.item_metadata(step)[STATE_ITEM])
         except Exception:  # noqa: BLE001 - unreadable metadata is a damaged step: restore reports it
             return
-        expected = {path: tuple(leaf.shape) for path, leaf in _flatten_with_paths(target)}
-        if stored == expected:
-            return
-        differences = [
-            f"{path}: checkpoint {stored.get(path, 'absent')} "
-            f"vs this config {expected.get(path, 'absent')}"
-            for path in sorted(set(stored) | set(expected))
-            if stored.get(path) != expected.get(path)
-        ]
-        raise ValueError(
-            f"checkpoint {self.directory}/{step} does not fit the model/optimizer of this config "
-            f"(changed config? use a new workdir): " + "; ".join(differences[:8])
-        )
+        param_tree.check_fits(
+            param_tree.shapes(target), stored,
+            source=f"checkpoint {self.directory}/{step} does not fit the model/optimizer of this config "
+                   "(changed config? use a new workdir)")
+
+    def restore_params(self, step: int, params_target):
+        """The params of the TrainState saved at ``step``, restored into ``params_target``
+        (``ShapeDtypeStruct``s with shardings); only the params are read.
+
+        Raises FileNotFoundError naming the saved steps when ``step`` is not one of them, and
+        ValueError with the mismatch report when the saved params differ from the target in
+        shape or dtype.
+        """
+        self._manager.wait_until_finished()
+        if step not in self._manager.all_steps():
+            raise FileNotFoundError(f"{self.directory} has no checkpoint at step {step}; saved steps: "
+                                    f"{sorted(self._manager.all_steps())}")
+        saved = self._manager.item_metadata(step)[STATE_ITEM]
+        if "params" not in saved:
+            raise ValueError(f"{self.directory}/{step}/{STATE_ITEM} holds no params (keys {sorted(saved)})")
+        param_tree.check_fits(param_tree.signatures(params_target), param_tree.signatures(saved["params"]),
+                              source=f"{self.directory}/{step}: the saved params do not match the model",
+                              what="dtype(shape)")
+        # Every other leaf of the state is restored as the saved metadata says, then dropped.
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        target = {key: params_target if key == "params" else jax.tree.map(
+            lambda leaf: jax.ShapeDtypeStruct(tuple(leaf.shape), leaf.dtype, sharding=device), value)
+            for key, value in saved.items()}
+        restored = self._manager.restore(step, args=ocp.args.Composite(
+            **{STATE_ITEM: ocp.args.StandardRestore(target)}))
+        return restored[STATE_ITEM]["params"]
 
     def _move_aside(self, step: int) -> None:
         if jax.process_index() == 0:
@@ -300,7 +330,3 @@ class Checkpointer:
         if self._best_manager is not None:
             self._best_manager.close()
 
-
-def _flatten_with_paths(tree) -> list[tuple[str, Any]]:
-    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return [(path_str(path), leaf) for path, leaf in leaves]

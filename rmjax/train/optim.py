@@ -17,7 +17,7 @@ import jax
 import optax
 
 from rmjax import sharding
-from rmjax.train.state import unboxed
+from rmjax.tree import unboxed
 
 TRAINABLE = "trainable"
 FROZEN = "frozen"

@@ -19,16 +19,7 @@ import numpy as np
 import optax
 
 from rmjax import sharding
-
-
-def unboxed(tree):
-    """Strips ``nn.Partitioned`` boxes without sharding constraints (safe on abstract trees)."""
-    def is_box(leaf):
-        return isinstance(leaf, nn.meta.AxisMetadata)
-
-    return jax.tree.map(
-        lambda leaf: leaf.unbox(apply_constraint=False) if is_box(leaf) else leaf, tree, is_leaf=is_box
-    )
+from rmjax.tree import unboxed
 
 
 @flax.struct.dataclass

@@ -135,3 +135,12 @@ def make_eval_step(loss_fn: LossFn, state_shardings: TrainState, batch_sharding:
         in_shardings=(state_shardings.params, batch_sharding, replicated),
         out_shardings=replicated,
     )
+
+
+def mean_eval_metrics(eval_step, params, batches, rng, prefix: str) -> dict:
+    """``{prefix + name: mean}`` of ``eval_step(params, batch, rng)`` over ``batches`` (sharded)."""
+    totals: dict = {}
+    for batch in batches:
+        for name, value in eval_step(params, batch, rng).items():
+            totals[name] = totals.get(name, 0.0) + value
+    return {f"{prefix}{name}": value / len(batches) for name, value in totals.items()}
