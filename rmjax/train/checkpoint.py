@@ -16,8 +16,14 @@ Layout under a run's ``workdir``::
   reads only its shards). A step whose files are damaged raises during restore: it is moved
   to ``checkpoints_corrupt/`` with a warning and the previous step is tried. A target whose
   shapes differ from the checkpoint's is a config error and raises instead (never discards).
-  Detected: missing or truncated files (tested). Not detected: flipped bytes inside an
-  intact file (orbax/tensorstore keep no checksums of the array data).
+  Detected: missing or truncated files, and any changed byte in an item's files: each step
+  carries ``checksums.json`` (``rmjax.train.checksums``: CRC32C of every file under
+  ``state/`` and ``data/``; orbax keeps no checksums of array data), written by process 0 once
+  the hosts have written their shards and before orbax commits the step (one read of the step
+  per save, in the background thread), and checked by process 0 before restoring (one read per
+  restore; every host gets the verdict). A step without ``checksums.json`` (saved by an older
+  rmjax) restores with a warning. Not covered: orbax's own step files ``_CHECKPOINT_METADATA``
+  and ``commit_success.txt``, which orbax rewrites at commit.
 * Preemption: single-process, a SIGTERM handler sets a flag that ``should_stop`` reports, the
   loop then saves (``force=True``), waits and exits 0. Multi-process, ``should_stop`` asks
   orbax's ``reached_preemption`` (JAX's preemption sync service, which owns SIGTERM there), so
@@ -26,7 +32,8 @@ Layout under a run's ``workdir``::
   ``best_fn`` on the stored metrics; ``save_best`` writes only when the metric improves on the
   best stored so far (read back from disk on resume), so it costs one params write per record.
   Only params are kept there: the best checkpoint is for export/evaluation, resume uses
-  ``checkpoints/``.
+  ``checkpoints/``. Checksummed like the regular steps; ``restore_best`` moves a damaged best
+  step to ``best_corrupt/`` with a warning and returns None (no earlier best is kept).
 
 No pickle anywhere: orbax StandardSave/StandardRestore (arrays) and JSON.
 """
@@ -47,6 +54,7 @@ import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
 from rmjax import tree as param_tree
+from rmjax.train import checksums
 from rmjax.train.state import TrainState
 
 STATE_ITEM = "state"
@@ -55,6 +63,8 @@ PARAMS_ITEM = "params"
 CHECKPOINTS_DIR = "checkpoints"
 CORRUPT_DIR = "checkpoints_corrupt"
 BEST_DIR = "best"
+# Orbax rewrites these step-level files at commit, after the checksums are written.
+ORBAX_STEP_FILES = ("_CHECKPOINT_METADATA", "commit_success.txt")
 STEP_KINDS = (CHECKPOINTS_DIR, BEST_DIR)
 
 
@@ -66,6 +76,7 @@ def parse_step_dir(path: str) -> tuple[str, str, int] | None:
     if name.isdigit() and kind in STEP_KINDS:
         return workdir, kind, int(name)
     return None
+
 
 class Checkpointer:
     """Save / resume / best-tracking for one run directory.
@@ -99,6 +110,10 @@ class Checkpointer:
         workdir = os.path.abspath(workdir)  # orbax refuses relative paths
         self.directory = os.path.join(workdir, CHECKPOINTS_DIR)
         self.corrupt_directory = os.path.join(workdir, CORRUPT_DIR)
+        self._async_save = async_save
+        self._checksums = _StepChecksums(self.directory)
+        self.best_directory = os.path.join(workdir, BEST_DIR)
+        self._best_checksums = _StepChecksums(self.best_directory)
         self._manager = ocp.CheckpointManager(
             self.directory,
             item_handlers={
@@ -107,7 +122,8 @@ class Checkpointer:
             },
             options=ocp.CheckpointManagerOptions(
                 max_to_keep=keep,
-                enable_async_checkpointing=async_save,
+                enable_async_checkpointing=True,  # async_save=False waits after each save
+                async_options=ocp.AsyncOptions(post_finalization_callback=self._checksums),
                 cleanup_tmp_directories=True,  # writes interrupted by a kill
             ),
         )
@@ -116,14 +132,15 @@ class Checkpointer:
         self._best_manager = None
         if best_metric is not None:
             self._best_manager = ocp.CheckpointManager(
-                os.path.join(workdir, BEST_DIR),
+                self.best_directory,
                 item_handlers={PARAMS_ITEM: ocp.StandardCheckpointHandler()},
                 options=ocp.CheckpointManagerOptions(
                     max_to_keep=1,
                     best_fn=lambda metrics: float(metrics[best_metric]),
                     best_mode=best_mode,
                     keep_checkpoints_without_metrics=False,
-                    enable_async_checkpointing=async_save,
+                    enable_async_checkpointing=True,
+                    async_options=ocp.AsyncOptions(post_finalization_callback=self._best_checksums),
                 ),
             )
         self._best = self._stored_best() if self._best_manager is not None else None
@@ -158,7 +175,9 @@ class Checkpointer:
         # The period is decided here, not by orbax (whose policy also saves the first step).
         if not (force or step % self.save_every == 0) or step in self._manager.all_steps():
             return False
-        saved = self._manager.save(
+        saved = self._checksummed_save(
+            self._manager,
+            self._checksums,
             step,
             args=ocp.args.Composite(
                 **{
@@ -166,10 +185,18 @@ class Checkpointer:
                     DATA_ITEM: ocp.args.JsonSave(dict(data_state)),
                 }
             ),
-            force=True,
         )
         if saved:
             logging.info("checkpoint: saving step %d to %s", step, self.directory)
+        return saved
+
+    def _checksummed_save(self, manager, step_checksums: _StepChecksums, step: int, **save_kwargs) -> bool:
+        """``manager.save(step, force=True, ...)``; orbax's callback then writes ``checksums.json``."""
+        manager.wait_until_finished()  # orbax waits for the previous save anyway; its callback is done
+        step_checksums.step = step
+        saved = manager.save(step, force=True, **save_kwargs)
+        if not self._async_save:
+            manager.wait_until_finished()
         return saved
 
     def latest_step(self) -> int | None:
@@ -186,6 +213,10 @@ class Checkpointer:
         """
         self._manager.wait_until_finished()
         for step in sorted(self._manager.all_steps(), reverse=True):
+            damage = self._damage(self.directory, step)
+            if damage is not None:
+                self._fall_back(step, damage)
+                continue
             self._check_shapes(step, target)
             try:
                 restored = self._manager.restore(
@@ -198,12 +229,7 @@ class Checkpointer:
                     ),
                 )
             except Exception as error:  # noqa: BLE001 - any read failure means a damaged step
-                logging.warning(
-                    "checkpoint step %d in %s could not be restored (%s: %s); moving it to %s "
-                    "and falling back to the previous checkpoint",
-                    step, self.directory, type(error).__name__, str(error)[:300], self.corrupt_directory,
-                )
-                self._move_aside(step)
+                self._fall_back(step, f"{type(error).__name__}: {str(error)[:300]}")
                 continue
             logging.info("checkpoint: resumed from step %d in %s", step, self.directory)
             return restored[STATE_ITEM], dict(restored[DATA_ITEM])
@@ -247,14 +273,46 @@ class Checkpointer:
             **{STATE_ITEM: ocp.args.StandardRestore(target)}))
         return restored[STATE_ITEM]["params"]
 
-    def _move_aside(self, step: int) -> None:
+    def _damage(self, directory: str, step: int) -> str | None:
+        """What ``directory/<step>/checksums.json`` finds changed; None when intact or unchecksummed.
+
+        Process 0 reads the step's files once; every host gets its verdict.
+        """
+        damage = None
         if jax.process_index() == 0:
-            os.makedirs(self.corrupt_directory, exist_ok=True)
-            destination = os.path.join(self.corrupt_directory, f"{step}-{int(time.time())}")
-            shutil.move(os.path.join(self.directory, str(step)), destination)
+            step_dir = os.path.join(directory, str(step))
+            try:
+                manifest = checksums.read_manifest(step_dir)
+                if manifest is not None:
+                    mismatch = checksums.first_mismatch(step_dir, manifest)
+                    damage = mismatch and f"checksum mismatch: {mismatch}"
+                else:
+                    logging.warning("checkpoint %s has no %s (saved by an older rmjax): restoring it unchecked",
+                                    step_dir, checksums.MANIFEST_FILE)
+            except ValueError as error:
+                damage = str(error)
+        if jax.process_count() > 1:
+            damaged = bool(multihost_utils.broadcast_one_to_all(np.int32(damage is not None)))
+            damage = damage or ("process 0 found a checksum mismatch" if damaged else None)
+        return damage
+
+    def _fall_back(self, step: int, reason: str) -> None:
+        logging.warning(
+            "checkpoint step %d in %s could not be restored (%s); moving it to %s "
+            "and falling back to the previous checkpoint",
+            step, self.directory, reason, self.corrupt_directory,
+        )
+        self._move_aside(self._manager, self.directory, self.corrupt_directory, step)
+
+    @staticmethod
+    def _move_aside(manager, directory: str, corrupt_directory: str, step: int) -> None:
+        if jax.process_index() == 0:
+            os.makedirs(corrupt_directory, exist_ok=True)
+            destination = os.path.join(corrupt_directory, f"{step}-{int(time.time())}")
+            shutil.move(os.path.join(directory, str(step)), destination)
         if jax.process_count() > 1:
             multihost_utils.sync_global_devices(f"rmjax_checkpoint_move_aside_{step}")
-        self._manager.reload()
+        manager.reload()
 
     # -- best checkpoint ----------------------------------------------------------------------
 
@@ -289,11 +347,12 @@ class Checkpointer:
         if step in self._best_manager.all_steps():
             return False
         logging.info("checkpoint: new best %s=%.6g at step %d", self.best_metric, value, step)
-        saved = self._best_manager.save(
+        saved = self._checksummed_save(
+            self._best_manager,
+            self._best_checksums,
             step,
             args=ocp.args.Composite(**{PARAMS_ITEM: ocp.args.StandardSave(params)}),
             metrics={name: float(np.asarray(v)) for name, v in metrics.items()},
-            force=True,
         )
         if saved:
             self._best = value
@@ -306,6 +365,14 @@ class Checkpointer:
         self._best_manager.wait_until_finished()
         best_step = self._best_manager.best_step()
         if best_step is None:
+            return None
+        damage = self._damage(self.best_directory, best_step)
+        if damage is not None:
+            corrupt = self.best_directory + "_corrupt"
+            logging.warning("best checkpoint step %d could not be restored (%s); moving it to %s "
+                            "(no earlier best is kept)", best_step, damage, corrupt)
+            self._move_aside(self._best_manager, self.best_directory, corrupt, best_step)
+            self._best = None
             return None
         restored = self._best_manager.restore(
             best_step,
@@ -330,3 +397,24 @@ class Checkpointer:
         if self._best_manager is not None:
             self._best_manager.close()
 
+
+class _StepChecksums:
+    """Orbax's post-finalization callback: writes ``checksums.json`` into the step being committed.
+
+    Orbax calls it (without arguments, in its save thread, on every host) once all hosts have
+    written their files and before it renames ``<step>.orbax-checkpoint-tmp`` to ``<step>``, so
+    the manifest commits with the step. ``step`` is set by ``Checkpointer._checksummed_save``
+    while no save is in flight (orbax runs one save at a time per manager).
+    """
+
+    def __init__(self, directory: str):
+        self.directory = directory
+        self.step: int | None = None
+
+    def __call__(self) -> None:
+        if jax.process_index() != 0:
+            return
+        final = os.path.join(self.directory, str(self.step))
+        temporary = final + ocp.path.atomicity.TMP_DIR_SUFFIX
+        step_dir = temporary if os.path.isdir(temporary) else final
+        checksums.write_manifest(step_dir, checksums.compute_manifest(step_dir, exclude=ORBAX_STEP_FILES))
