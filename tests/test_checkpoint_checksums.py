@@ -176,3 +176,16 @@ def test_resume_past_damaged_steps_reproduces_uninterrupted_run(tmp_path, caplog
         for name in COMPARED:
             if name in reference[step_number]:
                 assert resumed[step_number][name] == reference[step_number][name], (step_number, name)
+
+
+def test_restore_params_of_a_damaged_step_names_the_file(_two_steps, tmp_path):
+    workdir = tmp_path / "run"
+    shutil.copytree(_two_steps, workdir)
+    data_file = _largest_data_file(workdir / "checkpoints" / "2")
+    _flip_byte(workdir / "checkpoints" / "2" / data_file)
+    ckpt = checkpoint.Checkpointer(str(workdir), save_every=1, handle_sigterm=False)
+    params_target = jax.eval_shape(lambda: _dict_state(0)["params"])
+    np.testing.assert_array_equal(np.asarray(ckpt.restore_params(1, params_target)["bias"]), np.arange(32.0) + 1)
+    with pytest.raises(ValueError, match=f"checkpoints/2 is damaged \\(checksum mismatch: {data_file} has crc32c"):
+        ckpt.restore_params(2, params_target)
+    ckpt.close()

@@ -250,7 +250,8 @@ class Checkpointer:
         """The params of the TrainState saved at ``step``, restored into ``params_target``
         (``ShapeDtypeStruct``s with shardings); only the params are read.
 
-        Raises FileNotFoundError naming the saved steps when ``step`` is not one of them, and
+        Raises FileNotFoundError naming the saved steps when ``step`` is not one of them,
+        ValueError naming the file when the step differs from its ``checksums.json``, and
         ValueError with the mismatch report when the saved params differ from the target in
         shape or dtype.
         """
@@ -258,6 +259,8 @@ class Checkpointer:
         if step not in self._manager.all_steps():
             raise FileNotFoundError(f"{self.directory} has no checkpoint at step {step}; saved steps: "
                                     f"{sorted(self._manager.all_steps())}")
+        if (damage := self._damage(self.directory, step)) is not None:
+            raise ValueError(f"checkpoint {self.directory}/{step} is damaged ({damage})")
         saved = self._manager.item_metadata(step)[STATE_ITEM]
         if "params" not in saved:
             raise ValueError(f"{self.directory}/{step}/{STATE_ITEM} holds no params (keys {sorted(saved)})")
