@@ -263,3 +263,30 @@ def test_checkpoint_argument_resolves_to_the_sft_workdir(tmp_path):
         evaluate.sft_workdir(str(tmp_path / "checkpoints" / "100"))
     with pytest.raises(FileNotFoundError, match="launch.sft workdir"):
         evaluate.sft_workdir(str(tmp_path / "best" / "150" / "x" / "y"))
+
+
+def test_evaluate_split_reports_failure_detection_at_the_operating_point(dataset, tmp_path):
+    """The k-of-n rule of operating_point.json gives the detection metrics; the curve PNG is written."""
+    from rmjax.evaluation import calibration
+
+    _, config = dataset
+    point = {"threshold": 0.05, "k": 2, "n": 3, "target_false_alarms_per_episode": 0.1, "chosen_on": "validation",
+             "candidates": [{"k": 1, "n": 1}]}
+    out = offline.evaluate_split(final_readout_probe, config, str(tmp_path / "eval"), operating_point=point,
+                                 provenance={"method": "robomonitor", "budget": "13", "seed": 0}, progress=False)
+    episodes = [r.predictions for r in collect(config, final_readout_probe)]
+    expected = compute_report(episodes, alarms=[calibration.alarm_sequence(e.p_fail, point) for e in episodes])
+    plain = compute_report(episodes, threshold=0.05)
+    with open(out.report_path) as f:
+        saved = json.load(f)
+    for key in ("failure_detection_recall", "failure_detection_delay", "false_alarms_per_nominal_episode",
+                "false_alarm_episode_rate"):
+        assert saved[key] == pytest.approx(expected[key], nan_ok=True), key
+    # p_fail = t / 100 >= 0.05 from t = 5; 2 of 3 steps delays the first alarm to t = 6.
+    assert saved["failure_detection_delay"] != plain["failure_detection_delay"]
+    assert saved["operating_point"] == {key: value for key, value in point.items() if key != "candidates"}
+    assert saved["threshold"] == 0.05 and saved["phase_accuracy"] == pytest.approx(100.0)
+    with Image.open(out.curve_path) as image:
+        pixels = np.asarray(image.convert("RGB"))
+    assert out.curve_path.endswith(offline.CURVE_FILE) and (pixels < 128).mean() > 0.01
+    assert "2 of the last 3 steps with p_fail >= 0.0500" in report.summary_markdown(saved)

@@ -4,9 +4,15 @@
 runs once it has built the monitor's ``predict_fn`` from a checkpoint; tests call it with a
 fake predictor. It writes into ``out_dir``::
 
-  report.json       the paper's metrics (percent), counts, threshold, provenance
+  report.json       the paper's metrics (percent), counts, the operating point, provenance
   predictions.csv   one row per (episode, t)
+  detection_curve.png   failure-detection recall vs false alarms per nominal episode as the
+                    threshold of the operating point's k-of-n rule sweeps, the point marked
   timelines/<episode>.png   one timeline per episode
+
+The failure-detection metrics are those of the alarm at the run's operating point
+(``operating_point.json``, ``rmjax.evaluation.calibration``; chosen on the validation split);
+a run without one is evaluated with the plain ``p_fail >= threshold`` alarm (k = n = 1).
 """
 
 from __future__ import annotations
@@ -20,9 +26,10 @@ from typing import Any
 from rmjax import metrics
 from rmjax.data.config import DataConfig
 from rmjax.data.pipeline import make_eval_iterator
-from rmjax.evaluation import plots, report, runner
+from rmjax.evaluation import calibration, plots, report, runner
 
 TIMELINES_DIR = "timelines"
+CURVE_FILE = "detection_curve.png"
 
 
 def eval_data_config(base: DataConfig, *, dataset_dir: str, split: str, batch_size: int | None = None) -> DataConfig:
@@ -39,6 +46,7 @@ class EvaluationOutput:
     report_path: str
     predictions_path: str
     timeline_paths: list[str]
+    curve_path: str | None = None
 
 
 def evaluate_split(
@@ -47,6 +55,7 @@ def evaluate_split(
     out_dir: str,
     *,
     threshold: float = 0.5,
+    operating_point: Mapping[str, Any] | None = None,
     provenance: Mapping[str, Any] | None = None,
     plot: bool = True,
     progress: bool = True,
@@ -57,25 +66,34 @@ def evaluate_split(
       predict_fn: eval batch -> ``phase_probs [B, H, K], p_fail [B, H], p_comp [B, H]``.
       data_config: the held-out split (see ``eval_data_config``).
       out_dir: created if missing; existing files of the same names are replaced.
-      threshold: p_fail alarm threshold for the detection metrics and the plots.
+      threshold: the plain alarm's p_fail threshold (k = n = 1) when there is no operating point.
+      operating_point: the run's ``operating_point.json`` dict (``calibration.calibrate``): its
+        k-of-n rule gives the alarms of the failure-detection metrics and the plots.
       provenance: checkpoint, step, config, method, budget, seed (stored in report.json).
-      plot: write one timeline PNG per episode.
+      plot: write the detection curve and one timeline PNG per episode.
     """
+    if operating_point is None:
+        operating_point = {"threshold": float(threshold), "k": 1, "n": 1, "chosen_on": "threshold argument"}
+    rule = calibration.as_rule(operating_point)
     iterator = make_eval_iterator(data_config)
     if iterator.report.num_skipped:
         logging.warning("evaluation split: %s", iterator.report.summary())
     lengths = dict(zip(iterator.table.episode_ids, iterator.table.num_steps.tolist()))
     results = runner.collect_episodes(iterator, predict_fn, episode_lengths=lengths, progress=progress)
-    values = metrics.compute_report([result.predictions for result in results], threshold=threshold)
+    episodes = [result.predictions for result in results]
+    values = metrics.compute_report(episodes, alarms=[calibration.alarm_sequence(e.p_fail, rule) for e in episodes])
     values["num_windows"] = sum(result.num_steps for result in results)
     values["num_skipped_episodes"] = iterator.report.num_skipped
     full_provenance = {"data": data_config.dataset_dir, "split": data_config.split, "window": data_config.window,
                        **(provenance or {})}
-    built = report.build_report(values, threshold=threshold, provenance=full_provenance)
+    built = report.build_report(values, threshold=rule.threshold, provenance=full_provenance,
+                                operating_point=operating_point)
     os.makedirs(out_dir, exist_ok=True)
     report_path = report.write_report(os.path.join(out_dir, report.REPORT_FILE), built)
     predictions_path = report.write_predictions_csv(os.path.join(out_dir, report.PREDICTIONS_FILE), results)
-    timeline_paths = (plots.plot_timelines(results, os.path.join(out_dir, TIMELINES_DIR), threshold=threshold,
+    curve_path = (plots.plot_detection_curve(calibration.detection_curve(episodes, rule.k, rule.n), values,
+                                             operating_point, os.path.join(out_dir, CURVE_FILE)) if plot else None)
+    timeline_paths = (plots.plot_timelines(results, os.path.join(out_dir, TIMELINES_DIR), threshold=rule.threshold,
                                            cameras=data_config.camera_names) if plot else [])
     logging.info("wrote %s, %s and %d timelines", report_path, predictions_path, len(timeline_paths))
-    return EvaluationOutput(built, report_path, predictions_path, timeline_paths)
+    return EvaluationOutput(built, report_path, predictions_path, timeline_paths, curve_path)

@@ -1,4 +1,5 @@
-"""Timeline PNG of one evaluated episode: what the monitor said at every timestep.
+"""Timeline PNG of one evaluated episode (what the monitor said at every timestep), and the
+detection curve of a split (failure-detection recall vs false alarms per nominal episode).
 
 Three panels sharing the time axis: true vs predicted phase (step plots over the PHASES
 labels), p_fail and p_comp with the alarm threshold and the true failure onset, and a strip of
@@ -99,3 +100,32 @@ def plot_timelines(results, out_dir: str, *, threshold: float = 0.5, cameras=())
     return [plot_timeline(result, os.path.join(out_dir, safe_filename(result.episode_id) + ".png"),
                           threshold=threshold, cameras=cameras)
             for result in tqdm(list(results), desc="timelines", unit="plot")]
+
+
+def plot_detection_curve(curve, at_point, operating_point, path: str) -> str:
+    """Writes the recall vs false-alarms PNG of ``curve`` (``calibration.detection_curve`` at the
+    operating point's k and n) to ``path``, with the point's own metrics ``at_point``
+    (``failure_detection_recall``, ``false_alarms_per_nominal_episode``) marked and its
+    false-alarm budget (``target_false_alarms_per_episode``, if any) as a vertical line."""
+    fig, axis = plt.subplots(figsize=(6, 4.5))
+    axis.step(curve["false_alarms_per_nominal_episode"], curve["failure_detection_recall"], where="post",
+              color="tab:blue", label=f"threshold sweep, {operating_point['k']} of {operating_point['n']} steps")
+    recall, false_alarms = at_point["failure_detection_recall"], at_point["false_alarms_per_nominal_episode"]
+    if np.isfinite(recall) and np.isfinite(false_alarms):
+        axis.plot([false_alarms], [recall], marker="*", markersize=14, color="tab:red", linestyle="none",
+                  label=f"operating point: threshold {operating_point['threshold']:.3f} "
+                        f"({operating_point.get('chosen_on', '?')})")
+    budget = operating_point.get("target_false_alarms_per_episode")
+    if budget is not None:
+        axis.axvline(budget, color="grey", linestyle="--", linewidth=1, label=f"budget {budget:g} per episode")
+    axis.set_xlabel("false alarms per nominal episode")
+    axis.set_ylabel("failure-detection recall (%)")
+    axis.set_ylim(-2, 102)
+    axis.set_xlim(left=-0.02 * max(1.0, float(np.nanmax(curve["false_alarms_per_nominal_episode"]))))
+    axis.grid(alpha=0.3)
+    axis.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path

@@ -2,8 +2,9 @@
 
 ``report.json`` is flat: the metric names of ``rmjax.metrics.compute_report`` as keys (rates
 in percent, the delay in steps, false alarms per nominal episode as a count), the episode
-and step counts, ``threshold``, and ``provenance`` (checkpoint, step, config, method, budget,
-seed). NaN (a metric with nothing to average) is written as JSON ``null`` and read back as
+and step counts, ``threshold``, ``operating_point`` (the alarm rule of the failure-detection
+metrics: threshold, k, n and how it was chosen, without the calibration's candidate list) and
+``provenance`` (checkpoint, step, config, method, budget, seed). NaN (a metric with nothing to average) is written as JSON ``null`` and read back as
 NaN.
 
 ``table_markdown(reports)`` lays runs out as the paper's Table I: one row per (label budget,
@@ -67,10 +68,12 @@ def _nan_to_none(value):
 
 
 def build_report(metric_values: Mapping[str, float], *, threshold: float,
-                 provenance: Mapping[str, Any]) -> dict[str, Any]:
-    """``compute_report``'s dict + ``threshold`` + ``provenance`` (one flat dict)."""
+                 provenance: Mapping[str, Any], operating_point: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """``compute_report``'s dict + ``threshold`` + ``operating_point`` + ``provenance`` (one flat dict)."""
     report = dict(metric_values)
     report["threshold"] = float(threshold)
+    if operating_point is not None:
+        report["operating_point"] = {key: value for key, value in operating_point.items() if key != "candidates"}
     report["provenance"] = dict(provenance)
     return report
 
@@ -123,7 +126,7 @@ SUMMARY_METRICS = (
     ("phase_accuracy", "%"), ("phase_macro_recall", "%"), ("completion_ap", "%"), ("failure_ap", "%"),
     ("spurious_switch_rate", "%"), ("edit_score", "%"), ("f1@10", "%"), ("f1@25", "%"), ("f1@50", "%"),
     ("failure_detection_recall", "%"), ("failure_detection_delay", "steps"),
-    ("false_alarms_per_nominal_episode", "per episode"),
+    ("false_alarms_per_nominal_episode", "per episode"), ("false_alarm_episode_rate", "%"),
 )
 
 
@@ -135,6 +138,10 @@ def summary_markdown(report_values: Mapping[str, Any]) -> str:
         shown = MISSING if value is None or not np.isfinite(value) else f"{value:.2f} {unit}"
         lines.append(f"| {key} | {shown} |")
     counts = ", ".join(f"{key[4:]}={report_values[key]}" for key in report_values if key.startswith("num_"))
+    point = report_values.get("operating_point")
+    if point:
+        lines += ["", f"alarm (operating point, chosen on {point.get('chosen_on', '?')}): {point['k']} of the last "
+                  f"{point['n']} steps with p_fail >= {point['threshold']:.4f}"]
     return "\n".join(lines) + (f"\n\n{counts}\n" if counts else "\n")
 
 
