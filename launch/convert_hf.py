@@ -21,6 +21,8 @@ import shutil
 
 from absl import app, flags, logging
 
+from rmjax import logs
+
 FLAGS = flags.FLAGS
 
 
@@ -94,6 +96,7 @@ def rmjax_to_hf(ckpt_dir, out, *, dtype=None, mesh_spec=None, max_shard_bytes=No
 def main(argv) -> None:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    logs.setup(None)  # console only: --out is a checkpoint directory
     if FLAGS.to_hf:
         if not FLAGS.ckpt_dir:
             raise app.UsageError("--to_hf needs --ckpt_dir (the rmjax checkpoint to export)")

@@ -26,6 +26,8 @@ import sys
 
 from absl import app, flags, logging
 
+from rmjax import logs
+
 FLAGS = flags.FLAGS
 
 
@@ -111,6 +113,7 @@ def main(argv):
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     if not FLAGS.out:
         raise app.UsageError("--out is required")
+    logs.setup(FLAGS.out)
     if FLAGS.table:
         write_table(argv[1:], FLAGS.out)
         return

@@ -22,6 +22,8 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from absl import app, flags  # noqa: E402
 
+from rmjax import logs  # noqa: E402
+
 FLAGS = flags.FLAGS
 
 
@@ -81,7 +83,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     if not FLAGS.checkpoint or not FLAGS.out:
         raise app.UsageError("--checkpoint and --out are required")
-    logging.getLogger().setLevel(logging.INFO)
+    logs.setup(None)  # console only: --out must stay the bundle's own files
     path = export_checkpoint(FLAGS.checkpoint, FLAGS.out, hf=FLAGS.hf, platforms=FLAGS.platforms,
                              overwrite=FLAGS.overwrite)
     print(f"bundle: {path}")

@@ -38,7 +38,7 @@ import ml_collections  # noqa: E402
 from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
-from rmjax import sharding  # noqa: E402
+from rmjax import logs, sharding  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
 from rmjax.data.pipeline import make_pretrain_iterator  # noqa: E402
 from rmjax.models import pretrain  # noqa: E402
@@ -234,7 +234,7 @@ FLAGS = flags.FLAGS
 
 def main(argv):
     del argv
-    logging.getLogger().setLevel(logging.INFO)
+    logs.setup(FLAGS.workdir)
     train(FLAGS.config, FLAGS.workdir)
 
 

@@ -15,13 +15,14 @@ timeline plot) and prints the p50 / p95 step latency.
 from __future__ import annotations
 
 import csv
-import logging
 import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from absl import app, flags  # noqa: E402
+
+from rmjax import logs  # noqa: E402
 
 FLAGS = flags.FLAGS
 
@@ -80,7 +81,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     if not FLAGS.bundle or not FLAGS.out:
         raise app.UsageError("--bundle and --out are required")
-    logging.getLogger().setLevel(logging.INFO)
+    logs.setup(FLAGS.out)
     outputs = replay(FLAGS.bundle, FLAGS.out, episode=FLAGS.episode, videos=FLAGS.videos,
                      instruction=FLAGS.instruction, threshold=FLAGS.threshold)
     for key in ("predictions", "latency", "timeline"):

@@ -17,13 +17,14 @@ loopback exposes an unauthenticated service: put it behind your own access contr
 
 from __future__ import annotations
 
-import logging
 import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from absl import app, flags  # noqa: E402
+
+from rmjax import logs  # noqa: E402
 
 FLAGS = flags.FLAGS
 
@@ -39,7 +40,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     if not FLAGS.bundle:
         raise app.UsageError("--bundle is required")
-    logging.getLogger().setLevel(logging.INFO)
+    logs.setup(None)  # console only: no run directory
     from rmjax.serve.bundle import load_bundle
     from rmjax.serve.http import make_server
 

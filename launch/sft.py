@@ -36,7 +36,7 @@ from ml_collections import config_flags  # noqa: E402
 
 from configs.sft import method_name  # noqa: E402
 from launch.pretrain import evaluate, make_mesh  # noqa: E402
-from rmjax import sharding  # noqa: E402
+from rmjax import logs, sharding  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
 from rmjax.data.pipeline import make_eval_iterator, make_sft_iterator  # noqa: E402
 from rmjax.losses.monitor import MonitorLossWeights  # noqa: E402
@@ -222,7 +222,7 @@ FLAGS = flags.FLAGS
 
 def main(argv):
     del argv
-    logging.getLogger().setLevel(logging.INFO)
+    logs.setup(FLAGS.workdir)
     train(FLAGS.config, FLAGS.workdir)
 
 

@@ -35,6 +35,8 @@ from typing import Any
 
 from absl import app, flags, logging
 
+from rmjax import logs
+
 EVAL_SUBDIR = "eval"
 TABLE_FILE = "table1.md"  # = rmjax.evaluation.report.TABLE_FILE (not imported: keeps this CLI light)
 
@@ -217,6 +219,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     if not FLAGS.sweep or not FLAGS.workdir:
         raise app.UsageError("--sweep and --workdir are required")
+    logs.setup(FLAGS.workdir)
     module = load_sweep_module(FLAGS.sweep)
     root = os.path.abspath(FLAGS.workdir)
     execute = FLAGS.run and not FLAGS.dry_run
