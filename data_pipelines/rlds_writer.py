@@ -4,7 +4,9 @@ The result is a plain tfds directory (``OUT/<name>/<version>/``) that any tfds u
 ``tfds.builder_from_directory(path).as_dataset(split=...)``; the layout is the one documented
 in ``rmjax/data/schema.py``. Beside it, ``schema.STATISTICS_FILE`` holds the state/action
 statistics, accumulated while the episodes stream through (episodes may come from a
-generator; nothing but the current episode is held in memory).
+generator; nothing but the current episode is held in memory), and ``episode_index/`` the
+episode index (``rmjax.data.index``: the pipelines start without reading the episodes and read
+only the frames an example uses), written by reading the shards back once.
 
 Conventions: ``is_terminal`` is set on the last step of a successful episode (the task ended
 in a terminal state); other episodes end by truncation. ``discount`` is 1 everywhere.
@@ -28,6 +30,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from rmjax.data import schema
+from rmjax.data.index import write_index
 from rmjax.data.statistics import RunningStatistics, save_statistics
 from rmjax.data.validation import EpisodeError, image_hw, validate_episode
 
@@ -195,6 +198,7 @@ def write_rlds_dataset(
         "num_steps_per_split": {s: c[1] for s, c in counts.items()},
     }
     save_statistics(dataset_dir, statistics)
+    write_index(dataset_dir, validated=True)  # every episode passed validate_episode above
     logging.info("wrote %s: %s", dataset_dir, statistics["num_episodes_per_split"])
     return dataset_dir
 

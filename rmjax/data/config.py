@@ -94,8 +94,14 @@ class DataConfig:
       normalize: normalise state and action with the dataset statistics.
       skip_bad_episodes: skip (and count in the report) episodes that fail the checks,
         instead of raising.
+      verify_episodes: read and check every episode at start-up even when the split has an
+        episode index (``rmjax.data.index``; without one the pipelines always do).
       spec: key mapping (None: the rmjax schema keys for ``cameras``).
-      num_parallel_calls, prefetch: tf.data parallelism and batches prefetched.
+      num_parallel_reads: examples read at once (I/O: the threads reading their frames'
+        bytes; raise it for remote storage).
+      num_parallel_calls: examples decoded at once (CPU: image decoding and augmentation);
+        -1 (here and in ``num_parallel_reads``) lets tf.data choose.
+      prefetch: batches prefetched.
     """
 
     dataset_dir: str
@@ -116,7 +122,9 @@ class DataConfig:
     brightness: float = 0.1
     normalize: bool = True
     skip_bad_episodes: bool = False
+    verify_episodes: bool = False
     spec: DatasetSpec | None = None
+    num_parallel_reads: int = 4
     num_parallel_calls: int = 2
     prefetch: int = 2
 
@@ -127,6 +135,9 @@ class DataConfig:
             raise ValueError(f"need 1 <= tau_min ({self.tau_min}) <= tau_max ({self.tau_max})")
         if self.batch_size < 1:
             raise ValueError(f"batch_size {self.batch_size} < 1")
+        for name in ("num_parallel_reads", "num_parallel_calls"):
+            if getattr(self, name) < 1 and getattr(self, name) != -1:
+                raise ValueError(f"{name} ({getattr(self, name)}) must be >= 1, or -1 for tf.data.AUTOTUNE")
         if not 0.0 < self.crop_scale <= 1.0:
             raise ValueError(f"crop_scale {self.crop_scale} must be in (0, 1]")
         if self.cameras is not None and self.spec is not None:

@@ -57,7 +57,7 @@ import tensorflow as tf
 from rmjax.data import schema
 from rmjax.data.budgets import load_budget
 from rmjax.data.config import DataConfig, DatasetSpec
-from rmjax.data.reader import EpisodeSource, parse_spec, resolve_spec, scan_split
+from rmjax.data.reader import EpisodeSource, index_table, parse_spec, resolve_spec, scan_split
 from rmjax.data.sampling import PRETRAIN_COLUMNS, SFT_COLUMNS, ExamplePlan, eval_rows, pretrain_epoch, sft_epoch
 from rmjax.data.statistics import STD_EPS, load_statistics
 from rmjax.data.validation import image_hw
@@ -72,6 +72,7 @@ class DataIterator:
         self.report = context.table.report
         self.table = context.table
         self.statistics = context.statistics  # state/action statistics used to normalise (save with the model)
+        self.indexed = context.source.index is not None  # started from an episode index (no scan)
         self.num_batches = num_batches
         self.set_state({"batches_consumed": start_batch})
 
@@ -120,9 +121,16 @@ class _Context:
         if need_state and self.spec.state_key is None:
             raise ValueError("pre-training needs robot state: the DatasetSpec has state_key=None")
         budget = None if config.label_budget is None else load_budget(config.dataset_dir, config.label_budget)
-        self.table = scan_split(self.source, self.spec, self.cameras, min_steps=min_steps, budget=budget,
-                                skip_bad_episodes=config.skip_bad_episodes)
-        self.parse = parse_spec(self.spec, self.source.example_spec, self.cameras, with_text=False)
+        if self.source.index is not None and not config.verify_episodes:
+            self.table = index_table(self.source, self.spec, min_steps=min_steps, budget=budget,
+                                     skip_bad_episodes=config.skip_bad_episodes)
+        else:
+            self.table = scan_split(self.source, self.spec, self.cameras, min_steps=min_steps, budget=budget,
+                                    skip_bad_episodes=config.skip_bad_episodes)
+        self.image_keys = [self.spec.image_keys[camera] for camera in self.cameras]
+        self.parse = {key: value for key, value in
+                      parse_spec(self.spec, self.source.example_spec, self.cameras, with_text=False).items()
+                      if key not in self.image_keys}
         self.image_size = image_hw(config.image_size)
         self.statistics = self._statistics()
         self.episode_ids = tf.constant(self.table.episode_ids)
@@ -132,25 +140,40 @@ class _Context:
         path = os.path.join(self.config.dataset_dir, schema.STATISTICS_FILE)
         if os.path.exists(path):
             return load_statistics(self.config.dataset_dir)
-        logging.info("%s has no %s: normalising with statistics of the scanned split", self.config.dataset_dir,
+        logging.info("%s has no %s: normalising with statistics of the split", self.config.dataset_dir,
                      schema.STATISTICS_FILE)
         return self.table.statistics
 
-    def records(self, rows: Iterator[np.ndarray]) -> Iterator[tuple[bytes, np.ndarray]]:
-        """(serialized episode, row) for each plan row."""
-        for row in rows:  # column 0 is the episode in every plan
-            yield self.source.read(int(self.table.record_index[row[0]])), row
+    def read(self, row: np.ndarray, frame_times: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """One plan row -> (serialized Example of the non-image features, encoded frames ``[C, N]``).
 
-    def dataset(self, plan: ExamplePlan, start_batch: int, num_columns: int, example_fn) -> tf.data.Dataset:
-        dataset = tf.data.Dataset.from_generator(
-            lambda: self.records(plan.host_rows(start_batch)),
-            output_signature=(tf.TensorSpec([], tf.string), tf.TensorSpec([num_columns], tf.int64)),
-        )
+        ``frame_times(row)``: the N timesteps the example shows (clamped into the episode here).
+        """
+        episode = int(row[0])  # column 0 is the episode in every plan
+        num_steps = int(self.table.num_steps[episode])
+        times = np.clip(frame_times(row), 0, num_steps - 1)
+        serialized, frames = self.source.read_parts(int(self.table.record_index[episode]), list(self.parse),
+                                                    {key: times for key in self.image_keys})
+        return np.asarray(serialized, object), np.asarray(frames, object).reshape(len(self.cameras), len(times))
+
+    def dataset(self, plan: ExamplePlan, start_batch: int, num_columns: int, num_frames: int,
+                frame_times: Callable[[np.ndarray], np.ndarray], example_fn) -> tf.data.Dataset:
+        """Plan rows from ``start_batch`` on -> parallel reads -> parallel decoding -> batches."""
+        rows = tf.data.Dataset.from_generator(lambda: plan.host_rows(start_batch),
+                                              output_signature=tf.TensorSpec([num_columns], tf.int64))
+
+        def read(row):
+            serialized, frames = tf.numpy_function(lambda r: self.read(r, frame_times), [row], [tf.string, tf.string],
+                                                   stateful=False)
+            return (tf.ensure_shape(serialized, []), tf.ensure_shape(frames, [len(self.cameras), num_frames]), row)
+
+        dataset = rows.map(read, num_parallel_calls=self.config.num_parallel_reads, deterministic=True)
         dataset = dataset.map(example_fn, num_parallel_calls=self.config.num_parallel_calls, deterministic=True)
         dataset = dataset.batch(plan.local_batch_size, drop_remainder=True)
         options = tf.data.Options()
         options.experimental_optimization.map_parallelization = True
-        options.threading.private_threadpool_size = max(1, self.config.num_parallel_calls)
+        options.threading.private_threadpool_size = (max(1, self.config.num_parallel_reads)
+                                                     + max(1, self.config.num_parallel_calls))
         return dataset.with_options(options).prefetch(self.config.prefetch)
 
     def normaliser(self, key: str) -> Callable[[tf.Tensor], tf.Tensor]:
@@ -161,17 +184,12 @@ class _Context:
         std = tf.constant(np.maximum(np.asarray(stats["std"], np.float32), STD_EPS))
         return lambda values: (values - mean) / std
 
-    def frames(self, parsed: dict, times: tf.Tensor, aug_seed: tf.Tensor, augment: bool) -> tf.Tensor:
-        """Decoded frames at ``times`` (clamped into the episode) for every camera.
-
-        Returns uint8 ``[len(times), C, h, w, 3]``.
-        """
-        num_steps = tf.shape(parsed[self.spec.action_key], out_type=tf.int64)[0]
-        index = tf.clip_by_value(times, 0, num_steps - 1)
+    def frames(self, encoded: tf.Tensor, aug_seed: tf.Tensor, augment: bool) -> tf.Tensor:
+        """Encoded frames ``[C, N]`` (from ``read``) -> decoded uint8 ``[N, C, h, w, 3]``."""
         per_camera = []
-        for camera in self.cameras:
-            encoded = tf.gather(parsed[self.spec.image_keys[camera]], index)
-            decoded = tf.map_fn(_decode_image, encoded, fn_output_signature=tf.TensorSpec([None, None, 3], tf.uint8))
+        for camera in range(len(self.cameras)):
+            decoded = tf.map_fn(_decode_image, encoded[camera],
+                                fn_output_signature=tf.TensorSpec([None, None, 3], tf.uint8))
             per_camera.append(_resize_and_augment(decoded, self.image_size, aug_seed, augment, self.config))
         return tf.stack(per_camera, axis=1)
 
@@ -193,6 +211,12 @@ def _resize_and_augment(frames: tf.Tensor, size: tuple[int, int], seed: tf.Tenso
         frames = frames[:, top:top + crop_h, left:left + crop_w]
         resized = _resize(frames, size) + (2.0 * uniform[2] - 1.0) * config.brightness * 255.0
         return tf.cast(tf.round(tf.clip_by_value(resized, 0.0, 255.0)), tf.uint8)
+    return resize_frames(frames, size)
+
+
+def resize_frames(frames: tf.Tensor, size: tuple[int, int]) -> tf.Tensor:
+    """``frames uint8 [N, h0, w0, 3] -> [N, h, w, 3]``, the pipeline's resize without augmentation
+    (``rmjax.serve`` resizes camera frames with it)."""
     shape = tf.shape(frames)
     same = tf.logical_and(tf.equal(shape[1], size[0]), tf.equal(shape[2], size[1]))
     frames = tf.cond(same, lambda: frames,
@@ -224,7 +248,7 @@ def _window_example_fn(context: _Context, *, augment: bool, pairs: bool):
     column = {name: index for index, name in enumerate(SFT_COLUMNS)}
     num_overlap = window - 1
 
-    def example(serialized, row):
+    def example(serialized, encoded, row):
         parsed = tf.io.parse_single_example(serialized, context.parse)
         end = row[column["end"]]
         times = end - (window + delta) + 1 + tf.range(window + delta, dtype=tf.int64)   # [H + D]
@@ -235,7 +259,7 @@ def _window_example_fn(context: _Context, *, augment: bool, pairs: bool):
         num_steps = tf.shape(parsed[spec.action_key], out_type=tf.int64)[0]
         label_index = tf.clip_by_value(window_times, 0, num_steps - 1)
         out = {
-            "frames": context.frames(parsed, times, seed, augment),
+            "frames": context.frames(encoded, seed, augment),
             "frame_pad_mask": frame_pad_mask,
             "pad_mask": pad_mask,
             "timestep": tf.cast(window_times, tf.int32),
@@ -294,8 +318,14 @@ def _window_iterator(config: DataConfig, *, evaluation: bool, start_batch: int, 
             batch["overlap_partner"] = (row_offset + (np.arange(plan.local_batch_size) ^ 1)).astype(np.int32)
         return batch
 
-    return DataIterator(lambda k: context.dataset(plan, k, len(SFT_COLUMNS), example_fn), postprocess,
-                        context=context, num_batches=plan.num_batches, start_batch=start_batch)
+    end = SFT_COLUMNS.index("end")
+
+    def frame_times(row):  # timesteps t-H-D+1 .. t
+        return row[end] - (config.window + config.context_delta) + 1 + np.arange(config.window + config.context_delta)
+
+    return DataIterator(lambda k: context.dataset(plan, k, len(SFT_COLUMNS), config.window + config.context_delta,
+                                                  frame_times, example_fn),
+                        postprocess, context=context, num_batches=plan.num_batches, start_batch=start_batch)
 
 
 def make_sft_iterator(config: DataConfig, *, start_batch: int = 0, process_index: int | None = None,
@@ -321,16 +351,15 @@ def make_eval_iterator(config: DataConfig, *, start_batch: int = 0, process_inde
 
 def _pretrain_example_fn(context: _Context):
     config, spec = context.config, context.spec
-    delta, tau_max = config.context_delta, config.tau_max
+    tau_max = config.tau_max
     column = {name: index for index, name in enumerate(PRETRAIN_COLUMNS)}
     normalise_state, normalise_action = context.normaliser("state"), context.normaliser("action")
 
-    def example(serialized, row):
+    def example(serialized, encoded, row):
         parsed = tf.io.parse_single_example(serialized, context.parse)
         time, tau = row[column["time"]], row[column["tau"]]
         seed = tf.stack([tf.constant(config.seed, tf.int64), row[column["aug_id"]]])
-        times = tf.stack([time - delta, time, time + tau - delta, time + tau])
-        frames = context.frames(parsed, times, seed, config.augment)                  # [4, C, h, w, 3]
+        frames = context.frames(encoded, seed, config.augment)                        # [4, C, h, w, 3]
         actions = parsed[spec.action_key]
         steps = tf.range(tau_max, dtype=tf.int64)
         action_mask = steps < tau
@@ -364,5 +393,11 @@ def make_pretrain_iterator(config: DataConfig, *, start_batch: int = 0, process_
     plan = ExamplePlan(epoch_fn, batch_size=config.batch_size, process_index=process_index,
                        process_count=process_count, repeat=True)
     example_fn = _pretrain_example_fn(context)
-    return DataIterator(lambda k: context.dataset(plan, k, len(PRETRAIN_COLUMNS), example_fn), lambda b: b,
-                        context=context, num_batches=None, start_batch=start_batch)
+    time, tau = PRETRAIN_COLUMNS.index("time"), PRETRAIN_COLUMNS.index("tau")
+
+    def frame_times(row):  # context pair (t - D, t), future pair (t + tau - D, t + tau)
+        t, d = row[time], config.context_delta
+        return np.array([t - d, t, t + row[tau] - d, t + row[tau]])
+
+    return DataIterator(lambda k: context.dataset(plan, k, len(PRETRAIN_COLUMNS), 4, frame_times, example_fn),
+                        lambda b: b, context=context, num_batches=None, start_batch=start_batch)

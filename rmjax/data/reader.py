@@ -1,16 +1,22 @@
-"""Random access to the episodes of one RLDS split, and the one-time scan that checks them.
+"""Random access to the episodes of one RLDS split, and the tables the samplers start from.
 
 tfds stores an RLDS split as TFRecord shards of one serialized episode each. ``EpisodeSource``
-indexes the shards once (walking the record headers, no decoding), so the pipelines can read
-episode ``i`` directly: this is what makes the example order a pure function of the seed and
-lets a resumed run skip to batch ``k`` without reading anything before it. Every read checks
-the record's CRC32C, so a truncated or corrupt record is caught with the episode named.
+locates every record (from the split's episode index, ``rmjax.data.index``, or else by
+walking the record headers), so the pipelines can read episode ``i`` directly: this is what
+makes the example order a pure function of the seed and lets a resumed run skip to batch
+``k`` without reading anything before it. ``read_parts`` reads only the features and frames
+an example uses (with an index, only their bytes). Every read checks a CRC32C, so a truncated
+or corrupt record is caught with the episode named.
 
-``scan_split`` reads each episode once (images stay encoded), checks it (finite state and
-action, labels inside the vocabulary, a non-empty instruction, every camera present with one
-frame per step at the declared size, at least ``min_steps`` steps), applies the label
-budget, and returns an ``EpisodeTable`` (what the samplers need) with a ``ScanReport`` of the
-episodes skipped and why.
+Two ways to the ``EpisodeTable`` (what the samplers need) and its ``ScanReport``:
+
+* ``index_table``: from the index alone, without reading any episode (start-up time does not
+  grow with the dataset); the writer validated every episode, and ``min_steps`` and the
+  label budget are applied here.
+* ``scan_split`` (no index, or ``DataConfig.verify_episodes``): reads each episode once
+  (images stay encoded), checks it (finite state and action, labels inside the vocabulary, a
+  non-empty instruction, every camera present with one frame per step at the declared size,
+  at least ``min_steps`` steps), applies the label budget.
 """
 
 from __future__ import annotations
@@ -18,87 +24,38 @@ from __future__ import annotations
 import dataclasses
 import io
 import logging
-import os
-import struct
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
-import google_crc32c
 import numpy as np
 import tensorflow as tf
 import tensorflow_datasets as tfds
+from etils import epath
 from PIL import Image
 from tqdm import tqdm
 
 from rmjax.data import schema
 from rmjax.data.config import DatasetSpec, rmjax_spec
+from rmjax.data.index import load_index
+from rmjax.data.records import CRC_BYTES, RangeReader, example_layout, index_tfrecord, join_entries, masked_crc
 from rmjax.data.statistics import RunningStatistics
 from rmjax.data.validation import EpisodeError, check_finite, check_labels
 
-_HEADER = struct.Struct("<QI")  # record length, masked CRC32C of the length
-_CRC_BYTES = 4
-
-
-def _masked_crc(data: bytes) -> int:
-    crc = google_crc32c.value(data)
-    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
-
-
-@dataclasses.dataclass(frozen=True)
-class RecordLocation:
-    """Where one serialized episode lies: ``path``, byte ``offset`` of the data, ``length``."""
-
-    path: str
-    offset: int
-    length: int
-
-
-def index_tfrecord(path: str, expected: int | None = None) -> tuple[list[RecordLocation], str | None]:
-    """Walks a TFRecord file's headers; returns the records and a problem (or None).
-
-    A truncated tail or a corrupt length header ends the walk: the records before it are
-    returned, with the problem described (including how many of ``expected`` are lost).
-    """
-    size = os.path.getsize(path)
-    records, offset = [], 0
-    with open(path, "rb") as f:
-        while offset < size:
-            header = f.read(_HEADER.size)
-            if len(header) < _HEADER.size:
-                return records, _lost(path, offset, "truncated record header", len(records), expected)
-            length, length_crc = _HEADER.unpack(header)
-            if _masked_crc(header[:8]) != length_crc:
-                return records, _lost(path, offset, "corrupt record header (length CRC mismatch)", len(records),
-                                      expected)
-            data_offset = offset + _HEADER.size
-            end = data_offset + length + _CRC_BYTES
-            if end > size:
-                return records, _lost(path, offset, f"truncated record ({size - data_offset} of {length} bytes)",
-                                      len(records), expected)
-            records.append(RecordLocation(path, data_offset, length))
-            offset = end
-            f.seek(offset)
-    if expected is not None and len(records) != expected:
-        return records, f"{path}: holds {len(records)} records, dataset_info.json says {expected}"
-    return records, None
-
-
-def _lost(path, offset, what, found, expected):
-    lost = "" if expected is None else f"; {expected - found} of {expected} episodes in this shard are lost"
-    return f"{path} at byte {offset}: {what}{lost}"
-
-
 class EpisodeSource:
-    """The records of one split of an RLDS dataset, readable by index.
+    """The records of one split of an RLDS dataset, readable by index (whole, or only some parts).
+
+    With an episode index (``rmjax.data.index``) nothing but the index's JSON is read to open
+    the source; without one, the shards' record headers are walked (and a warning says how to
+    build the index).
 
     Attributes:
       features: the tfds ``FeaturesDict``; ``example_spec`` its flat ``tf.io`` parse spec.
-      locations: one ``RecordLocation`` per readable episode, in tfds order.
+      index: the split's ``EpisodeIndex``, or None.
       problems: ``(position, description)`` for records that could not be located.
     """
 
-    def __init__(self, dataset_dir: str, split: str):
-        self._files: dict[str, int] = {}  # path -> file descriptor
-        if not os.path.exists(os.path.join(dataset_dir, "dataset_info.json")):
+    def __init__(self, dataset_dir: str, split: str, *, use_index: bool = True):
+        self._reader = RangeReader()
+        if not (epath.Path(dataset_dir) / "dataset_info.json").exists():
             raise FileNotFoundError(f"{dataset_dir} is not a tfds dataset directory (no dataset_info.json)")
         builder = tfds.builder_from_directory(dataset_dir)
         if split not in builder.info.splits:
@@ -107,40 +64,89 @@ class EpisodeSource:
         self.split = split
         self.features = builder.info.features
         self.example_spec = self.features.tf_example_spec
-        self.locations: list[RecordLocation] = []
+        instructions = builder.info.splits[split].file_instructions
+        self.index = load_index(dataset_dir, split) if use_index else None
+        if self.index is not None:
+            self._check_index(instructions)
+            self._paths = [str(epath.Path(dataset_dir) / name) for name in self.index.shards]
+            self._shard = self.index.columns["shard"]
+            self._offset = self.index.columns["offset"]
+            self._length = self.index.columns["length"]
+            self.problems = list(self.index.problems)
+            return
+        if use_index:
+            logging.warning("%s has no episode index for split %r: walking every record header, and examples read "
+                            "whole episodes; build the index once with python -m data_pipelines.build_index "
+                            "--dataset %s", dataset_dir, split, dataset_dir)
+        self._paths = [instruction.filename for instruction in instructions]
+        shard, offset, length = [], [], []
         self.problems: list[tuple[str, str]] = []
-        for instruction in builder.info.splits[split].file_instructions:
+        for number, instruction in enumerate(instructions):
             records, problem = index_tfrecord(instruction.filename, instruction.examples_in_shard)
-            records = records[instruction.skip: instruction.skip + instruction.take]
-            self.locations.extend(records)
+            for record in records[instruction.skip: instruction.skip + instruction.take]:
+                shard.append(number)
+                offset.append(record.offset)
+                length.append(record.length)
             if problem is not None:
-                self.problems.append((f"{split}[{len(self.locations)}]", problem))
+                self.problems.append((f"{split}[{len(offset)}]", problem))
+        self._shard, self._offset, self._length = (np.asarray(v, np.int64) for v in (shard, offset, length))
+
+    def _check_index(self, instructions) -> None:
+        names = [epath.Path(i.filename).name for i in instructions]
+        counts = [i.examples_in_shard for i in instructions]
+        if names != self.index.shards or counts != self.index.shard_records:
+            raise ValueError(f"{self.dataset_dir}: the episode index of split {self.split!r} does not match "
+                             "dataset_info.json (shards or record counts differ; the dataset was rewritten): "
+                             f"rebuild it with python -m data_pipelines.build_index --dataset {self.dataset_dir}")
 
     def __len__(self) -> int:
-        return len(self.locations)
+        return len(self._offset)
+
+    def _where(self, index: int) -> tuple[str, int, int]:
+        return self._paths[int(self._shard[index])], int(self._offset[index]), int(self._length[index])
 
     def read(self, index: int) -> bytes:
         """The serialized episode ``index``; raises EpisodeError on a CRC mismatch."""
-        location = self.locations[index]
-        descriptor = self._files.get(location.path)
-        if descriptor is None:
-            descriptor = self._files[location.path] = os.open(location.path, os.O_RDONLY)
-        # pread: no shared file position, so concurrent readers (a resumed iterator while the
-        # previous one's prefetch thread winds down) cannot interfere.
-        data = os.pread(descriptor, location.length + _CRC_BYTES, location.offset)
-        if len(data) != location.length + _CRC_BYTES:
-            raise EpisodeError(f"{self.split}[{index}]", "record", f"{location.path} was truncated after indexing")
-        (stored_crc,) = struct.unpack("<I", data[location.length:])
-        data = data[: location.length]
-        if _masked_crc(data) != stored_crc:
+        path, offset, length = self._where(index)
+        data = self._reader.read(path, offset, length + CRC_BYTES, f"{self.split}[{index}]")
+        data, stored_crc = data[:length], int.from_bytes(data[length:], "little")
+        if masked_crc(data) != stored_crc:
             raise EpisodeError(f"{self.split}[{index}]", "record",
-                               f"corrupt record (data CRC mismatch) in {location.path} at byte {location.offset}")
+                               f"corrupt record (data CRC mismatch) in {path} at byte {offset}")
         return data
 
+    def read_parts(self, index: int, keys: Sequence[str], frames: Mapping[str, np.ndarray]
+                   ) -> tuple[bytes, list[list[bytes]]]:
+        """Only some of episode ``index``: a serialized ``tf.train.Example`` holding just the
+        features ``keys``, and for each image key of ``frames`` its encoded frames at those
+        step indices (``[len(frames)][len(steps)]`` bytes).
+
+        With an index, only those bytes are read (CRC-checked each); without, the whole record.
+        """
+        what = f"{self.split}[{index}]"
+        if self.index is None:
+            record = self.read(index)
+            layout = example_layout(record, frames)
+            entries = [record[slice(*layout[key].entry)] for key in keys]
+            images = [[record[slice(*layout[key].values[t])] for t in steps] for key, steps in frames.items()]
+            return join_entries(entries), images
+        rows = self.index.layout_ranges(self._reader, index)
+        num_steps = int(self.index.columns["num_steps"][index])
+        position = {key: i for i, key in enumerate(self.index.features)}
+        ranges = [rows[position[key]] for key in keys]
+        for key, steps in frames.items():
+            first = len(self.index.features) + self.index.image_keys.index(key) * num_steps
+            ranges.extend(rows[first + np.asarray(steps)])
+        path, offset, _ = self._where(index)
+        pieces = self._reader.read_checked(path, offset, [tuple(int(v) for v in row) for row in ranges], what)
+        images, at = [], len(keys)
+        for steps in frames.values():
+            images.append(pieces[at: at + len(steps)])
+            at += len(steps)
+        return join_entries(pieces[: len(keys)]), images
+
     def close(self) -> None:
-        for descriptor in self._files.values():
-            os.close(descriptor)
-        self._files.clear()
+        self._reader.close()
 
     def __del__(self):
         self.close()
@@ -299,9 +305,7 @@ def scan_split(
     """
     report = ScanReport(num_records=len(source) + len(source.problems))
     for position, problem in source.problems:
-        if not skip_bad_episodes:
-            raise EpisodeError(position, "record", problem)
-        report.skipped.append((position, "record", problem))
+        _skip_or_raise(report, skip_bad_episodes, EpisodeError(position, "record", problem))
     budget = None if budget is None else set(budget)
     found_in_budget = set()
     declared_shapes = {c: declared_image_shape(source, spec, c) for c in cameras}
@@ -328,15 +332,11 @@ def scan_split(
             length = check_episode(parsed, spec, cameras, episode_id, min_steps=min_steps,
                                    image_shapes=dict(declared_shapes))
         except tf.errors.InvalidArgumentError as error:
-            problem = EpisodeError(episode_id, "record", f"cannot be parsed: {error.message.splitlines()[0]}")
-            if not skip_bad_episodes:
-                raise problem from None
-            report.skipped.append((episode_id, "record", problem.problem))
+            _skip_or_raise(report, skip_bad_episodes, EpisodeError(
+                episode_id, "record", f"cannot be parsed: {error.message.splitlines()[0]}"))
             continue
         except EpisodeError as error:
-            if not skip_bad_episodes:
-                raise
-            report.skipped.append((error.episode_id, error.field, error.problem))
+            _skip_or_raise(report, skip_bad_episodes, error)
             continue
         if episode_id in seen_ids:
             raise EpisodeError(episode_id, spec.episode_id_key or "episode_id", "duplicate episode id in the split")
@@ -349,18 +349,85 @@ def scan_split(
         if state_stats is not None:
             state_stats.update(parsed[spec.state_key])
         action_stats.update(parsed[spec.action_key])
-    if budget is not None:
-        unknown = sorted(budget - found_in_budget - {e for e, _, _ in report.skipped})
-        if unknown:
-            raise ValueError(f"label budget lists {len(unknown)} episodes not in split {source.split!r} of "
-                             f"{source.dataset_dir}: {unknown[:5]}")
+    _check_budget(budget, found_in_budget, report, source)
     report.num_used = len(episode_ids)
-    if report.skipped:
-        logging.warning("%s/%s: %s", source.dataset_dir, source.split, report.summary())
-    if not episode_ids:
-        raise ValueError(f"no usable episodes in split {source.split!r} of {source.dataset_dir}\n{report.summary()}")
+    _log_and_check(report, source)
     statistics = {"action": action_stats.as_dict()}
     if state_stats is not None:
         statistics["state"] = state_stats.as_dict()
     return EpisodeTable(np.asarray(record_index, np.int64), np.asarray(num_steps, np.int64), episode_ids,
                         instructions, tasks, statistics, report)
+
+
+def index_table(source: EpisodeSource, spec: DatasetSpec, *, min_steps: int, budget: Iterable[str] | None = None,
+                skip_bad_episodes: bool = False) -> EpisodeTable:
+    """The ``EpisodeTable`` of an indexed source, from its index alone (no episode is read).
+
+    Applies what the index does not know: the spec's keys, ``min_steps`` and the budget. An
+    index built for an existing dataset (not ``validated``) is not content-checked: set
+    ``DataConfig.verify_episodes`` to scan it. Raises like ``scan_split``.
+    """
+    index = source.index
+    report = ScanReport(num_records=len(source) + len(source.problems))
+    for position, problem in source.problems:
+        _skip_or_raise(report, skip_bad_episodes, EpisodeError(position, "record", problem))
+    if not index.validated:
+        logging.info("%s/%s: the episode index was built for an existing dataset; episodes are not "
+                     "content-checked (DataConfig.verify_episodes=True scans them)", source.dataset_dir, source.split)
+    num_steps = index.columns["num_steps"]
+    column = lambda key: index.text[key] if key is not None else None  # noqa: E731
+    ids, instructions, tasks = column(spec.episode_id_key), column(spec.instruction_key), column(spec.task_key)
+    budget = None if budget is None else set(budget)
+    found_in_budget, seen_ids = set(), set()
+    record_index, episode_ids, kept_instructions, kept_tasks = [], [], [], []
+    for position in range(len(source)):
+        episode_id = (ids[position] if ids is not None else "") or f"{source.split}_{position:06d}"
+        if budget is not None and episode_id not in budget:
+            report.num_outside_budget += 1
+            continue
+        found_in_budget.add(episode_id)
+        instruction = instructions[position] if instructions is not None else spec.instruction
+        if num_steps[position] < min_steps:
+            _skip_or_raise(report, skip_bad_episodes, EpisodeError(
+                episode_id, "steps", f"has {num_steps[position]} steps, fewer than the {min_steps} the window needs"))
+            continue
+        if not instruction.strip():
+            _skip_or_raise(report, skip_bad_episodes, EpisodeError(episode_id, spec.instruction_key, "is empty"))
+            continue
+        if episode_id in seen_ids:
+            raise EpisodeError(episode_id, spec.episode_id_key or "episode_id", "duplicate episode id in the split")
+        seen_ids.add(episode_id)
+        record_index.append(position)
+        episode_ids.append(episode_id)
+        kept_instructions.append(instruction)
+        kept_tasks.append(tasks[position] if tasks is not None else instruction)
+    _check_budget(budget, found_in_budget, report, source)
+    report.num_used = len(episode_ids)
+    _log_and_check(report, source)
+    statistics = {"action": index.statistics[spec.action_key]}
+    if spec.state_key is not None:
+        statistics["state"] = index.statistics[spec.state_key]
+    record_index = np.asarray(record_index, np.int64)
+    return EpisodeTable(record_index, num_steps[record_index], episode_ids, kept_instructions, kept_tasks, statistics,
+                        report)
+
+
+def _skip_or_raise(report: ScanReport, skip_bad_episodes: bool, error: EpisodeError) -> None:
+    if not skip_bad_episodes:
+        raise error
+    report.skipped.append((error.episode_id, error.field, error.problem))
+
+
+def _check_budget(budget, found_in_budget, report, source) -> None:
+    if budget is not None:
+        unknown = sorted(budget - found_in_budget - {e for e, _, _ in report.skipped})
+        if unknown:
+            raise ValueError(f"label budget lists {len(unknown)} episodes not in split {source.split!r} of "
+                             f"{source.dataset_dir}: {unknown[:5]}")
+
+
+def _log_and_check(report: ScanReport, source: EpisodeSource) -> None:
+    if report.skipped:
+        logging.warning("%s/%s: %s", source.dataset_dir, source.split, report.summary())
+    if not report.num_used:
+        raise ValueError(f"no usable episodes in split {source.split!r} of {source.dataset_dir}\n{report.summary()}")
