@@ -220,7 +220,7 @@ def test_baseline_bundle_without_branch(tmp_path):
     tiny = tiny_monitor(seed=1, use_branch=False)
     bundle = load_bundle(export_tiny_bundle(str(tmp_path / "bundle"), tiny))
     assert not bundle.use_branch and "branch_history" not in bundle.initial_state
-    assert bundle.config["method"] == "qwen_temporal"
+    assert bundle.config["method"].endswith("_temporal")   # no stage-1 branch
     streaming, window = StreamingMonitor(bundle), WindowMonitor(bundle)
     for monitor in (streaming, window):
         monitor.reset("turn the faucet")

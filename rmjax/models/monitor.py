@@ -267,13 +267,16 @@ class MonitorModel(nn.Module):
 
     # -- per window -----------------------------------------------------------------------------
 
-    def readouts_from_tokens(self, vlm_tokens, vlm_deepstack, input_ids, attention_mask, position_ids):
+    def readouts_from_tokens(self, vlm_tokens, vlm_deepstack, input_ids, attention_mask, position_ids,
+                             final_only: bool = False):
         """The LLM pass over cached image tokens -> readouts ``r [B, H, D]`` float32.
 
         Args:
           vlm_tokens: ``[B, H, C, N, D]`` (``vlm_image_tokens`` of the window's frames).
           vlm_deepstack: tuple of ``[B, H, C, N, D]``, one per deepstack level.
           input_ids, attention_mask: ``[B, L]``; position_ids: ``[B, 3, L]`` (``PromptEncoder``).
+          final_only: only the final readout ``r_{H-1}`` (``[B, 1, D]``; the decoder's last layer
+            then computes that one row: what a deployed monitor reads).
         """
         config, layout, qwen = self.config, self.layout, self.qwen_config
         batch, width = input_ids.shape[0], vlm_tokens.shape[-1]
@@ -288,8 +291,9 @@ class MonitorModel(nn.Module):
             visual_embeds=vlm_tokens.reshape(-1, width),             # sequence order: row, step, camera, token
             deepstack_embeds=tuple(level.reshape(-1, width) for level in vlm_deepstack),
             token_embedding_overrides={layout.readout_token_id: self.readout_embedding},
+            output_positions=layout.readout_positions[-1:] if final_only else layout.readout_positions,
         )
-        readout = hidden[:, np.asarray(layout.readout_positions)].astype(jnp.float32)
+        readout = hidden.astype(jnp.float32)
         # Ids with another image-token count than the layout's would misplace the image tokens
         # silently: concrete ids raise, traced ids poison the readouts (as Qwen3VL.__call__ does).
         images_per_row = config.window * config.num_cameras * layout.tokens_per_image

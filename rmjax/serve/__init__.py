@@ -3,9 +3,9 @@
 Public API::
 
   rmjax.serve.bundle.export_bundle(out_dir, model=, encoder=, params=, config=, ...) -> path
-  rmjax.serve.bundle.load_bundle(path) -> Bundle          (verifies every checksum)
-  rmjax.serve.StreamingMonitor.load(path) / StreamingMonitor(bundle)
-      .reset(instruction); .step({camera: uint8 [h, w, 3]}) -> {phase, phase_probs, p_fail, p_comp, ...}
+  rmjax.serve.bundle.load_bundle(path) -> Bundle          (verifies every checksum, hashing once)
+  rmjax.serve.StreamingMonitor.load(path) / StreamingMonitor(bundle, engine=DirectEngine | BatchingEngine)
+      .reset(instruction); .step({camera: uint8 [h, w, 3], any h, w}) -> {phase, phase_probs, p_fail, p_comp, ...}
   rmjax.serve.WindowMonitor: the same, recomputing the whole window every step (reference)
   rmjax.serve.http.make_server(bundle, host, port) -> ThreadingHTTPServer
   rmjax.serve.replay.read_rlds_episode / read_videos / replay_episode
@@ -18,6 +18,8 @@ imports the ``rmjax.models.qwen3_vl`` package, which is never applied).
 """
 
 from rmjax.serve.bundle import Bundle, BundleError, load_bundle
-from rmjax.serve.streaming import FrameError, SessionError, StreamingMonitor, WindowMonitor
+from rmjax.serve.streaming import (BatchingEngine, DirectEngine, FrameError, InstructionError, SessionError,
+                                   StreamingMonitor, WindowMonitor)
 
-__all__ = ["Bundle", "BundleError", "FrameError", "SessionError", "StreamingMonitor", "WindowMonitor", "load_bundle"]
+__all__ = ["BatchingEngine", "Bundle", "BundleError", "DirectEngine", "FrameError", "InstructionError", "SessionError",
+           "StreamingMonitor", "WindowMonitor", "load_bundle"]

@@ -13,10 +13,13 @@
   tokenizer/          HF tokenizer files (kind "hf"), absent for the byte-level fallback
   params/             orbax: the monitor's params with the stage-2 LoRA merged into the kernels
   functions/<name>.jaxexport   ``jax.export``-serialised ``rmjax.serve.steps`` functions
+                      (``stream_step``, ``window_step``; leading batch dimension symbolic)
   hf/                 optional (``hf=True``): the VLM (merged) as HF safetensors
 
 ``load_bundle(BUNDLE)`` checks every checksum first (a changed, missing or unlisted file is a
-``BundleError`` naming it), deserialises the functions, restores the params into the
+``BundleError`` naming it; after one full check a marker ``BUNDLE/.verified.json`` binds each
+file's digest to its size, mtime, ctime and inode, so later loads hash only files whose stat
+changed: a rewritten byte changes the ctime, which no ``touch`` can restore), deserialises the functions, restores the params into the
 functions' own input signature and rebuilds the host-side prompt encoder. It never builds the
 Flax model: everything computed on device runs through the deserialised functions.
 """
@@ -32,12 +35,12 @@ import logging
 import os
 import shutil
 import tempfile
-import threading
 from collections.abc import Mapping
 from typing import Any
 
 import flax
 import jax
+import jax.numpy as jnp
 import jaxlib
 import numpy as np
 import orbax.checkpoint as ocp
@@ -61,6 +64,9 @@ PARAMS_DIR = "params"
 FUNCTIONS_DIR = "functions"
 HF_DIR = "hf"
 FUNCTION_SUFFIX = ".jaxexport"
+VERIFIED_FILE = ".verified.json"   # the verified-once marker (not part of the bundle's checksums)
+FUNCTIONS = ("stream_step", "window_step")
+BATCH_SIZES = (1, 2, 4, 8, 16)     # the batch sizes a bundle compiles (a batch is padded up to one)
 
 
 class BundleError(ValueError):
@@ -93,7 +99,7 @@ def _bundle_files(root: str) -> list[str]:
     for directory, _, names in os.walk(root):
         for name in names:
             relative = os.path.relpath(os.path.join(directory, name), root).replace(os.sep, "/")
-            if relative != METADATA_FILE:
+            if relative != METADATA_FILE and not relative.startswith(VERIFIED_FILE.split(".json")[0]):
                 found.append(relative)
     return sorted(found)
 
@@ -135,7 +141,7 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
     Args:
       model, encoder: ``rmjax.models.monitor.monitor_from_config(config, branch_document)``.
       params: the monitor's unboxed params (with stage-2 LoRA leaves; they are merged here).
-      config: the training ConfigDict (``configs/sft.py``).
+      config: the training ConfigDict (``configs/monitor.py``).
       branch_document: the stage-1 export's config.json (RoboMonitor), or None.
       step, source: provenance (the checkpoint's step and path).
       tokenizer_dir: HF tokenizer files to copy (None: the byte-level fallback).
@@ -173,7 +179,7 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
         _write_json(os.path.join(staging, CONFIG_FILE), {
             "training_config": _plain(config), "branch_document": branch_document,
             "monitor": merged_model.config.to_dict(), "qwen3_vl": qwen.to_hf_dict(), "dtype": qwen.dtype,
-            "method": method_name(config),
+            "method": method_name(config, branch_document),
             "step": step,
         })
         _write_json(os.path.join(staging, PHASES_FILE), {"phases": list(schema.PHASES)})
@@ -183,7 +189,8 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
             "image_std": list(QWEN3_VL_IMAGE_STD), "patch_size": vision.patch_size,
             "temporal_patch_size": vision.temporal_patch_size, "spatial_merge_size": vision.spatial_merge_size,
             "window": merged_model.config.window, "context_delta": merged_model.config.context_delta,
-            "resize": "frames must arrive at image_hw; training resized with tf.image.resize(antialias=True)",
+            "resize": "frames of any size are resized to image_hw with the training pipeline's resize "
+                      "(rmjax.data.pipeline.resize_frames: bilinear, antialiased when shrinking by > 1.25x)",
             "padding": "before the episode start the window holds copies of frame 0 (masked out of the VLM)",
         })
         layout = dataclasses.asdict(encoder.layout)
@@ -231,10 +238,40 @@ def _read_json(root: str, name: str):
         raise BundleError(f"{path} is not valid JSON: {error}") from None
 
 
+def _stat_key(path: str) -> list[int]:
+    """``[size, mtime_ns, ctime_ns, inode]``: any write to the file changes its ctime."""
+    stat = os.stat(path)
+    return [stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns, stat.st_ino]
+
+
+def _read_marker(root: str) -> dict:
+    """``{relative: [sha256, *stat key]}`` of the files verified at the last load ({} if none/unreadable)."""
+    try:
+        with open(os.path.join(root, VERIFIED_FILE)) as f:
+            marker = json.load(f)
+    except (OSError, ValueError):
+        return {}
+    return marker if isinstance(marker, dict) else {}
+
+
+def _write_marker(root: str, verified: dict) -> None:
+    """Writes the marker atomically; a read-only bundle is simply re-hashed at every load."""
+    if verified == _read_marker(root):
+        return
+    try:
+        handle, temporary = tempfile.mkstemp(prefix=".verified-", dir=root)
+        with os.fdopen(handle, "w") as f:
+            json.dump(verified, f, sort_keys=True)
+        os.replace(temporary, os.path.join(root, VERIFIED_FILE))
+    except OSError as error:
+        logging.info("bundle %s: no verified-once marker written (%s); every load re-hashes", root, error)
+
+
 def verify_bundle(root: str) -> dict:
     """Checks ``root/metadata.json`` and every checksum in it; returns the metadata.
 
-    Raises ``BundleError`` naming the first missing, changed or unlisted file.
+    Raises ``BundleError`` naming the first missing, changed or unlisted file. Files whose stat
+    matches the verified-once marker are not hashed again (module docstring).
     """
     root = os.path.abspath(root)
     metadata_path = os.path.join(root, METADATA_FILE)
@@ -248,12 +285,18 @@ def verify_bundle(root: str) -> dict:
     listed = metadata.get("files")
     if not isinstance(listed, dict) or not listed:
         raise BundleError(f"{metadata_path} lists no file checksums")
+    verified = _read_marker(root)
+    stats = {}
     for relative, digest in sorted(listed.items()):
         path = os.path.join(root, relative)
         if not os.path.isfile(path):
             raise BundleError(f"bundle file {relative} is missing from {root}")
+        stats[relative] = _stat_key(path)
+        if verified.get(relative) == [digest, *stats[relative]]:
+            continue  # hashed before and unchanged since (same size, mtime, ctime, inode)
         if sha256(path) != digest:
             raise BundleError(f"bundle file {relative} fails its sha256 check (changed since export): {path}")
+    _write_marker(root, {relative: [digest, *stats[relative]] for relative, digest in listed.items()})
     unlisted = sorted(set(_bundle_files(root)) - set(listed))
     if unlisted:
         raise BundleError(f"bundle {root} holds files that metadata.json does not list: {unlisted[:5]}")
@@ -268,11 +311,11 @@ def verify_bundle(root: str) -> dict:
 class Bundle:
     """A loaded bundle: device params, the deserialised step functions and the prompt encoder.
 
-    ``call(name, *inputs)`` runs one function (jitted, under ``lock``: one model call at a time
-    across threads); ``call_with(key, fn, *inputs)`` runs ``jax.jit(fn)(params, *inputs)`` for a
-    composition of them (e.g. stacking cached tokens and ``readout_step`` in one dispatch),
-    compiled once per bundle and shared by every session. From the bundle's JSON files:
-    ``cameras``, ``image_hw``, ``window`` (H), ``context_delta`` (D), ``phases``, ``use_branch``.
+    ``step_batch(states, frames, first, prompts)`` runs ``stream_step`` for B sessions in one
+    device call (padded up to the next of ``batch_sizes``, each size compiled once and shared by
+    every session; ``warm_up()`` compiles them all); ``window_batch`` runs ``window_step``.
+    Both are thread-safe and take no lock. From the bundle's JSON files: ``cameras``,
+    ``image_hw``, ``window`` (H), ``context_delta`` (D), ``phases``, ``use_branch``.
     """
 
     path: str
@@ -283,10 +326,23 @@ class Bundle:
     encoder: PromptEncoder
     params: Any
     exported: dict[str, Any]
-    lock: threading.Lock = dataclasses.field(default_factory=threading.Lock, repr=False)
+    batch_sizes: tuple[int, ...] = BATCH_SIZES
 
     def __post_init__(self):
-        self._jitted = {name: jax.jit(function.call) for name, function in self.exported.items()}
+        self.batch_sizes = tuple(sorted(set(int(n) for n in self.batch_sizes)))
+        if not self.batch_sizes or self.batch_sizes[0] < 1:
+            raise ValueError(f"batch_sizes must be positive ints, got {self.batch_sizes}")
+        stream, window = self.exported["stream_step"], self.exported["window_step"]
+
+        def stream_batch(params, states, *inputs):   # per-session states -> one batch and back
+            stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *states)
+            outputs, new = stream.call(params, stacked, *inputs)
+            return outputs, tuple(jax.tree.map(lambda leaf: leaf[row], new) for row in range(len(states)))
+
+        self._stream = jax.jit(stream_batch)
+        self._window = jax.jit(window.call)
+        state_avals = self.input_avals("stream_step")[0]
+        self.initial_state = jax.tree.map(lambda aval: jnp.zeros(aval.shape[1:], aval.dtype), state_avals)
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -306,22 +362,60 @@ class Bundle:
 
     @property
     def use_branch(self) -> bool:
-        return "encode_pair" in self.exported
+        return "branch_history" in self.input_avals("stream_step")[0]
+
+    @property
+    def max_batch(self) -> int:
+        return self.batch_sizes[-1]
 
     def input_avals(self, name: str) -> tuple:
-        """The input avals of function ``name`` after the params (its exported signature)."""
+        """The input avals of function ``name`` after the params (its exported signature; the
+        leading batch dimension is symbolic)."""
         args, _ = jax.tree.unflatten(self.exported[name].in_tree, self.exported[name].in_avals)
         return tuple(args[1:])
 
-    def call(self, name: str, *inputs):
-        with self.lock:
-            return self._jitted[name](self.params, *inputs)
+    def _bucket(self, count: int) -> int:
+        if not 1 <= count <= self.max_batch:
+            raise ValueError(f"a batch of {count} sessions; this bundle batches 1..{self.max_batch}")
+        return next(size for size in self.batch_sizes if size >= count)
 
-    def call_with(self, key: str, fn, *inputs):
-        with self.lock:
-            if key not in self._jitted:
-                self._jitted[key] = jax.jit(fn)
-            return self._jitted[key](self.params, *inputs)
+    def step_batch(self, states, frames: np.ndarray, first: np.ndarray, prompts) -> tuple[dict, list]:
+        """``stream_step`` for B sessions in one call.
+
+        Args:
+          states: B per-session states (``initial_state`` before a session's first step).
+          frames: uint8 ``[B, C, h, w, 3]``; first: bool ``[B]`` (timestep 0).
+          prompts: ``(input_ids [B, L], attention_mask [B, L], position_ids [B, 3, L])`` int32.
+        Returns:
+          ``({"phase_probs" [B, K], "p_fail" [B], "p_comp" [B]} NumPy, B new states)``.
+        """
+        count = len(states)
+        size = self._bucket(count)
+        pad = lambda x: np.concatenate([x, np.repeat(x[:1], size - count, 0)]) if size > count else x  # noqa: E731
+        inputs = (pad(np.asarray(frames, np.uint8)), pad(np.asarray(first, bool)),
+                  *(pad(np.asarray(x, np.int32)) for x in prompts))
+        outputs, new = self._stream(self.params, tuple(states) + (self.initial_state,) * (size - count), *inputs)
+        return {key: np.asarray(value)[:count] for key, value in outputs.items()}, list(new[:count])
+
+    def window_batch(self, frames: np.ndarray, prompts) -> dict:
+        """``window_step``: frames uint8 ``[B, H + D, C, h, w, 3]`` and prompts as in ``step_batch``
+        -> ``{"phase_probs" [B, H, K], "p_fail" [B, H], "p_comp" [B, H]}`` NumPy."""
+        outputs = self._window(self.params, np.asarray(frames, np.uint8), *(np.asarray(x, np.int32) for x in prompts))
+        return {key: np.asarray(value) for key, value in outputs.items()}
+
+    def warm_up(self, sizes: tuple[int, ...] | None = None, window: bool = False) -> None:
+        """Compiles ``stream_step`` at ``sizes`` (default every batch size) and with ``window``
+        ``window_step`` at B = 1, by calls on zeros."""
+        length = self.encoder.layout.length
+        for size in self.batch_sizes if sizes is None else sizes:
+            prompts = (np.zeros((size, length), np.int32), np.ones((size, length), np.int32),
+                       np.zeros((size, 3, length), np.int32))
+            frames = np.zeros((size, len(self.cameras), *self.image_hw, 3), np.uint8)
+            self.step_batch([self.initial_state] * size, frames, np.ones(size, bool), prompts)
+        if window:
+            frames = np.zeros((1, self.window + self.context_delta, len(self.cameras), *self.image_hw, 3), np.uint8)
+            self.window_batch(frames, (np.zeros((1, length), np.int32), np.ones((1, length), np.int32),
+                                       np.zeros((1, 3, length), np.int32)))
 
 
 def _prompt_encoder(root: str, prompt: Mapping[str, Any], qwen_config: Qwen3VLConfig) -> PromptEncoder:
@@ -338,8 +432,9 @@ def _prompt_encoder(root: str, prompt: Mapping[str, Any], qwen_config: Qwen3VLCo
     return PromptEncoder(layout, tokenizer, qwen_config)
 
 
-def load_bundle(path: str, *, device: jax.Device | None = None) -> Bundle:
-    """Verifies and loads the bundle at ``path`` onto ``device`` (default: the first device)."""
+def load_bundle(path: str, *, device: jax.Device | None = None, batch_sizes: tuple[int, ...] = BATCH_SIZES) -> Bundle:
+    """Verifies and loads the bundle at ``path`` onto ``device`` (default: the first device);
+    ``batch_sizes``: the session batch sizes ``Bundle.step_batch`` compiles."""
     root = os.path.abspath(path)
     metadata = verify_bundle(root)
     exported = {}
@@ -350,7 +445,7 @@ def load_bundle(path: str, *, device: jax.Device | None = None) -> Bundle:
             except Exception as error:  # a checksum-valid file from an incompatible jax
                 raise BundleError(f"{entry['file']}: jax {jax.__version__} cannot deserialise it "
                                   f"({type(error).__name__}: {error})") from error
-    for name in ("encode_frame", "readout_step"):
+    for name in FUNCTIONS:
         if name not in exported:
             raise BundleError(f"{root}/metadata.json lists no {name!r} function")
     config = _read_json(root, CONFIG_FILE)
@@ -359,7 +454,7 @@ def load_bundle(path: str, *, device: jax.Device | None = None) -> Bundle:
 
     device = device or jax.devices()[0]
     placement = jax.sharding.SingleDeviceSharding(device)
-    args, _ = jax.tree.unflatten(exported["readout_step"].in_tree, exported["readout_step"].in_avals)
+    args, _ = jax.tree.unflatten(exported["stream_step"].in_tree, exported["stream_step"].in_avals)
     target = jax.tree.map(lambda aval: jax.ShapeDtypeStruct(aval.shape, aval.dtype, sharding=placement), args[0])
     with ocp.StandardCheckpointer() as checkpointer:
         try:
@@ -371,4 +466,5 @@ def load_bundle(path: str, *, device: jax.Device | None = None) -> Bundle:
     if phases != schema.PHASES:
         logging.warning("bundle %s has phases %s; this rmjax has %s (the bundle's are reported)", root, phases,
                         schema.PHASES)
-    return Bundle(root, metadata, config, _read_json(root, PREPROCESS_FILE), phases, encoder, params, exported)
+    return Bundle(root, metadata, config, _read_json(root, PREPROCESS_FILE), phases, encoder, params, exported,
+                  batch_sizes)

@@ -1,41 +1,53 @@
 """Streaming monitors over a bundle: one frame per camera in, the monitor's answer out.
 
-``StreamingMonitor`` is the deployment path: each new frame goes through ``encode_frame``
-once (both vision towers), C_phi runs once for the new timestep's pair (j - delta, j), and the
-per-step cost is the LLM pass over the cached tokens of the last H timesteps
-(``readout_step``)::
+``StreamingMonitor`` is the deployment path: a session's cached encodings of its window live
+on the device (``rmjax.serve.steps.stream_step``'s state); each step encodes the new frame
+once (both towers), runs C_phi once for its pair (j - delta, j) and the decoder over the
+cached tokens for the final readout, in one device call::
 
   monitor = StreamingMonitor.load(BUNDLE)         # verifies, loads, compiles (warm-up call)
   monitor.reset("pick up the red block")
-  out = monitor.step({"front": frame_uint8_hw3, "wrist": ...})
+  out = monitor.step({"front": frame_uint8_hw3, "wrist": ...})   # any frame size: resized
   out == {"timestep": 0, "phase": "reach", "phase_probs": [K floats, bundle.phases order],
           "p_fail": 0.03, "p_comp": 0.01, "latency_ms": 4.2}
 
 The answer at timestep t is the final readout of the window ending at t, the offline
 evaluator's prediction at t: before the episode has H frames the window is left-padded with
-copies of frame 0 (masked out of the VLM), as ``rmjax.data.pipeline`` pads it.
+copies of frame 0 (masked out of the VLM), as ``rmjax.data.pipeline`` pads it. Frames of
+another size than the bundle's are resized with the training pipeline's resize
+(``rmjax.serve.frames.resize_frame``).
+
+Many sessions share one bundle through an engine: ``DirectEngine`` runs each step as its own
+device call (optionally under one global lock: the pre-batching service, kept as the
+benchmark's baseline); ``BatchingEngine`` gathers the steps of different sessions arriving
+within ``max_wait_s`` into one ``Bundle.step_batch`` call (up to ``bundle.max_batch``).
 
 ``WindowMonitor`` has the same interface but recomputes the whole window every step
 (``window_step``, the monitor's one-shot forward): the reference for the equality test and
 the baseline of ``benchmarks/serving_latency.py``.
 
-Invalid frames (camera set, shape, dtype) raise ``FrameError`` before any state changes;
-several monitors may share one ``Bundle`` (its lock serialises the model calls).
+Invalid frames (camera set, shape, dtype) raise ``FrameError`` and an instruction longer than
+the prompt's ``max_instruction_tokens`` raises ``InstructionError``, before any state changes.
 """
 
 from __future__ import annotations
 
 import abc
 import collections
+import concurrent.futures
+import queue
 import threading
 import time
 from collections.abc import Mapping
 from typing import Any
 
-import jax.numpy as jnp
 import numpy as np
 
+from rmjax.models.prompt import user_turn
 from rmjax.serve.bundle import Bundle, load_bundle
+from rmjax.serve.frames import resize_frame
+
+MAX_INSTRUCTION_CHARS = 4096   # refused before tokenising (a tokenizer's cost grows with the text)
 
 
 class FrameError(ValueError):
@@ -46,38 +58,191 @@ class SessionError(RuntimeError):
     """A step before ``reset(instruction)``."""
 
 
+class InstructionError(ValueError):
+    """An instruction that is empty or longer than the bundle's prompt allows (never truncated)."""
+
+
 def check_frames(frames: Any, cameras: tuple[str, ...], image_hw: tuple[int, int]) -> np.ndarray:
-    """``{camera: uint8 [h, w, 3]}`` with exactly ``cameras`` -> ``uint8 [C, h, w, 3]`` in camera order."""
+    """``{camera: uint8 [h, w, 3]}`` with exactly ``cameras`` (any h, w) -> ``uint8 [C, *image_hw, 3]``
+    in camera order, each resized with the training pipeline's resize."""
     if not isinstance(frames, Mapping):
         raise FrameError(f"frames must be a dict camera -> uint8 [h, w, 3] array, got {type(frames).__name__}")
     missing, unknown = sorted(set(cameras) - set(frames)), sorted(set(frames) - set(cameras))
     if missing or unknown:
-        raise FrameError(f"frames have cameras {sorted(frames)}; the bundle needs exactly {list(cameras)}"
-                         + (f" (missing {missing})" if missing else "") + (f" (unknown {unknown})" if unknown else ""))
-    expected = (*image_hw, 3)
-    stacked = []
+        raise FrameError(f"frames have cameras {sorted(map(str, frames))[:8]}; the bundle needs exactly "
+                         f"{list(cameras)}" + (f" (missing {missing})" if missing else "")
+                         + (f" (unknown {unknown[:8]})" if unknown else ""))
     for camera in cameras:
         frame = frames[camera]
         if not isinstance(frame, np.ndarray):
             raise FrameError(f"camera {camera!r}: expected a NumPy uint8 array, got {type(frame).__name__}")
         if frame.dtype != np.uint8:
             raise FrameError(f"camera {camera!r}: dtype {frame.dtype}, expected uint8 RGB in [0, 255]")
-        if frame.shape != expected:
-            raise FrameError(f"camera {camera!r}: shape {tuple(frame.shape)}, expected {expected} (h, w, RGB)")
-        stacked.append(frame)
-    return np.stack(stacked)
+        if frame.ndim != 3 or frame.shape[-1] != 3 or min(frame.shape[:2]) < 1:
+            raise FrameError(f"camera {camera!r}: shape {tuple(frame.shape)}, expected (h, w, 3) RGB")
+    return np.stack([resize_frame(frames[camera], image_hw) for camera in cameras])
+
+
+class Prompts:
+    """Per instruction, the prompt inputs of a window with 1..H valid steps (host NumPy), in a
+    bounded LRU shared by the sessions of one bundle; checks the instruction's length."""
+
+    def __init__(self, bundle: Bundle, capacity: int = 256):
+        self.bundle, self.capacity = bundle, capacity
+        self._cache: collections.OrderedDict[str, dict[int, tuple]] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    @property
+    def max_tokens(self) -> int:
+        return self.bundle.encoder.layout.max_instruction_tokens
+
+    def check(self, instruction: Any) -> str:
+        """The instruction if the prompt holds it; ``InstructionError`` naming the limit otherwise."""
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise InstructionError(f"instruction must be a non-empty string, got {str(instruction)[:40]!r}")
+        if len(instruction) > MAX_INSTRUCTION_CHARS:
+            raise InstructionError(f"instruction of {len(instruction)} characters exceeds {MAX_INSTRUCTION_CHARS}; "
+                                   f"the prompt holds at most {self.max_tokens} tokens (max_instruction_tokens)")
+        count = len(self.bundle.encoder.tokenizer.encode(user_turn(instruction)))
+        if count > self.max_tokens:
+            raise InstructionError(f"instruction is {count} tokens; the bundle's prompt holds at most "
+                                   f"{self.max_tokens} (max_instruction_tokens): shorten it (it is never truncated)")
+        return instruction
+
+    def get(self, instruction: str) -> dict[int, tuple]:
+        """``{valid: (input_ids [L], attention_mask [L], position_ids [3, L])}`` for valid = 1..H."""
+        with self._lock:
+            if instruction in self._cache:
+                self._cache.move_to_end(instruction)
+                return self._cache[instruction]
+        self.check(instruction)
+        window = self.bundle.window
+        prompts = {}
+        for valid in range(1, window + 1):  # pad_mask of a window with `valid` real steps at its end
+            encoded = self.bundle.encoder.encode([instruction], (np.arange(window) >= window - valid)[None])
+            prompts[valid] = tuple(encoded[key][0] for key in ("input_ids", "attention_mask", "position_ids"))
+        with self._lock:
+            self._cache[instruction] = prompts
+            while len(self._cache) > self.capacity:
+                self._cache.popitem(last=False)
+        return prompts
+
+
+class DirectEngine:
+    """One device call per step; with ``lock``, one call at a time across every session (the
+    service before batching)."""
+
+    def __init__(self, bundle: Bundle, lock: threading.Lock | None = None):
+        self.bundle, self.lock = bundle, lock
+
+    def run(self, state, frames: np.ndarray, first: bool, prompt: tuple, session: int = 0):
+        """One session's step -> ``(outputs {phase_probs [K], p_fail, p_comp}, new state)``."""
+        def call():
+            return self.bundle.step_batch([state], frames[None], np.asarray([first]), tuple(x[None] for x in prompt))
+
+        if self.lock is None:
+            outputs, new = call()
+        else:
+            with self.lock:
+                outputs, new = call()
+        return {key: value[0] for key, value in outputs.items()}, new[0]
+
+    def close(self) -> None:
+        pass
+
+
+class BatchingEngine:
+    """Steps of different sessions batched into one device call (module docstring).
+
+    A worker thread takes the first waiting step, then waits at most ``max_wait_s`` for more
+    (only while other sessions stepped within the last second, so a lone session never
+    waits), up to ``max_batch`` (default ``bundle.max_batch``), and runs them together.
+    ``close()`` finishes every step already submitted, then stops the thread.
+    """
+
+    def __init__(self, bundle: Bundle, *, max_wait_s: float = 0.002, max_batch: int | None = None):
+        self.bundle, self.max_wait_s = bundle, float(max_wait_s)
+        self.max_batch = min(int(max_batch or bundle.max_batch), bundle.max_batch)
+        self._queue: queue.Queue = queue.Queue()
+        self._recent: dict[int, float] = {}
+        self._recent_lock = threading.Lock()
+        self._closed = threading.Event()
+        self.calls = self.steps = 0            # device calls and steps served (for /health)
+        self._thread = threading.Thread(target=self._loop, name="rmjax-batcher", daemon=True)
+        self._thread.start()
+
+    def run(self, state, frames: np.ndarray, first: bool, prompt: tuple, session: int = 0):
+        """As ``DirectEngine.run``; ``session`` identifies the caller (sessions in flight decide
+        whether waiting for more steps is worth it)."""
+        if self._closed.is_set():
+            raise RuntimeError("the batching engine is closed (the service is shutting down)")
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        with self._recent_lock:
+            self._recent[session] = time.monotonic()
+        self._queue.put((future, state, frames, first, prompt))
+        return future.result()
+
+    def _active(self) -> int:
+        """Sessions that submitted a step within the last second."""
+        now = time.monotonic()
+        with self._recent_lock:
+            for key in [key for key, when in self._recent.items() if now - when > 1.0]:
+                del self._recent[key]
+            return len(self._recent)
+
+    def _gather(self, first_item) -> list:
+        batch = [first_item]
+        deadline = time.monotonic() + self.max_wait_s
+        while len(batch) < self.max_batch:
+            try:
+                batch.append(self._queue.get_nowait())
+                continue
+            except queue.Empty:
+                pass
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or self._active() <= len(batch):
+                break
+            try:
+                batch.append(self._queue.get(timeout=remaining))
+            except queue.Empty:
+                break
+        return batch
+
+    def _loop(self) -> None:
+        while not (self._closed.is_set() and self._queue.empty()):
+            try:
+                item = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            batch = self._gather(item)
+            try:
+                outputs, new = self.bundle.step_batch(
+                    [entry[1] for entry in batch], np.stack([entry[2] for entry in batch]),
+                    np.asarray([entry[3] for entry in batch]),
+                    tuple(np.stack([entry[4][k] for entry in batch]) for k in range(3)))
+            except Exception as error:  # every waiting step gets the error
+                for entry in batch:
+                    entry[0].set_exception(error)
+                continue
+            self.calls, self.steps = self.calls + 1, self.steps + len(batch)
+            for row, entry in enumerate(batch):
+                entry[0].set_result(({key: value[row] for key, value in outputs.items()}, new[row]))
+
+    def close(self, timeout: float = 30.0) -> None:
+        self._closed.set()
+        self._thread.join(timeout)
 
 
 class _Session(abc.ABC):
     """Instruction, step count, prompt inputs per number of valid steps, frame checks; the
     subclasses say how the window's outputs are computed and what they cache."""
 
-    def __init__(self, bundle: Bundle):
+    def __init__(self, bundle: Bundle, prompts: Prompts | None = None):
         self.bundle = bundle
+        self.prompts = prompts or Prompts(bundle)
         self.instruction: str | None = None
         self.num_steps = 0
         self.last_prediction: dict | None = None
-        self.last_window: dict[str, np.ndarray] | None = None
         self._prompts: dict[int, tuple] = {}
         self._lock = threading.Lock()
 
@@ -87,19 +252,12 @@ class _Session(abc.ABC):
         return cls(load_bundle(path), **kwargs)
 
     def reset(self, instruction: str) -> None:
-        """Starts a new episode with ``instruction`` (drops every frame seen so far)."""
-        if not isinstance(instruction, str) or not instruction.strip():
-            raise ValueError(f"instruction must be a non-empty string, got {instruction!r}")
-        window = self.bundle.window
-        prompts = {}
-        for valid in range(1, window + 1):  # pad_mask of a window with `valid` real steps at its end
-            pad_mask = (np.arange(window) >= window - valid)[None]
-            encoded = self.bundle.encoder.encode([instruction], pad_mask)
-            prompts[valid] = tuple(jnp.asarray(encoded[key]) for key in ("input_ids", "attention_mask",
-                                                                             "position_ids"))
+        """Starts a new episode with ``instruction`` (drops every frame seen so far);
+        ``InstructionError`` if it is empty or longer than the prompt holds."""
+        prompts = self.prompts.get(self.prompts.check(instruction))
         with self._lock:
             self.instruction, self._prompts = instruction, prompts
-            self.num_steps, self.last_prediction, self.last_window = 0, None, None
+            self.num_steps, self.last_prediction = 0, None
             self._reset_cache()
 
     def step(self, frames: Mapping[str, np.ndarray]) -> dict:
@@ -112,17 +270,15 @@ class _Session(abc.ABC):
             timestep = self.num_steps
             prompt = self._prompts[min(timestep + 1, self.bundle.window)]
             outputs, commit = self._predict(stacked, timestep, prompt)
-            window = {key: np.asarray(value)[0] for key, value in outputs.items()}   # [H, ...]
             commit()
             self.num_steps = timestep + 1
-            probs = window["phase_probs"][-1]
-            self.last_window = window
+            probs = np.asarray(outputs["phase_probs"])
             self.last_prediction = {
                 "timestep": timestep,
                 "phase": self.bundle.phases[int(np.argmax(probs))],
                 "phase_probs": [float(p) for p in probs],
-                "p_fail": float(window["p_fail"][-1]),
-                "p_comp": float(window["p_comp"][-1]),
+                "p_fail": float(outputs["p_fail"]),
+                "p_comp": float(outputs["p_comp"]),
                 "latency_ms": 1000.0 * (time.perf_counter() - start),
             }
             return dict(self.last_prediction)
@@ -133,76 +289,36 @@ class _Session(abc.ABC):
             return {"instruction": self.instruction, "num_steps": self.num_steps,
                     "last_prediction": None if self.last_prediction is None else dict(self.last_prediction)}
 
-    def _window_timesteps(self, timestep: int) -> list[int]:
-        """Timesteps of the window ending at ``timestep``, clamped at 0 (left padding = frame 0)."""
-        window = self.bundle.window
-        return [max(timestep - window + 1 + i, 0) for i in range(window)]
-
     @abc.abstractmethod
     def _reset_cache(self) -> None:
         """Drops every cached frame / encoding."""
 
     @abc.abstractmethod
     def _predict(self, frames: np.ndarray, timestep: int, prompt: tuple):
-        """``frames uint8 [C, h, w, 3]`` at ``timestep`` -> (outputs of the window ending there,
-        a callback that commits the cache update; not called if anything fails)."""
+        """``frames uint8 [C, h, w, 3]`` at ``timestep`` -> (the final readout's outputs
+        ``{phase_probs [K], p_fail, p_comp}``, a callback that commits the cache update; not
+        called if anything fails)."""
 
 
 class StreamingMonitor(_Session):
-    """Per-frame caching monitor (module docstring). ``warm_up`` compiles at construction."""
+    """Per-frame caching monitor (module docstring). ``engine``: how its steps reach the device
+    (default a ``DirectEngine`` of its own); ``warm_up`` compiles every batch size at construction."""
 
-    def __init__(self, bundle: Bundle, *, warm_up: bool = True):
-        super().__init__(bundle)
-        self._records: collections.OrderedDict[int, dict] = collections.OrderedDict()
+    def __init__(self, bundle: Bundle, *, engine=None, prompts: Prompts | None = None, warm_up: bool = True):
+        super().__init__(bundle, prompts)
+        self.engine = engine or DirectEngine(bundle)
+        self._state = bundle.initial_state
         if warm_up:
-            self.warm_up()
-
-    def warm_up(self) -> None:
-        """Compiles the per-frame and per-step functions with one call on zeros (no state change)."""
-        frame = np.zeros((len(self.bundle.cameras), *self.bundle.image_hw, 3), np.uint8)
-        record = self._encode(frame, None)
-        prompt = tuple(jnp.zeros(aval.shape, aval.dtype) for aval in self.bundle.input_avals("readout_step")[-3:])
-        np.asarray(self._readout([record] * self.bundle.window, prompt)["p_fail"])
+            bundle.warm_up(sizes=(1,))
 
     def _reset_cache(self) -> None:
-        self._records.clear()
-
-    def _encode(self, frame: np.ndarray, earlier: dict | None) -> dict:
-        """Both towers on one frame, and C_phi on the pair (``earlier`` or the frame itself, frame)."""
-        record = dict(self.bundle.call("encode_frame", frame))
-        if self.bundle.use_branch:
-            earlier_tokens = record["branch_tokens"] if earlier is None else earlier["branch_tokens"]
-            record.update(self.bundle.call("encode_pair", earlier_tokens, record["branch_tokens"]))
-        return record
-
-    def _readout(self, records: list[dict], prompt: tuple) -> dict:
-        """``readout_step`` over the cached encodings of the window's timesteps (one dispatch)."""
-        exported = self.bundle.exported["readout_step"]
-        placeholders = self.bundle.input_avals("readout_step")[2:4]
-        use_branch = self.bundle.use_branch
-
-        def readout(params, records, prompt):
-            stack = lambda key: jnp.stack([record[key] for record in records])  # noqa: E731
-            deepstack = tuple(jnp.stack([record["vlm_deepstack"][level] for record in records])
-                              for level in range(len(records[0]["vlm_deepstack"])))
-            context = (stack("context_tokens"), stack("summary")) if use_branch else \
-                tuple(jnp.zeros(aval.shape, aval.dtype) for aval in placeholders)
-            return exported.call(params, stack("vlm_tokens"), deepstack, *context, *prompt)
-
-        return self.bundle.call_with("streaming_readout", readout, tuple(records), tuple(prompt))
+        self._state = self.bundle.initial_state
 
     def _predict(self, frames, timestep, prompt):
-        delta = self.bundle.context_delta
-        earlier = self._records.get(timestep - delta) if timestep >= delta else self._records.get(0)
-        record = self._encode(frames, earlier)     # timestep 0: earlier is None -> pair (frame 0, frame 0)
-        records = {**self._records, timestep: record}
-        outputs = self._readout([records[t] for t in self._window_timesteps(timestep)], prompt)
-        keep = {0} | set(range(timestep - max(self.bundle.window, delta + 1) + 1, timestep + 1))
+        outputs, new_state = self.engine.run(self._state, frames, timestep == 0, prompt, id(self))
 
         def commit():
-            self._records[timestep] = record
-            for old in [t for t in self._records if t not in keep]:
-                del self._records[old]
+            self._state = new_state
 
         return outputs, commit
 
@@ -210,12 +326,11 @@ class StreamingMonitor(_Session):
 class WindowMonitor(_Session):
     """Recomputes the whole ``[H + D]`` window every step (``window_step``): reference and baseline."""
 
-    def __init__(self, bundle: Bundle, *, warm_up: bool = True):
-        super().__init__(bundle)
+    def __init__(self, bundle: Bundle, *, prompts: Prompts | None = None, warm_up: bool = True):
+        super().__init__(bundle, prompts)
         self._frames: dict[int, np.ndarray] = {}
         if warm_up:
-            inputs = tuple(jnp.zeros(aval.shape, aval.dtype) for aval in self.bundle.input_avals("window_step"))
-            np.asarray(self.bundle.call("window_step", *inputs)["p_fail"])
+            bundle.warm_up(sizes=(), window=True)
 
     def _reset_cache(self) -> None:
         self._frames = {}
@@ -225,10 +340,10 @@ class WindowMonitor(_Session):
         history = {**self._frames, timestep: frames}
         times = [max(timestep - span + 1 + i, 0) for i in range(span)]
         window = np.stack([history[t] for t in times])[None]          # [1, H + D, C, h, w, 3]
-        outputs = self.bundle.call("window_step", window, *prompt)
+        outputs = self.bundle.window_batch(window, tuple(x[None] for x in prompt))
         keep = {0} | set(times)
 
         def commit():
             self._frames = {t: frame for t, frame in history.items() if t in keep}
 
-        return outputs, commit
+        return {key: value[0, -1] for key, value in outputs.items()}, commit

@@ -67,27 +67,33 @@ class TextAttention(nn.Module):
     lora: LoRAConfig | None
 
     @nn.compact
-    def __call__(self, x, cos, sin, mask):
+    def __call__(self, x, cos, sin, mask, rows=None):
+        """``rows``: None, or the sequence indices whose outputs alone are computed (``[B, len(rows), D]``;
+        every position is still a key)."""
         cfg = self.config
         dense = functools.partial(Dense, use_bias=False, lora=self.lora, dtype=self.dtype,
                                   param_dtype=self.param_dtype)
         b, length, _ = x.shape
         hd = cfg.head_dim
-        query = dense(cfg.num_attention_heads * hd, ("embed", "heads"), name="q_proj")(x)
+        queries = x if rows is None else x[:, rows]
+        query = dense(cfg.num_attention_heads * hd, ("embed", "heads"), name="q_proj")(queries)
         key = dense(cfg.num_key_value_heads * hd, ("embed", "kv_heads"), name="k_proj")(x)
         value = dense(cfg.num_key_value_heads * hd, ("embed", "kv_heads"), name="v_proj")(x)
-        query = query.reshape(b, length, cfg.num_attention_heads, hd)
+        query = query.reshape(b, queries.shape[1], cfg.num_attention_heads, hd)
         key = key.reshape(b, length, cfg.num_key_value_heads, hd)
         value = value.reshape(b, length, cfg.num_key_value_heads, hd)
         query = rms_norm("q_norm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(query)
         key = rms_norm("k_norm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(key)
         cos, sin = cos[:, :, None, :], sin[:, :, None, :]
-        query, key = apply_rotary(query, cos, sin), apply_rotary(key, cos, sin)
+        key = apply_rotary(key, cos, sin)
+        if rows is not None:
+            cos, sin, mask = cos[:, rows], sin[:, rows], mask[:, :, rows]
+        query = apply_rotary(query, cos, sin)
         query = nn.with_logical_constraint(query, ("act_batch", "act_length", "act_heads", None))
         key = nn.with_logical_constraint(key, ("act_batch", "act_length", "act_kv_heads", None))
         value = nn.with_logical_constraint(value, ("act_batch", "act_length", "act_kv_heads", None))
         out = jax.nn.dot_product_attention(query, key, value, mask=mask)
-        out = out.reshape(b, length, cfg.num_attention_heads * hd)
+        out = out.reshape(b, queries.shape[1], cfg.num_attention_heads * hd)
         return dense(cfg.hidden_size, ("heads", "embed"), name="o_proj")(out)
 
 
@@ -117,11 +123,13 @@ class DecoderLayer(nn.Module):
     lora: LoRAConfig | None
 
     @nn.compact
-    def __call__(self, x, cos, sin, mask):
+    def __call__(self, x, cos, sin, mask, rows=None):
+        """``rows``: None or the positions whose outputs alone are computed (``TextAttention``)."""
         cfg = self.config
         kwargs = dict(config=cfg, dtype=self.dtype, param_dtype=self.param_dtype, lora=self.lora)
         normed = rms_norm("input_layernorm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(x)
-        x = x + TextAttention(**kwargs, name="self_attn")(normed, cos, sin, mask)
+        residual = x if rows is None else x[:, rows]
+        x = residual + TextAttention(**kwargs, name="self_attn")(normed, cos, sin, mask, rows)
         normed = rms_norm("post_attention_layernorm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(x)
         x = x + TextMLP(**kwargs, name="mlp")(normed)
         return nn.with_logical_constraint(x, ("act_batch", "act_length", "act_embed"))
@@ -164,6 +172,7 @@ class Qwen3TextModel(nn.Module):
         visual_embeds: jax.Array | None = None,
         deepstack_embeds: tuple[jax.Array, ...] = (),
         token_embedding_overrides: Mapping[int, jax.Array] | None = None,
+        output_positions: tuple[int, ...] | None = None,
     ) -> jax.Array:
         """Runs the decoder.
 
@@ -190,18 +199,24 @@ class Qwen3TextModel(nn.Module):
             # Row r of the flattened sequence reads visual row (number of visual tokens before r).
             source = jnp.clip(jnp.cumsum(visual_mask.reshape(-1)) - 1, 0, visual_embeds.shape[0] - 1)
 
-            def at_visual_positions(table, fill):
+            def at_visual_positions(table, fill, positions=None):
                 rows = jnp.take(table.astype(dtype), source, axis=0).reshape(batch, length, -1)
-                return jnp.where(visual_mask[..., None], rows, fill)
+                is_visual = visual_mask
+                if positions is not None:
+                    rows, is_visual = rows[:, positions], visual_mask[:, positions]
+                return jnp.where(is_visual[..., None], rows, fill)
 
             x = at_visual_positions(visual_embeds, x)
         x = nn.with_logical_constraint(x.astype(dtype), ("act_batch", "act_length", "act_embed"))
         cos, sin = text_rotary(position_ids, self.config)
         mask = attention_mask_4d(attention_mask, batch, length)
+        rows = None
         for index, layer in enumerate(self.layers):
-            x = layer(x, cos, sin, mask)
+            if output_positions is not None and index == len(self.layers) - 1:
+                rows = np.asarray(output_positions)
+            x = layer(x, cos, sin, mask, rows)
             if visual_embeds is not None and index < len(deepstack_embeds):
-                x = x + at_visual_positions(deepstack_embeds[index], jnp.zeros((), dtype))
+                x = x + at_visual_positions(deepstack_embeds[index], jnp.zeros((), dtype), rows)
         return self.norm(x)
 
     def attend(self, hidden: jax.Array) -> jax.Array:
