@@ -124,6 +124,31 @@ def test_short_video_and_missing_camera_are_named(ingested, tmp_path):
         recordings.load_recording(episode_dir, cameras=("top",), image_size=16)
 
 
+
+def test_cameras_are_the_union_over_episodes_and_a_missing_one_is_named(tmp_path):
+    """The first episode lacks the wrist video: an error naming both, or that episode skipped."""
+    episodes = make_synthetic_episodes(3, T=6, cameras=CAMERAS, image_size=16, seed=5)
+    for episode in episodes:
+        _write_recording(str(tmp_path / "src"), episode, with_meta=False)
+    first = sorted(e.episode_id for e in episodes)[0]
+    os.remove(tmp_path / "src" / first / "wrist.avi")
+    with pytest.raises(EpisodeError, match=rf"episode '{first}', field 'steps/observation/image_wrist'.*\['wrist'\]"):
+        recordings.ingest(str(tmp_path / "src"), str(tmp_path / "out"), name="partial", image_size=16,
+                          instruction="stack")
+    assert not (tmp_path / "out").exists()  # checked before anything is decoded or written
+
+    path = recordings.main(["--src", str(tmp_path / "src"), "--out", str(tmp_path / "out"), "--name", "partial",
+                            "--image-size", "16", "--instruction", "stack", "--skip-bad-episodes"])
+    builder = tfds.builder_from_directory(path)
+    assert builder.info.splits["train"].num_examples == 2
+    assert {schema.image_key(c) for c in CAMERAS} <= set(builder.info.features["steps"]["observation"])
+    with open(os.path.join(path, recordings.REPORT_FILE)) as f:
+        report = json.load(f)
+    assert report["cameras"] == list(CAMERAS)
+    assert report["episodes"] == sorted(e.episode_id for e in episodes)[1:]
+    assert [os.path.basename(s["directory"]) for s in report["skipped"]] == [first]
+    assert "image_wrist" in report["skipped"][0]["error"]
+
 def test_foreign_rlds_through_a_dataset_spec(tmp_path):
     rng = np.random.default_rng(0)
     features = tfds.features.FeaturesDict({"steps": tfds.features.Dataset({

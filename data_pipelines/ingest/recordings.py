@@ -12,7 +12,10 @@ Each step ``i`` takes, per camera, the last video frame at or before ``timestamp
 (frame times from the container, relative to the first frame; timestamps are made relative to
 the first step), so cameras and the robot log may run at different rates. Frames are converted
 BGR -> RGB and resized to ``--image-size`` (area interpolation). The dataset is labelled when
-every episode has ``annotations.json``.
+every episode has ``annotations.json``. The cameras are ``--cameras``, else every camera any
+episode has a video of; an episode without one of them is an error naming the episode and the
+camera (``--skip-bad-episodes`` leaves it out instead). ``ingest_report.json`` in the dataset
+directory lists the cameras, the episodes written and the episodes skipped, with the reason.
 
   python -m data_pipelines.ingest.recordings --src DIR --out DIR --name my_robot \
       --instruction "put the cup on the plate" [--cameras front,wrist] [--image-size 128] \
@@ -39,6 +42,7 @@ VIDEO_EXTENSIONS = (".mp4", ".avi", ".mkv", ".mov")
 TRAJECTORY_FILE = "trajectory.npz"
 ANNOTATION_FILE = "annotations.json"
 META_FILE = "meta.json"
+REPORT_FILE = "ingest_report.json"
 TRAJECTORY_KEYS = ("state", "action", "timestamps")
 
 
@@ -164,20 +168,39 @@ def ingest(src: str, out: str, *, name: str, cameras: Sequence[str] | None = Non
            skip_bad_episodes: bool = False, overwrite: bool = False) -> str:
     """Converts every recording under ``src`` into one RLDS dataset; returns its directory.
 
-    ``val_fraction`` > 0 writes the last ``ceil(fraction * N)`` episodes (sorted order) as a
-    ``val`` split. With ``skip_bad_episodes``, recordings that fail to load or validate are
-    logged and left out instead of raising.
+    ``cameras`` defaults to the union of the episodes' cameras. ``val_fraction`` > 0 writes the
+    last ``ceil(fraction * N)`` episodes (sorted order) as a ``val`` split. With
+    ``skip_bad_episodes``, recordings that lack a camera, fail to load or fail to validate are
+    logged, listed in ``REPORT_FILE`` and left out instead of raising.
     """
     dirs = episode_dirs(src)
-    cameras = list(cameras) if cameras else find_cameras(dirs[0])
+    found = {episode_dir: find_cameras(episode_dir) for episode_dir in dirs}
+    chosen = "--cameras" if cameras else "every camera with a video in some episode"
+    cameras = list(cameras) if cameras else sorted(set().union(*found.values()))
     if not cameras:
-        raise FileNotFoundError(f"{dirs[0]} has no videos ({', '.join(VIDEO_EXTENSIONS)})")
+        raise FileNotFoundError(f"no episode under {src} has videos ({', '.join(VIDEO_EXTENSIONS)})")
+    skipped = []
+    for episode_dir in list(dirs):
+        missing = [camera for camera in cameras if camera not in found[episode_dir]]
+        if missing:
+            error = EpisodeError(
+                os.path.basename(os.path.normpath(episode_dir)), f"steps/observation/{schema.image_key(missing[0])}",
+                f"{episode_dir} has no video of camera(s) {missing}; the cameras are {cameras} ({chosen}): "
+                "pass --cameras to choose others, or --skip-bad-episodes to leave this episode out")
+            if not skip_bad_episodes:
+                raise error
+            skipped.append((episode_dir, str(error)))
+            logging.warning("skipped %s: %s", episode_dir, error)
+            dirs.remove(episode_dir)
+    if not dirs:
+        raise EpisodeError(os.path.basename(os.path.normpath(src)), "cameras",
+                           f"every episode under {src} was skipped: {skipped[0][1]}")
     labelled = all(os.path.exists(os.path.join(d, ANNOTATION_FILE)) for d in dirs)
     if not labelled and any(os.path.exists(os.path.join(d, ANNOTATION_FILE)) for d in dirs):
         logging.warning("only some recordings have %s: writing an unlabelled dataset", ANNOTATION_FILE)
     with np.load(os.path.join(dirs[0], TRAJECTORY_FILE), allow_pickle=False) as first:
         state_dim, action_dim = first["state"].shape[-1], first["action"].shape[-1]
-    skipped = []
+    written = []
 
     def episodes(selected: Sequence[str]) -> Iterator[schema.Episode]:
         for episode_dir in selected:
@@ -185,6 +208,7 @@ def ingest(src: str, out: str, *, name: str, cameras: Sequence[str] | None = Non
                 episode = load_recording(episode_dir, cameras=cameras, image_size=image_size, instruction=instruction)
                 yield validate_episode(episode, cameras=cameras, image_size=image_size, state_dim=state_dim,
                                        action_dim=action_dim, labelled=labelled)
+                written.append(episode.episode_id)
             except (EpisodeError, OSError) as error:
                 if not skip_bad_episodes:
                     raise
@@ -199,7 +223,11 @@ def ingest(src: str, out: str, *, name: str, cameras: Sequence[str] | None = Non
     path = write_rlds_dataset(out, splits=splits, name=name, cameras=cameras, image_size=image_size,
                               state_dim=state_dim, action_dim=action_dim, labelled=labelled, overwrite=overwrite,
                               description=f"rmjax ingest of recordings in {src}")
-    logging.info("ingested %d recordings into %s (%d skipped)", len(dirs) - len(skipped), path, len(skipped))
+    with open(os.path.join(path, REPORT_FILE), "w") as f:
+        json.dump({"src": src, "cameras": cameras, "episodes": written,
+                   "skipped": [{"directory": d, "error": error} for d, error in skipped]}, f, indent=1)
+    logging.info("ingested %d recordings into %s (%d skipped, listed in %s)", len(written), path, len(skipped),
+                 REPORT_FILE)
     return path
 
 
@@ -208,7 +236,8 @@ def main(argv: Sequence[str] | None = None) -> str:
     parser.add_argument("--src", required=True, help="directory of recordings (one sub-directory per episode)")
     parser.add_argument("--out", required=True, help="output parent directory")
     parser.add_argument("--name", default="recordings", help="dataset name")
-    parser.add_argument("--cameras", default="", help="comma-separated cameras (default: the videos found)")
+    parser.add_argument("--cameras", default="", help="comma-separated cameras (default: every camera with a "
+                        "video in some episode)")
     parser.add_argument("--image-size", type=int, nargs="+", default=[128], help="H [W]")
     parser.add_argument("--instruction", default=None, help="instruction for episodes without meta.json")
     parser.add_argument("--split", default="train")
