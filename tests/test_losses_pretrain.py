@@ -146,8 +146,10 @@ def test_pretrain_objective_combines_terms():
     assert float(total) == 1.5 and set(metrics) == {"loss", "loss_future"}
     with pytest.raises(ValueError, match="unknown terms"):
         pretrain.pretrain_objective({"future": 1.0, "inverse": 1.0}, 0.5, 0.1)
-    with pytest.raises(ValueError, match="must contain 'future'"):
-        pretrain.pretrain_objective({"inv": 1.0}, 0.5, 0.1)
+    total, metrics = pretrain.pretrain_objective({"mask": jnp.float32(2.0)}, 0.5, 0.1)
+    assert float(total) == pytest.approx(0.2) and set(metrics) == {"loss", "loss_mask"}
+    with pytest.raises(ValueError, match="terms is empty"):
+        pretrain.pretrain_objective({}, 0.5, 0.1)
 
 
 def test_bad_shapes_and_dtypes_name_the_argument(tokens):

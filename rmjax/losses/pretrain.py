@@ -114,9 +114,9 @@ def pretrain_objective(
 ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
     """L_pre = L_future + lambda_inv L_inv + lambda_mask L_mask (eq. 6).
 
-    terms: {"future": L_future, "inv": L_inv, "mask": L_mask} scalars; "future" is required,
-           "inv" / "mask" may be left out when that objective is disabled (its lambda is then
-           ignored).
+    terms: {"future": L_future, "inv": L_inv, "mask": L_mask} scalars, a non-empty subset:
+           an objective left out is disabled (its lambda is then ignored), e.g. {"mask"} alone
+           is the generic visual pre-training.
     Returns (total, metrics) with metrics {"loss", "loss_future", "loss_inv", "loss_mask"}
     (only the terms given), ready for metrics.jsonl.
     """
@@ -126,8 +126,9 @@ def pretrain_objective(
             f"pretrain_objective: unknown terms {sorted(unknown)}; "
             f"expected keys among {[FUTURE, INVERSE, MASKED]}"
         )
-    if FUTURE not in terms:
-        raise ValueError("pretrain_objective: terms must contain 'future' (L_future)")
+    if not terms:
+        raise ValueError("pretrain_objective: terms is empty; give at least one of "
+                         f"{[FUTURE, INVERSE, MASKED]}")
     weights = {FUTURE: 1.0, INVERSE: lambda_inv, MASKED: lambda_mask}
     total = sum(weights[name] * terms[name] for name in (FUTURE, INVERSE, MASKED) if name in terms)
     metrics = {"loss": total}

@@ -48,7 +48,7 @@ import orbax.checkpoint as ocp
 
 from rmjax import sharding
 from rmjax.config_dataclass import DictConfig
-from rmjax.lora import LoRAConfig, init_lora, strip_lora
+from rmjax.lora import LoRAConfig, init_lora, merge_lora, strip_lora
 from rmjax.losses import pretrain as pretrain_losses
 from rmjax.models.blocks import Transformer, dense, tokens_constraint
 from rmjax.models.qwen3_vl.config import Qwen3VLConfig
@@ -57,6 +57,9 @@ from rmjax.models.qwen3_vl.vision import Qwen3VisionModel
 
 # Batch keys of one pre-training example (see the module docstring).
 BATCH_KEYS = ("context_images", "future_images", "state", "actions", "action_mask", "tau")
+# The terms of L_pre (``PretrainConfig.objectives``), as ``rmjax.losses.pretrain`` names them.
+FUTURE, INVERSE, MASKED = pretrain_losses.FUTURE, pretrain_losses.INVERSE, pretrain_losses.MASKED
+OBJECTIVES = (FUTURE, INVERSE, MASKED)
 
 _embed_init = nn.initializers.normal(stddev=0.02)
 
@@ -79,6 +82,12 @@ class PretrainConfig(DictConfig):
       lambda_inv / lambda_mask: weights of L_inv and L_mask in L_pre.
       huber_delta: Huber threshold of L_inv.
       dtype: compute dtype of the heads ("float32" / "bfloat16"); params stay float32.
+      objectives: the terms of L_pre, a non-empty subset of ``OBJECTIVES`` ("future", "inv",
+        "mask"). Only their modules exist: ``("mask",)`` is the generic visual pre-training
+        (E_theta + masked decoder; it never reads state, commands or future frames and has no
+        C_phi, so its export initialises a vision tower but is no stage-2 branch);
+        ``("future", "mask")`` / ``("future", "inv")`` are the no-inverse-dynamics /
+        no-masked-present ablations.
     """
 
     num_cameras: int
@@ -100,8 +109,15 @@ class PretrainConfig(DictConfig):
     lambda_mask: float = 1.0
     huber_delta: float = 1.0
     dtype: str = "float32"
+    objectives: tuple[str, ...] = OBJECTIVES
 
     def __post_init__(self):
+        objectives = tuple(self.objectives)
+        object.__setattr__(self, "objectives", objectives)  # lists (JSON, ConfigDict) -> tuple
+        unknown = [name for name in objectives if name not in OBJECTIVES]
+        if not objectives or unknown or len(set(objectives)) != len(objectives):
+            raise ValueError(f"PretrainConfig.objectives must be distinct names among {OBJECTIVES}, "
+                             f"got {objectives}")
         for name in ("num_cameras", "state_dim", "action_dim", "tau_max", "width", "num_heads",
                      "mlp_dim", "context_layers", "predictor_width", "predictor_heads",
                      "predictor_layers", "decoder_layers", "inverse_hidden", "mask_num_blocks",
@@ -120,6 +136,11 @@ class PretrainConfig(DictConfig):
     @property
     def compute_dtype(self):
         return jnp.dtype(self.dtype)
+
+    @property
+    def uses_context(self) -> bool:
+        """Whether C_phi exists (and the batch needs future frames, state and commands)."""
+        return FUTURE in self.objectives or INVERSE in self.objectives
 
 
 
@@ -328,56 +349,75 @@ class PretrainModel(nn.Module):
     @nn.compact
     def __call__(self, context_patches, future_patches, state, actions, action_mask, tau,
                  merged_mask, *, grid_hw: tuple[int, int]):
-        """Runs every trainable path of one batch.
+        """Runs the paths of ``config.objectives`` on one batch.
 
         Args:
-          context_patches, future_patches: [B, 2, C, S, P] patches (merge-block order).
-          state [B, S_dim], actions [B, tau_max, A], action_mask [B, tau_max], tau [B].
+          context_patches: [B, 2, C, S, P] patches (merge-block order) of t - delta, t.
+          future_patches: [B, 2, C, S, P] of t + tau - delta, t + tau (None without C_phi).
+          state [B, S_dim], actions [B, tau_max, A], action_mask [B, tau_max], tau [B]
+            (None without C_phi; state is read by P_psi only).
           merged_mask: [B, C, N] bool, the masked-present blocks of frame t on the merged grid.
           grid_hw: (h, w) patches per frame.
         Returns:
-          dict with ``future [B, C, N, Do]`` (P_psi), ``actions [B, tau_max, A]`` (I_omega),
-          ``masked_present [B, C, N, Do]`` (decoder), ``summary [B, d]`` (z_t).
+          dict with, per objective, ``future [B, C, N, Do]`` (P_psi), ``actions
+          [B, tau_max, A]`` (I_omega), ``masked_present [B, C, N, Do]`` (decoder), and
+          ``summary [B, d]`` (z_t) whenever C_phi exists.
         """
+        config = self.config
         batch, _, cameras, num_patches, patch_dim = context_patches.shape
         num_tokens = merged_mask.shape[-1]
-        # One E_theta call over the 2 context, 2 future and the masked copy of frame t.
-        frames = jnp.concatenate(
-            [context_patches, future_patches, context_patches[:, 1:]], axis=1
-        )  # [B, 5, C, S, P]
+        # One E_theta call over the 2 context and 2 future frames (C_phi's inputs) and the
+        # masked copy of frame t (masked present), whichever the objectives need.
+        groups = [context_patches, future_patches] if config.uses_context else []
+        masked = MASKED in config.objectives
+        if masked:
+            groups.append(context_patches[:, 1:])
+        frames = jnp.concatenate(groups, axis=1)  # [B, 5 | 4 | 1, C, S, P]
         vision_config = self.visual.config
-        patch_mask = jnp.repeat(merged_mask, vision_config.spatial_merge_size**2, axis=-1)  # [B, C, S]
-        token_mask = jnp.zeros(frames.shape[:-1], bool).at[:, 4].set(patch_mask)
-        mask_embedding = self.param(
-            "patch_mask_embedding", nn.with_logical_partitioning(_embed_init, ("embed",)),
-            (vision_config.hidden_size,),
-        )
+        token_mask, mask_embedding = None, None
+        if masked:
+            patch_mask = jnp.repeat(merged_mask, vision_config.spatial_merge_size**2, axis=-1)  # [B, C, S]
+            token_mask = jnp.zeros(frames.shape[:-1], bool).at[:, -1].set(patch_mask)
+            token_mask = token_mask.reshape(-1, num_patches)
+            mask_embedding = self.param(
+                "patch_mask_embedding", nn.with_logical_partitioning(_embed_init, ("embed",)),
+                (vision_config.hidden_size,),
+            )
         tokens, _ = self.visual(
             frames.reshape(-1, num_patches, patch_dim), grid_hw=grid_hw,
-            token_mask=token_mask.reshape(-1, num_patches), mask_embedding=mask_embedding,
+            token_mask=token_mask, mask_embedding=mask_embedding,
         )
-        tokens = tokens.reshape(batch, 5, cameras, num_tokens, tokens.shape[-1])
+        tokens = tokens.reshape(batch, frames.shape[1], cameras, num_tokens, tokens.shape[-1])
         out_dim = tokens.shape[-1]
-        # C_phi on (t - delta, t) and on (t + tau - delta, t + tau): the same encoders.
-        pair_tokens = jnp.concatenate([tokens[:, 0:2], tokens[:, 2:4]], axis=0)
-        context_tokens, summaries = ContextEncoder(self.config, name="context_encoder")(pair_tokens)
-        context_tokens, summary = context_tokens[:batch], summaries[:batch]
-        future_summary = summaries[batch:]
-        future = FuturePredictor(self.config, name="predictor")(
-            context_tokens, summary, state, actions, action_mask, tau,
-            num_tokens=num_tokens, out_dim=out_dim,
-        )
-        inverse = InverseDynamics(self.config, name="inverse_dynamics")(future_summary - summary, tau)
-        masked_present = MaskedPresentDecoder(self.config, name="masked_decoder")(
-            tokens[:, 4], merged_mask
-        )
-        return {"future": future, "actions": inverse, "masked_present": masked_present,
-                "summary": summary}
+        outputs = {}
+        if config.uses_context:
+            # C_phi on (t - delta, t) and on (t + tau - delta, t + tau): the same encoders.
+            pair_tokens = jnp.concatenate([tokens[:, 0:2], tokens[:, 2:4]], axis=0)
+            context_tokens, summaries = ContextEncoder(config, name="context_encoder")(pair_tokens)
+            context_tokens, summary = context_tokens[:batch], summaries[:batch]
+            outputs["summary"] = summary
+            if FUTURE in config.objectives:
+                outputs["future"] = FuturePredictor(config, name="predictor")(
+                    context_tokens, summary, state, actions, action_mask, tau,
+                    num_tokens=num_tokens, out_dim=out_dim,
+                )
+            if INVERSE in config.objectives:
+                outputs["actions"] = InverseDynamics(config, name="inverse_dynamics")(
+                    summaries[batch:] - summary, tau)
+        if masked:
+            outputs["masked_present"] = MaskedPresentDecoder(config, name="masked_decoder")(
+                tokens[:, -1], merged_mask
+            )
+        return outputs
 
 
 def check_batch(batch: Mapping[str, Any], config: PretrainConfig) -> None:
-    """Raises ValueError naming the key when a pre-training batch has the wrong layout."""
-    missing = [key for key in BATCH_KEYS if key not in batch]
+    """Raises ValueError naming the key when a pre-training batch has the wrong layout.
+
+    Without C_phi (``objectives=("mask",)``) only ``context_images`` is needed (and checked).
+    """
+    keys = BATCH_KEYS if config.uses_context else ("context_images",)
+    missing = [key for key in keys if key not in batch]
     if missing:
         raise ValueError(f"pre-training batch is missing keys {missing}; has {sorted(batch)}")
     context = batch["context_images"]
@@ -387,6 +427,8 @@ def check_batch(batch: Mapping[str, Any], config: PretrainConfig) -> None:
             f"batch['context_images'] must be [B, 2, {config.num_cameras}, H, W, 3], "
             f"got {context.shape}"
         )
+    if not config.uses_context:
+        return
     b = context.shape[0]
     expected = {
         "future_images": tuple(context.shape),
@@ -443,10 +485,13 @@ def _plain(value):
 
 
 def _patchify_batch(model: PretrainModel, batch):
-    """Checks the batch; returns context / future patches ``[B, 2, C, S, P]`` and (h, w)."""
+    """Checks the batch; returns context / future patches ``[B, 2, C, S, P]`` (future: None
+    without C_phi) and (h, w)."""
     check_batch(batch, model.config)
     context_patches, grid_hw = images_to_patches(batch["context_images"], model.visual.config)
-    future_patches, _ = images_to_patches(batch["future_images"], model.visual.config)
+    future_patches = None
+    if model.config.uses_context:
+        future_patches, _ = images_to_patches(batch["future_images"], model.visual.config)
     return context_patches, future_patches, tuple(int(n) for n in grid_hw)
 
 
@@ -456,18 +501,20 @@ def _merged_hw(model: PretrainModel, grid_hw) -> tuple[int, int]:
 
 
 def target_features(model: PretrainModel, params, context_patches, future_patches, grid_hw):
-    """E_0 targets: the LoRA-free tower on o_t and o_{t+tau}, ``[B, 2, C, N, Do]``, no gradient.
+    """E_0 targets: the LoRA-free tower on o_t and o_{t+tau}, ``[B, 2, C, N, Do]`` (``[B, 1,
+    C, N, Do]``, o_t only, when ``future_patches`` is None), no gradient.
 
     E_0 applies the SAME base arrays as E_theta (``strip_lora`` drops the LoRA leaves, it does
     not copy); ``stop_gradient`` on params and outputs keeps the target path out of autodiff.
     """
     base = jax.lax.stop_gradient(strip_lora(params["visual"]))
-    frames = jnp.stack([context_patches[:, 1], future_patches[:, 1]], axis=1)
-    batch, _, cameras, num_patches, patch_dim = frames.shape
+    present = [context_patches[:, 1]]
+    frames = jnp.stack(present if future_patches is None else present + [future_patches[:, 1]], axis=1)
+    batch, times, cameras, num_patches, patch_dim = frames.shape
     merged, _ = model.visual.apply(
         {"params": base}, frames.reshape(-1, num_patches, patch_dim), grid_hw=grid_hw
     )
-    return jax.lax.stop_gradient(merged.reshape(batch, 2, cameras, -1, merged.shape[-1]))
+    return jax.lax.stop_gradient(merged.reshape(batch, times, cameras, -1, merged.shape[-1]))
 
 
 def model_inputs(model: PretrainModel, batch, rng):
@@ -478,8 +525,10 @@ def model_inputs(model: PretrainModel, batch, rng):
         rng, context_patches.shape[:1] + context_patches.shape[2:3], _merged_hw(model, grid_hw),
         num_blocks=config.mask_num_blocks, max_block=config.mask_max_block,
     )
-    args = (context_patches, future_patches, batch["state"], batch["actions"],
-            batch["action_mask"], batch["tau"], merged_mask)
+    # Without C_phi the model never sees state, commands or tau (generic visual pre-training).
+    dynamics = ((batch["state"], batch["actions"], batch["action_mask"], batch["tau"])
+                if config.uses_context else (None,) * 4)
+    args = (context_patches, future_patches, *dynamics, merged_mask)
     return args, grid_hw
 
 
@@ -510,7 +559,8 @@ def make_loss_fn(model: PretrainModel, rules=None):
 
 
 def pretrain_loss(params, batch, rng, model: PretrainModel):
-    """L_pre = L_future + lambda_inv L_inv + lambda_mask L_mask for one batch (pure).
+    """L_pre = L_future + lambda_inv L_inv + lambda_mask L_mask for one batch (pure); only
+    the terms of ``model.config.objectives``.
 
     Args:
       params: unboxed params of ``model`` (``visual``, ``context_encoder``, ``predictor``,
@@ -518,32 +568,32 @@ def pretrain_loss(params, batch, rng, model: PretrainModel):
       batch: the pre-training batch of the module docstring.
       rng: PRNG key for the masked-present blocks.
     Returns:
-      (loss, metrics) with ``loss``, every term (``loss_future``, ``loss_inv``,
-      ``loss_mask``) and ``masked_fraction`` (share of merged tokens masked).
+      (loss, metrics) with ``loss``, every term of the objectives (``loss_future``,
+      ``loss_inv``, ``loss_mask``) and, with masking, ``masked_fraction`` (share of merged
+      tokens masked).
     """
     args, grid_hw = model_inputs(model, batch, rng)
     context_patches, future_patches = args[0], args[1]
     merged_mask = args[-1]
     targets = target_features(model, params, context_patches, future_patches, grid_hw)
     outputs = model.apply({"params": params}, *args, grid_hw=grid_hw)
-    future_valid = jnp.ones(outputs["future"].shape[:-1], bool)
-    terms = {
-        pretrain_losses.FUTURE: pretrain_losses.feature_prediction_loss(
-            outputs["future"], targets[:, 1], future_valid
-        ),
-        pretrain_losses.INVERSE: pretrain_losses.inverse_dynamics_loss(
-            outputs["actions"], batch["actions"], batch["action_mask"],
-            delta=model.config.huber_delta,
-        ),
-        pretrain_losses.MASKED: pretrain_losses.masked_prediction_loss(
-            outputs["masked_present"], targets[:, 0], merged_mask
-        ),
-    }
+    objectives = model.config.objectives
+    terms = {}
+    if FUTURE in objectives:
+        terms[FUTURE] = pretrain_losses.feature_prediction_loss(
+            outputs["future"], targets[:, 1], jnp.ones(outputs["future"].shape[:-1], bool))
+    if INVERSE in objectives:
+        terms[INVERSE] = pretrain_losses.inverse_dynamics_loss(
+            outputs["actions"], batch["actions"], batch["action_mask"], delta=model.config.huber_delta)
+    if MASKED in objectives:
+        terms[MASKED] = pretrain_losses.masked_prediction_loss(
+            outputs["masked_present"], targets[:, 0], merged_mask)
     loss, metrics = pretrain_losses.pretrain_objective(
         terms, model.config.lambda_inv, model.config.lambda_mask
     )
     metrics = dict(metrics)
-    metrics["masked_fraction"] = jnp.mean(merged_mask.astype(jnp.float32))
+    if MASKED in objectives:
+        metrics["masked_fraction"] = jnp.mean(merged_mask.astype(jnp.float32))
     return loss, metrics
 
 
@@ -577,6 +627,8 @@ class PretrainedBranch:
 
     ``encode(images [B, 2, C, H, W, 3]) -> (H [B, 2CN, d], z [B, d])`` (jit it yourself;
     stage 2 keeps these params frozen). ``metadata`` holds e.g. cameras, image_size, delta.
+    An export of the generic pre-training (``objectives=("mask",)``) has no C_phi:
+    ``has_context`` is False and only ``vision_tower()`` applies.
     """
 
     model: PretrainModel
@@ -584,14 +636,24 @@ class PretrainedBranch:
     params: Any
     metadata: dict
 
+    @property
+    def has_context(self) -> bool:
+        return "context_encoder" in self.params
+
     def encode(self, images):
         return encode_context(self.model, self.params, images)
+
+    def vision_tower(self):
+        """E_theta with its LoRA merged into the base kernels: plain Qwen3-VL ``visual`` params."""
+        lora = self.qwen_config.lora
+        return merge_lora(self.params["visual"], lora) if lora is not None else self.params["visual"]
 
 
 def export_pretrained_branch(directory: str, params, model: PretrainModel,
                              qwen_config: Qwen3VLConfig, metadata: Mapping[str, Any] | None = None
                              ) -> str:
-    """Writes ``directory/{config.json, params/}``: E_theta (base + LoRA) and C_phi.
+    """Writes ``directory/{config.json, params/}``: E_theta (base + LoRA) and C_phi (absent
+    when the objectives have none, i.e. the generic pre-training).
 
     ``config.json`` holds the Qwen3-VL config (HF layout), the LoRA config, the stage-1 head
     config and ``metadata`` (JSON-serialisable: cameras, image size, delta, step). Params go
@@ -610,7 +672,7 @@ def export_pretrained_branch(directory: str, params, model: PretrainModel,
         "pretrain": model.config.to_dict(),
         "metadata": dict(metadata or {}),
     }
-    branch = {"visual": params["visual"], "context_encoder": params["context_encoder"]}
+    branch = {key: params[key] for key in ("visual", "context_encoder") if key in params}
     checkpointer = ocp.StandardCheckpointer()
     checkpointer.save(os.path.join(directory, BRANCH_PARAMS_DIR), branch, force=True)
     checkpointer.wait_until_finished()
@@ -639,3 +701,17 @@ def load_pretrained_branch(directory: str) -> PretrainedBranch:
     model = build_pretrain_model(PretrainConfig.from_dict(document["pretrain"]), qwen_config)
     params = ocp.StandardCheckpointer().restore(os.path.join(directory, BRANCH_PARAMS_DIR))
     return PretrainedBranch(model, qwen_config, params, document["metadata"])
+
+
+def load_vision_tower(directory: str, vision_config=None):
+    """The E_theta of the export ``directory`` (LoRA merged): plain ``visual`` params.
+
+    ``vision_config``: the tower it must fit (a ``Qwen3VLVisionConfig``); a different export is
+    a ValueError naming both. Used to start a tower (stage 1 or the stage-2 VLM) from the
+    generic visual pre-training, without C_phi or a frozen branch.
+    """
+    branch = load_pretrained_branch(directory)
+    if vision_config is not None and branch.qwen_config.vision != vision_config:
+        raise ValueError(f"vision tower export {directory}: its vision config {branch.qwen_config.vision} "
+                         f"differs from the model's {vision_config}")
+    return branch.vision_tower()
