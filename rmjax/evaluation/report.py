@@ -43,11 +43,16 @@ TABLE_COLUMNS = (
     ("spurious_switch_rate", "Spurious Switch Rate ↓"),
 )
 LOWER_IS_BETTER = frozenset({"spurious_switch_rate"})
-# Methods of the study in the paper's row order, with their Table I names.
+# Methods of the study in the paper's row order, with their Table I names (the stage-1
+# ablations and the random-init reference after them; rmjax.models.monitor.method_name).
 METHOD_NAMES = {
     "robomonitor": "RoboMonitor (Ours)",
     "qwen_temporal": "Qwen3-VL + Temporal SFT",
     "qwen_pointwise": "Qwen3-VL + Pointwise SFT",
+    "random_temporal": "Random init + Temporal SFT",
+    "robomonitor_nofusion": "RoboMonitor w/o fusion branch",
+    "robomonitor_noinv": "RoboMonitor w/o inverse dynamics",
+    "robomonitor_nomask": "RoboMonitor w/o masked present",
 }
 MISSING = "--"
 
