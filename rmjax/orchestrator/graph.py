@@ -1,0 +1,226 @@
+"""A skill graph and the orchestrator that walks it on a monitor's predictions (pure logic).
+
+A ``TaskGraph`` is the nominal chain of skills of one task; each ``Node`` names its skill, the
+monitor phase that says the skill is under way, and the predefined recoveries to run on an
+alarm while it is active. ``Orchestrator.update`` is called once per control step with the
+monitor's ``Prediction`` (or None: open loop) and whether the running skill says it finished;
+it decides which skill runs next:
+
+  * edges: node i -> node j > i once the predicted phase is node j's for ``confirm_steps``
+    consecutive steps; DONE once ``p_comp >= completion_threshold`` for ``confirm_steps`` steps.
+    Only the monitor's answer is read, never the simulator's state;
+  * recovery: on a raised alarm (``alarm.update(p_fail)``, the run's calibrated rule) the node's
+    recovery runs (``recovery_if_lost`` when the monitor reports a phase before the node's:
+    the object was lost). When the recovery skill finishes and the monitor now reports the
+    object lost, the node's ``recovery_if_lost`` follows (once; e.g. back off, then see that a
+    drop happened and re-grasp); otherwise the graph resumes at the node of the phase the
+    monitor then reports. The alarm re-arms after it has cleared once (a monitor
+    that keeps alarming through a recovery does not start another one); after
+    ``max_recoveries`` recoveries a further alarm aborts the trial (the orchestrator gives up);
+  * open loop (``prediction is None``): the next node starts when the running skill finishes,
+    DONE after the last one; no alarm, no recovery.
+
+Every decision is logged as an ``Event`` (step, kind, detail) for the trial record and the
+filmstrips.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Protocol
+
+from rmjax.data import schema
+
+RUN, RECOVER, DONE, ABORTED = "run", "recover", "done", "aborted"
+
+
+@dataclasses.dataclass(frozen=True)
+class Prediction:
+    """The monitor's answer at one step: ``phase`` (a name of the monitor's vocabulary),
+    ``p_fail``, ``p_comp`` in [0, 1], and the latency the caller waited for it."""
+
+    phase: str
+    p_fail: float
+    p_comp: float
+    latency_ms: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Node:
+    """One skill of a task graph.
+
+    Attributes:
+      skill: name of the skill the executor runs while this node is active.
+      phase: monitor phase (``schema.PHASES``) that says this skill is under way.
+      recovery: recovery skill on an alarm while this node is active.
+      recovery_if_lost: recovery instead when the monitor reports a phase before this node's
+        (None: ``recovery`` in every case).
+    """
+
+    skill: str
+    phase: str
+    recovery: str
+    recovery_if_lost: str | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskGraph:
+    """The nominal skill chain of one task and the orchestrator's constants.
+
+    Attributes:
+      task: task name.
+      nodes: skills in nominal order; their phases are distinct.
+      max_recoveries: recoveries per trial before the orchestrator gives up.
+      confirm_steps: consecutive steps a phase / completion must be predicted to take an edge.
+      completion_threshold: p_comp at or above which a step counts as "complete".
+    """
+
+    task: str
+    nodes: tuple[Node, ...]
+    max_recoveries: int = 3
+    confirm_steps: int = 2
+    completion_threshold: float = 0.5
+
+    def __post_init__(self):
+        if not self.nodes:
+            raise ValueError(f"task graph {self.task!r} has no nodes")
+        phases = [node.phase for node in self.nodes]
+        unknown = [p for p in phases if p not in schema.PHASE_TO_INDEX]
+        if unknown or len(set(phases)) != len(phases):
+            raise ValueError(f"task graph {self.task!r}: node phases {phases} must be distinct names "
+                             f"from {schema.PHASES}")
+        if self.max_recoveries < 0 or self.confirm_steps < 1:
+            raise ValueError(f"task graph {self.task!r}: max_recoveries {self.max_recoveries} must be >= 0 "
+                             f"and confirm_steps {self.confirm_steps} >= 1")
+
+    @property
+    def phases(self) -> tuple[str, ...]:
+        return tuple(node.phase for node in self.nodes)
+
+    def node_of_phase(self, phase: str) -> int | None:
+        """Index of the node whose phase is ``phase`` (None if no node has it)."""
+        return self.phases.index(phase) if phase in self.phases else None
+
+    def recovery_for(self, node: int, reported_phase: str) -> str:
+        """Recovery skill on an alarm at ``node`` while the monitor reports ``reported_phase``."""
+        reported = self.node_of_phase(reported_phase)
+        lost = reported is not None and reported < node
+        entry = self.nodes[node]
+        return entry.recovery_if_lost if (lost and entry.recovery_if_lost) else entry.recovery
+
+
+class Alarm(Protocol):
+    """The run's alarm rule, fed one p_fail per step (``rmjax.evaluation.calibration``)."""
+
+    def update(self, p_fail: float) -> bool: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class Event:
+    """One orchestrator decision: ``kind`` in edge / done / alarm / recovery / resume / give_up."""
+
+    step: int
+    kind: str
+    detail: str
+
+
+class Orchestrator:
+    """Walks a ``TaskGraph`` (module docstring). ``alarm`` None: edges only (no recovery)."""
+
+    def __init__(self, graph: TaskGraph, alarm: Alarm | None):
+        self.graph = graph
+        self._alarm = alarm
+        self.mode = RUN
+        self.node = 0
+        self.skill = graph.nodes[0].skill
+        self.epoch = 0               # +1 whenever a skill (re)starts: the executor restarts it
+        self.recoveries = 0
+        self.events: list[Event] = []
+        self._armed = True
+        self._candidate: int | None = None
+        self._candidate_run = 0
+        self._complete_run = 0
+
+    @property
+    def finished(self) -> bool:
+        return self.mode in (DONE, ABORTED)
+
+    def _start(self, step: int, kind: str, skill: str, detail: str) -> None:
+        self.skill, self.epoch = skill, self.epoch + 1
+        self._candidate, self._candidate_run, self._complete_run = None, 0, 0
+        self.events.append(Event(step, kind, detail))
+
+    def _finish(self, step: int, mode: str, detail: str) -> None:
+        self.mode = mode
+        self.events.append(Event(step, "done" if mode == DONE else "give_up", detail))
+
+    def update(self, step: int, prediction: Prediction | None, skill_done: bool) -> None:
+        """Advances the graph by one control step (module docstring)."""
+        if self.finished:
+            return
+        if prediction is None:
+            self._open_loop(step, skill_done)
+            return
+        if self._alarm is None:
+            raise ValueError("an orchestrator without an alarm rule runs open loop: pass prediction=None")
+        alarm = self._alarm.update(float(prediction.p_fail))
+        if self.mode == RECOVER:
+            if skill_done:
+                self._after_recovery(step, prediction)
+            return
+        if not alarm:
+            self._armed = True
+        elif self._armed:
+            self._armed = False
+            self.events.append(Event(step, "alarm", f"p_fail {prediction.p_fail:.2f} at {self.skill}"))
+            if self.recoveries >= self.graph.max_recoveries:
+                self._finish(step, ABORTED, f"alarm after {self.recoveries} recoveries")
+                return
+            self.recoveries += 1
+            self.mode = RECOVER
+            recovery = self.graph.recovery_for(self.node, prediction.phase)
+            self._start(step, "recovery", recovery, f"{recovery} (monitor reports {prediction.phase!r})")
+            return
+        self._follow(step, prediction)
+
+    def _after_recovery(self, step: int, prediction: Prediction) -> None:
+        """A recovery finished: chain the node's lost-object recovery if the monitor now reports
+        the object lost and it has not run yet, else resume at the reported phase's node."""
+        graph, entry = self.graph, self.graph.nodes[self.node]
+        reported = graph.node_of_phase(prediction.phase)
+        lost = reported is not None and reported < self.node
+        if lost and entry.recovery_if_lost and self.skill != entry.recovery_if_lost:
+            self._start(step, "recovery", entry.recovery_if_lost,
+                        f"{entry.recovery_if_lost} (monitor reports {prediction.phase!r}: object lost)")
+            return
+        self.node = self.node if reported is None else reported
+        self.mode = RUN
+        self._start(step, "resume", graph.nodes[self.node].skill,
+                    f"monitor reports {prediction.phase!r}: resume at {graph.nodes[self.node].skill}")
+
+    def _follow(self, step: int, prediction: Prediction) -> None:
+        """Completion and forward phase edges while a node runs."""
+        graph = self.graph
+        self._complete_run = self._complete_run + 1 if prediction.p_comp >= graph.completion_threshold else 0
+        if self._complete_run >= graph.confirm_steps:
+            self._finish(step, DONE, f"p_comp {prediction.p_comp:.2f}")
+            return
+        target = graph.node_of_phase(prediction.phase)
+        if target is None or target <= self.node:
+            self._candidate, self._candidate_run = None, 0
+            return
+        self._candidate_run = self._candidate_run + 1 if target == self._candidate else 1
+        self._candidate = target
+        if self._candidate_run >= graph.confirm_steps:
+            self.node = target
+            self._start(step, "edge", graph.nodes[target].skill,
+                        f"monitor reports {prediction.phase!r}: {graph.nodes[target].skill}")
+
+    def _open_loop(self, step: int, skill_done: bool) -> None:
+        if not skill_done:
+            return
+        if self.node + 1 == len(self.graph.nodes):
+            self._finish(step, DONE, f"{self.skill} finished (open loop)")
+            return
+        self.node += 1
+        self._start(step, "edge", self.graph.nodes[self.node].skill, "previous skill finished (open loop)")
