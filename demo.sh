@@ -43,9 +43,9 @@ bash scripts/setup_env.sh   # idempotent: only re-checks an existing .venv
 PY=.venv/bin/python
 
 DATA=$DEMO_DIR/data
-# Two of the generator's cameras; the tiny configs take two (config lists are overridden item by item).
+# Two of the generator's cameras; the tiny configs take two (a list field is set whole).
 CAM0=corner4 CAM1=behindGripper
-CAMERAS=("--config.data.cameras[0]=$CAM0" "--config.data.cameras[1]=$CAM1")
+CAMERAS=("--config.data.cameras=$CAM0,$CAM1")
 stage data "$PY" -m data_pipelines.metaworld.generate --preset tiny --out "$DATA" --cameras "$CAM0,$CAM1"
 
 # Stage 1 on the unlabelled corpus (held-out loss on its validation split).
@@ -53,15 +53,15 @@ stage data "$PY" -m data_pipelines.metaworld.generate --preset tiny --out "$DATA
 # Step counts: the tiny configs' defaults are sized for tests; the demo trains longer (about
 # 1.5 + 4 minutes on 2 idle cores; with 150 SFT steps the test phase accuracy was 63.7%, with 1000 73.4%).
 stage pretrain "$PY" -m launch.pretrain --config=configs/pretrain.py:tiny,total_steps=600 \
-  --workdir="$DEMO_DIR/pretrain" --config.data.path="$DATA/pretrain/1.0.0" "${CAMERAS[@]}" \
+  --workdir="$DEMO_DIR/pretrain" --config.data.dataset_dir="$DATA/pretrain/1.0.0" "${CAMERAS[@]}" \
   --config.model.state_dim=4
 
 # Stage 2: RoboMonitor = the stage-1 export + Temporal SFT on the labelled monitor set.
-stage sft "$PY" -m launch.sft --config=configs/sft.py:tiny,total_steps=1000 \
-  --workdir="$DEMO_DIR/sft" --config.data.path="$DATA/monitor/1.0.0" "${CAMERAS[@]}" \
+stage monitor "$PY" -m launch.monitor --config=configs/monitor.py:tiny,total_steps=1000 \
+  --workdir="$DEMO_DIR/monitor" --config.data.dataset_dir="$DATA/monitor/1.0.0" "${CAMERAS[@]}" \
   --config.init.pretrained_branch="$DEMO_DIR/pretrain/export"
 
-stage evaluate "$PY" -m launch.evaluate --checkpoint="$DEMO_DIR/sft" --data="$DATA/test/1.0.0" \
+stage evaluate "$PY" -m launch.evaluate --checkpoint="$DEMO_DIR/monitor" --data="$DATA/test/1.0.0" \
   --out="$DEMO_DIR/eval"
 
 echo
@@ -75,5 +75,5 @@ print(report.summary_markdown(report.load_report(sys.argv[1])))
 PY
 echo "[demo] timelines (one PNG per test episode):"
 ls -1 "$DEMO_DIR"/eval/timelines/*.png
-echo "[demo] stage times: $(for s in data pretrain sft evaluate; do printf '%s=%s ' "$s" "$(cat "$DEMO_DIR/.done_$s")"; done)"
+echo "[demo] stage times: $(for s in data pretrain monitor evaluate; do printf '%s=%s ' "$s" "$(cat "$DEMO_DIR/.done_$s")"; done)"
 echo "[demo] total $((SECONDS - demo_start)) s this run"

@@ -9,7 +9,7 @@ outputs are compared (max abs difference printed). Prints p50 / p95 per step and
   OMP_NUM_THREADS=1 python benchmarks/serving_latency.py [--bundle BUNDLE] [--steps 60]
       [--image_size 64] [--window 4] [--delta 2]
 
-Without ``--bundle`` it exports the ``configs/sft.py:tiny`` monitor with random params and a random
+Without ``--bundle`` it exports the ``configs/monitor.py:tiny`` monitor with random params and a random
 stage-1 branch (``rmjax.serve.untrained``; 64 px, H = 4, delta = 2, 2 cameras) into a temporary
 directory. ~1-2 minutes on this
 2-core CPU, most of it compiling.
@@ -33,7 +33,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from configs import pretrain as pretrain_configs  # noqa: E402
-from configs import sft  # noqa: E402
+from configs import monitor as monitor_configs  # noqa: E402
 from rmjax.serve import StreamingMonitor, WindowMonitor, load_bundle  # noqa: E402
 from rmjax.serve.untrained import export_random_bundle, random_monitor  # noqa: E402
 
@@ -53,11 +53,11 @@ def parse_args():
 
 
 def random_tiny_bundle(out_dir: str, image_size: int, window: int, delta: int) -> str:
-    """``configs/sft.py:tiny`` at ``image_size``/``window``/``delta`` with random params and the
+    """``configs/monitor.py:tiny`` at ``image_size``/``window``/``delta`` with random params and the
     heads of ``configs/pretrain.py:tiny`` as its stage-1 branch, exported to ``out_dir``."""
-    config = sft.get_config("tiny")
-    config.data.image_size, config.data.window, config.data.delta = image_size, window, delta
-    config.model.max_instruction_tokens = 64
+    config = monitor_configs.get_config("tiny")
+    config.data.image_size, config.data.window, config.data.context_delta = image_size, window, delta
+    config.prompt.max_instruction_tokens = 64
     config.init.pretrained_branch = "random stage-1 branch (benchmarks/serving_latency.py)"
     untrained = random_monitor(config, pretrain_configs.get_config("tiny").model.to_dict())
     return export_random_bundle(out_dir, untrained)
@@ -90,7 +90,7 @@ def main():
             max_diff = max(max_diff, float(np.max(np.abs(np.subtract(stream["phase_probs"], window["phase_probs"])))),
                            abs(stream["p_fail"] - window["p_fail"]), abs(stream["p_comp"] - window["p_comp"]))
 
-    print(f"bundle: {args.bundle or 'tiny random (configs/sft.py:tiny)'}  cameras {list(bundle.cameras)}  "
+    print(f"bundle: {args.bundle or 'tiny random (configs/monitor.py:tiny)'}  cameras {list(bundle.cameras)}  "
           f"frames {bundle.image_hw}  H={bundle.window}  delta={bundle.context_delta}  device {jax.devices()[0]}")
     print(f"compile (warm-up of both monitors): {compile_s:.1f} s; {args.steps} timed steps after "
           f"{args.warmup_steps} untimed")

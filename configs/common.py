@@ -10,13 +10,26 @@ string after the ``:`` into a typed ``ConfigDict``::
       config = ml_collections.ConfigDict()
       config.total_steps = arg.total_steps
       ...
+
+A section read by a config dataclass (``DataConfig.from_dict(config.data)``) is built with
+``section(DataConfig, dataset_dir=..., ...)``: every field of the dataclass under its own
+name (``None`` defaults become typed placeholders), so each one can be set from the command
+line. ``define_config_flag`` defines a launcher's ``--config`` flag with list fields settable
+whole: ``--config.data.cameras=corner4,behindGripper`` (or a Python literal,
+``--config.sharding.rules="[['act_batch', 'data']]"``).
 """
 
 from __future__ import annotations
 
+import ast
+import collections.abc
+import dataclasses
+import typing
 from typing import Any
 
 import ml_collections
+from absl import flags
+from ml_collections import config_flags
 
 _TRUE = ("1", "true", "yes", "y", "on")
 _FALSE = ("0", "false", "no", "n", "off")
@@ -97,3 +110,76 @@ def parse_arg(arg: str | None, **defaults: Any) -> ml_collections.ConfigDict:
         seen.add(name)
         values[name] = _parse_value(name, text, defaults[name])
     return ml_collections.ConfigDict(values)
+
+
+# --------------------------------------------------------------------------------------------
+# Sections of config dataclasses, and list fields on the command line
+# --------------------------------------------------------------------------------------------
+
+
+def _placeholder_type(hint) -> type:
+    """The ConfigDict type of an ``X | None`` field (nested dataclasses: ConfigDict)."""
+    args = [arg for arg in typing.get_args(hint) if arg is not type(None)] or [hint]
+    kind = args[0]
+    if dataclasses.is_dataclass(kind) or typing.get_origin(kind) in (dict, collections.abc.Mapping):
+        return ml_collections.ConfigDict
+    if typing.get_origin(kind) in (tuple, list):
+        return list
+    return kind
+
+
+def section(dataclass_type, **values) -> ml_collections.ConfigDict:
+    """A ConfigDict holding every field of ``dataclass_type``: ``values`` (FieldReferences
+    stay linked), else the dataclass default; ``None`` becomes a placeholder of the field's
+    type and tuples become lists, so every field is settable with ``--config.<section>.<field>``."""
+    hints = typing.get_type_hints(dataclass_type)
+    unknown = sorted(set(values) - {field.name for field in dataclasses.fields(dataclass_type)})
+    if unknown:
+        raise ValueError(f"section({dataclass_type.__name__}): unknown fields {unknown}")
+    fields = {}
+    for field in dataclasses.fields(dataclass_type):
+        if field.name in values:
+            value = values[field.name]
+        elif field.default is not dataclasses.MISSING:
+            value = field.default
+        elif field.default_factory is not dataclasses.MISSING:
+            value = field.default_factory()
+        else:
+            raise ValueError(f"section({dataclass_type.__name__}): give {field.name} (it has no default)")
+        if value is None:
+            value = ml_collections.config_dict.placeholder(_placeholder_type(hints[field.name]))
+        elif isinstance(value, tuple):
+            value = list(value)
+        fields[field.name] = value
+    return ml_collections.ConfigDict(fields)
+
+
+class ListParser(flags.ArgumentParser):
+    """A list field from the command line: ``a,b,c`` (strings) or a Python literal ``[...]``."""
+
+    def parse(self, argument):
+        if isinstance(argument, (list, tuple)):
+            return list(argument)
+        text = str(argument).strip()
+        if text.startswith("["):
+            try:
+                value = ast.literal_eval(text)
+            except (ValueError, SyntaxError) as error:
+                raise ValueError(f"{text!r} is not a Python list literal: {error}") from None
+            if not isinstance(value, list):
+                raise ValueError(f"{text!r} is not a list")
+            return value
+        return [item.strip() for item in text.split(",") if item.strip()]
+
+    def flag_type(self) -> str:
+        return "list"
+
+
+def define_config_flag(name: str = "config", help_string: str = "config file: FILE.py:VARIANT,key=value",
+                       flag_values: flags.FlagValues = flags.FLAGS, sys_argv: list[str] | None = None
+                       ) -> flags.FlagHolder:
+    """``--config`` (``config_flags.DEFINE_config_file``, locked) with list fields settable whole.
+    ``sys_argv``: the command line the overrides are read from (default ``sys.argv``)."""
+    config_flags.register_flag_parser_for_type(list, ListParser())
+    return config_flags.DEFINE_config_file(name, None, help_string, flag_values=flag_values, lock_config=True,
+                                           sys_argv=sys_argv)

@@ -30,6 +30,7 @@ import pathlib
 import ml_collections
 
 from configs import common
+from rmjax.data.config import DataConfig
 from rmjax.sharding import DEFAULT_RULES
 
 # Vision blocks' projections adapted by LoRA (paths of the Qwen3-VL param tree).
@@ -37,15 +38,35 @@ VISION_LORA_TARGETS = (
     r"visual/blocks_\d+/attn/(qkv|proj)",
     r"visual/blocks_\d+/mlp/linear_fc(1|2)",
 )
-# Everything else (the Qwen3-VL base weights) is frozen.
-TRAINABLE = (
-    r"visual/.*/lora_(a|b)",
-    r"patch_mask_embedding",
-    r"context_encoder/.*",
-    r"predictor/.*",
-    r"inverse_dynamics/.*",
-    r"masked_decoder/.*",
-)
+# Everything else (the Qwen3-VL base weights) is frozen. The modules of each objective
+# (rmjax.models.pretrain.PretrainConfig.objectives) train when it is on.
+TRAINABLE = (r"visual/.*/lora_(a|b)",)
+TRAINABLE_PER_OBJECTIVE = {
+    "future": (r"context_encoder/.*", r"predictor/.*"),
+    "inv": (r"context_encoder/.*", r"inverse_dynamics/.*"),
+    "mask": (r"patch_mask_embedding", r"masked_decoder/.*"),
+}
+OBJECTIVES = tuple(TRAINABLE_PER_OBJECTIVE)  # = rmjax.models.pretrain.OBJECTIVES
+# The ``objectives=`` argument: "+"-joined names ("mask" = the generic visual pre-training).
+OBJECTIVE_SEPARATOR = "+"
+
+
+def trainable_regexes(objectives) -> list[str]:
+    """``config.optim.trainable`` for ``objectives``: the LoRA + their modules, each once."""
+    regexes = list(TRAINABLE)
+    for name in objectives:
+        regexes += [regex for regex in TRAINABLE_PER_OBJECTIVE[name] if regex not in regexes]
+    return regexes
+
+
+def parse_objectives(text: str) -> tuple[str, ...]:
+    """``"future+inv+mask"`` -> ``("future", "inv", "mask")`` (in ``OBJECTIVES`` order)."""
+    names = [name.strip() for name in text.split(OBJECTIVE_SEPARATOR) if name.strip()]
+    unknown = sorted(set(names) - set(OBJECTIVES))
+    if not names or unknown:
+        raise ValueError(f"configs/pretrain.py: objectives={text!r}: expected names among {OBJECTIVES} "
+                         f"joined by {OBJECTIVE_SEPARATOR!r}")
+    return tuple(name for name in OBJECTIVES if name in names)
 
 # Tiny random Qwen3-VL (HF config.json layout). Only the vision tower is built; the text part
 # is there because a Qwen3-VL config needs one (out_hidden_size == text hidden_size).
@@ -68,84 +89,124 @@ TINY_QWEN3_VL = {
     "vision_end_token_id": 253, "tie_word_embeddings": True,
 }
 
+# The ``small`` tower and decoder: 4x tiny's widths, 128 px / patch 16 -> 8x8 patches, 16 merged
+# tokens per image (the text part is built in stage 2 only).
+SMALL_QWEN3_VL = {
+    **TINY_QWEN3_VL,
+    "vision_config": {
+        **TINY_QWEN3_VL["vision_config"],
+        "depth": 4, "hidden_size": 128, "intermediate_size": 256, "num_heads": 4, "patch_size": 16,
+        "out_hidden_size": 256,
+    },
+    "text_config": {
+        **TINY_QWEN3_VL["text_config"],
+        "hidden_size": 256, "intermediate_size": 512, "num_hidden_layers": 4,
+        "num_attention_heads": 4, "num_key_value_heads": 2, "head_dim": 64,
+        "rope_scaling": {"rope_type": "default", "mrope_section": [16, 8, 8], "mrope_interleaved": True},
+    },
+}
+
 # Qwen3-VL-4B-Instruct: the release's config.json, kept verbatim beside this file.
 QWEN3_VL_4B_CONFIG_FILE = pathlib.Path(__file__).with_name("qwen3_vl_4b_config.json")
 QWEN3_VL_4B = json.loads(QWEN3_VL_4B_CONFIG_FILE.read_text())
 
+# The Meta-World benchmark's two cameras (data_pipelines/metaworld: --cameras corner4,behindGripper).
+METAWORLD_CAMERAS = ("corner4", "behindGripper")
+# ``small``'s step counts {generic (objectives=mask): ..., otherwise: ...}, sized from measured
+# step times (see the module docstring).
+SMALL_STEPS = {True: 1500, False: 1500}
+
+
+VARIANTS = ("tiny", "small", "qwen3vl_4b")
+
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    """The config of ``variant`` (``tiny`` or ``qwen3vl_4b``), see the module docstring."""
+    """The config of ``variant`` (``tiny``, ``small`` or ``qwen3vl_4b``), see the module docstring."""
     arg = common.parse_arg(
-        arg, variant="tiny", total_steps=0, batch_size=0, lr=0.0, data_path="", hf_dir=""
+        arg, variant="tiny", total_steps=0, batch_size=0, lr=0.0, data_path="", hf_dir="",
+        objectives=OBJECTIVE_SEPARATOR.join(OBJECTIVES), vision_tower="",
     )
-    if arg.variant not in ("tiny", "qwen3vl_4b"):
-        raise ValueError(f"configs/pretrain.py: unknown variant {arg.variant!r}; "
-                         "known: tiny, qwen3vl_4b")
+    if arg.variant not in VARIANTS:
+        raise ValueError(f"configs/pretrain.py: unknown variant {arg.variant!r}; known: {', '.join(VARIANTS)}")
+    objectives = parse_objectives(arg.objectives)
+
+    def pick(tiny, small, big):
+        return {"tiny": tiny, "small": small, "qwen3vl_4b": big}[arg.variant]
+
     tiny = arg.variant == "tiny"
+    cpu = arg.variant != "qwen3vl_4b"
     config = ml_collections.ConfigDict()
     config.variant = arg.variant
     config.seed = 0
-    config.total_steps = arg.total_steps or (200 if tiny else 60_000)
-    config.batch_size = arg.batch_size or (8 if tiny else 256)
-    config.log_every = 10 if tiny else 50
-    config.eval_every = 50 if tiny else 2_000
-    config.eval_batches = 2 if tiny else 50
-    config.checkpoint_every = 50 if tiny else 1_000
+    config.total_steps = arg.total_steps or pick(200, SMALL_STEPS[objectives == ("mask",)], 60_000)
+    config.batch_size = arg.batch_size or pick(8, 16, 256)
+    config.log_every = pick(10, 25, 50)
+    config.eval_every = pick(50, 250, 2_000)
+    config.eval_batches = pick(2, 4, 50)
+    config.checkpoint_every = pick(50, 100, 1_000)
     config.keep_checkpoints = 3
     config.tensorboard = True
     config.progress = True
     config.num_devices = 0  # use the first N devices (0: all)
 
     # Device mesh (data, fsdp, tensor); -1 takes the remaining devices.
-    config.mesh = ml_collections.ConfigDict({"data": -1, "fsdp": 1, "tensor": 1} if tiny
+    config.mesh = ml_collections.ConfigDict({"data": -1, "fsdp": 1, "tensor": 1} if cpu
                                             else {"data": 1, "fsdp": -1, "tensor": 1})
     config.sharding = ml_collections.ConfigDict()
     config.sharding.rules = [list(rule) for rule in DEFAULT_RULES]
 
     # Qwen3-VL vision tower (E_theta / E_0) and its LoRA.
-    config.qwen = ml_collections.ConfigDict(TINY_QWEN3_VL if tiny else QWEN3_VL_4B)
-    config.dtype = "float32" if tiny else "bfloat16"
-    config.remat = not tiny
+    config.qwen = ml_collections.ConfigDict(pick(TINY_QWEN3_VL, SMALL_QWEN3_VL, QWEN3_VL_4B))
+    config.dtype = "float32" if cpu else "bfloat16"
+    config.remat = not cpu
     config.lora = ml_collections.ConfigDict(
-        {"rank": 4 if tiny else 16, "alpha": 8.0 if tiny else 32.0,
-         "targets": list(VISION_LORA_TARGETS)}
+        {"rank": pick(4, 16, 16), "alpha": pick(8.0, 32.0, 32.0), "targets": list(VISION_LORA_TARGETS)}
     )
-    config.init = ml_collections.ConfigDict({"hf_dir": arg.hf_dir, "orbax_path": ""})
+    # The tower's start: a Qwen3-VL checkpoint (hf_dir / orbax_path) or ``vision_tower``, a
+    # stage-1 export (WORKDIR/export) such as the generic pre-training's; empty: random.
+    config.init = ml_collections.ConfigDict(
+        {"hf_dir": arg.hf_dir, "orbax_path": "", "vision_tower": arg.vision_tower})
 
     # Stage-1 heads (rmjax.models.pretrain.PretrainConfig); cameras/dims follow the data.
-    num_cameras = 2 if tiny else 3
+    num_cameras = pick(2, 2, 3)
     # state_dim: 8 = the synthetic test data; 4 = the Meta-World benchmark's robot state (hand
     # xyz + gripper opening). Set it to your robot's state size for other data.
     config.model = ml_collections.ConfigDict(dict(
-        num_cameras=num_cameras, state_dim=8 if tiny else 4, action_dim=4, tau_max=4 if tiny else 16,
-        width=32 if tiny else 1024, num_heads=2 if tiny else 16, mlp_dim=64 if tiny else 4096,
-        context_layers=2 if tiny else 4,
-        predictor_width=32 if tiny else 512, predictor_heads=2 if tiny else 8,
-        predictor_layers=2 if tiny else 6, decoder_layers=1 if tiny else 2,
-        inverse_hidden=64 if tiny else 1024,
-        mask_num_blocks=2 if tiny else 4, mask_max_block=2 if tiny else 3,
+        num_cameras=num_cameras, state_dim=pick(8, 4, 4), action_dim=4, tau_max=pick(4, 8, 16),
+        width=pick(32, 128, 1024), num_heads=pick(2, 4, 16), mlp_dim=pick(64, 256, 4096),
+        context_layers=pick(2, 2, 4),
+        predictor_width=pick(32, 128, 512), predictor_heads=pick(2, 4, 8),
+        predictor_layers=pick(2, 2, 6), decoder_layers=pick(1, 1, 2),
+        inverse_hidden=pick(64, 256, 1024),
+        mask_num_blocks=pick(2, 2, 4), mask_max_block=pick(2, 2, 3),
         lambda_inv=1.0, lambda_mask=1.0, huber_delta=1.0, dtype=config.dtype,
+        objectives=list(objectives),
     ))
 
-    # Data (rmjax.data pre-training examples).
-    config.data = ml_collections.ConfigDict(dict(
-        path=arg.data_path,
-        train_split="train",
-        eval_split="validation",
-        cameras=["front", "wrist"] if tiny else ["corner", "corner4", "behindGripper"],
-        image_size=64 if tiny else 224,
-        delta=2 if tiny else 4,
+    # Data: rmjax.data.config.DataConfig of the training split (every field, under its own name);
+    # the held-out evaluation loss reads ``eval_split`` of the same dataset.
+    config.eval_split = "validation"
+    config.data = common.section(
+        DataConfig,
+        dataset_dir=arg.data_path,
+        split="train",
+        cameras=pick(["front", "wrist"], list(METAWORLD_CAMERAS), ["corner", "corner4", "behindGripper"]),
+        image_size=pick(64, 128, 224),
+        context_delta=pick(2, 4, 4),
         tau_min=1,
-    ))
+        tau_max=config.model.get_ref("tau_max"),
+        batch_size=config.get_ref("batch_size"),
+        seed=config.get_ref("seed"),
+    )
 
-    # AdamW, linear warm-up + cosine decay, global-norm clipping; only TRAINABLE updates.
+    # AdamW, linear warm-up + cosine decay, global-norm clipping; only the trainable regexes update.
     config.optim = ml_collections.ConfigDict(dict(
-        lr=arg.lr or (1e-3 if tiny else 1.5e-4),
-        warmup_steps=10 if tiny else 2_000,
+        lr=arg.lr or pick(1e-3, 1e-3, 1.5e-4),
+        warmup_steps=pick(10, 50, 2_000),
         end_lr_factor=0.01,
-        b1=0.9, b2=0.95 if not tiny else 0.999, eps=1e-8,
+        b1=0.9, b2=pick(0.999, 0.999, 0.95), eps=1e-8,
         weight_decay=0.05,
         clip_norm=1.0,
-        trainable=list(TRAINABLE),
+        trainable=trainable_regexes(objectives),
     ))
     return config

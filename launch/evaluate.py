@@ -6,8 +6,8 @@ readout of the window ending at t is the prediction at t)::
   python -m launch.evaluate --checkpoint=SFT_WORKDIR --data=TEST_RLDS_DIR --out=DIR \
       [--split=test] [--threshold=0.5] [--batch_size=N] [--method=robomonitor --budget=13 --seed=0]
 
-``--checkpoint`` is a ``launch.sft`` workdir (its best-by-validation params are used) or one
-of its checkpoint directories. Writes ``DIR/report.json`` (metrics in percent, counts,
+``--checkpoint`` is a ``launch.monitor`` workdir (its best-by-validation params are used), its
+``best/``, or one of its step directories (``best/<step>``, ``checkpoints/<step>``; ``rmjax.runs.resolve``). Writes ``DIR/report.json`` (metrics in percent, counts,
 provenance), ``DIR/predictions.csv`` and ``DIR/timelines/<episode>.png``, and prints the
 metrics. ``--method/--budget/--seed`` label the run for Table I (default: read from the
 training config).
@@ -26,14 +26,16 @@ import sys
 
 from absl import app, flags, logging
 
-from rmjax import logs
+from rmjax import logs, runs
+from rmjax.data.config import DataConfig
+from rmjax.evaluation import offline, report
 
 FLAGS = flags.FLAGS
 
 
 def define_flags():
     """The command-line flags (defined only when run as a script, so modules import side by side)."""
-    flags.DEFINE_string("checkpoint", None, "launch.sft workdir, or one checkpoint directory inside it.")
+    flags.DEFINE_string("checkpoint", None, "launch.monitor workdir, or one step directory inside it.")
     flags.DEFINE_string("data", None, "Held-out RLDS dataset directory (e.g. <generate --out>/test/1.0.0).")
     flags.DEFINE_string("split", "test", "Split of --data to evaluate.")
     flags.DEFINE_string("out", None, "Output directory.")
@@ -48,8 +50,6 @@ def define_flags():
 
 def write_table(run_dirs, out_dir: str) -> str:
     """Table I over ``run_dirs`` (each holding a report.json) -> ``out_dir/table1.md``; returns the path."""
-    from rmjax.evaluation import report
-
     if not run_dirs:
         raise app.UsageError("--table needs at least one run directory (holding report.json)")
     table = report.table_markdown([report.load_report(path) for path in run_dirs])
@@ -62,31 +62,12 @@ def write_table(run_dirs, out_dir: str) -> str:
     return path
 
 
-def sft_workdir(checkpoint: str) -> str:
-    """The ``launch.sft`` workdir of ``checkpoint``: the workdir itself or its ``best[/<step>]``."""
-    from rmjax.models import monitor
-
-    path = os.path.abspath(checkpoint)
-    for candidate in (path, os.path.dirname(path), os.path.dirname(os.path.dirname(path))):
-        if os.path.exists(os.path.join(candidate, monitor.CONFIG_FILE)):
-            if os.path.relpath(path, candidate).split(os.sep)[0] not in (".", "best"):
-                raise ValueError(f"--checkpoint {checkpoint}: evaluation uses the best-by-validation params; pass "
-                                 f"the workdir {candidate} (or its best/ directory)")
-            return candidate
-    raise FileNotFoundError(f"--checkpoint {checkpoint}: no {monitor.CONFIG_FILE} there or above it; pass a "
-                            "launch.sft workdir")
-
-
 def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):
-    """Loads the monitor of ``checkpoint``, evaluates it on ``data`` and prints the results."""
-    from launch import sft
-    from rmjax.evaluation import offline, report
-    from rmjax.models import monitor
-
-    workdir = sft_workdir(checkpoint)
-    loaded = monitor.load_monitor(workdir)
-    config = loaded.config
-    provenance = {"checkpoint": workdir, "step": loaded.step, "config": f"configs/sft.py:{config.variant}",
+    """Loads the monitor of ``checkpoint`` (``runs.load_monitor``: a workdir, its best/ or a step
+    directory), evaluates it on ``data`` and prints the results."""
+    loaded = runs.load_monitor(checkpoint)
+    config, workdir = loaded.config, loaded.workdir
+    provenance = {"checkpoint": workdir, "step": loaded.step, "config": f"configs/monitor.py:{config.variant}",
                   "method": loaded.method, "budget": config.data.label_budget or "all", "seed": int(config.seed),
                   "best_metric": config.best_metric}
     for key in ("method", "budget", "seed"):
@@ -96,7 +77,7 @@ def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):
     if provenance["method"] != loaded.method:
         logging.warning("--method=%s labels a run whose config is %s", provenance["method"], loaded.method)
     logging.info("evaluating %s (step %d, %s) on %s[%s]", workdir, loaded.step, loaded.method, data, FLAGS.split)
-    data_config = offline.eval_data_config(sft.data_config(config, training=False), dataset_dir=data,
+    data_config = offline.eval_data_config(DataConfig.from_dict(config.data), dataset_dir=data,
                                            split=FLAGS.split, batch_size=FLAGS.batch_size or None)
     output = offline.evaluate_split(loaded.predict_fn, data_config, out_dir, threshold=FLAGS.threshold,
                                     provenance=provenance, plot=FLAGS.plots)

@@ -3,8 +3,9 @@ r"""Exports a trained monitor as a self-contained serving bundle (``rmjax.serve.
     OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python -m launch.export \
         --checkpoint=SFT_WORKDIR --out=BUNDLE [--hf] [--platforms=cpu,cuda] [--overwrite]
 
-``--checkpoint`` is a ``launch.sft`` workdir (its best-by-validation params, ``best/<step>``)
-or one step directory inside it (``WORKDIR/best/<step>`` or ``WORKDIR/checkpoints/<step>``).
+``--checkpoint`` is a ``launch.monitor`` workdir (its best-by-validation params, ``best/<step>``)
+or one step directory inside it (``WORKDIR/best/<step>`` or ``WORKDIR/checkpoints/<step>``;
+``rmjax.runs.resolve``).
 The bundle holds the merged params (LoRA folded in), the config, phase vocabulary,
 preprocessing, tokenizer, and the ``jax.export``-serialised step functions with
 ``metadata.json`` (versions, sha256 of every file). ``--hf`` also writes the merged VLM as
@@ -14,7 +15,6 @@ HF safetensors (``BUNDLE/hf``). ``--platforms`` lowers the functions for several
 
 from __future__ import annotations
 
-import logging
 import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -22,60 +22,30 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from absl import app, flags  # noqa: E402
 
-from rmjax import logs  # noqa: E402
+from rmjax import logs, runs  # noqa: E402
+from rmjax.serve.bundle import export_bundle  # noqa: E402
 
 FLAGS = flags.FLAGS
 
 
 def define_flags():
     """The command-line flags (defined only when run as a script, so modules import side by side)."""
-    flags.DEFINE_string("checkpoint", None, "launch.sft workdir, or WORKDIR/best/<step> / WORKDIR/checkpoints/<step>.")
+    flags.DEFINE_string("checkpoint", None, "launch.monitor workdir, or WORKDIR/best/<step> / WORKDIR/checkpoints/<step>.")
     flags.DEFINE_string("out", None, "Bundle directory to write.")
     flags.DEFINE_bool("hf", False, "Also write the merged VLM as Hugging Face safetensors (BUNDLE/hf).")
     flags.DEFINE_list("platforms", [], "jax.export platforms, e.g. cpu,cuda (default: this machine's backend).")
     flags.DEFINE_bool("overwrite", False, "Replace an existing --out directory.")
 
 
-def _resolve(checkpoint: str) -> tuple[str, str | None, int | None]:
-    """``(workdir, "best" / "checkpoints" or None, step or None)`` of a ``--checkpoint`` path."""
-    from rmjax.models import monitor
-
-    path = os.path.abspath(checkpoint)
-    if os.path.isfile(os.path.join(path, monitor.CONFIG_FILE)):
-        return path, None, None
-    parent, step = os.path.split(path)
-    workdir, kind = os.path.split(parent)
-    if step.isdigit() and kind in (monitor.BEST_DIR, monitor.CHECKPOINTS_DIR) and \
-            os.path.isfile(os.path.join(workdir, monitor.CONFIG_FILE)):
-        return workdir, kind, int(step)
-    raise FileNotFoundError(f"{checkpoint} is neither a launch.sft workdir (with {monitor.CONFIG_FILE}) nor "
-                            f"WORKDIR/{monitor.BEST_DIR}/<step> or WORKDIR/{monitor.CHECKPOINTS_DIR}/<step>")
-
-
-def load_sft_checkpoint(checkpoint: str):
-    """``(config, branch_document, model, encoder, params, step)`` of ``checkpoint`` on the first device,
-    through ``rmjax.models.monitor.load_monitor`` (the workdir or ``best/<step>``, the only best
-    kept: the best params; ``checkpoints/<step>``: that TrainState's params)."""
-    from rmjax.models import monitor
-
-    workdir, kind, step = _resolve(checkpoint)
-    loaded = monitor.load_monitor(workdir, step if kind == monitor.CHECKPOINTS_DIR else None)
-    if kind == monitor.BEST_DIR and step != loaded.step:
-        raise FileNotFoundError(f"{checkpoint}: {workdir}/{monitor.BEST_DIR} keeps only step {loaded.step}")
-    logging.info("loaded the params of %s (step %d)", checkpoint, loaded.step)
-    return loaded.config, loaded.branch_document, loaded.model, loaded.encoder, loaded.params, loaded.step
-
-
 def export_checkpoint(checkpoint: str, out: str, *, hf: bool = False, platforms=None, overwrite: bool = False) -> str:
-    """Loads ``checkpoint`` and writes its bundle to ``out``; returns the bundle path."""
-    from rmjax.serve.bundle import export_bundle
-
-    config, branch_document, model, encoder, params, step = load_sft_checkpoint(checkpoint)
+    """Loads ``checkpoint`` (``runs.load_monitor``) and writes its bundle to ``out``; returns the bundle path."""
+    loaded = runs.load_monitor(checkpoint)
+    config = loaded.config
     tokenizer_dir = config.init.get("tokenizer_dir") or config.init.get("hf_dir") or None
-    return export_bundle(out, model=model, encoder=encoder, params=params, config=config,
-                         branch_document=branch_document, step=step, source=os.path.abspath(checkpoint),
-                         tokenizer_dir=tokenizer_dir, hf=hf, platforms=tuple(platforms or ()) or None,
-                         overwrite=overwrite)
+    return export_bundle(out, model=loaded.model, encoder=loaded.encoder, params=loaded.params, config=config,
+                         branch_document=loaded.branch_document, step=loaded.step,
+                         source=os.path.abspath(checkpoint), tokenizer_dir=tokenizer_dir, hf=hf,
+                         platforms=tuple(platforms or ()) or None, overwrite=overwrite)
 
 
 def main(argv):

@@ -1,35 +1,63 @@
-r"""Expands a big_vision style sweep file into training + evaluation runs, then Table I.
+r"""Expands a big_vision style sweep file into stage-1, training, calibration and evaluation
+runs, then Table I; runs them unattended and resumably on one machine, or prints them.
 
-    python -m launch.sweep --sweep=configs/study.py --workdir=ROOT \
-        --var=data=/data/metaworld --var=stage1=/runs/pretrain/export [--run] [--dry_run]
+    python -m launch.sweep --sweep=configs/study.py --workdir=ROOT --var=data=/data/metaworld \
+        [--run | --dry_run | --collect=docs/results/study]
 
 A sweep file defines ``get_hyper(hyper)``, returning a list of points (dicts) built with the
 ``hyper`` helpers below (``product``, ``sweep``, ``fixed``, ``chainit``, ``zipit``, as in
-big_vision's sweeps), ``run_labels(point) -> {"method", "budget", "seed"}``, ``SFT_CONFIG``
-(the ``--config`` of ``launch.sft``) and ``EVAL_DATA`` (the held-out RLDS directory).
-Keys of a point that start with ``config.`` become ``--config.KEY=VALUE`` overrides of the
-training config; other keys are labels (e.g. ``method``) for naming only. String values may
-hold ``{name}`` placeholders filled from ``--var name=value``, ``{root}`` (ROOT) and
-``{workdir}`` (the run's directory); a sweep file may set defaults in ``DEFAULT_VARS``.
+big_vision's sweeps), ``run_labels(point) -> {"method", "budget", "seed"}``, ``MONITOR_CONFIG``
+(the ``--config`` of ``launch.monitor``) and ``EVAL_DATA`` (the held-out RLDS directory); it
+may define ``STAGE1_RUNS`` (``{name: {"config": PRETRAIN_CONFIG, "config.KEY": value, ...}}``,
+the stage-1 runs the points start from), ``DEFAULT_VARS`` and ``CALIBRATE`` (False: no
+``launch.calibrate`` step). Keys of a point that start with ``config.`` become
+``--config.KEY=VALUE`` overrides; other keys are labels (e.g. ``method``). String values may
+hold ``{name}`` placeholders filled from ``--var name=value``, ``{root}`` (ROOT), ``{workdir}``
+(the run's directory) and ``{stage1_NAME}`` (``ROOT/stage1_NAME/export``, the export of the
+stage-1 run NAME; using it makes the run depend on NAME).
 
-Each point becomes the run ``ROOT/<method>_b<budget>_s<seed>``: one ``launch.sft`` command,
-one ``launch.evaluate`` command (into ``<run>/eval``), and at the end one ``launch.evaluate
---table`` over all runs writing ``ROOT/table1.md``. Without ``--run`` (or with
-``--dry_run``) the commands are printed, one line each, for a cluster scheduler; with
-``--run`` they run here one after another (a run whose ``eval/report.json`` exists is
-skipped, so a re-run resumes; ``launch.sft`` itself resumes from its checkpoints).
+Jobs, in order: each point's missing stage-1 dependencies (``launch.pretrain`` into
+``ROOT/stage1_NAME``, once each), then the point itself, the run ``ROOT/<method>_b<budget>_s<seed>``:
+``launch.monitor`` (train), ``launch.calibrate`` (``operating_point.json`` on the validation
+split), ``launch.evaluate`` (into ``<run>/eval``); ``ROOT/table1.md`` (``launch.evaluate
+--table`` over every evaluated run) is rewritten after each evaluation.
+
+Without ``--run`` (or with ``--dry_run``) the commands are printed, one line per job, for a
+cluster scheduler. With ``--run`` they run here one after another, one progress line per job
+(the commands' own output goes to ``<job>/sweep.log``), and ``ROOT/commands.md`` records the
+machine (``nproc``, CPU model, date, commit) and every command. Resumable at any point: a
+finished step leaves ``<job>/.sweep/<step>.done`` (written only after the step exits with
+0) and is skipped; an interrupted step is redone, and the launchers resume from their own
+checkpoints; the evaluation writes into ``eval.partial`` and is renamed to ``eval`` when
+complete. SIGTERM / SIGINT are passed on to the running step (the launchers save a
+checkpoint) and the sweep then exits; if the sweep itself is killed, its step receives
+SIGTERM too (``PR_SET_PDEATHSIG``). One sweep at a time per ROOT (``ROOT/.sweep.lock``). A
+failed step is reported and its dependents skipped; the others go on (exit status 1 at the end).
+
+``--collect=DEST`` copies the small files of every finished job (``report.json``,
+``predictions.csv``, ``operating_point.json``, ``config.json``, ``metrics.jsonl``, the
+detection curve; stage-1: ``metrics.jsonl``) to ``DEST/<job>/``, with ``table1.md`` and
+``commands.md``.
 """
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import datetime
+import fcntl
 import importlib.util
 import itertools
+import json
 import os
+import platform
 import shlex
+import shutil
+import signal
 import string
 import subprocess
 import sys
+import time
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -38,7 +66,22 @@ from absl import app, flags, logging
 from rmjax import logs
 
 EVAL_SUBDIR = "eval"
+PARTIAL_SUFFIX = ".partial"
 TABLE_FILE = "table1.md"  # = rmjax.evaluation.report.TABLE_FILE (not imported: keeps this CLI light)
+COMMANDS_FILE = "commands.md"
+LOCK_FILE = ".sweep.lock"
+MARKER_DIR = ".sweep"
+LOG_FILE = "sweep.log"
+STAGE1_PREFIX = "stage1_"
+EXPORT_SUBDIR = "export"
+# The launcher module of each step (a sweep file may replace them with ``LAUNCHERS``).
+LAUNCHERS = {"pretrain": "launch.pretrain", "train": "launch.monitor", "calibrate": "launch.calibrate",
+             "evaluate": "launch.evaluate"}
+# Small files ``--collect`` copies (relative to a job's directory).
+COLLECT_FILES = ("eval/report.json", "eval/predictions.csv", "eval/detection_curve.png", "operating_point.json",
+                 "config.json", "metrics.jsonl")
+PROGRESS_METRICS = (("phase_accuracy", "phase acc"), ("phase_macro_recall", "macro recall"),
+                    ("completion_ap", "comp AP"), ("failure_ap", "fail AP"), ("spurious_switch_rate", "switch"))
 
 
 class hyper:  # noqa: N801 - a namespace, used as ``hyper.product(...)`` like big_vision's
@@ -83,19 +126,46 @@ class hyper:  # noqa: N801 - a namespace, used as ``hyper.product(...)`` like bi
 
 
 @dataclasses.dataclass(frozen=True)
-class Run:
-    """One point of the sweep: its name, directory, overrides and the commands that run it."""
+class Job:
+    """One unit of the sweep: a stage-1 run (``kind="stage1"``: one ``pretrain`` step) or a
+    point (``kind="monitor"``: ``train``, ``calibrate``, ``evaluate``), its directory, its
+    ``config.*`` overrides and the stage-1 jobs it needs."""
 
     name: str
+    kind: str
     workdir: str
     labels: dict[str, Any]
     overrides: dict[str, Any]
-    train_command: list[str]
-    eval_command: list[str]
+    steps: tuple[tuple[str, tuple[str, ...]], ...]   # (step name, command)
+    needs: tuple[str, ...] = ()
+
+    def command(self, step: str) -> list[str]:
+        return list(dict(self.steps)[step])
+
+    @property
+    def train_command(self) -> list[str]:
+        return self.command("train" if self.kind == "monitor" else "pretrain")
+
+    @property
+    def eval_command(self) -> list[str]:
+        return self.command("evaluate")
 
     @property
     def report_path(self) -> str:
         return os.path.join(self.workdir, EVAL_SUBDIR, "report.json")
+
+    def marker(self, step: str) -> str:
+        return os.path.join(self.workdir, MARKER_DIR, f"{step}.done")
+
+    def finished(self, step: str) -> bool:
+        """The step completed (its marker, and for the last steps their output, exist)."""
+        if not os.path.exists(self.marker(step)):
+            return False
+        if step == "evaluate":
+            return os.path.exists(self.report_path)
+        if step == "pretrain":
+            return os.path.exists(os.path.join(self.workdir, EXPORT_SUBDIR, "config.json"))
+        return True
 
 
 def load_sweep_module(path: str):
@@ -105,17 +175,24 @@ def load_sweep_module(path: str):
     spec = importlib.util.spec_from_file_location(f"_sweep_{os.path.splitext(os.path.basename(path))[0]}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    missing = [name for name in ("get_hyper", "run_labels", "SFT_CONFIG", "EVAL_DATA") if not hasattr(module, name)]
+    missing = [name for name in ("get_hyper", "run_labels", "MONITOR_CONFIG", "EVAL_DATA") if not hasattr(module, name)]
     if missing:
         raise AttributeError(f"sweep file {path} does not define {missing}")
     return module
 
 
+def placeholders(value: Any) -> list[str]:
+    """The ``{name}`` placeholders of a string value (none for other values)."""
+    if not isinstance(value, str):
+        return []
+    return [name for _, name, _, _ in string.Formatter().parse(value) if name]
+
+
 def fill(value: Any, variables: Mapping[str, str], where: str) -> Any:
     """``value`` with ``{name}`` placeholders of a string filled from ``variables``."""
-    if not isinstance(value, str):
+    names = placeholders(value)
+    if not names:
         return value
-    names = [name for _, name, _, _ in string.Formatter().parse(value) if name]
     missing = sorted(set(names) - set(variables))
     if missing:
         raise KeyError(f"{where}: {value!r} needs --var {', '.join(f'{m}=...' for m in missing)} "
@@ -124,20 +201,74 @@ def fill(value: Any, variables: Mapping[str, str], where: str) -> Any:
 
 
 def format_override(key: str, value: Any) -> str:
-    """``("config.seed", 1)`` -> ``"--config.seed=1"``; a list/tuple as a tuple literal
-    (``--config.data.cameras=('corner', 'corner4')``, what ml_collections parses for tuple fields)."""
+    """``("config.seed", 1)`` -> ``"--config.seed=1"``; a list/tuple of plain strings joined by
+    commas (``--config.data.cameras=corner4,behindGripper``), other lists as a list literal: what
+    the list flags of ``configs.common.define_config_flag`` parse."""
     if isinstance(value, (list, tuple)):
-        value = repr(tuple(value))
+        plain = all(isinstance(item, str) and item and not set(item) & set(",[]'\" ") for item in value)
+        value = ",".join(value) if plain and value else repr(list(value))
     return f"--{key}={value}"
 
 
-def expand(module, root: str, variables: Mapping[str, str] | None = None, python: str = sys.executable) -> list[Run]:
-    """The runs of a sweep module under ``root``, in the order of ``get_hyper``."""
+def _needs(values: Iterable[Any], stage1_names: Iterable[str], where: str) -> tuple[str, ...]:
+    """The stage-1 jobs ``values`` refer to through ``{stage1_NAME}``, in first-use order."""
+    known = set(stage1_names)
+    needed = []
+    for value in values:
+        for name in placeholders(value):
+            if name.startswith(STAGE1_PREFIX):
+                stage1 = name[len(STAGE1_PREFIX):]
+                if stage1 not in known:
+                    raise KeyError(f"{where}: {{{name}}} names no stage-1 run (STAGE1_RUNS: {sorted(known)})")
+                if stage1 not in needed:
+                    needed.append(stage1)
+    return tuple(needed)
+
+
+def _launch(module, python: str, step: str) -> list[str]:
+    return [python, "-m", {**LAUNCHERS, **getattr(module, "LAUNCHERS", {})}[step]]
+
+
+def sweep_variables(module, root: str, variables: Mapping[str, str] | None) -> dict[str, str]:
+    """``DEFAULT_VARS`` < ``--var`` values, ``root`` and ``stage1_NAME`` (each stage-1 export)."""
+    exports = {STAGE1_PREFIX + name: os.path.join(root, STAGE1_PREFIX + name, EXPORT_SUBDIR)
+               for name in getattr(module, "STAGE1_RUNS", {})}
+    return {**getattr(module, "DEFAULT_VARS", {}), **(variables or {}), "root": root, **exports}
+
+
+def expand_stage1(module, root: str, variables: Mapping[str, str] | None = None,
+                  python: str = sys.executable) -> dict[str, Job]:
+    """The stage-1 jobs of ``STAGE1_RUNS`` (``ROOT/stage1_<name>``), by name."""
+    specs = getattr(module, "STAGE1_RUNS", {})
+    variables = sweep_variables(module, root, variables)
+    jobs = {}
+    for name, spec in specs.items():
+        if "config" not in spec:
+            raise KeyError(f"STAGE1_RUNS[{name!r}] has no 'config' (the --config of launch.pretrain)")
+        workdir = os.path.join(root, STAGE1_PREFIX + name)
+        run_variables = dict(variables, workdir=workdir)
+        where = f"STAGE1_RUNS[{name!r}]"
+        overrides = {key: fill(value, run_variables, f"{where} key {key}") for key, value in spec.items()
+                     if key.startswith("config.")}
+        command = [*_launch(module, python, "pretrain"), f"--config={fill(spec['config'], run_variables, where)}",
+                   f"--workdir={workdir}", *(format_override(key, value) for key, value in overrides.items())]
+        needs = _needs(spec.values(), specs, where)
+        if name in needs:
+            raise ValueError(f"{where} depends on itself")
+        jobs[name] = Job(STAGE1_PREFIX + name, "stage1", workdir, {"stage1": name}, overrides,
+                         (("pretrain", tuple(command)),), tuple(STAGE1_PREFIX + n for n in needs))
+    return jobs
+
+
+def expand(module, root: str, variables: Mapping[str, str] | None = None, python: str = sys.executable) -> list[Job]:
+    """The points' jobs under ``root``, in the order of ``get_hyper`` (stage-1 jobs: ``jobs``)."""
     points = module.get_hyper(hyper)
     if not points:
         raise ValueError("the sweep has no points")
+    stage1_names = list(getattr(module, "STAGE1_RUNS", {}))
+    base_variables = sweep_variables(module, root, variables)
+    calibrate = getattr(module, "CALIBRATE", True)
     runs, seen = [], {}
-    base_variables = {**getattr(module, "DEFAULT_VARS", {}), **(variables or {}), "root": root}
     for index, point in enumerate(points):
         labels = module.run_labels(point)
         missing = [key for key in ("method", "budget", "seed") if key not in labels]
@@ -148,45 +279,272 @@ def expand(module, root: str, variables: Mapping[str, str] | None = None, python
             raise ValueError(f"points {seen[name]} and {index} both make the run {name!r}")
         seen[name] = index
         workdir = os.path.join(root, name)
+        needs = _needs(point.values(), stage1_names, f"point {index}")
         run_variables = dict(base_variables, workdir=workdir)
         overrides = {key: fill(value, run_variables, f"point {index} key {key}")
                      for key, value in point.items() if key.startswith("config.")}
-        sft_config = fill(module.SFT_CONFIG, run_variables, "SFT_CONFIG")
-        train = [python, "-m", "launch.sft", f"--config={sft_config}", f"--workdir={workdir}",
+        monitor_config = fill(module.MONITOR_CONFIG, run_variables, "MONITOR_CONFIG")
+        train = [*_launch(module, python, "train"), f"--config={monitor_config}", f"--workdir={workdir}",
                  *(format_override(key, value) for key, value in overrides.items())]
-        evaluate = [python, "-m", "launch.evaluate", f"--checkpoint={workdir}",
+        evaluate = [*_launch(module, python, "evaluate"), f"--checkpoint={workdir}",
                     f"--data={fill(module.EVAL_DATA, run_variables, 'EVAL_DATA')}",
                     f"--out={os.path.join(workdir, EVAL_SUBDIR)}", f"--method={labels['method']}",
                     f"--budget={labels['budget']}", f"--seed={labels['seed']}"]
-        runs.append(Run(name, workdir, dict(labels), overrides, train, evaluate))
+        steps = [("train", tuple(train))]
+        if calibrate:
+            steps.append(("calibrate", (*_launch(module, python, "calibrate"), f"--checkpoint={workdir}")))
+        steps.append(("evaluate", tuple(evaluate)))
+        runs.append(Job(name, "monitor", workdir, dict(labels), overrides, tuple(steps),
+                        tuple(STAGE1_PREFIX + n for n in needs)))
     return runs
 
 
-def table_command(runs: Sequence[Run], root: str, python: str = sys.executable) -> list[str]:
-    """``launch.evaluate --table`` over every run's eval directory, writing ``root/table1.md``."""
-    return [python, "-m", "launch.evaluate", "--table", f"--out={root}",
-            *(os.path.join(run.workdir, EVAL_SUBDIR) for run in runs)]
+def jobs(module, root: str, variables: Mapping[str, str] | None = None, python: str = sys.executable) -> list[Job]:
+    """Every job in execution order: before each point, the stage-1 jobs it needs (and theirs)
+    that no earlier point needed; stage-1 runs no point needs are left out."""
+    stage1 = {job.name: job for job in expand_stage1(module, root, variables, python).values()}
+    ordered: list[Job] = []
+    placed: set[str] = set()
+
+    def place(name: str, chain: tuple[str, ...]):
+        if name in placed:
+            return
+        if name in chain:
+            raise ValueError(f"stage-1 runs depend on each other in a cycle: {' -> '.join(chain + (name,))}")
+        for need in stage1[name].needs:
+            place(need, chain + (name,))
+        ordered.append(stage1[name])
+        placed.add(name)
+
+    for run in expand(module, root, variables, python):
+        for need in run.needs:
+            place(need, ())
+        ordered.append(run)
+    return ordered
 
 
-def command_lines(runs: Sequence[Run], root: str, python: str = sys.executable) -> list[str]:
-    """Shell lines: each run's training and evaluation joined by ``&&``, then the table."""
-    lines = [f"{shlex.join(run.train_command)} && {shlex.join(run.eval_command)}" for run in runs]
-    return lines + [shlex.join(table_command(runs, root, python))]
+def table_command(runs: Sequence[Job], root: str, python: str = sys.executable) -> list[str]:
+    """``launch.evaluate --table`` over the runs' eval directories, writing ``root/table1.md``
+    (the evaluation launcher of the runs' own commands)."""
+    monitors = [run for run in runs if run.kind == "monitor"]
+    launcher = monitors[0].eval_command[2] if monitors else LAUNCHERS["evaluate"]
+    return [python, "-m", launcher, "--table", f"--out={root}",
+            *(os.path.join(run.workdir, EVAL_SUBDIR) for run in monitors)]
 
 
-def run_sequentially(runs: Sequence[Run], root: str, python: str = sys.executable) -> str:
-    """Trains and evaluates each run here (skipping evaluated ones), then writes the table."""
+def command_lines(all_jobs: Sequence[Job], root: str, python: str = sys.executable) -> list[str]:
+    """Shell lines: one per job (its steps joined by ``&&``), then the table."""
+    lines = [" && ".join(shlex.join(command) for _, command in job.steps) for job in all_jobs]
+    return lines + [shlex.join(table_command(all_jobs, root, python))]
+
+
+# --------------------------------------------------------------------------------------------
+# Running here, resumably
+# --------------------------------------------------------------------------------------------
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent():  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:  # not Linux: the step then outlives a SIGKILLed sweep (SIGTERM still reaches it)
+        pass
+
+
+class Stopped(Exception):
+    """SIGTERM / SIGINT reached the sweep; the running step was stopped (it resumes next time)."""
+
+
+class Executor:
+    """Runs jobs' steps as subprocesses, one at a time, forwarding SIGTERM / SIGINT."""
+
+    def __init__(self, env: Mapping[str, str]):
+        self.env = dict(env)
+        self.child: subprocess.Popen | None = None
+        self.stop_signal: int | None = None
+
+    def _on_signal(self, signum, frame):
+        del frame
+        self.stop_signal = signum
+        if self.child is not None and self.child.poll() is None:
+            os.killpg(self.child.pid, signal.SIGTERM)
+
+    def install(self):
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(signum, self._on_signal)
+
+    def run(self, command: Sequence[str], log_path: str) -> int:
+        """Runs ``command`` (output appended to ``log_path``); its exit status. Raises Stopped."""
+        if self.stop_signal is not None:
+            raise Stopped()
+        os.makedirs(os.path.dirname(log_path), exist_ok=True)
+        with open(log_path, "a") as log:
+            log.write(f"\n# {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')} "
+                      f"{shlex.join(command)}\n")
+            log.flush()
+            self.child = subprocess.Popen(list(command), stdout=log, stderr=subprocess.STDOUT, env=self.env,
+                                          start_new_session=True, preexec_fn=_die_with_parent)
+            try:
+                while True:
+                    try:
+                        code = self.child.wait()
+                        break
+                    except InterruptedError:  # pragma: no cover - PEP 475 retries wait() itself
+                        continue
+            finally:
+                self.child = None
+        if self.stop_signal is not None:
+            raise Stopped()
+        return code
+
+
+def _write_marker(job: Job, step: str, seconds: float, command: Sequence[str]) -> None:
+    path = job.marker(step)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump({"seconds": round(seconds, 1), "command": list(command)}, f)
+    os.replace(path + ".tmp", path)
+
+
+def run_step(executor: Executor, job: Job, step: str) -> tuple[int, float]:
+    """One step of ``job`` (evaluation through ``eval.partial``); (exit status, seconds)."""
+    command = job.command(step)
+    final = os.path.join(job.workdir, EVAL_SUBDIR)
+    staging = final + PARTIAL_SUFFIX
+    if step == "evaluate":
+        shutil.rmtree(staging, ignore_errors=True)
+        command = [f"--out={staging}" if part == f"--out={final}" else part for part in command]
+    start = time.monotonic()
+    code = executor.run(command, os.path.join(job.workdir, LOG_FILE))
+    seconds = time.monotonic() - start
+    if code == 0:
+        if step == "evaluate":
+            shutil.rmtree(final, ignore_errors=True)
+            os.replace(staging, final)
+        _write_marker(job, step, seconds, job.command(step))
+    return code, seconds
+
+
+def progress_metrics(job: Job) -> str:
+    """``phase acc 91.2 %, ...`` from the job's report.json ('' when it has none)."""
+    if job.kind != "monitor" or not os.path.exists(job.report_path):
+        return ""
+    with open(job.report_path) as f:
+        report = json.load(f)
+    shown = [f"{label} {report[key]:.1f}" for key, label in PROGRESS_METRICS
+             if isinstance(report.get(key), (int, float))]
+    return " | " + ", ".join(shown) if shown else ""
+
+
+def machine_lines(code_dir: str) -> list[str]:
+    """The machine and code a sweep runs on: nproc, CPU model, date, commit."""
+    model = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    except OSError:
+        pass
+    commit = subprocess.run(["git", "-C", code_dir, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "-C", code_dir, "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()
+    return [f"- date: {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}",
+            f"- machine: `nproc` = {os.cpu_count()}, CPU {model}, {platform.platform()}",
+            f"- code: {code_dir} at commit {commit or 'unknown'}{' (with uncommitted changes)' if dirty else ''}",
+            f"- python: {sys.executable}"]
+
+
+def write_commands(all_jobs: Sequence[Job], root: str, python: str, argv: Sequence[str]) -> str:
+    """Appends this session's machine and commands to ``ROOT/commands.md``; returns its path."""
+    path = os.path.join(root, COMMANDS_FILE)
+    code_dir = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with open(path, "a") as f:
+        f.write("\n".join([f"## sweep session (`{shlex.join(argv)}`, run from {os.getcwd()})", "",
+                           *machine_lines(code_dir), "", "```bash",
+                           *command_lines(all_jobs, root, python), "```", "", ""]))
+    return path
+
+
+def write_table(executor: Executor, all_jobs: Sequence[Job], root: str, python: str) -> str | None:
+    """``ROOT/table1.md`` over the evaluated runs (None when none is)."""
+    evaluated = [job for job in all_jobs if job.kind == "monitor" and job.finished("evaluate")]
+    if not evaluated:
+        return None
+    code = executor.run(table_command(evaluated, root, python), os.path.join(root, LOG_FILE))
+    return os.path.join(root, TABLE_FILE) if code == 0 else None
+
+
+def run_all(all_jobs: Sequence[Job], root: str, python: str = sys.executable, out=None,
+            argv: Sequence[str] = ()) -> int:
+    """Runs every unfinished step here (see the module docstring); 0 when all finished, 1 when
+    some failed, 143 when stopped by a signal."""
+    out = out or sys.stdout
+    os.makedirs(root, exist_ok=True)
+    lock = open(os.path.join(root, LOCK_FILE), "w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise RuntimeError(f"another sweep is running on {root} ({LOCK_FILE} is locked)") from None
     env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"),
                TF_CPP_MIN_LOG_LEVEL=os.environ.get("TF_CPP_MIN_LOG_LEVEL", "2"))
-    for index, run in enumerate(runs, start=1):
-        if os.path.exists(run.report_path):
-            logging.info("[%d/%d] %s: %s exists, skipped", index, len(runs), run.name, run.report_path)
+    executor = Executor(env)
+    executor.install()
+    write_commands(all_jobs, root, python, argv or sys.argv)
+    failed: set[str] = set()
+    try:
+        for index, job in enumerate(all_jobs, start=1):
+            prefix = f"[{index}/{len(all_jobs)}] {job.name}:"
+            blocked = [need for need in job.needs if need in failed]
+            if blocked:
+                failed.add(job.name)
+                print(f"{prefix} skipped, needs {', '.join(blocked)} (failed)", file=out, flush=True)
+                continue
+            parts = []
+            for step, _ in job.steps:
+                if job.finished(step):
+                    parts.append(f"{step} done before")
+                    continue
+                code, seconds = run_step(executor, job, step)
+                if code != 0:
+                    failed.add(job.name)
+                    parts.append(f"{step} FAILED (exit {code}, see {os.path.join(job.workdir, LOG_FILE)})")
+                    break
+                parts.append(f"{step} {seconds:.0f} s")
+            print(f"{prefix} {', '.join(parts)}{progress_metrics(job)}", file=out, flush=True)
+            if job.kind == "monitor" and job.name not in failed and any("done before" not in p for p in parts):
+                write_table(executor, all_jobs, root, python)
+        table = write_table(executor, all_jobs, root, python)
+    except Stopped:
+        print(f"stopped by signal {executor.stop_signal}; run the same command again to resume", file=out, flush=True)
+        return 143
+    finally:
+        lock.close()
+    print(f"Table I: {table}" if table else "Table I: no evaluated run yet", file=out, flush=True)
+    if failed:
+        print(f"failed: {', '.join(sorted(failed))}", file=out, flush=True)
+    return 1 if failed else 0
+
+
+def collect(all_jobs: Sequence[Job], root: str, dest: str) -> list[str]:
+    """Copies the small files of the finished jobs (and table1.md, commands.md) into ``dest``."""
+    copied = []
+    for job in all_jobs:
+        done = job.finished("pretrain") if job.kind == "stage1" else job.finished("evaluate")
+        if not done:
             continue
-        for command in (run.train_command, run.eval_command):
-            logging.info("[%d/%d] %s: %s", index, len(runs), run.name, shlex.join(command))
-            subprocess.run(command, check=True, env=env)
-    subprocess.run(table_command(runs, root, python), check=True, env=env)
-    return os.path.join(root, TABLE_FILE)
+        for relative in COLLECT_FILES:
+            source = os.path.join(job.workdir, relative)
+            if os.path.isfile(source):
+                target = os.path.join(dest, job.name, os.path.basename(relative))
+                os.makedirs(os.path.dirname(target), exist_ok=True)
+                shutil.copyfile(source, target)
+                copied.append(target)
+    for name in (TABLE_FILE, COMMANDS_FILE):
+        if os.path.isfile(os.path.join(root, name)):
+            os.makedirs(dest, exist_ok=True)
+            shutil.copyfile(os.path.join(root, name), os.path.join(dest, name))
+            copied.append(os.path.join(dest, name))
+    return copied
 
 
 FLAGS = flags.FLAGS
@@ -197,14 +555,15 @@ def define_flags():
     flags.DEFINE_string("sweep", None, "Sweep file with get_hyper(hyper), e.g. configs/study.py.")
     flags.DEFINE_string("workdir", None, "Root directory; run <name> goes to ROOT/<name>.")
     flags.DEFINE_multi_string("var", [], "name=value filling {name} in the sweep's strings (repeatable).")
-    flags.DEFINE_bool("run", False, "Run the commands here, one after another.")
+    flags.DEFINE_bool("run", False, "Run the commands here, one after another (resumable).")
     flags.DEFINE_bool("dry_run", False, "Only print the commands (the default without --run).")
+    flags.DEFINE_string("collect", None, "Copy the finished jobs' small files to this directory.")
     flags.DEFINE_string("python", None, "Interpreter of the commands (default: `python` when printing, this "
                         "interpreter with --run).")
 
 
 def parse_vars(items: Sequence[str]) -> dict[str, str]:
-    """``["data=/x", "stage1=/y"]`` -> ``{"data": "/x", "stage1": "/y"}``."""
+    """``["data=/x", "variant=small"]`` -> ``{"data": "/x", "variant": "small"}``."""
     variables = {}
     for item in items:
         name, sep, value = item.partition("=")
@@ -224,12 +583,15 @@ def main(argv):
     root = os.path.abspath(FLAGS.workdir)
     execute = FLAGS.run and not FLAGS.dry_run
     python = FLAGS.python or (sys.executable if execute else "python")
-    runs = expand(module, root, parse_vars(FLAGS.var), python=python)
-    logging.info("%s: %d runs under %s", FLAGS.sweep, len(runs), root)
-    if execute:
-        print(f"Table I: {run_sequentially(runs, root, python)}")
+    all_jobs = jobs(module, root, parse_vars(FLAGS.var), python=python)
+    logging.info("%s: %d jobs under %s", FLAGS.sweep, len(all_jobs), root)
+    if FLAGS.collect:
+        copied = collect(all_jobs, root, os.path.abspath(FLAGS.collect))
+        print(f"copied {len(copied)} files to {FLAGS.collect}")
+    elif execute:
+        sys.exit(run_all(all_jobs, root, python, argv=sys.argv))
     else:
-        print("\n".join(command_lines(runs, root, python)))
+        print("\n".join(command_lines(all_jobs, root, python)))
 
 
 if __name__ == "__main__":

@@ -251,18 +251,19 @@ def test_table_cli_writes_table1_from_run_dirs(tmp_path):
                      "**70.00 ± 0.00**", "**60.00 ± 0.00**", "**5.00 ± 0.00**", "2"]]
 
 
-def test_checkpoint_argument_resolves_to_the_sft_workdir(tmp_path):
-    from launch import evaluate
+def test_checkpoint_argument_resolves_to_the_monitor_workdir(tmp_path):
+    """One rule (``rmjax.runs.resolve``) for evaluation and export: the workdir, best/, a step."""
+    from rmjax import runs
 
     (tmp_path / "best" / "150").mkdir(parents=True)
     (tmp_path / "checkpoints" / "100").mkdir(parents=True)
     (tmp_path / "config.json").write_text("{}")
-    assert evaluate.sft_workdir(str(tmp_path)) == str(tmp_path)
-    assert evaluate.sft_workdir(str(tmp_path / "best" / "150")) == str(tmp_path)
-    with pytest.raises(ValueError, match="best-by-validation"):
-        evaluate.sft_workdir(str(tmp_path / "checkpoints" / "100"))
-    with pytest.raises(FileNotFoundError, match="launch.sft workdir"):
-        evaluate.sft_workdir(str(tmp_path / "best" / "150" / "x" / "y"))
+    assert runs.resolve(str(tmp_path)) == runs.RunRef(str(tmp_path))
+    assert runs.resolve(str(tmp_path / "best")) == runs.RunRef(str(tmp_path))
+    assert runs.resolve(str(tmp_path / "best" / "150")) == runs.RunRef(str(tmp_path), "best", 150)
+    assert runs.resolve(str(tmp_path / "checkpoints" / "100")) == runs.RunRef(str(tmp_path), "checkpoints", 100)
+    with pytest.raises(FileNotFoundError, match="neither a launch.monitor workdir"):
+        runs.resolve(str(tmp_path / "best" / "150" / "x" / "y"))
 
 
 def test_evaluate_split_reports_failure_detection_at_the_operating_point(dataset, tmp_path):

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from configs.pretrain import TINY_QWEN3_VL, VISION_LORA_TARGETS
-from configs.sft import LORA_TARGETS, TRAINABLE, TRAINABLE_WITH_BRANCH
+from configs.monitor import LORA_TARGETS, TRAINABLE, TRAINABLE_WITH_BRANCH
 from rmjax.lora import LoRAConfig, init_lora, merge_lora
 from rmjax.losses.monitor import MonitorLossWeights
 from rmjax.models import monitor, prompt

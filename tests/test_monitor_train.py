@@ -1,6 +1,6 @@
-"""``launch.sft`` end to end on synthetic RLDS episodes: config variants, training with a
+"""``launch.monitor`` end to end on synthetic RLDS episodes: config variants, training with a
 preemption + resume, best-by-validation checkpoint, and held-out phase accuracy above the
-majority-class baseline (through ``monitor.load_monitor`` and its ``predict_fn``)."""
+majority-class baseline (through ``rmjax.runs.load_monitor`` and its ``predict_fn``)."""
 
 import json
 import os
@@ -8,40 +8,46 @@ import os
 import numpy as np
 import pytest
 
-from configs import sft as sft_configs
+from configs import monitor as monitor_configs
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
-from launch import sft
+from launch import monitor as launch
+from rmjax import runs
 from rmjax.data.pipeline import make_eval_iterator
+from rmjax.losses.monitor import MonitorLossWeights
 from rmjax.models import monitor
 
 TOTAL_STEPS, STOP_AT = 100, 60
 
 
 def test_config_variants_select_the_method():
-    config = sft_configs.get_config("tiny")
-    assert sft_configs.method_name(config) == "qwen_temporal"
-    assert sft_configs.method_name(sft_configs.get_config("tiny,pointwise")) == "qwen_pointwise"
-    assert sft_configs.method_name(sft_configs.get_config("tiny,pretrained_branch=/x/export")) == "robomonitor"
-    big = sft_configs.get_config("qwen3vl_4b,budget=13,seed=1")
+    config = monitor_configs.get_config("tiny")
+    assert monitor.method_name(config) == "random_temporal"
+    assert monitor.method_name(monitor_configs.get_config("tiny,pointwise")) == "random_pointwise"
+    assert monitor.method_name(monitor_configs.get_config("tiny,pretrained_branch=/x/export"),
+                               {"pretrain": {}}) == "robomonitor"
+    big = monitor_configs.get_config("qwen3vl_4b,budget=13,seed=1")
     assert big.data.label_budget == "13" and big.seed == 1 and big.data.window == 8
-    assert set(sft.loss_weights(config).__dataclass_fields__) >= set(config.loss)
-    trainable = sft.optimizer_config(config, use_branch=False).trainable
+    assert MonitorLossWeights.from_dict(config.loss).to_dict() == config.loss.to_dict()
+    trainable = launch.optimizer_config(config, use_branch=False).trainable
     assert not any("fusion" in regex for regex in trainable)
-    assert any("fusion" in regex for regex in sft.optimizer_config(config, use_branch=True).trainable)
-    with pytest.raises(ValueError, match="data.path"):
-        sft.data_config(config, training=True)
+    assert any("fusion" in regex for regex in launch.optimizer_config(config, use_branch=True).trainable)
+    with pytest.raises(ValueError, match="config.data.dataset_dir is empty"):
+        launch.data_configs(config)
+    config.loss.lambda_phse = 1.0
+    with pytest.raises(ValueError, match=r"unknown fields 'lambda_phse' \(closest: \['lambda_phase'"):
+        MonitorLossWeights.from_dict(config.loss)
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     train = make_synthetic_episodes(10, T=(14, 18), image_size=32, seed=0)
     validation = make_synthetic_episodes(3, T=(14, 18), image_size=32, seed=1, id_prefix="val")
-    return write_synthetic_dataset(tmp_path_factory.mktemp("sft_data"),
+    return write_synthetic_dataset(tmp_path_factory.mktemp("monitor_data"),
                                    splits={"train": train, "validation": validation}, image_size=32)
 
 
 def _config(data_path):
-    config = sft_configs.get_config(f"tiny,data_path={data_path},total_steps={TOTAL_STEPS}")
+    config = monitor_configs.get_config(f"tiny,data_path={data_path},total_steps={TOTAL_STEPS}")
     config.data.image_size = 32
     config.qwen.text_config.num_hidden_layers = 1
     config.num_devices = 1
@@ -55,10 +61,10 @@ def _config(data_path):
 def test_train_resume_and_beat_the_majority_baseline(dataset, tmp_path):
     config = _config(dataset)
     workdir = str(tmp_path / "run")
-    stopped = sft.train(config, workdir, stop_at_step=STOP_AT)      # "preempted" at step 60
-    assert int(stopped.step) == STOP_AT
-    final = sft.train(config, workdir)                                # resumes from the checkpoint
-    assert int(final.step) == TOTAL_STEPS
+    stopped = launch.train(config, workdir, stop_at_step=STOP_AT)   # "preempted" at step 60
+    assert stopped.step == int(stopped.state.step) == STOP_AT and not stopped.finished
+    final = launch.train(config, workdir)                             # resumes from the checkpoint
+    assert final.step == int(final.state.step) == TOTAL_STEPS and final.finished
 
     with open(os.path.join(workdir, "metrics.jsonl")) as f:
         records = [json.loads(line) for line in f]
@@ -69,9 +75,14 @@ def test_train_resume_and_beat_the_majority_baseline(dataset, tmp_path):
     validations = {record["step"]: record["val_phase_accuracy"] for record in records if "val_phase_accuracy" in record}
     assert set(validations) == {50, TOTAL_STEPS}
 
-    loaded = monitor.load_monitor(workdir)
-    assert loaded.step == max(validations, key=validations.get) and loaded.method == "qwen_temporal"
-    eval_config = sft.data_config(config, training=False)
+    loaded = runs.load_monitor(workdir)
+    assert loaded.step == max(validations, key=validations.get) and loaded.method == "random_temporal"
+    assert runs.load_monitor(os.path.join(workdir, "best", str(loaded.step))).step == loaded.step
+    last = runs.load_monitor(os.path.join(workdir, "checkpoints", str(TOTAL_STEPS)))
+    assert last.step == TOTAL_STEPS
+    np.testing.assert_array_equal(np.asarray(last.params["phase_head"]["kernel"]),
+                                  np.asarray(final.state.params["phase_head"]["kernel"]))
+    eval_config = launch.data_configs(config)[1]
     predicted, truth = [], []
     for batch in make_eval_iterator(eval_config):
         outputs = loaded.predict_fn(batch)
@@ -94,14 +105,14 @@ def test_qwen3vl_4b_robomonitor_builds():
     from configs import pretrain as pretrain_configs
     from rmjax.train.optim import trainable_mask
 
-    config = sft_configs.get_config("qwen3vl_4b")
+    config = monitor_configs.get_config("qwen3vl_4b")
     stage1 = pretrain_configs.get_config("qwen3vl_4b")
     model, encoder = monitor.monitor_from_config(
         config, {"qwen3_vl": stage1.qwen.to_dict(), "pretrain": stage1.model.to_dict()})
     assert encoder.tokenizer.readout_token_id < model.qwen_config.text.vocab_size
     example = monitor.example_batch(model, (224, 224))
     abstract = jax.eval_shape(lambda rng: monitor.init_monitor_params(model, rng, example), jax.random.PRNGKey(0))
-    mask = trainable_mask(abstract, sft.optimizer_config(config, use_branch=True).trainable)
+    mask = trainable_mask(abstract, launch.optimizer_config(config, use_branch=True).trainable)
     sizes = [int(np.prod(leaf.shape)) for leaf in jax.tree.leaves(jax.tree.map(lambda x: x.value, abstract,
              is_leaf=lambda x: hasattr(x, "value")))]
     total = sum(sizes)
@@ -115,7 +126,7 @@ def test_stage1_export_must_match_the_data_config(tmp_path):
 
     from configs import pretrain as pretrain_configs
     from rmjax.models import pretrain
-    from rmjax.train.state import unboxed
+    from rmjax.tree import unboxed
 
     model, qwen_config = pretrain.model_from_config(pretrain_configs.get_config("tiny"))
     images = np.zeros((1, 2, 2, 64, 64, 3), np.uint8)
@@ -126,9 +137,9 @@ def test_stage1_export_must_match_the_data_config(tmp_path):
     zeros = jax.tree.map(lambda leaf: np.zeros(leaf.shape, leaf.dtype), abstract)
     export = pretrain.export_pretrained_branch(str(tmp_path / "export"), zeros, model, qwen_config,
                                                metadata={"cameras": ["front", "wrist"], "image_size": 64, "delta": 2})
-    config = sft_configs.get_config(f"tiny,pretrained_branch={export}")
-    _, document = sft.load_branch(config)
-    assert document["pretrain"] == model.config.to_dict()
+    config = monitor_configs.get_config(f"tiny,pretrained_branch={export}")
+    _, run = launch.load_stage1(config)
+    assert run.branch_document["pretrain"] == model.config.to_dict()
     config.data.image_size = 32
     with pytest.raises(ValueError, match="image_size=64"):
-        sft.load_branch(config)
+        launch.load_stage1(config)

@@ -24,8 +24,9 @@ import pytest
 from configs import pretrain as pretrain_configs
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
 from launch import pretrain as launch
-from rmjax import sharding
+from rmjax import runs, sharding
 from rmjax.data.pipeline import make_pretrain_iterator
+from rmjax.models import pretrain
 from rmjax.train import metrics_writer, step
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -43,7 +44,7 @@ TEST_OVERRIDES = {  # the tiny config, one layer per module (CPU time is scarce 
 
 def _config(data_path, **overrides):
     config = pretrain_configs.get_config("tiny")
-    for name, value in {**TEST_OVERRIDES, "data.path": data_path, **overrides}.items():
+    for name, value in {**TEST_OVERRIDES, "data.dataset_dir": data_path, **overrides}.items():
         *parents, leaf = name.split(".")
         node = config
         for parent in parents:
@@ -63,17 +64,17 @@ def data_path(tmp_path_factory):
 
 def _build(config, mesh):
     """(run, initial TrainState, compiled train step) on ``mesh``; call under mesh + rules."""
-    data = make_pretrain_iterator(launch.data_config(config, "train", shuffle=True))
-    run = launch.setup(config, mesh, launch.model_batch(next(data)))
-    train_state = launch.initial_state(config, run)
-    loss_fn = launch.pretrain.make_loss_fn(run.model, run.rules)
-    return run, train_state, step.make_train_step(loss_fn, run.optimizer, run.shardings, run.batch_sharding)
+    data = make_pretrain_iterator(launch.data_configs(config)[0])
+    stage1 = launch.build(config, mesh, launch.model_batch(next(data)))
+    train_state = launch.initial_state(config, stage1)
+    loss_fn = pretrain.make_loss_fn(stage1.model, stage1.run.rules)
+    return stage1.run, train_state, stage1.run.train_step(loss_fn)
 
 
 @pytest.fixture(scope="module")
 def one_batch(data_path):
     config = _config(data_path)
-    data = make_pretrain_iterator(launch.data_config(config, "train", shuffle=True))
+    data = make_pretrain_iterator(launch.data_configs(config)[0])
     return launch.model_batch(next(data))
 
 
@@ -151,7 +152,7 @@ def _start(workdir, data_path, cache_dir, **overrides):
     """``python -m launch.pretrain`` in a subprocess; the runs share a persistent XLA cache
     (the same program compiles once, not three times)."""
     flags = [f"--config.{name}={value}" for name, value in {
-        **TEST_OVERRIDES, "data.path": data_path, **overrides}.items()]
+        **TEST_OVERRIDES, "data.dataset_dir": data_path, **overrides}.items()]
     env = dict(os.environ, PYTHONPATH=REPO, JAX_COMPILATION_CACHE_DIR=str(cache_dir),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     with open(os.path.join(workdir, "stderr.txt"), "a") as stderr:
@@ -209,7 +210,7 @@ def test_kill_9_then_resume_gives_the_uninterrupted_losses(data_path, tmp_path):
                 assert resumed_records[step_number][name] == expected[name], (step_number, name)
     assert all("eval_loss" in reference[s] for s in (4, 8, 12))
     for workdir in (killed_dir, reference_dir):
-        branch = launch.pretrain.load_pretrained_branch(str(workdir / "export"))
+        branch, _ = runs.read_branch_export(str(workdir / "export"))
         assert branch.metadata["step"] == total_steps
 
 
@@ -223,5 +224,11 @@ def test_config_variants_and_arguments():
         pretrain_configs.get_config("huge")
     with pytest.raises(ValueError, match="unknown config argument"):
         pretrain_configs.get_config("tiny,steps=3")
-    with pytest.raises(ValueError, match="config.data.path is empty"):
-        launch.data_config(pretrain_configs.get_config("tiny"), "train", shuffle=True)
+    with pytest.raises(ValueError, match="config.data.dataset_dir is empty"):
+        launch.data_configs(pretrain_configs.get_config("tiny"))
+    linked = pretrain_configs.get_config("tiny")
+    linked.batch_size, linked.model.tau_max = 4, 3  # the data section follows the run's batch and horizon
+    assert (linked.data.batch_size, linked.data.tau_max) == (4, 3)
+    linked.data.contxt_delta = 1
+    with pytest.raises(ValueError, match=r"unknown fields 'contxt_delta' \(closest: \['context_delta'"):
+        launch.data_configs(linked)

@@ -1,5 +1,5 @@
 """Serving bundle: contents, LoRA folded in, checksums that catch tampering, loading without
-training code, and ``launch.export`` from a ``launch.sft`` workdir / step directory."""
+training code, and ``launch.export`` from a ``launch.monitor`` workdir / step directory."""
 
 from __future__ import annotations
 
@@ -131,18 +131,16 @@ def test_loading_needs_no_training_code(tiny_and_path):
     assert done.returncode == 0 and "OK" in done.stdout, done.stderr[-3000:]
 
 
-def test_export_cli_from_sft_workdir(tiny_and_path, tmp_path):
+def test_export_cli_from_monitor_workdir(tiny_and_path, tmp_path):
     import optax
 
     from launch import export
-    from rmjax.models import monitor
+    from rmjax import runs
     from rmjax.train import checkpoint, state
 
     tiny, shared_path = tiny_and_path
-    workdir = tmp_path / "sft"
-    workdir.mkdir()
-    (workdir / monitor.CONFIG_FILE).write_text(tiny.config.to_json(indent=1))
-    (workdir / monitor.BRANCH_DOCUMENT_FILE).write_text(json.dumps(tiny.branch_document))
+    workdir = tmp_path / "monitor"
+    runs.write_monitor_run(str(workdir), runs.MonitorRun(tiny.config, tiny.branch_document))
     ckpt = checkpoint.Checkpointer(str(workdir), save_every=1, best_metric=tiny.config.best_metric, best_mode="max",
                                    handle_sigterm=False)
     ckpt.save_best(7, tiny.params, {tiny.config.best_metric: 0.5})
@@ -151,11 +149,11 @@ def test_export_cli_from_sft_workdir(tiny_and_path, tmp_path):
     ckpt.wait_until_finished()
     ckpt.close()
 
-    with pytest.raises(FileNotFoundError, match="neither a launch.sft workdir"):
+    with pytest.raises(FileNotFoundError, match="neither a launch.monitor workdir"):
         export.export_checkpoint(str(tmp_path), str(tmp_path / "nope"))
     reference = _flat(tiny.params)
-    *_, best_params, best_step = export.load_sft_checkpoint(str(workdir))   # the workdir: best/<step>
-    assert best_step == 7 and all(np.array_equal(v, reference[k]) for k, v in _flat(best_params).items())
+    best = runs.load_monitor(str(workdir))   # the workdir: best/<step>
+    assert best.step == 7 and all(np.array_equal(v, reference[k]) for k, v in _flat(best.params).items())
     out = tmp_path / "bundle"
     export.export_checkpoint(str(workdir / "checkpoints" / "9"), str(out))  # one step directory
     loaded = load_bundle(str(out))

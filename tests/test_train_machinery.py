@@ -5,6 +5,7 @@ Driven through the same set-up as the launch scripts (``rmjax.train.setup`` via 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import flax.linen as nn
@@ -233,3 +234,37 @@ def test_state_from_given_params_and_eval_step():
     assert all(np.all(np.asarray(m) == 0) for m in jax.tree.leaves(train_state.opt_state) if np.ndim(m) > 0)
     np.testing.assert_allclose(metrics["loss"], float(expected_loss), rtol=1e-6)
     np.testing.assert_allclose(metrics["mse"], float(expected_terms["mse"]), rtol=1e-6)
+
+
+def test_config_flag_sets_every_data_field_and_lists_whole():
+    """Through the real absl flag path: ``--config.data.cameras=a,b`` sets the list whole (a
+    Python literal too), None-default fields (spec, label_budget) and the rest are settable, and
+    the section builds its ``DataConfig`` by field name."""
+    from absl import flags as absl_flags
+
+    from configs import pretrain as pretrain_configs
+    from rmjax.data.config import DataConfig
+
+    argv = [
+        "prog", "--config=configs/pretrain.py:tiny", "--config.data.cameras=corner4,behindGripper",
+        "--config.data.label_budget=13", "--config.data.prefetch=5", "--config.data.crop_scale=0.5",
+        "--config.data.skip_bad_episodes=True", "--config.data.num_parallel_calls=3",
+        "--config.data.spec={'image_keys': {'corner4': 'steps/observation/a', 'behindGripper': 'steps/b'}}",
+        "--config.optim.trainable=['visual/.*/lora_(a|b)', 'predictor/.*']", "--config.batch_size=4",
+    ]
+    flag_values = absl_flags.FlagValues()
+    common.define_config_flag("config", flag_values=flag_values, sys_argv=argv)
+    flag_values(argv)
+    config = flag_values.config
+    assert list(config.data.cameras) == ["corner4", "behindGripper"]
+    assert list(config.optim.trainable) == ["visual/.*/lora_(a|b)", "predictor/.*"]
+    data = DataConfig.from_dict(config.data)
+    assert data.cameras == ("corner4", "behindGripper") and data.label_budget == "13"
+    assert (data.prefetch, data.crop_scale, data.skip_bad_episodes, data.num_parallel_calls) == (5, 0.5, True, 3)
+    assert data.spec.image_keys == {"corner4": "steps/observation/a", "behindGripper": "steps/b"}
+    assert data.batch_size == 4  # the data section follows config.batch_size
+    defaults = DataConfig.from_dict(pretrain_configs.get_config("tiny").data)
+    assert set(pretrain_configs.get_config("tiny").data) == {f.name for f in dataclasses.fields(DataConfig)}
+    assert defaults.spec is None and defaults.label_budget is None
+    with pytest.raises(ValueError, match=r"unknown fields 'cameraz' \(closest: \['cameras'\]\)"):
+        DataConfig.from_dict({**config.data.to_dict(), "cameraz": []})

@@ -1,6 +1,6 @@
 """The tiny random RoboMonitor of the serving tests (VLM + frozen stage-1 branch + fusion).
 
-``tiny_monitor()`` is ``rmjax.serve.untrained.random_monitor`` of ``configs/sft.py:tiny`` with
+``tiny_monitor()`` is ``rmjax.serve.untrained.random_monitor`` of ``configs/monitor.py:tiny`` with
 smaller frames and prompt (fast on CPU), one deepstack level and the stage-1 heads of
 ``configs/pretrain.py:tiny``; ``shared_tiny_bundle()`` exports it once per test process.
 """
@@ -14,7 +14,7 @@ import shutil
 import tempfile
 
 from configs import pretrain as pretrain_configs
-from configs import sft
+from configs import monitor as monitor_configs
 from rmjax.serve.bundle import load_bundle
 from rmjax.serve.untrained import RandomMonitor, export_random_bundle, random_monitor
 
@@ -22,15 +22,15 @@ TINY_CAMERAS = ("front", "wrist")
 
 
 def tiny_config(*, image_size: int = 32, window: int = 4, delta: int = 2, cameras=TINY_CAMERAS,
-                max_instruction_tokens: int = 16, tokenizer_dir: str = ""):
-    """``configs/sft.py:tiny`` with smaller frames and prompt and one deepstack level;
+                max_instruction_tokens: int = 64, tokenizer_dir: str = ""):
+    """``configs/monitor.py:tiny`` with smaller frames and prompt and one deepstack level;
     ``tokenizer_dir``: HF tokenizer files (default: the byte-level fallback)."""
-    config = sft.get_config("tiny")
+    config = monitor_configs.get_config("tiny")
     config.data.image_size = int(image_size)
     config.data.window = int(window)
-    config.data.delta = int(delta)
+    config.data.context_delta = int(delta)
     config.data.cameras = list(cameras)
-    config.model.max_instruction_tokens = int(max_instruction_tokens)
+    config.prompt.max_instruction_tokens = int(max_instruction_tokens)
     config.init.tokenizer_dir = tokenizer_dir
     config.init.pretrained_branch = "random tiny stage-1 branch (tests/tiny_monitor.py)"
     config.qwen.vision_config.deepstack_visual_indexes = [0]  # exercise the deepstack path too

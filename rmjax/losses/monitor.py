@@ -26,6 +26,7 @@ from typing import Mapping
 import jax
 import jax.numpy as jnp
 
+from rmjax.config_dataclass import DictConfig
 from rmjax.losses.common import check_bool, check_shape, masked_mean, weighted_mean
 
 # Model-output and batch keys read by ``monitor_objective``.
@@ -39,7 +40,7 @@ OVERLAP_MASK = "overlap_mask"                    # [B, O] bool: entry is a real 
 
 
 @dataclasses.dataclass(frozen=True)
-class MonitorLossWeights:
+class MonitorLossWeights(DictConfig):
     """Weights of L_mon. The paper gives no values; the defaults below are ours.
 
     lambda_phase, lambda_fail, lambda_comp: eq. 10 coefficients (1, 1, 1).

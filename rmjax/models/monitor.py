@@ -44,7 +44,7 @@ Public API::
   predict(params, batch, model) -> {phase_probs [B,H,K], p_fail [B,H], p_comp [B,H]}
   make_predict_fn(model, encoder, rules) -> predict(params, host_batch)
   monitor_from_config(config, branch_document=None) -> (MonitorModel, PromptEncoder)
-  method_name(config) -> "robomonitor" | "qwen_temporal" | "qwen_pointwise"
+  method_name(config, stage1_document) -> "robomonitor" | "qwen_temporal" | "random_temporal" ...
 
 Loading a trained run (config, best-by-validation params, predict_fn): ``rmjax.runs.load_monitor``.
 """
@@ -64,9 +64,9 @@ from rmjax import sharding
 from rmjax.config_dataclass import DictConfig
 from rmjax.data import schema
 from rmjax.data.validation import image_hw
-from rmjax.lora import Dense, init_lora, merge_lora
+from rmjax.lora import Dense, init_lora
 from rmjax.losses.monitor import MonitorLossWeights, monitor_objective
-from rmjax.models.pretrain import ContextEncoder, PretrainConfig, qwen_config_from
+from rmjax.models.pretrain import MASKED, OBJECTIVES, ContextEncoder, PretrainConfig, qwen_config_from
 from rmjax.models.prompt import PromptEncoder, PromptLayout, layout_for, make_tokenizer
 from rmjax.models.qwen3_vl.config import Qwen3VLConfig, Qwen3VLVisionConfig
 from rmjax.models.qwen3_vl.model import Qwen3VL
@@ -493,16 +493,43 @@ def make_predict_fn(model: MonitorModel, encoder, rules=None):
 _ABLATION_SUFFIX = {"future": "_nofuture", "inv": "_noinv", "mask": "_nomask"}
 
 
-def method_name(config) -> str:
-    """The study method a stage-2 config trains: ``robomonitor`` (with a stage-1 branch),
-    ``qwen_pointwise`` or ``qwen_temporal`` (the Qwen3-VL baselines, by ``config.loss.pointwise``)."""
-    if config.init.pretrained_branch:
-        return "robomonitor"
-    return "qwen_pointwise" if config.loss.pointwise else "qwen_temporal"
+def method_name(config, stage1_document: Mapping[str, Any] | None = None) -> str:
+    """The study method a stage-2 config trains, from what it starts from and its loss:
+
+      ``robomonitor``            ``init.pretrained_branch`` (stage-1 tower + frozen branch + fusion)
+      ``robomonitor_noinv`` ...  the same from a stage-1 export without that objective
+      ``robomonitor_nofusion``   ``init.vision_tower`` from a predictive stage-1 export (no branch)
+      ``qwen_temporal``          the VLM from a Qwen3-VL checkpoint (``init.hf_dir`` /
+                                 ``orbax_path``) or ``init.vision_tower`` from the generic
+                                 pre-training (stage-1 ``objectives=("mask",)``: its stand-in)
+      ``random_temporal``        nothing loaded (random init)
+
+    and a ``_pointwise`` suffix (``qwen_pointwise`` ...) with ``loss.pointwise``.
+    ``stage1_document``: the config.json of the export of ``init.pretrained_branch`` /
+    ``init.vision_tower`` (the run keeps a copy), required when one is set.
+    """
+    sft = "pointwise" if config.loss.pointwise else "temporal"
+    export = config.init.get("pretrained_branch") or config.init.get("vision_tower")
+    if not export:
+        pretrained = config.init.get("hf_dir") or config.init.get("orbax_path")
+        return f"{'qwen' if pretrained else 'random'}_{sft}"
+    if stage1_document is None:
+        raise ValueError(f"method_name: the run starts from the stage-1 export {export}; pass its config.json "
+                         "document (the run's copy) as stage1_document")
+    objectives = tuple(stage1_document["pretrain"].get("objectives", OBJECTIVES))
+    if objectives == (MASKED,):
+        if config.init.get("pretrained_branch"):
+            raise ValueError(f"init.pretrained_branch={export} is a generic pre-training export (no C_phi); "
+                             "use init.vision_tower")
+        return f"qwen_{sft}"
+    name = "robomonitor" + "".join(_ABLATION_SUFFIX[o] for o in OBJECTIVES if o not in objectives)
+    if not config.init.get("pretrained_branch"):
+        name += "_nofusion"
+    return name + ("_pointwise" if config.loss.pointwise else "")
 
 
 def monitor_from_config(config, branch_document: Mapping[str, Any] | None = None):
-    """``(MonitorModel, PromptEncoder)`` of a ``configs/sft.py`` config.
+    """``(MonitorModel, PromptEncoder)`` of a ``configs/monitor.py`` config.
 
     ``branch_document``: the stage-1 export's ``config.json`` (``rmjax.models.pretrain``
     ``export_pretrained_branch``) for RoboMonitor, or None for the Qwen3-VL baselines.
@@ -512,11 +539,11 @@ def monitor_from_config(config, branch_document: Mapping[str, Any] | None = None
     cameras = list(config.data.cameras)
     layout = layout_for(qwen_config, tokenizer, num_steps=int(config.data.window), num_cameras=len(cameras),
                         image_size=image_hw(config.data.image_size),
-                        max_instruction_tokens=int(config.model.max_instruction_tokens))
-    monitor_config = MonitorConfig(
-        num_cameras=len(cameras), window=int(config.data.window), context_delta=int(config.data.delta),
-        use_branch=branch_document is not None, fusion_heads=int(config.model.fusion_heads),
-        adapter_hidden=int(config.model.adapter_hidden))
+                        max_instruction_tokens=int(config.prompt.max_instruction_tokens))
+    # config.model holds MonitorConfig's own fields; its sizes follow the data, use_branch the init.
+    monitor_config = MonitorConfig.from_dict({
+        **config.model.to_dict(), "num_cameras": len(cameras), "window": int(config.data.window),
+        "context_delta": int(config.data.context_delta), "use_branch": branch_document is not None})
     branch_vision = branch_pretrain = None
     if branch_document is not None:
         branch_vision = Qwen3VLConfig.from_hf_dict(branch_document["qwen3_vl"]).vision

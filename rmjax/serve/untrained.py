@@ -1,6 +1,6 @@
 """An untrained monitor with random params for a stage-2 config: serve a model size before training.
 
-``random_monitor(config, stage1_heads)`` builds the monitor of ``config`` (a ``configs/sft.py``
+``random_monitor(config, stage1_heads)`` builds the monitor of ``config`` (a ``configs/monitor.py``
 ConfigDict) with, when ``stage1_heads`` (a stage-1 ``config.model`` section) is given, a random
 stage-1 branch that shares the VLM's vision tower, and params drawn with NumPy (an XLA init
 would compile for a minute on a CPU) in which nothing is zero: the stage-2 LoRA ``B`` matrices
@@ -45,7 +45,7 @@ def random_branch_document(config, stage1_heads: Mapping[str, Any]) -> dict:
     return {"qwen3_vl": qwen_config_from(config).to_hf_dict(),
             "pretrain": PretrainConfig.from_dict(heads).to_dict(),
             "metadata": {"cameras": list(config.data.cameras), "image_size": config.data.image_size,
-                         "delta": config.data.delta}}
+                         "delta": config.data.context_delta}}
 
 
 def random_params(abstract, seed: int, scale: float = 0.05):

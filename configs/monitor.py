@@ -2,8 +2,8 @@ r"""Stage-2 Temporal SFT configs of the causal monitor (paper "Causal Monitor Fi
 
 Run (CPU, ``tiny``: a few minutes for 150 steps on this 2-core machine)::
 
-    OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python -m launch.sft \
-        --config=configs/sft.py:tiny,data_path=DATA/monitor/1.0.0 --workdir=/tmp/sft_tiny \
+    OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python -m launch.monitor \
+        --config=configs/monitor.py:tiny,data_path=DATA/monitor/1.0.0 --workdir=/tmp/monitor_tiny \
         [--config.init.pretrained_branch=PRETRAIN_WORKDIR/export] [--config.data.label_budget=2]
 
 The method of a run follows from two keys (no separate switch to keep in sync):
@@ -13,7 +13,7 @@ The method of a run follows from two keys (no separate switch to keep in sync):
   ``qwen_temporal``   no branch, Temporal SFT (every labelled readout + consistency terms).
   ``qwen_pointwise``  no branch, ``loss.pointwise=True`` (final readout only).
 
-Variants (``--config=configs/sft.py:VARIANT,key=value``):
+Variants (``--config=configs/monitor.py:VARIANT,key=value``):
 
   ``tiny``        the random tiny Qwen3-VL of ``configs/pretrain.py`` (vision tower + a 2-layer
                   decoder), byte-level tokenizer, H=4 window, 64 px, the cameras of the stage-1
@@ -26,7 +26,7 @@ Variants (``--config=configs/sft.py:VARIANT,key=value``):
 Arguments: ``pointwise``, ``pretrained_branch``, ``data_path``, ``budget``, ``seed``,
 ``total_steps``, ``batch_size``, ``lr``, ``hf_dir``. The best checkpoint (kept under
 ``WORKDIR/best``) is the one with the highest validation phase accuracy of the final readout
-(``best_metric``), over the ``data.val_split`` windows.
+(``best_metric``), over the ``eval_split`` windows.
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ import ml_collections
 
 from configs import common
 from configs import pretrain as pretrain_configs
+from rmjax.data.config import DataConfig
+from rmjax.losses.monitor import MonitorLossWeights
 
 # The stage-2 LoRA: the stage-1 vision targets plus every decoder projection.
 TEXT_LORA_TARGETS = (
@@ -51,6 +53,8 @@ TRAINABLE = (
 # Trained as well when the stage-1 branch is present (RoboMonitor).
 TRAINABLE_WITH_BRANCH = (r"fusion_(prog|fail)/.*",)
 METHODS = ("robomonitor", "qwen_temporal", "qwen_pointwise")
+# ``small``'s SFT steps, sized from measured step times (see the module docstring).
+SMALL_STEPS = 600
 
 
 def method_name(config) -> str:
@@ -63,23 +67,29 @@ def method_name(config) -> str:
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     """The config of ``variant`` (``tiny`` or ``qwen3vl_4b``), see the module docstring."""
     arg = common.parse_arg(
-        arg, variant="tiny", pointwise=False, pretrained_branch="", data_path="", budget="", seed=0,
-        total_steps=0, batch_size=0, lr=0.0, hf_dir="",
+        arg, variant="tiny", pointwise=False, pretrained_branch="", vision_tower="", data_path="", budget="",
+        seed=0, total_steps=0, batch_size=0, lr=0.0, hf_dir="",
     )
-    if arg.variant not in ("tiny", "qwen3vl_4b"):
-        raise ValueError(f"configs/sft.py: unknown variant {arg.variant!r}; known: tiny, qwen3vl_4b")
+    if arg.variant not in pretrain_configs.VARIANTS:
+        raise ValueError(f"configs/monitor.py: unknown variant {arg.variant!r}; known: "
+                         f"{', '.join(pretrain_configs.VARIANTS)}")
+
+    def pick(tiny, small, big):
+        return {"tiny": tiny, "small": small, "qwen3vl_4b": big}[arg.variant]
+
     tiny = arg.variant == "tiny"
+    cpu = arg.variant != "qwen3vl_4b"
     stage1 = pretrain_configs.get_config(arg.variant)  # shared model / mesh / data defaults
 
     config = ml_collections.ConfigDict()
     config.variant = arg.variant
     config.seed = arg.seed
-    config.total_steps = arg.total_steps or (150 if tiny else 8_000)
-    config.batch_size = arg.batch_size or (8 if tiny else 64)
-    config.log_every = 10 if tiny else 50
-    config.eval_every = 50 if tiny else 500
+    config.total_steps = arg.total_steps or pick(150, SMALL_STEPS, 8_000)
+    config.batch_size = arg.batch_size or pick(8, 8, 64)
+    config.log_every = pick(10, 25, 50)
+    config.eval_every = pick(50, SMALL_STEPS // 3, 500)
     config.eval_batches = 0  # 0: the whole validation split
-    config.checkpoint_every = 50 if tiny else 500
+    config.checkpoint_every = pick(50, 100, 500)
     config.keep_checkpoints = 2
     config.best_metric = "val_phase_accuracy"   # maximised; its checkpoint is kept in best/
     config.num_devices = 0  # 0: all of jax.devices()
@@ -89,7 +99,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.mesh = stage1.mesh
     config.sharding = stage1.sharding
 
-    # Qwen3-VL: the stage-1 tiny tower with a 2-layer decoder, or the 4B release.
+    # Qwen3-VL: the stage-1 tower with a 2-layer (tiny) / 4-layer (small) decoder, or the 4B release.
     qwen = stage1.qwen.to_dict()
     if tiny:
         qwen["text_config"] = dict(qwen["text_config"], num_hidden_layers=2)
@@ -97,48 +107,54 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.dtype = stage1.dtype
     config.remat = stage1.remat
     config.lora = ml_collections.ConfigDict(
-        {"rank": 4 if tiny else 16, "alpha": 8.0 if tiny else 32.0, "targets": list(LORA_TARGETS)})
+        {"rank": pick(4, 16, 16), "alpha": pick(8.0, 32.0, 32.0), "targets": list(LORA_TARGETS)})
     config.init = ml_collections.ConfigDict({
         "hf_dir": arg.hf_dir,          # HF Qwen3-VL checkpoint (weights; tokenizer unless tokenizer_dir)
         "orbax_path": "",              # or rmjax.convert.save_params output
-        "tokenizer_dir": "",           # default: hf_dir; empty for tiny: byte-level fallback
+        "tokenizer_dir": "",           # default: hf_dir; empty for tiny/small: byte-level fallback
         "pretrained_branch": arg.pretrained_branch,   # stage-1 WORKDIR/export (RoboMonitor)
+        "vision_tower": arg.vision_tower,   # a stage-1 export's E_theta for the VLM's tower only (no branch)
     })
 
     # Monitor heads / fusion (rmjax.models.monitor.MonitorConfig) and the prompt.
-    config.model = ml_collections.ConfigDict({
-        "fusion_heads": 2 if tiny else 8,
-        "adapter_hidden": 0,
-        "max_instruction_tokens": 64 if tiny else 48,
-    })
+    # rmjax.models.monitor.MonitorConfig's own fields; its sizes (cameras, window H, delta) and
+    # use_branch follow config.data and config.init.
+    config.model = ml_collections.ConfigDict({"fusion_heads": pick(2, 4, 8), "adapter_hidden": 0})
+    config.prompt = ml_collections.ConfigDict({"max_instruction_tokens": pick(64, 48, 48)})
 
-    config.data = ml_collections.ConfigDict(dict(
-        path=arg.data_path,
-        train_split="train",
-        val_split="validation",
+    # Data: rmjax.data.config.DataConfig of the training split (every field, under its own name);
+    # validation reads ``eval_split`` of the same dataset in order (DataConfig.held_out).
+    config.eval_split = "validation"
+    config.data = common.section(
+        DataConfig,
+        dataset_dir=arg.data_path,
+        split="train",
         cameras=list(stage1.data.cameras),
         image_size=stage1.data.image_size,
-        window=4 if tiny else 8,
-        delta=stage1.data.delta,
-        label_budget=arg.budget,       # a name in label_budgets.json ("" = every episode)
-        pairs=True,                    # overlapping window pairs for L_overlap
-        augment=not tiny,
+        window=pick(4, 8, 8),
+        context_delta=stage1.data.context_delta,
+        batch_size=config.get_ref("batch_size"),
+        seed=config.get_ref("seed"),
+        label_budget=arg.budget or None,   # a name in label_budgets.json (None = every episode)
+        pairs=True,                        # overlapping window pairs for L_overlap
+        augment=not cpu,
+        normalize=False,                   # the monitor reads no state or action
         num_parallel_calls=2,
-    ))
+    )
 
     # rmjax.losses.monitor.MonitorLossWeights fields.
-    config.loss = ml_collections.ConfigDict(dict(
+    config.loss = common.section(MonitorLossWeights, **dict(
         lambda_phase=1.0, lambda_fail=1.0, lambda_comp=1.0, context_weight=0.5, comp_context_weight=1.0,
         fail_pos_weight=2.0, lambda_within=0.15, kappa=4.0, lambda_overlap=0.1, beta=1.0,
         pointwise=arg.pointwise,
     ))
 
     config.optim = ml_collections.ConfigDict(dict(
-        lr=arg.lr or (3e-3 if tiny else 1e-4),
-        warmup_steps=min(10 if tiny else 200, config.total_steps // 4),
+        lr=arg.lr or pick(3e-3, 2e-3, 1e-4),
+        warmup_steps=min(pick(10, 30, 200), config.total_steps // 4),
         end_lr_factor=0.05,
         b1=0.9, b2=0.999, eps=1e-8,
-        weight_decay=0.0 if tiny else 0.01,
+        weight_decay=0.0 if cpu else 0.01,
         clip_norm=1.0,
         trainable=list(TRAINABLE),
         trainable_with_branch=list(TRAINABLE_WITH_BRANCH),

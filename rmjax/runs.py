@@ -1,0 +1,330 @@
+"""The run directory: the one module that writes and reads what a training run leaves behind.
+
+Kept apart from the pure model modules (as Octo's ``OctoModel.save_pretrained`` /
+``load_pretrained`` are from ``octo_module.py``)::
+
+  stage-1 run (``launch/pretrain.py``)
+    WORKDIR/checkpoints/<step>/   TrainState + data position (``rmjax.train.checkpoint.Checkpointer``,
+                                  the only code that spells this layout)
+    WORKDIR/export/               E_theta + C_phi for stage 2 (``write_branch_export``)
+  stage-2 run (``launch/monitor.py``)
+    WORKDIR/config.json           the run's ConfigDict (``write_monitor_run``)
+    WORKDIR/stage1_branch.json    the stage-1 export's config.json (RoboMonitor only)
+    WORKDIR/stage1_tower.json     the config.json of the export ``init.vision_tower`` names
+    WORKDIR/phases.json           the phase vocabulary, index order of ``phase_probs``
+    WORKDIR/checkpoints/<step>/   TrainStates (Checkpointer)
+    WORKDIR/best/<step>/          params of the best validation score (Checkpointer)
+    WORKDIR/operating_point.json  the calibrated alarm rule (``write_operating_point``)
+
+``resolve(path)`` turns "a run folder or one of its step directories" into a ``RunRef``;
+``load_monitor(path)`` loads a stage-2 run (best-by-validation or a step) for evaluation,
+export and calibration; ``load_init(config.init, ...)`` reads the weights a run starts from (a
+Hugging Face directory, an orbax checkpoint of ``rmjax.convert`` or a stage-1 vision tower).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+
+from rmjax import convert, sharding
+from rmjax.data import schema
+from rmjax.data.validation import image_hw
+from rmjax.evaluation import calibration
+from rmjax.models import monitor, pretrain
+from rmjax.models.prompt import PromptEncoder
+from rmjax.train import checkpoint
+from rmjax.tree import unboxed
+
+EXPORT_DIR = "export"
+CONFIG_FILE = "config.json"
+BRANCH_DOCUMENT_FILE = "stage1_branch.json"
+TOWER_DOCUMENT_FILE = "stage1_tower.json"
+PHASES_FILE = "phases.json"
+OPERATING_POINT_FILE = "operating_point.json"
+
+
+def _write_json(path: str, value) -> str:
+    """Writes ``value`` to ``path`` atomically (a reader never sees half a file)."""
+    staging = path + ".tmp"
+    with open(staging, "w") as f:
+        json.dump(value, f, indent=1, allow_nan=False)
+        f.write("\n")
+    os.replace(staging, path)
+    return path
+
+
+def _read_json(path: str):
+    with open(path) as f:
+        try:
+            return json.load(f)
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path} is not valid JSON: {error}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 1: the branch export
+# --------------------------------------------------------------------------------------------
+
+
+def export_dir(workdir: str) -> str:
+    """``WORKDIR/export``: where a stage-1 run writes its branch."""
+    return os.path.join(os.path.abspath(workdir), EXPORT_DIR)
+
+
+def write_branch_export(workdir: str, params, model: pretrain.PretrainModel, qwen_config,
+                        metadata: Mapping[str, Any]) -> str:
+    """Writes E_theta + C_phi of a finished stage-1 run to ``WORKDIR/export``; returns the path.
+    Call on every process (the orbax save is collective)."""
+    return pretrain.export_pretrained_branch(export_dir(workdir), params, model, qwen_config, metadata=metadata)
+
+
+def read_export_document(directory: str) -> dict:
+    """The ``config.json`` of a stage-1 export (its model, LoRA, heads and metadata)."""
+    return _read_json(os.path.join(os.path.abspath(directory), pretrain.BRANCH_CONFIG_FILE))
+
+
+def read_branch_export(directory: str) -> tuple[pretrain.PretrainedBranch, dict]:
+    """``(PretrainedBranch, its config.json document)`` of a stage-1 export directory."""
+    return pretrain.load_pretrained_branch(directory), read_export_document(directory)
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 2: config, branch document, vocabulary, operating point
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class MonitorRun:
+    """What a stage-2 run directory says about its model: the config and the copies of the
+    stage-1 export documents it started from (``branch_document``: RoboMonitor's frozen branch;
+    ``tower_document``: ``init.vision_tower``)."""
+
+    config: ml_collections.ConfigDict
+    branch_document: dict | None = None
+    tower_document: dict | None = None
+
+    @property
+    def method(self) -> str:
+        return monitor.method_name(self.config, self.branch_document or self.tower_document)
+
+
+def write_monitor_run(workdir: str, run: MonitorRun) -> None:
+    """``config.json``, ``phases.json`` (+ ``stage1_branch.json`` / ``stage1_tower.json``): what
+    ``load_monitor`` rebuilds the model from. Process 0 writes; the others return."""
+    if jax.process_index() != 0:
+        return
+    os.makedirs(workdir, exist_ok=True)
+    with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
+        f.write(run.config.to_json(indent=1))
+    _write_json(os.path.join(workdir, PHASES_FILE), {"phases": list(schema.PHASES)})
+    for name, document in ((BRANCH_DOCUMENT_FILE, run.branch_document), (TOWER_DOCUMENT_FILE, run.tower_document)):
+        if document is not None:
+            _write_json(os.path.join(workdir, name), dict(document))
+
+
+def read_monitor_run(workdir: str) -> MonitorRun:
+    """The ``MonitorRun`` of a stage-2 workdir; checks its phase vocabulary against the schema's."""
+    workdir = os.path.abspath(workdir)
+    config_path = os.path.join(workdir, CONFIG_FILE)
+    if not os.path.exists(config_path):
+        raise FileNotFoundError(f"{config_path} not found: {workdir} is not a launch.monitor workdir")
+    phases_path = os.path.join(workdir, PHASES_FILE)
+    if os.path.exists(phases_path):
+        phases = tuple(_read_json(phases_path)["phases"])
+        if phases != schema.PHASES:
+            raise ValueError(f"{phases_path}: the run was trained on the phases {phases}, this code has "
+                             f"{schema.PHASES}")
+
+    def document(name):
+        path = os.path.join(workdir, name)
+        return _read_json(path) if os.path.exists(path) else None
+
+    return MonitorRun(ml_collections.ConfigDict(_read_json(config_path)), document(BRANCH_DOCUMENT_FILE),
+                      document(TOWER_DOCUMENT_FILE))
+
+
+def write_operating_point(workdir: str, point: Mapping[str, Any]) -> str:
+    """Writes ``WORKDIR/operating_point.json`` (the calibrated alarm rule, a JSON dict; its
+    threshold, k, n checked by ``calibration.as_rule``); returns the path."""
+    path = os.path.join(os.path.abspath(workdir), OPERATING_POINT_FILE)
+    calibration.as_rule(point, where=path)
+    return _write_json(path, dict(point))
+
+
+def read_operating_point(workdir: str) -> dict[str, Any] | None:
+    """``WORKDIR/operating_point.json`` as a dict (its rule checked), or None when the run has none."""
+    path = os.path.join(os.path.abspath(workdir), OPERATING_POINT_FILE)
+    if not os.path.exists(path):
+        return None
+    point = _read_json(path)
+    calibration.as_rule(point, where=path)
+    return point
+
+
+# --------------------------------------------------------------------------------------------
+# "A run folder or one of its checkpoints"
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RunRef:
+    """A stage-2 run and which params of it: ``kind`` None (the workdir or ``best/``: the best by
+    validation), ``"best"`` or ``"checkpoints"`` with a ``step``."""
+
+    workdir: str
+    kind: str | None = None
+    step: int | None = None
+
+
+def resolve(path: str) -> RunRef:
+    """``WORKDIR``, ``WORKDIR/best``, ``WORKDIR/best/<step>`` or ``WORKDIR/checkpoints/<step>`` ->
+    ``RunRef``; anything else is a FileNotFoundError saying what is accepted."""
+    path = os.path.abspath(path)
+    if os.path.isfile(os.path.join(path, CONFIG_FILE)):
+        return RunRef(path)
+    parent, name = os.path.split(path)
+    if name == checkpoint.BEST_DIR and os.path.isfile(os.path.join(parent, CONFIG_FILE)):
+        return RunRef(parent)
+    step_dir = checkpoint.parse_step_dir(path)
+    if step_dir is not None and os.path.isfile(os.path.join(step_dir[0], CONFIG_FILE)):
+        return RunRef(*step_dir)
+    raise FileNotFoundError(
+        f"{path} is neither a launch.monitor workdir (with {CONFIG_FILE}) nor its {checkpoint.BEST_DIR}/, "
+        f"{checkpoint.BEST_DIR}/<step> or {checkpoint.CHECKPOINTS_DIR}/<step>")
+
+
+# --------------------------------------------------------------------------------------------
+# Loading a trained monitor
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class LoadedMonitor:
+    """A trained monitor (``load_monitor``); ``predict_fn(host_batch)`` uses its params.
+
+    Attributes: model, encoder (``PromptEncoder``), params, step (of the restored checkpoint),
+    config (the run's ConfigDict), method (``robomonitor`` / ``qwen_temporal`` / ``qwen_pointwise``),
+    branch_document (the stage-1 export's config.json, RoboMonitor only), workdir.
+    """
+
+    model: monitor.MonitorModel
+    encoder: PromptEncoder
+    params: Any
+    step: int
+    config: Any
+    method: str
+    branch_document: dict | None = None
+    workdir: str = ""
+
+    def __post_init__(self):
+        self._predict = monitor.make_predict_fn(self.model, self.encoder, self.config.sharding.rules)
+
+    def predict_fn(self, host_batch) -> dict[str, np.ndarray]:
+        """``rmjax.data`` eval batch -> ``phase_probs [B, H, K]``, ``p_fail``, ``p_comp [B, H]``."""
+        return self._predict(self.params, host_batch)
+
+
+def load_monitor(path: str, step: int | None = None) -> LoadedMonitor:
+    """Loads a stage-2 run onto the first device: its config, the model and the params of
+    ``path`` (``resolve``: the workdir or ``best/``: best by validation, ``best/<step>``, or
+    ``checkpoints/<step>``: that TrainState's params). ``step`` picks ``checkpoints/<step>`` of
+    a workdir."""
+    ref = resolve(path)
+    if step is not None:
+        if ref.kind is not None:
+            raise ValueError(f"load_monitor({path!r}, step={step}): pass a workdir with step, or a step directory")
+        ref = RunRef(ref.workdir, checkpoint.CHECKPOINTS_DIR, int(step))
+    run = read_monitor_run(ref.workdir)
+    config = run.config
+    model, encoder = monitor.monitor_from_config(config, run.branch_document)
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    example = monitor.example_batch(model, image_hw(config.data.image_size))
+    abstract = jax.eval_shape(lambda rng: unboxed(monitor.init_monitor_params(model, rng, example)),
+                              jax.random.PRNGKey(0))
+    target = jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device), abstract)
+    ckpt = checkpoint.Checkpointer(ref.workdir, save_every=1, best_metric=config.best_metric, handle_sigterm=False)
+    try:
+        if ref.kind == checkpoint.CHECKPOINTS_DIR:
+            loaded_step, params = ref.step, ckpt.restore_params(ref.step, target)
+        else:
+            restored = ckpt.restore_best(target)
+            if restored is None:
+                raise FileNotFoundError(f"{ref.workdir}/{checkpoint.BEST_DIR} holds no checkpoint (did the run "
+                                        "reach an evaluation?)")
+            loaded_step, params = restored
+            if ref.step is not None and ref.step != loaded_step:
+                raise FileNotFoundError(f"{path}: {ref.workdir}/{checkpoint.BEST_DIR} keeps only step {loaded_step}")
+    finally:
+        ckpt.close()
+    logging.info("loaded %s (step %d)", path, loaded_step)
+    return LoadedMonitor(model, encoder, params, int(loaded_step), config, run.method, run.branch_document,
+                         ref.workdir)
+
+
+def calibrate_run(path: str, *, target_false_alarms_per_episode: float = calibration.DEFAULT_TARGET_FALSE_ALARMS,
+                  grid=calibration.DEFAULT_GRID, data_config=None, batch_size: int | None = None,
+                  progress: bool = False) -> dict[str, Any]:
+    """Chooses the operating point (alarm rule) of the stage-2 run at ``path`` on its validation
+    split (``calibration.calibrate_monitor``; ``data_config`` default: the run's ``eval_split``)
+    with its best-by-validation params, writes ``WORKDIR/operating_point.json``; returns it."""
+    loaded = load_monitor(path)
+    data_config = data_config or calibration.run_validation_data_config(loaded.config, batch_size=batch_size)
+    point = calibration.calibrate_monitor(loaded.predict_fn, data_config, grid=grid, progress=progress,
+                                          target_false_alarms_per_episode=target_false_alarms_per_episode)
+    point["provenance"].update(checkpoint=loaded.workdir, step=loaded.step)
+    write_operating_point(loaded.workdir, point)
+    return point
+
+
+# --------------------------------------------------------------------------------------------
+# The weights a run starts from
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class InitWeights:
+    """Weights a run starts from: Qwen3-VL ``params`` (``{"visual", "language_model"}``), or with
+    ``tower_only`` a stage-1 export's E_theta (``{"visual"}``, LoRA merged); ``source`` is its path."""
+
+    params: dict
+    source: str
+    tower_only: bool
+
+
+def load_init(init: Mapping[str, Any], *, mesh, rules, qwen_config, check_text: bool = True) -> InitWeights | None:
+    """The weights ``config.init`` names, placed on ``mesh``, or None (random init).
+
+    Sources, at most one: ``hf_dir`` (a local Hugging Face Qwen3-VL directory), ``orbax_path``
+    (``rmjax.convert.save_params`` output), or ``vision_tower`` (a stage-1 export's tower, e.g.
+    the generic pre-training). The source's vision tower (and with ``check_text`` its decoder)
+    must be ``qwen_config``'s, else a ValueError names both.
+    """
+    sources = [key for key in ("hf_dir", "orbax_path", "vision_tower") if init.get(key)]
+    if len(sources) > 1:
+        raise ValueError(f"config.init: set one of hf_dir, orbax_path, vision_tower, not {sources}")
+    if not sources:
+        return None
+    kind, source = sources[0], init[sources[0]]
+    if kind == "vision_tower":
+        tower = pretrain.load_vision_tower(source, qwen_config.vision)
+        return InitWeights({"visual": jax.device_put(tower, sharding.replicated(mesh))}, source, True)
+    if kind == "hf_dir":
+        loaded_config, params = convert.load_hf_qwen3_vl(source, mesh=mesh, rules=rules)
+    else:
+        loaded_config, params = convert.load_params(source, mesh=mesh, rules=rules)
+    if loaded_config.vision != qwen_config.vision:
+        raise ValueError(f"config.init: the vision tower of {source} ({loaded_config.vision}) differs from "
+                         f"config.qwen.vision_config ({qwen_config.vision})")
+    if check_text and loaded_config.text != qwen_config.text:
+        raise ValueError(f"config.init: the decoder of {source} ({loaded_config.text}) differs from "
+                         f"config.qwen.text_config ({qwen_config.text})")
+    return InitWeights(params, source, False)
