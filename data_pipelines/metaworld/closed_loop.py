@@ -1,0 +1,486 @@
+"""Closed-loop trials in Meta-World: skills on a task graph, recoverable faults, ground truth.
+
+A trial plays one task under one injected fault (or none) with an `Orchestrator` that reads a
+monitor each control step (`rmjax.orchestrator`): the open-loop row (no monitor; each skill
+starts when the previous one finished), the rmjax row (a bundle, in process or over HTTP) and
+the oracle row (the simulator's own phase rules, success flag and failure truth as the monitor).
+
+Faults (`trial_fault`): the benchmark's injectors (`faults.py`, same trigger rules and
+parameters where they can be overcome) in a form a recovery can physically overcome:
+
+  * drop: the grip gives way for 10-20 simulator steps, 2-7 steps into transport (a slip);
+    after it the gripper obeys again, so a re-grasp can succeed;
+  * missed_grasp: perception reports the object 2.5-4 cm off (8-10 cm for push / press) until
+    the first recovery (which perceives again); the skill latches the wrong target;
+  * arm_stall: a jam: from 0-12 steps into a moving phase, the arm does not move in any
+    direction that does not back off from the one it was commanded at the jam's onset; two
+    steps of backing off free it. A controller that keeps pushing stays stuck;
+  * action_noise: a burst of sigma 1.0-1.5 noise on the commands for 16-40 steps at a random
+    time in a random phase (a failure only if it throws the task off);
+  * knocked_away: a shove of 0.5-0.9 m/s along the table when the hand comes within 3-8 cm
+    of the object (it slides out from under the hand, but stays on the table).
+
+Ground truth (`Trial.truth`): at each control step the nominal skill chain is continued from
+the current state in a copy of the simulator (the running skill with its latched targets, the
+remaining skills perceiving correctly; only faults already under way persist: a jam, a slip
+window) for the task's step budget; truth = 1 when it cannot complete the task — the plan
+needs a recovery. During a recovery the truth of its first step is kept. The orchestrator
+never sees it; scoring (`rmjax.orchestrator.scoring`) and the oracle row do.
+"""
+
+from __future__ import annotations
+
+import collections
+import copy
+import dataclasses
+import logging
+import time
+from typing import Protocol
+
+import numpy as np
+
+from rmjax.data import schema
+from rmjax.orchestrator import graph as graph_lib
+from data_pipelines.metaworld import faults as faults_lib
+from data_pipelines.metaworld import labels as labels_lib
+from data_pipelines.metaworld import render, skills
+from data_pipelines.metaworld.rollout import SIM_DT, TaskEnv
+from data_pipelines.metaworld.tasks import TaskSpec, get_task
+
+RECENT_COMMANDS = 5        # commands a back-off averages over
+LAYOUT_ATTEMPTS = 4        # layouts tried until the nominal skill chain succeeds
+BUDGET_FACTOR = 3.0        # a trial may take this many times the task's nominal step budget
+
+
+# --------------------------------------------------------------------------------------------
+# Faults a recovery can overcome
+# --------------------------------------------------------------------------------------------
+
+
+def trial_fault(failure_type: str, task: TaskSpec, rng: np.random.Generator) -> faults_lib.FaultPlan:
+    """The closed-loop version of a benchmark fault (module docstring), drawn from ``rng``."""
+    plan = faults_lib.draw_fault_plan(failure_type, task.phases, rng, free_object=task.name != "button-press-topdown")
+    if failure_type == "drop":
+        return dataclasses.replace(plan, duration=int(rng.integers(10, 21)))
+    if failure_type == "arm_stall":
+        return dataclasses.replace(plan, trigger_delay=int(rng.integers(0, 13)))
+    if failure_type == "action_noise":
+        return dataclasses.replace(plan, trigger_phase=str(rng.choice(task.phases)),
+                                   trigger_delay=int(rng.integers(0, 10)), duration=int(rng.integers(16, 41)),
+                                   noise_sigma=float(rng.uniform(1.0, 1.5)))
+    if failure_type == "knocked_away":
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        speed = rng.uniform(0.5, 0.9)
+        return dataclasses.replace(plan, knock_distance=float(rng.uniform(0.03, 0.08)),
+                                   knock_velocity=(speed * np.cos(angle), speed * np.sin(angle), 0.0))
+    return plan
+
+
+class RecoverableFaults:
+    """A ``FaultInjector`` with the closed-loop semantics: a jam freed by backing off, a
+    perception error until the first recovery. ``persistent(step)``: a copy in which only the
+    faults already under way act (no noise, perception error, knock, or later onset)."""
+
+    def __init__(self, plan: faults_lib.FaultPlan, noise_seed: int):
+        self.plan = plan
+        self._injector = faults_lib.FaultInjector(plan, noise_seed)
+        self._jam_direction: np.ndarray | None = None
+        self._backing_off = 0
+        self.jam_released_at: int | None = None
+        self.perception_error = bool(any(plan.grasp_offset))
+        self._clean = False
+        self._started = True
+
+    @property
+    def onset(self) -> int | None:
+        """Simulator step the fault started at (the knock for knocked_away; None: not (yet))."""
+        if self.plan.failure_type == "none":
+            return None
+        return self._injector.knocked_at if self.plan.knock_distance > 0 else self._injector.onset
+
+    def observe(self, sim_step: int, phase_name: str) -> None:
+        self._injector.observe(sim_step, phase_name)
+
+    def perceive(self, obs: np.ndarray) -> np.ndarray:
+        return self._injector.policy_obs(obs) if (self.perception_error and not self._clean) else obs
+
+    def recovered(self) -> None:
+        """A recovery started: the next perception is a fresh, correct one."""
+        self.perception_error = False
+
+    def command(self, action: np.ndarray, sim_step: int) -> np.ndarray:
+        if self._clean:
+            return np.clip(action, -1.0, 1.0).astype(np.float32)
+        return self._injector.policy_action(action, sim_step)
+
+    def knock_due(self, distance: float, sim_step: int) -> bool:
+        return not self._clean and self._injector.knock_due(distance, sim_step)
+
+    def actuate(self, command: np.ndarray, sim_step: int) -> np.ndarray:
+        if not self._started:
+            return command
+        if self.plan.actuator != faults_lib.ACTUATOR_FREEZE_ARM:
+            return self._injector.actuator_action(command, sim_step)
+        onset = self._injector.onset
+        if onset is None or sim_step < onset or self.jam_released_at is not None:
+            return command
+        if self._jam_direction is None:
+            self._jam_direction = np.asarray(command[:3], np.float64).copy()
+        backing = float(np.dot(command[:3], self._jam_direction)) < 0.0 if np.any(self._jam_direction) \
+            else command[2] > 0
+        self._backing_off = self._backing_off + 1 if backing else 0
+        if self._backing_off >= 2:
+            self.jam_released_at = sim_step
+        if backing:
+            return command
+        jammed = command.copy()
+        jammed[:3] = 0.0
+        return jammed
+
+    def persistent(self, sim_step: int) -> "RecoverableFaults":
+        twin = copy.deepcopy(self)
+        twin._clean = True
+        onset = self._injector.onset
+        twin._started = onset is not None and onset <= sim_step and self.plan.actuator != faults_lib.ACTUATOR_NONE
+        return twin
+
+
+# --------------------------------------------------------------------------------------------
+# The simulator in the loop
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _WorldState:
+    env: object
+    faults: RecoverableFaults
+    sim_step: int
+    recent: collections.deque
+
+
+class World:
+    """One task's environment in the loop: faults, control rate, cameras, snapshots.
+
+    Args:
+      task: a monitor task (`tasks.MONITOR_TASKS`).
+      cameras, image_size: what the monitor is shown (empty: no rendering).
+      action_repeat: simulator steps per control step.
+      film_camera, film_size: an extra camera for filmstrips (None: no filming).
+    """
+
+    def __init__(self, task: TaskSpec, cameras: tuple[str, ...] = (), image_size: int = 64, action_repeat: int = 2,
+                 film_camera: str | None = None, film_size: int = 160):
+        if task.name not in skills.GRAPHS:
+            raise ValueError(f"task {task.name!r} has no closed-loop graph (tasks: {sorted(skills.GRAPHS)})")
+        self.task = task
+        self.env = TaskEnv(task)
+        self.env.env.max_path_length = 10**9   # trials and their ground-truth roll-outs run past 500 steps
+        self.action_repeat = int(action_repeat)
+        self.cameras = tuple(cameras)
+        self.image_size = int(image_size)
+        self._rig = render.CameraRig(self.env.model, self.env.data, self.cameras, image_size) if cameras else None
+        self._film = (render.CameraRig(self.env.model, self.env.data, (film_camera,), film_size)
+                      if film_camera else None)
+        self.faults = RecoverableFaults(faults_lib.FaultPlan(), 0)
+        self.sim_step = 0
+        self.recent: collections.deque = collections.deque(maxlen=RECENT_COMMANDS)
+
+    @property
+    def control_period_ms(self) -> float:
+        return 1000.0 * SIM_DT * self.action_repeat
+
+    @property
+    def obs(self) -> np.ndarray:
+        return self.env.obs
+
+    @property
+    def success(self) -> bool:
+        return self.env.success
+
+    def reset(self, layout_seed: int, faults: RecoverableFaults) -> None:
+        self.env.reset(layout_seed)
+        self.faults, self.sim_step = faults, 0
+        self.recent.clear()
+        self._observe()
+
+    def _observe(self) -> None:
+        self.faults.observe(self.sim_step, schema.PHASES[self.phase()])
+
+    def phase(self) -> int:
+        """The simulator's phase (`labels.state_phase`) of the current state."""
+        return labels_lib.state_phase(self.task, self.env.features())
+
+    def perceive(self) -> np.ndarray:
+        return self.faults.perceive(self.env.obs)
+
+    def frames(self) -> dict[str, np.ndarray]:
+        return self._rig.render()
+
+    def film_frame(self) -> np.ndarray | None:
+        return None if self._film is None else next(iter(self._film.render().values()))
+
+    def step(self, action: np.ndarray) -> None:
+        """One control step: the command (noise added) held for ``action_repeat`` simulator steps."""
+        command = self.faults.command(np.asarray(action, np.float64), self.sim_step)
+        self.recent.append(command.astype(np.float64))
+        for _ in range(self.action_repeat):
+            if self.task.object_geom and self.faults.knock_due(self.env.hand_object_distance(), self.sim_step):
+                self.env.knock(self.faults.plan.knock_velocity)
+            self.env.step(self.faults.actuate(command, self.sim_step))
+            self.sim_step += 1
+            self._observe()
+
+    def save(self) -> _WorldState:
+        return _WorldState(self.env.snapshot(), copy.deepcopy(self.faults), self.sim_step, copy.copy(self.recent))
+
+    def load(self, state: _WorldState) -> None:
+        self.env.restore(state.env)
+        self.faults, self.sim_step = copy.deepcopy(state.faults), state.sim_step
+        self.recent = copy.copy(state.recent)
+
+    def close(self) -> None:
+        for rig in (self._rig, self._film):
+            if rig is not None:
+                rig.close()
+
+
+def _start(skill: skills.Skill, world: World) -> skills.Skill:
+    skill.start(world.perceive(), np.array(world.recent).reshape(-1, 4))
+    return skill
+
+
+STUCK_STEPS = 10           # a ground-truth roll-out in which nothing moved for this long has failed
+
+
+def plan_fails(world: World, running: skills.Skill | None, node: int, budget: int) -> bool:
+    """Ground truth at the current state: True if the nominal chain — ``running`` (a started
+    skill of node ``node``, copied; None: start node ``node`` afresh) then the later nodes —
+    cannot complete the task within ``budget`` control steps, with only the faults under way.
+    A roll-out in which neither hand nor object moved 1 mm in ``STUCK_STEPS`` steps has failed."""
+    graph = skills.GRAPHS[world.task.name]
+    state = world.save()
+    world.faults = world.faults.persistent(world.sim_step)
+    try:
+        skill = copy.deepcopy(running) if running is not None else _start(
+            skills.make_skill(world.task.name, graph.nodes[node].skill), world)
+        positions = collections.deque(maxlen=STUCK_STEPS + 1)
+        for _ in range(budget):
+            if world.success:
+                return False
+            positions.append(np.r_[world.obs[:3], world.obs[4:7]])
+            if len(positions) > STUCK_STEPS and np.abs(positions[-1] - positions[0]).max() < 1e-3:
+                return True
+            if node + 1 < len(graph.nodes) and skill.finished(world.obs):
+                node += 1
+                skill = _start(skills.make_skill(world.task.name, graph.nodes[node].skill), world)
+            world.step(skill.action(world.obs))
+        return not world.success
+    finally:
+        world.load(state)
+
+
+class _Truth:
+    """The ground truth of one trial: evaluated whenever a skill (re)started and, while it is 0,
+    every ``stride`` control steps; carried in between (and through a recovery). ``refined()``
+    then bisects every change between two evaluations over the recorded states, for exact
+    event bounds."""
+
+    def __init__(self, world: World, stride: int):
+        self._world = world
+        self._stride = stride
+        self._budget = world.task.max_steps // world.action_repeat
+        self.values: list[int] = []
+        self._evaluated: list[bool] = []
+        self._records: list[tuple | None] = []
+
+    def observe(self, step: int, skill: skills.Skill, node: int, recovering: bool, restarted: bool) -> int:
+        record = None if recovering else (self._world.save(), copy.deepcopy(skill), node)
+        self._records.append(record)
+        # A plan that fails keeps failing until the orchestrator starts another skill (faults
+        # only get worse and the roll-out from here is the rest of the earlier one), so a 1 is
+        # carried until a restart.
+        due = not self.values or (record is not None and (restarted or (step % self._stride == 0
+                                                                         and self.values[-1] == 0)))
+        value = self._evaluate(record) if due else self.values[-1]
+        self.values.append(value)
+        self._evaluated.append(due)
+        return value
+
+    def _evaluate(self, record: tuple | None) -> int:
+        if record is None:
+            return 0
+        state, skill, node = record
+        current = self._world.save()
+        self._world.load(state)
+        try:
+            return int(plan_fails(self._world, skill, node, self._budget))
+        finally:
+            self._world.load(current)
+
+    def refined(self) -> np.ndarray:
+        values = list(self.values)
+        done = [i for i, evaluated in enumerate(self._evaluated) if evaluated]
+        for a, b in zip(done, done[1:]):
+            if values[a] == values[b] or any(r is None for r in self._records[a:b]):
+                continue
+            low, high = a, b            # values[low] differs from values[b], values[high] == values[b]
+            while high - low > 1:
+                mid = (low + high) // 2
+                if self._evaluate(self._records[mid]) == values[b]:
+                    high = mid
+                else:
+                    low = mid
+            values[a + 1:b] = [values[a]] * (high - a - 1) + [values[b]] * (b - high)
+        return np.asarray(values, np.int32)
+
+
+# --------------------------------------------------------------------------------------------
+# Trials
+# --------------------------------------------------------------------------------------------
+
+
+class Monitor(Protocol):
+    """`rmjax.orchestrator.monitors.InProcessMonitor` / `HTTPMonitor`."""
+
+    def reset(self, instruction: str) -> None: ...
+
+    def step(self, frames) -> graph_lib.Prediction: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialSetup:
+    """One trial: task, index, seed, failure type (its plan is drawn from the seed)."""
+
+    task: str
+    index: int
+    seed: int
+    failure_type: str
+
+    @property
+    def trial_id(self) -> str:
+        return f"{self.task}/{self.index:02d}"
+
+
+def plan_trials(tasks: tuple[str, ...], trials_per_task: int, seed: int = 0) -> list[TrialSetup]:
+    """Trials of each task cycle through 'none' and the task's failure types (fixed seeds)."""
+    setups = []
+    for task_index, name in enumerate(tasks):
+        kinds = ("none",) + get_task(name).failures
+        for index in range(trials_per_task):
+            trial_seed = int(np.random.SeedSequence([seed, task_index, index]).generate_state(1)[0])
+            setups.append(TrialSetup(name, index, trial_seed, kinds[index % len(kinds)]))
+    return setups
+
+
+@dataclasses.dataclass
+class Trial:
+    """What one trial did (per control step arrays have length ``steps``)."""
+
+    setup: TrialSetup
+    row: str
+    steps: int
+    truth: np.ndarray                 # [T] 0/1 ground truth (module docstring)
+    sim_phase: np.ndarray             # [T] int, the simulator's phase
+    predictions: list[graph_lib.Prediction | None]
+    skills: list[str]                 # [T] skill run at each step
+    events: list[graph_lib.Event]
+    success: bool
+    fault_onset: int | None           # control step the fault started (None: never)
+    outcome: str                      # done / aborted / budget
+    seconds: float
+    film: list[np.ndarray] = dataclasses.field(default_factory=list)
+
+    @property
+    def alarms(self) -> list[int]:
+        return [event.step for event in self.events if event.kind == "alarm"]
+
+
+def _seeds(setup: TrialSetup, layout_attempt: int) -> tuple[int, int, int]:
+    layout = np.random.SeedSequence([setup.seed, 0, layout_attempt]).generate_state(1)[0]
+    plan, noise = np.random.SeedSequence([setup.seed, 1]).generate_state(2)
+    return int(layout), int(plan), int(noise)
+
+
+def nominal_layout(world: World, setup: TrialSetup) -> int:
+    """First layout seed (of ``LAYOUT_ATTEMPTS``) on which the nominal chain succeeds unfaulted."""
+    budget = world.task.max_steps // world.action_repeat
+    for attempt in range(LAYOUT_ATTEMPTS):
+        layout, _, _ = _seeds(setup, attempt)
+        world.reset(layout, RecoverableFaults(faults_lib.FaultPlan(), 0))
+        if not plan_fails(world, None, 0, budget):
+            return layout
+    logging.warning("trial %s: the nominal skill chain fails on %d layouts; using the last", setup.trial_id,
+                    LAYOUT_ATTEMPTS)
+    return layout
+
+
+def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None = None,
+              alarm: graph_lib.Alarm | None = None, *, film: bool = False, truth_stride: int = 3,
+              max_steps: int | None = None) -> Trial:
+    """Plays one trial (module docstring).
+
+    Args:
+      world: a `World` of ``setup.task`` (with the monitor's cameras when ``monitor`` is given).
+      setup: the trial.
+      row: 'open_loop' (no monitor), 'oracle' (the simulator's truth as the monitor) or any
+        other name with ``monitor`` given.
+      monitor: the monitor client (rows other than open_loop / oracle).
+      alarm: a fresh alarm rule (rows other than open_loop).
+      film: keep one film frame per step.
+      truth_stride: the ground truth is evaluated every this many control steps and at every
+        skill start (the oracle sees it so), changes are bisected afterwards (`_Truth`).
+      max_steps: stop after this many control steps (default: ``BUDGET_FACTOR`` x the task's
+        step budget).
+    """
+    start_time = time.perf_counter()
+    task, graph = world.task, skills.GRAPHS[setup.task]
+    if world.task.name != setup.task:
+        raise ValueError(f"trial {setup.trial_id} needs a world of {setup.task!r}, got {world.task.name!r}")
+    layout = nominal_layout(world, setup)
+    _, plan_seed, noise_seed = _seeds(setup, 0)
+    plan = trial_fault(setup.failure_type, task, np.random.default_rng(plan_seed))
+    world.reset(layout, RecoverableFaults(plan, noise_seed))
+    orchestrator = graph_lib.Orchestrator(graph, None if row == "open_loop" else alarm)
+    if row not in ("open_loop", "oracle"):
+        if monitor is None:
+            raise ValueError(f"row {row!r} needs a monitor")
+        monitor.reset(task.instruction)
+    skill = _start(skills.make_skill(task.name, orchestrator.skill), world)
+    epoch = orchestrator.epoch
+    budget = int(BUDGET_FACTOR * task.max_steps) // world.action_repeat if max_steps is None else max_steps
+    truth = _Truth(world, truth_stride)
+    phases, predictions, ran, frames = [], [], [], []
+    fault_onset, restarted = None, True
+    for step in range(budget):
+        failed = truth.observe(step, skill, orchestrator.node, orchestrator.mode == graph_lib.RECOVER, restarted)
+        restarted = False
+        phase = world.phase()
+        phases.append(phase)
+        if fault_onset is None and world.faults.onset is not None and world.faults.onset <= world.sim_step:
+            fault_onset = step
+        if film:
+            frames.append(world.film_frame())
+        if row == "open_loop":
+            prediction = None
+        elif row == "oracle":
+            prediction = graph_lib.Prediction(schema.PHASES[phase], float(failed), float(world.success))
+        else:
+            prediction = monitor.step(world.frames())
+        predictions.append(prediction)
+        orchestrator.update(step, prediction, skill.finished(world.obs))
+        if orchestrator.finished:
+            ran.append(orchestrator.skill)
+            break
+        if orchestrator.epoch != epoch:
+            epoch, restarted = orchestrator.epoch, True
+            if orchestrator.mode == graph_lib.RECOVER:
+                world.faults.recovered()
+            skill = _start(skills.make_skill(task.name, orchestrator.skill), world)
+        ran.append(orchestrator.skill)
+        world.step(skill.action(world.obs))
+    outcome = orchestrator.mode if orchestrator.finished else "budget"
+    success = bool(world.success)
+    values = truth.refined()
+    return Trial(setup, row, len(values), values, np.asarray(phases, np.int32), predictions,
+                 ran, list(orchestrator.events), success, fault_onset, outcome,
+                 time.perf_counter() - start_time, frames)

@@ -1,0 +1,170 @@
+"""Table II over closed-loop Meta-World trials: rows on the same seeds, JSON / Markdown, filmstrips.
+
+`run_table` plays every `closed_loop.TrialSetup` once per row (open_loop, rmjax, oracle),
+prints one progress line per trial, scores them (`rmjax.orchestrator.scoring`) and writes::
+
+  OUT/table2.json   {"rows": {row: {failure_events, failures_detected, false_recovery_triggers,
+                    recovery_success, task_completion, trials[, latency_p50_ms, latency_p95_ms,
+                    control_period_ms]}}, "per_task": {task: {row: counts}},
+                    "incidents": {row: [{trial, failure_type, kind: missed | false_trigger, step}]},
+                    "trials": [one summary per trial and row], "settings": {...}}
+  OUT/table2.md     the table, the per-task counts and every incident
+  OUT/filmstrips/<row>_<task>_<index>.jpg   the filmed trials (`film_trials`)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Callable, Mapping, Sequence
+
+import numpy as np
+
+from rmjax.data import schema
+from rmjax.orchestrator import filmstrip, scoring
+from data_pipelines.metaworld import closed_loop, skills
+from data_pipelines.metaworld.tasks import get_task
+
+ROWS = ("open_loop", "rmjax", "oracle")
+
+
+@dataclasses.dataclass
+class RowResult:
+    trials: list[closed_loop.Trial]
+    scores: list[scoring.TrialScore]
+
+
+def film_trials(setups: Sequence[closed_loop.TrialSetup], per_task: int) -> set[str]:
+    """Ids of the first ``per_task`` faulted trials of each task (filmed in every row)."""
+    chosen, counts = set(), {}
+    for setup in setups:
+        if setup.failure_type != "none" and counts.get(setup.task, 0) < per_task:
+            chosen.add(setup.trial_id)
+            counts[setup.task] = counts.get(setup.task, 0) + 1
+    return chosen
+
+
+def _summary(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
+    return {"trial": trial.setup.trial_id, "row": trial.row, "seed": trial.setup.seed,
+            "failure_type": trial.setup.failure_type, "fault_onset": trial.fault_onset, "steps": trial.steps,
+            "outcome": trial.outcome, "success": trial.success,
+            "events": [dataclasses.asdict(event) for event in score.events],
+            "false_alarms": list(score.false_alarms),
+            "orchestrator": [[event.step, event.kind, event.detail] for event in trial.events
+                             if event.kind != "edge"],
+            "seconds": round(trial.seconds, 2)}
+
+
+def _progress(trial: closed_loop.Trial, score: scoring.TrialScore, done: int, total: int) -> str:
+    latencies = [p.latency_ms for p in trial.predictions if p is not None and p.latency_ms > 0]
+    latency = f" monitor p50 {np.median(latencies):.1f} ms" if latencies else ""
+    events = ", ".join(f"{e.start}-{e.end}{' detected@%d' % e.detected_at if e.detected_at is not None else ' MISSED'}"
+                       f"{' recovered' if e.recovered else ''}" for e in score.events) or "none"
+    return (f"[{trial.row} {done}/{total}] {trial.setup.trial_id} {trial.setup.failure_type} "
+            f"(onset {trial.fault_onset}): {trial.steps} steps, {trial.outcome}, "
+            f"{'COMPLETED' if trial.success else 'not completed'}; failure events: {events}; "
+            f"false triggers {list(score.false_alarms)};{latency} ({trial.seconds:.1f} s)")
+
+
+def _film(trial: closed_loop.Trial, path: str) -> None:
+    marked = [event.step for event in trial.events] + ([trial.fault_onset] if trial.fault_onset is not None else [])
+    by_step: dict[int, list[tuple[str, str]]] = {}
+    for event in trial.events:
+        by_step.setdefault(event.step, []).append((event.kind, event.detail))
+    if trial.fault_onset is not None:
+        by_step.setdefault(trial.fault_onset, []).insert(0, ("fault", f"{trial.setup.failure_type} starts"))
+    tiles = []
+    for step in filmstrip.pick_steps(trial.steps, marked):
+        prediction = trial.predictions[step]
+        shown = None if prediction is None else {"phase": prediction.phase, "p_fail": prediction.p_fail,
+                                                 "p_comp": prediction.p_comp}
+        tiles.append(filmstrip.annotate(trial.film[step], step, trial.skills[step], shown, by_step.get(step, [])))
+    title = (f"{trial.row}: {trial.setup.trial_id} {trial.setup.failure_type}, "
+             f"{'completed' if trial.success else 'not completed'} ({trial.outcome})")
+    filmstrip.write_image(path, filmstrip.filmstrip(tiles, title=title))
+
+
+def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
+              make_world: Callable[[str, bool], closed_loop.World], *, monitor=None,
+              make_alarm: Callable[[], object], out_dir: str, films: set[str] = frozenset(),
+              settings: Mapping, truth_stride: int = 3, log=print) -> dict:
+    """Plays ``setups`` in every row, writes OUT (module docstring) and returns table2.json's dict.
+
+    Args:
+      make_world: (task, with_monitor_cameras) -> a `closed_loop.World` (cached by the caller).
+      monitor: the rmjax row's client (`rmjax.orchestrator.monitors`); required for that row.
+      make_alarm: a fresh alarm rule per trial (the run's operating point).
+      films: trial ids to film (`film_trials`).
+      settings: recorded in table2.json; must hold ``control_period_ms``.
+    """
+    unknown = [row for row in rows if row not in ROWS]
+    if unknown or (("rmjax" in rows) and monitor is None):
+        raise ValueError(f"rows {list(rows)}: known rows {ROWS}; the rmjax row needs a monitor")
+    os.makedirs(os.path.join(out_dir, "filmstrips"), exist_ok=True)
+    results: dict[str, RowResult] = {}
+    total = len(setups) * len(rows)
+    done = 0
+    for row in rows:
+        result = results[row] = RowResult([], [])
+        for setup in setups:
+            world = make_world(setup.task, row == "rmjax")
+            trial = closed_loop.run_trial(world, setup, row, monitor if row == "rmjax" else None,
+                                          None if row == "open_loop" else make_alarm(),
+                                          film=setup.trial_id in films, truth_stride=truth_stride)
+            score = scoring.score_trial(trial.truth, trial.alarms, trial.success)
+            result.trials.append(trial)
+            result.scores.append(score)
+            done += 1
+            log(_progress(trial, score, done, total))
+            if trial.film:
+                _film(trial, os.path.join(out_dir, "filmstrips",
+                                          f"{row}_{setup.task}_{setup.index:02d}.jpg"))
+    table = _table(results, settings)
+    with open(os.path.join(out_dir, "table2.json"), "w") as f:
+        json.dump(table, f, indent=1)
+    with open(os.path.join(out_dir, "table2.md"), "w") as f:
+        f.write(_markdown(table))
+    return table
+
+
+def _table(results: Mapping[str, RowResult], settings: Mapping) -> dict:
+    rows, per_task, incidents, trials = {}, {}, {}, []
+    for row, result in results.items():
+        rows[row] = scoring.table_row(result.scores)
+        if row == "rmjax":
+            latencies = [p.latency_ms for t in result.trials for p in t.predictions if p is not None]
+            rows[row].update(scoring.latency_summary(latencies, settings["control_period_ms"]))
+        for task in dict.fromkeys(t.setup.task for t in result.trials):
+            picked = [s for t, s in zip(result.trials, result.scores) if t.setup.task == task]
+            per_task.setdefault(task, {})[row] = scoring.table_row(picked)
+        listed = incidents[row] = []
+        for trial, score in zip(result.trials, result.scores):
+            trials.append(_summary(trial, score))
+            listed += [{"trial": trial.setup.trial_id, "failure_type": trial.setup.failure_type, "kind": "missed",
+                        "step": event.start, "sim_phase": schema.PHASES[int(trial.sim_phase[event.start])]}
+                       for event in score.events if event.detected_at is None]
+            listed += [{"trial": trial.setup.trial_id, "failure_type": trial.setup.failure_type,
+                        "kind": "false_trigger", "step": step,
+                        "sim_phase": schema.PHASES[int(trial.sim_phase[step])]} for step in score.false_alarms]
+    return {"rows": rows, "per_task": per_task, "incidents": incidents, "trials": trials, "settings": dict(settings)}
+
+
+def _markdown(table: Mapping) -> str:
+    lines = ["# Table II: closed-loop Meta-World trials", "", scoring.table_markdown(table["rows"]),
+             "Counts over all trials (every row plays the same seeds); definitions in "
+             "`rmjax/orchestrator/scoring.py`.", "", "## Per task", ""]
+    for task, rows in table["per_task"].items():
+        lines += [f"### {task}", "", scoring.table_markdown(rows)]
+    lines += ["## Missed failures and false recovery triggers (control steps)", ""]
+    for row, listed in table["incidents"].items():
+        text = "; ".join(f"{i['trial']} ({i['failure_type']}) {i['kind']} at step {i['step']} "
+                         f"(simulator phase {i['sim_phase']})" for i in listed) or "none"
+        lines.append(f"- {scoring.ROW_TITLES.get(row, row)}: {text}")
+    lines += ["", "## Settings", "", "```", json.dumps(table["settings"], indent=1), "```", ""]
+    return "\n".join(lines)
+
+
+def task_phases(tasks: Sequence[str]) -> dict[str, tuple[str, ...]]:
+    """task -> the phases its graph advances on (what a monitor's vocabulary must hold)."""
+    return {task: skills.GRAPHS[get_task(task).name].phases for task in tasks}
