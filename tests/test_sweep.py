@@ -196,13 +196,13 @@ def _sweep(tmp_path, root, slow=""):
                FAKE_TERMINATED=str(tmp_path / "terminated"), FAKE_SLOW_STEP=slow, OMP_NUM_THREADS="1")
     return subprocess.Popen([sys.executable, "-m", "launch.sweep", f"--sweep={_fake_sweep_module(tmp_path)}",
                              f"--workdir={root}", "--run"], cwd=REPO, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.PIPE, text=True)
 
 
 def _wait_for(path, process, timeout=120):
     deadline = time.monotonic() + timeout
     while not os.path.exists(path):
-        assert process.poll() is None, process.stdout.read()
+        assert process.poll() is None, process.communicate()
         assert time.monotonic() < deadline, f"{path} did not appear"
         time.sleep(0.2)
 
@@ -228,8 +228,8 @@ def test_run_resumes_after_being_stopped_mid_step(tmp_path, kill):
     assert _calls(tmp_path) == ["pretrain stage1_s", "train a_b13_s0", "calibrate a_b13_s0"]
 
     process = _sweep(tmp_path, root)
-    out, _ = process.communicate(timeout=120)
-    assert process.returncode == 0, out
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 0, out + err
     lines = out.strip().splitlines()
     assert lines[0].startswith("[1/3] stage1_s: pretrain done before")
     assert lines[1].startswith("[2/3] a_b13_s0: train done before, calibrate ") and "phase acc 50.0" in lines[1]
