@@ -6,8 +6,8 @@ field it does not understand with a ``ValueError`` naming the fields, and ignore
 HF bookkeeping keys listed in ``HF_BOOKKEEPING_KEYS``. ``to_hf_dict()`` writes a dict that
 ``transformers.Qwen3VLConfig(**d)`` turns into the same model.
 
-Non-HF fields (``dtype`` = compute dtype, ``param_dtype``, ``remat``, ``lora``) are rmjax
-run-time choices and never come from or go to ``config.json``.
+Non-HF fields (``dtype`` = compute dtype, ``param_dtype``, ``remat``, ``lora``,
+``attention_impl``) are rmjax run-time choices and never come from or go to ``config.json``.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ HF_BOOKKEEPING_KEYS = frozenset({
 })
 
 _SUPPORTED_ACTS = ("gelu_pytorch_tanh", "gelu", "silu")
+ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")  # jax.nn.dot_product_attention(implementation=...)
 
 
 def _check_fields(d: Mapping[str, Any], known: set[str], where: str) -> None:
@@ -202,6 +203,9 @@ class Qwen3VLConfig:
       param_dtype: dtype of freshly initialised params.
       remat: rematerialise each vision block and decoder layer in the backward pass.
       lora: LoRA rank/alpha/targets, or None.
+      attention_impl: ``jax.nn.dot_product_attention`` implementation of both towers: ``"xla"``
+        (any device) or ``"cudnn"`` (NVIDIA GPUs: cuDNN's fused flash attention, bfloat16/float16
+        compute dtype; see ``text.attention_arguments``).
     """
 
     vision: Qwen3VLVisionConfig = dataclasses.field(default_factory=Qwen3VLVisionConfig)
@@ -215,8 +219,11 @@ class Qwen3VLConfig:
     param_dtype: str = "float32"
     remat: bool = False
     lora: LoRAConfig | None = None
+    attention_impl: str = "xla"
 
     def __post_init__(self):
+        if self.attention_impl not in ATTENTION_IMPLEMENTATIONS:
+            raise ValueError(f"attention_impl {self.attention_impl!r} is not one of {ATTENTION_IMPLEMENTATIONS}")
         if self.vision.out_hidden_size != self.text.hidden_size:
             raise ValueError(f"vision out_hidden_size {self.vision.out_hidden_size} != text hidden_size "
                              f"{self.text.hidden_size}")
@@ -229,7 +236,7 @@ class Qwen3VLConfig:
 
         Args:
           d: the dict (top level with ``vision_config`` and ``text_config``).
-          **runtime: non-HF fields (``dtype``, ``param_dtype``, ``remat``, ``lora``).
+          **runtime: non-HF fields (``dtype``, ``param_dtype``, ``remat``, ``lora``, ``attention_impl``).
         """
         top = {"vision_config", "text_config", "image_token_id", "video_token_id",
                "vision_start_token_id", "vision_end_token_id", "tie_word_embeddings"}
@@ -237,7 +244,7 @@ class Qwen3VLConfig:
         for key in ("vision_config", "text_config"):
             if not isinstance(d.get(key), Mapping):
                 raise ValueError(f"config field {key!r} must be a dict, got {type(d.get(key)).__name__}")
-        bad_runtime = sorted(set(runtime) - {"dtype", "param_dtype", "remat", "lora"})
+        bad_runtime = sorted(set(runtime) - {"dtype", "param_dtype", "remat", "lora", "attention_impl"})
         if bad_runtime:
             raise ValueError(f"unknown run-time config fields {bad_runtime}")
         ids = {k: int(d[k]) for k in top - {"vision_config", "text_config", "tie_word_embeddings"} if k in d}

@@ -81,7 +81,8 @@ class Qwen3VL(nn.Module):
 
     def setup(self):
         cfg = self.config
-        runtime = dict(dtype=cfg.dtype, param_dtype=cfg.param_dtype, remat=cfg.remat, lora=cfg.lora)
+        runtime = dict(dtype=cfg.dtype, param_dtype=cfg.param_dtype, remat=cfg.remat, lora=cfg.lora,
+                       attention_impl=cfg.attention_impl)
         self.visual = Qwen3VisionModel(cfg.vision, **runtime)
         self.language_model = Qwen3TextModel(cfg.text, **runtime)
         if not cfg.tie_word_embeddings:

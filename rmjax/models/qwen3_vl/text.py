@@ -4,7 +4,8 @@ Token embedding with image-token replacement (and optional per-token-id embeddin
 overrides), pre-norm decoder layers with GQA attention (q/k RMSNorm over head_dim, then
 interleaved multimodal RoPE), SwiGLU MLP, deepstack injection after the first layers, and a
 final RMSNorm. Attention is causal plus a key padding mask through
-``jax.nn.dot_product_attention``.
+``jax.nn.dot_product_attention``, whose arguments ``attention_arguments`` builds for the
+configured implementation (``Qwen3VLConfig.attention_impl``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rmjax.lora import Dense, LoRAConfig
-from rmjax.models.qwen3_vl.config import Qwen3VLTextConfig
+from rmjax.models.qwen3_vl.config import ATTENTION_IMPLEMENTATIONS, Qwen3VLTextConfig
 from rmjax.models.qwen3_vl.vision import apply_rotary
 
 
@@ -65,11 +66,12 @@ class TextAttention(nn.Module):
     dtype: Any
     param_dtype: Any
     lora: LoRAConfig | None
+    attention_impl: str = "xla"
 
     @nn.compact
-    def __call__(self, x, cos, sin, mask, rows=None):
-        """``rows``: None, or the sequence indices whose outputs alone are computed (``[B, len(rows), D]``;
-        every position is still a key)."""
+    def __call__(self, x, cos, sin, attention_mask, rows=None):
+        """``attention_mask``: ``[B, L]`` (1 = token) or None; ``rows``: None, or the sequence indices
+        whose outputs alone are computed (``[B, len(rows), D]``; every position is still a key)."""
         cfg = self.config
         dense = functools.partial(Dense, use_bias=False, lora=self.lora, dtype=self.dtype,
                                   param_dtype=self.param_dtype)
@@ -87,12 +89,13 @@ class TextAttention(nn.Module):
         cos, sin = cos[:, :, None, :], sin[:, :, None, :]
         key = apply_rotary(key, cos, sin)
         if rows is not None:
-            cos, sin, mask = cos[:, rows], sin[:, rows], mask[:, :, rows]
+            cos, sin = cos[:, rows], sin[:, rows]
         query = apply_rotary(query, cos, sin)
         query = nn.with_logical_constraint(query, ("act_batch", "act_length", "act_heads", None))
         key = nn.with_logical_constraint(key, ("act_batch", "act_length", "act_kv_heads", None))
         value = nn.with_logical_constraint(value, ("act_batch", "act_length", "act_kv_heads", None))
-        out = jax.nn.dot_product_attention(query, key, value, mask=mask)
+        arguments = attention_arguments(attention_mask, b, length, self.attention_impl, rows)
+        out = jax.nn.dot_product_attention(query, key, value, **arguments)
         out = out.reshape(b, queries.shape[1], cfg.num_attention_heads * hd)
         return dense(cfg.hidden_size, ("heads", "embed"), name="o_proj")(out)
 
@@ -121,15 +124,17 @@ class DecoderLayer(nn.Module):
     dtype: Any
     param_dtype: Any
     lora: LoRAConfig | None
+    attention_impl: str = "xla"
 
     @nn.compact
-    def __call__(self, x, cos, sin, mask, rows=None):
+    def __call__(self, x, cos, sin, attention_mask, rows=None):
         """``rows``: None or the positions whose outputs alone are computed (``TextAttention``)."""
         cfg = self.config
         kwargs = dict(config=cfg, dtype=self.dtype, param_dtype=self.param_dtype, lora=self.lora)
         normed = rms_norm("input_layernorm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(x)
         residual = x if rows is None else x[:, rows]
-        x = residual + TextAttention(**kwargs, name="self_attn")(normed, cos, sin, mask, rows)
+        x = residual + TextAttention(**kwargs, attention_impl=self.attention_impl, name="self_attn")(
+            normed, cos, sin, attention_mask, rows)
         normed = rms_norm("post_attention_layernorm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(x)
         x = x + TextMLP(**kwargs, name="mlp")(normed)
         return nn.with_logical_constraint(x, ("act_batch", "act_length", "act_embed"))
@@ -143,14 +148,40 @@ def attention_mask_4d(attention_mask: jax.Array | None, batch: int, length: int)
     return causal & attention_mask.astype(bool)[:, None, None, :]
 
 
+def attention_arguments(attention_mask: jax.Array | None, batch: int, length: int, implementation: str,
+                        rows: np.ndarray | None = None) -> dict:
+    """Keyword arguments of ``jax.nn.dot_product_attention`` for causal attention over the tokens
+    of ``attention_mask [B, L]`` (1 = token; None: no padding), queries at ``rows`` (None: all).
+
+    ``"xla"``: the dense causal & key-padding ``mask [B, 1, L, L]`` (XLA materialises the
+    logits anyway). ``"cudnn"``: ``is_causal=True``, so cuDNN's fused kernel never computes the
+    masked half, plus only the key padding, as a mask (jax hands it to cuDNN as a bias). The
+    padding cannot be sequence lengths: the monitor's prompts are left-padded and pad whole
+    timesteps inside the sequence, which ``key_value_seq_lengths`` (padding at the end only)
+    would attend to. With ``rows`` (queries not aligned with keys) the dense mask's rows.
+    Either way the same keys are attended (tests check it on CPU with ``implementation="xla"``).
+    """
+    if implementation not in ATTENTION_IMPLEMENTATIONS:
+        raise ValueError(f"attention_impl {implementation!r} is not one of {ATTENTION_IMPLEMENTATIONS}")
+    if implementation == "xla" or rows is not None:
+        mask = attention_mask_4d(attention_mask, batch, length)
+        return {"mask": mask if rows is None else mask[:, :, rows], "implementation": implementation}
+    arguments = {"is_causal": True, "implementation": implementation}
+    if attention_mask is not None:
+        keys = attention_mask.astype(bool)[:, None, None, :]
+        arguments["mask"] = jnp.broadcast_to(keys, (batch, 1, length, length))
+    return arguments
+
+
 class Qwen3TextModel(nn.Module):
-    """The decoder; ``attend`` gives tied-embedding logits."""
+    """The decoder; ``attend`` gives tied-embedding logits. ``attention_impl``: ``attention_arguments``."""
 
     config: Qwen3VLTextConfig
     dtype: str = "float32"
     param_dtype: str = "float32"
     remat: bool = False
     lora: LoRAConfig | None = None
+    attention_impl: str = "xla"
 
     def setup(self):
         cfg = self.config
@@ -160,7 +191,8 @@ class Qwen3TextModel(nn.Module):
             embedding_init=nn.with_logical_partitioning(nn.initializers.normal(0.02), ("vocab", "embed")),
         )
         layer_cls = nn.remat(DecoderLayer) if self.remat else DecoderLayer
-        self.layers = [layer_cls(cfg, dtype, param_dtype, self.lora) for _ in range(cfg.num_hidden_layers)]
+        self.layers = [layer_cls(cfg, dtype, param_dtype, self.lora, self.attention_impl)
+                       for _ in range(cfg.num_hidden_layers)]
         self.norm = rms_norm(None, cfg.rms_norm_eps, dtype, param_dtype)
 
     def __call__(
@@ -209,12 +241,11 @@ class Qwen3TextModel(nn.Module):
             x = at_visual_positions(visual_embeds, x)
         x = nn.with_logical_constraint(x.astype(dtype), ("act_batch", "act_length", "act_embed"))
         cos, sin = text_rotary(position_ids, self.config)
-        mask = attention_mask_4d(attention_mask, batch, length)
         rows = None
         for index, layer in enumerate(self.layers):
             if output_positions is not None and index == len(self.layers) - 1:
                 rows = np.asarray(output_positions)
-            x = layer(x, cos, sin, mask, rows)
+            x = layer(x, cos, sin, attention_mask, rows)
             if visual_embeds is not None and index < len(deepstack_embeds):
                 x = x + at_visual_positions(deepstack_embeds[index], jnp.zeros((), dtype), rows)
         return self.norm(x)

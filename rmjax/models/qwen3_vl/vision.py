@@ -95,12 +95,16 @@ def vision_rotary(grid_hw: tuple[int, int], head_dim: int, theta: float, merge: 
 
 
 class VisionAttention(nn.Module):
-    """Bidirectional self-attention within each image. ``x [N, S, D]`` -> ``[N, S, D]``."""
+    """Bidirectional self-attention within each image. ``x [N, S, D]`` -> ``[N, S, D]``.
+
+    ``attention_impl``: ``jax.nn.dot_product_attention``'s implementation (``xla``/``cudnn``;
+    no mask either way)."""
 
     config: Qwen3VLVisionConfig
     dtype: Any
     param_dtype: Any
     lora: LoRAConfig | None
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x, cos, sin):
@@ -114,7 +118,7 @@ class VisionAttention(nn.Module):
         query, key = apply_rotary(query, cos, sin), apply_rotary(key, cos, sin)
         axes = ("act_batch", "act_length", "act_heads", None)
         query, key, value = (nn.with_logical_constraint(t, axes) for t in (query, key, value))
-        out = jax.nn.dot_product_attention(query, key, value)
+        out = jax.nn.dot_product_attention(query, key, value, implementation=self.attention_impl)
         out = out.reshape(n, s, cfg.hidden_size)
         return dense(cfg.hidden_size, ("heads", "embed"), name="proj")(out)
 
@@ -141,11 +145,13 @@ class VisionBlock(nn.Module):
     dtype: Any
     param_dtype: Any
     lora: LoRAConfig | None
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x, cos, sin):
         kwargs = dict(config=self.config, dtype=self.dtype, param_dtype=self.param_dtype, lora=self.lora)
-        x = x + VisionAttention(**kwargs, name="attn")(layer_norm("norm1", self.dtype, self.param_dtype)(x), cos, sin)
+        attention = VisionAttention(**kwargs, attention_impl=self.attention_impl, name="attn")
+        x = x + attention(layer_norm("norm1", self.dtype, self.param_dtype)(x), cos, sin)
         x = x + VisionMLP(**kwargs, name="mlp")(layer_norm("norm2", self.dtype, self.param_dtype)(x))
         return nn.with_logical_constraint(x, ("act_batch", "act_length", "act_embed"))
 
@@ -187,6 +193,7 @@ class Qwen3VisionModel(nn.Module):
       dtype: compute dtype name; param_dtype: init dtype name.
       remat: rematerialise each block.
       lora: LoRA config (alpha) for params that carry LoRA leaves.
+      attention_impl: ``xla`` or ``cudnn`` (``Qwen3VLConfig.attention_impl``).
     """
 
     config: Qwen3VLVisionConfig
@@ -194,6 +201,7 @@ class Qwen3VisionModel(nn.Module):
     param_dtype: str = "float32"
     remat: bool = False
     lora: LoRAConfig | None = None
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, patches, grid_hw, token_mask=None, mask_embedding=None):
@@ -245,7 +253,7 @@ class Qwen3VisionModel(nn.Module):
         kwargs = dict(dtype=dtype, param_dtype=param_dtype, lora=self.lora)
         deepstack = []
         for index in range(cfg.depth):
-            x = block_cls(config=cfg, **kwargs, name=f"blocks_{index}")(x, cos, sin)
+            x = block_cls(config=cfg, **kwargs, attention_impl=self.attention_impl, name=f"blocks_{index}")(x, cos, sin)
             if index in cfg.deepstack_visual_indexes:
                 k = cfg.deepstack_visual_indexes.index(index)
                 deepstack.append(PatchMerger(cfg, True, **kwargs, name=f"deepstack_merger_{k}")(x))

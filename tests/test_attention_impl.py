@@ -1,0 +1,82 @@
+"""``attention_impl``: the cuDNN arguments attend to exactly the keys of today's dense-mask path.
+
+No GPU here, so the arguments built for ``implementation="cudnn"`` are run with
+``implementation="xla"`` and compared with the dense causal & key-padding mask, for no padding,
+right padding, the monitor's left padding with padded timesteps inside the sequence, and the
+serving path's query rows; and a whole Qwen3-VL forward with ``attention_impl="cudnn"`` hands
+``cudnn`` to every attention call and (run as XLA) computes the same logits.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from data_pipelines import synthetic_hf
+from rmjax.models.qwen3_vl import Qwen3VL, Qwen3VLConfig, dummy_inputs, init_variables
+from rmjax.models.qwen3_vl.text import attention_arguments, attention_mask_4d
+
+B, L, HEADS, KV_HEADS, HEAD_DIM = 3, 12, 4, 2, 8
+MASKS = {
+    "none": None,
+    "right_padded": np.array([[1] * 12, [1] * 9 + [0] * 3, [1] * 5 + [0] * 7], np.int32),
+    # instruction block left-padded, then a padded timestep (4 tokens), then real timesteps
+    "monitor": np.array([[0, 0, 1, 1, 0, 0, 0, 0, 1, 1, 1, 1], [1] * 12, [0, 1, 1, 1, 1, 1, 1, 1, 0, 1, 1, 1]],
+                        np.int32),
+}
+
+
+def _as_xla(arguments):
+    return {**arguments, "implementation": "xla"}
+
+
+@pytest.mark.parametrize("name", sorted(MASKS))
+@pytest.mark.parametrize("rows", [None, np.array([10, 11])])
+def test_cudnn_arguments_attend_like_the_dense_mask(name, rows):
+    q_key, k_key, v_key = jax.random.split(jax.random.key(0), 3)
+    query = jax.random.normal(q_key, (B, L, HEADS, HEAD_DIM))
+    key = jax.random.normal(k_key, (B, L, KV_HEADS, HEAD_DIM))
+    value = jax.random.normal(v_key, (B, L, KV_HEADS, HEAD_DIM))
+    mask = None if MASKS[name] is None else jnp.asarray(MASKS[name])
+    dense = attention_mask_4d(mask, B, L)
+    queries = query if rows is None else query[:, rows]
+    expected = jax.nn.dot_product_attention(queries, key, value, mask=dense if rows is None else dense[:, :, rows])
+    cudnn = attention_arguments(mask, B, L, "cudnn", rows)
+    assert cudnn.pop("implementation") == "cudnn"
+    if rows is None:
+        assert cudnn["is_causal"] is True  # cuDNN skips the masked half instead of reading a causal mask
+        if mask is None:
+            assert "mask" not in cudnn
+    got = jax.nn.dot_product_attention(queries, key, value, **cudnn)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-6, atol=1e-6)
+    xla = attention_arguments(mask, B, L, "xla", rows)
+    np.testing.assert_array_equal(np.asarray(jax.nn.dot_product_attention(queries, key, value, **xla)),
+                                  np.asarray(expected))
+
+
+def test_unknown_implementation_is_refused():
+    with pytest.raises(ValueError, match="attention_impl 'flash'"):
+        attention_arguments(None, B, L, "flash")
+    with pytest.raises(ValueError, match="attention_impl 'flash'"):
+        Qwen3VLConfig.from_hf_dict(synthetic_hf.tiny_hf_config_dict("mha_untied"), attention_impl="flash")
+
+
+def test_model_switch_reaches_every_attention_call(monkeypatch):
+    config = Qwen3VLConfig.from_hf_dict(synthetic_hf.tiny_hf_config_dict("mha_untied"))
+    variables = init_variables(config, jax.random.key(1))
+    inputs = dummy_inputs(config)
+    inputs["attention_mask"] = np.ones_like(inputs["input_ids"])
+    inputs["attention_mask"][0, -1] = 0
+    expected = Qwen3VL(config).apply(variables, **inputs)
+    seen = []
+    original = jax.nn.dot_product_attention
+
+    def as_xla(*args, **kwargs):  # no GPU here: record the implementation, run XLA
+        seen.append(kwargs.get("implementation"))
+        return original(*args, **_as_xla(kwargs))
+
+    monkeypatch.setattr(jax.nn, "dot_product_attention", as_xla)
+    got = Qwen3VL(config.replace(attention_impl="cudnn")).apply(variables, **inputs)
+    layers = config.vision.depth + config.text.num_hidden_layers
+    assert seen == ["cudnn"] * layers
+    np.testing.assert_allclose(np.asarray(got.logits), np.asarray(expected.logits), rtol=1e-5, atol=1e-5)
