@@ -8,8 +8,9 @@ readout of the window ending at t is the prediction at t)::
 
 ``--checkpoint`` is a ``launch.monitor`` workdir (its best-by-validation params are used), its
 ``best/``, or one of its step directories (``best/<step>``, ``checkpoints/<step>``; ``rmjax.runs.resolve``). Writes ``DIR/report.json`` (metrics in percent, counts,
-provenance), ``DIR/predictions.csv`` and ``DIR/timelines/<episode>.png``, and prints the
-metrics. ``--method/--budget/--seed`` label the run for Table I (default: read from the
+provenance), ``DIR/predictions.csv``, ``DIR/detection_curve.png`` and
+``DIR/timelines/<episode>.png``, and prints the metrics. The failure-detection metrics use the
+run's ``operating_point.json`` (``python -m launch.calibrate``); ``--threshold`` only without one. ``--method/--budget/--seed`` label the run for Table I (default: read from the
 training config).
 
 Table I over runs (rows: budget x method, mean +- std over seeds, best mean in bold)::
@@ -39,7 +40,7 @@ def define_flags():
     flags.DEFINE_string("data", None, "Held-out RLDS dataset directory (e.g. <generate --out>/test/1.0.0).")
     flags.DEFINE_string("split", "test", "Split of --data to evaluate.")
     flags.DEFINE_string("out", None, "Output directory.")
-    flags.DEFINE_float("threshold", 0.5, "p_fail alarm threshold (failure-detection metrics, plots).")
+    flags.DEFINE_float("threshold", 0.5, "p_fail alarm threshold when the run has no operating_point.json.")
     flags.DEFINE_integer("batch_size", 0, "Evaluation batch size (0: the training config's).")
     flags.DEFINE_string("method", None, "Table I method label (default: from the training config).")
     flags.DEFINE_string("budget", None, "Table I label budget (default: the training config's data.label_budget).")
@@ -80,9 +81,12 @@ def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):
     data_config = offline.eval_data_config(DataConfig.from_dict(config.data), dataset_dir=data,
                                            split=FLAGS.split, batch_size=FLAGS.batch_size or None)
     output = offline.evaluate_split(loaded.predict_fn, data_config, out_dir, threshold=FLAGS.threshold,
-                                    provenance=provenance, plot=FLAGS.plots)
+                                    operating_point=runs.read_operating_point(workdir), provenance=provenance,
+                                    plot=FLAGS.plots)
     print(report.summary_markdown(output.report))
     print(f"report: {output.report_path}\npredictions: {output.predictions_path}")
+    if output.curve_path:
+        print(f"detection curve: {output.curve_path}")
     if output.timeline_paths:
         print(f"timelines ({len(output.timeline_paths)}): {os.path.dirname(output.timeline_paths[0])}/")
         for path in output.timeline_paths:

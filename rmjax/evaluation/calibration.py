@@ -282,15 +282,12 @@ def detection_curve(episodes: Sequence[metrics.EpisodePredictions], k: int, n: i
 
 
 def run_validation_data_config(config, *, batch_size: int | None = None) -> DataConfig:
-    """The validation split a stage-2 run names (``config.data.path`` + ``config.data.val_split``),
-    as one ordered pass with the run's window, delta, cameras and image size."""
-    data = config.data
-    if not data.path:
-        raise ValueError("the run's config.data.path is empty: it names no dataset to calibrate on")
-    return DataConfig(dataset_dir=data.path, split=data.val_split, cameras=tuple(data.cameras),
-                      image_size=data.image_size, window=data.window, context_delta=data.delta,
-                      batch_size=batch_size or config.batch_size, seed=config.seed, shuffle=False, pairs=False,
-                      label_budget=None, augment=False, normalize=False, num_parallel_calls=data.num_parallel_calls)
+    """The validation split a stage-2 run names (``config.data`` on ``config.eval_split``), as
+    one ordered pass with the run's window, delta, cameras and image size (``DataConfig.held_out``)."""
+    data = DataConfig.from_dict(config.data)
+    if not data.dataset_dir:
+        raise ValueError("the run's config.data.dataset_dir is empty: it names no dataset to calibrate on")
+    return data.held_out(config.eval_split, **({"batch_size": int(batch_size)} if batch_size else {}))
 
 
 def split_episodes(predict_fn: runner.PredictFn, data_config: DataConfig, *,

@@ -108,8 +108,8 @@ def plot_detection_curve(curve, at_point, operating_point, path: str) -> str:
     (``failure_detection_recall``, ``false_alarms_per_nominal_episode``) marked and its
     false-alarm budget (``target_false_alarms_per_episode``, if any) as a vertical line."""
     fig, axis = plt.subplots(figsize=(6, 4.5))
-    axis.step(curve["false_alarms_per_nominal_episode"], curve["failure_detection_recall"], where="post",
-              color="tab:blue", label=f"threshold sweep, {operating_point['k']} of {operating_point['n']} steps")
+    axis.plot(curve["false_alarms_per_nominal_episode"], curve["failure_detection_recall"], color="tab:blue",
+              marker=".", markersize=3, label=f"threshold sweep, {operating_point['k']} of {operating_point['n']} steps")
     recall, false_alarms = at_point["failure_detection_recall"], at_point["false_alarms_per_nominal_episode"]
     if np.isfinite(recall) and np.isfinite(false_alarms):
         axis.plot([false_alarms], [recall], marker="*", markersize=14, color="tab:red", linestyle="none",
