@@ -11,7 +11,8 @@ rmjax -> HF (safetensors + config.json that ``transformers`` loads, tokenizer fi
       [--dtype bfloat16] [--max_shard_bytes 2147483648]
 
 Tensors stream one at a time (a tqdm bar per direction); with ``--mesh`` each is placed
-straight into its sharded ``jax.Array`` under the default logical rules.
+straight into its sharded ``jax.Array`` under the default logical rules. A tensor holding NaN
+or inf (read, or written after ``--dtype``) is an error naming it, unless ``--allow_non_finite``.
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ def define_flags():
                         "(default: the first device).")
     flags.DEFINE_bool("to_hf", False, "Export an rmjax checkpoint (--ckpt_dir) to HF safetensors.")
     flags.DEFINE_integer("max_shard_bytes", None, "Largest safetensors file written by --to_hf.")
+    flags.DEFINE_bool("allow_non_finite", False, "Convert tensors holding NaN/inf (with a warning) "
+                      "instead of stopping with an error naming the first one.")
 
 
 def parse_mesh(spec: str | None):
@@ -67,12 +70,13 @@ def copy_side_files(src, dst) -> list[str]:
     return copied
 
 
-def hf_to_rmjax(hf_dir, out, *, dtype=None, mesh_spec=None) -> pathlib.Path:
+def hf_to_rmjax(hf_dir, out, *, dtype=None, mesh_spec=None, allow_non_finite=False) -> pathlib.Path:
     """HF directory -> ``out/params`` (orbax) + ``out/config.json`` + tokenizer files."""
     from rmjax import convert
 
     logging.info("reading %s", hf_dir)
-    config, params = convert.load_hf_qwen3_vl(hf_dir, dtype=dtype, mesh=parse_mesh(mesh_spec))
+    config, params = convert.load_hf_qwen3_vl(hf_dir, dtype=dtype, mesh=parse_mesh(mesh_spec),
+                                              allow_non_finite=allow_non_finite)
     logging.info("writing orbax checkpoint to %s", out)
     convert.save_params(out, params, config)
     copied = copy_side_files(hf_dir, out)
@@ -80,14 +84,15 @@ def hf_to_rmjax(hf_dir, out, *, dtype=None, mesh_spec=None) -> pathlib.Path:
     return pathlib.Path(out)
 
 
-def rmjax_to_hf(ckpt_dir, out, *, dtype=None, mesh_spec=None, max_shard_bytes=None) -> pathlib.Path:
+def rmjax_to_hf(ckpt_dir, out, *, dtype=None, mesh_spec=None, max_shard_bytes=None,
+                allow_non_finite=False) -> pathlib.Path:
     """``ckpt_dir`` (written by :func:`hf_to_rmjax`) -> HF safetensors + config.json."""
     from rmjax import convert
 
     logging.info("restoring %s", ckpt_dir)
     config, params = convert.load_params(ckpt_dir, mesh=parse_mesh(mesh_spec))
     kwargs = {} if max_shard_bytes is None else {"max_shard_bytes": max_shard_bytes}
-    convert.save_hf_qwen3_vl(config, params, out, dtype=dtype, **kwargs)
+    convert.save_hf_qwen3_vl(config, params, out, dtype=dtype, allow_non_finite=allow_non_finite, **kwargs)
     copied = copy_side_files(ckpt_dir, out)
     logging.info("copied %s", copied or "no tokenizer/processor files")
     return pathlib.Path(out)
@@ -101,11 +106,12 @@ def main(argv) -> None:
         if not FLAGS.ckpt_dir:
             raise app.UsageError("--to_hf needs --ckpt_dir (the rmjax checkpoint to export)")
         rmjax_to_hf(FLAGS.ckpt_dir, FLAGS.out, dtype=FLAGS.dtype, mesh_spec=FLAGS.mesh,
-                    max_shard_bytes=FLAGS.max_shard_bytes)
+                    max_shard_bytes=FLAGS.max_shard_bytes, allow_non_finite=FLAGS.allow_non_finite)
     else:
         if not FLAGS.hf_dir:
             raise app.UsageError("--hf_dir is required (or --to_hf with --ckpt_dir)")
-        hf_to_rmjax(FLAGS.hf_dir, FLAGS.out, dtype=FLAGS.dtype, mesh_spec=FLAGS.mesh)
+        hf_to_rmjax(FLAGS.hf_dir, FLAGS.out, dtype=FLAGS.dtype, mesh_spec=FLAGS.mesh,
+                    allow_non_finite=FLAGS.allow_non_finite)
     logging.info("done: %s", FLAGS.out)
 
 

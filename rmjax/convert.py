@@ -14,9 +14,15 @@ Dtype policy: ``dtype=None`` keeps each tensor's checkpoint dtype (a bf16 checkp
 bf16 params, and HF -> rmjax -> HF is bitwise); ``dtype=...`` casts every param on the host
 before placement. The model's compute dtype is the config's business, not the converter's.
 
+Both directions check every float tensor for NaN/inf as it streams through (after any cast, so
+an overflowing ``dtype`` is caught too) and raise ``NonFiniteTensorError`` naming it;
+``allow_non_finite=True`` (``--allow_non_finite``) converts it with a warning instead.
+
 Public API:
-  load_hf_qwen3_vl(hf_dir, *, dtype=None, mesh=None, rules=None) -> (config, params)
-  save_hf_qwen3_vl(config, params, out_dir, *, dtype=None, max_shard_bytes=...) -> out_dir
+  load_hf_qwen3_vl(hf_dir, *, dtype=None, mesh=None, rules=None, allow_non_finite=False)
+      -> (config, params)
+  save_hf_qwen3_vl(config, params, out_dir, *, dtype=None, max_shard_bytes=...,
+                   allow_non_finite=False) -> out_dir
   save_params(path, params, config) / load_params(path, *, mesh=None, rules=None)
   abstract_params(config) -> boxed abstract params (``nn.LogicallyPartitioned`` leaves)
 """
@@ -70,6 +76,52 @@ SIDE_FILES = TOKENIZER_FILES + (
 
 class CheckpointMismatchError(ValueError):
     """A checkpoint whose keys or shapes do not match the model its config describes."""
+
+
+class NonFiniteTensorError(ValueError):
+    """A tensor read or written by the converter holds NaN or inf."""
+
+
+# Float dtypes whose NaN/inf are the values with all exponent bits set (IEEE 754 layout).
+_IEEE_FLOATS = tuple(np.dtype(t) for t in (np.float16, ml_dtypes.bfloat16, np.float32, np.float64))
+_FINITE_CHUNK = 1 << 22  # values checked at a time: bounded temporaries, one pass
+
+
+def non_finite_summary(array: np.ndarray) -> str | None:
+    """None when a host array holds no NaN/inf (always for integer and bool arrays), else e.g.
+    ``"1 NaN and 0 inf among 4096 values (the first at index (3, 17))"``.
+
+    One pass in chunks of 2^22 values over the bit patterns (``|bits| >= bits(inf)`` exactly
+    when the exponent is all ones), so bf16 costs what float32 does; only a tensor found
+    non-finite is read again, to count.
+    """
+    if array.dtype not in _IEEE_FLOATS:
+        return None
+    bits = np.ascontiguousarray(array).reshape(-1).view(f"u{array.dtype.itemsize}")
+    magnitude_mask = bits.dtype.type(np.iinfo(bits.dtype).max >> 1)
+    inf_bits = np.array(np.inf, array.dtype).view(bits.dtype)[()]
+    buffer = np.empty(min(bits.size, _FINITE_CHUNK), bits.dtype)
+    for start in range(0, bits.size, _FINITE_CHUNK):
+        magnitudes = buffer[: min(_FINITE_CHUNK, bits.size - start)]
+        np.bitwise_and(bits[start:start + magnitudes.size], magnitude_mask, out=magnitudes)
+        if magnitudes.max() >= inf_bits:
+            first = np.unravel_index(start + int(np.argmax(magnitudes >= inf_bits)), array.shape)
+            values = array.reshape(-1)
+            return (f"{int(np.isnan(values).sum())} NaN and {int(np.isinf(values).sum())} inf among "
+                    f"{values.size} values (the first at index {tuple(int(i) for i in first)})")
+    return None
+
+
+def _check_finite(array: np.ndarray, what: str, allow_non_finite: bool) -> None:
+    """Raises NonFiniteTensorError naming ``what`` when ``array`` holds NaN/inf (or warns, if allowed)."""
+    summary = non_finite_summary(array)
+    if summary is None:
+        return
+    if allow_non_finite:
+        log.warning("%s has %s (kept: allow_non_finite)", what, summary)
+        return
+    raise NonFiniteTensorError(
+        f"{what} has {summary}; pass allow_non_finite=True (--allow_non_finite) to convert it anyway")
 
 
 # ---------------------------------------------------------------------------------------
@@ -292,7 +344,7 @@ def _place(array: np.ndarray, sharding: jax.sharding.Sharding) -> jax.Array:
     )
 
 
-def load_hf_qwen3_vl(hf_dir, *, dtype=None, mesh=None, rules=None):
+def load_hf_qwen3_vl(hf_dir, *, dtype=None, mesh=None, rules=None, allow_non_finite=False):
     """Loads a local Hugging Face Qwen3-VL directory into rmjax params.
 
     Args:
@@ -302,6 +354,7 @@ def load_hf_qwen3_vl(hf_dir, *, dtype=None, mesh=None, rules=None):
       mesh: a ``jax.sharding.Mesh``; each tensor is placed straight into a ``jax.Array``
         sharded by the model's logical axis names under ``rules``. None: ``jax.devices()[0]``.
       rules: logical -> mesh axis rules (default ``rmjax.sharding.DEFAULT_RULES``).
+      allow_non_finite: convert tensors holding NaN/inf (with a warning) instead of raising.
 
     Returns:
       ``(config, params)``: the ``Qwen3VLConfig`` from ``config.json`` and a nested dict of
@@ -311,6 +364,8 @@ def load_hf_qwen3_vl(hf_dir, *, dtype=None, mesh=None, rules=None):
       CheckpointMismatchError: naming every missing, unexpected and mis-shaped key at once
         (checked from the safetensors headers before any tensor is read), or a tied
         ``lm_head.weight`` that differs from the embedding.
+      NonFiniteTensorError: naming the first tensor (HF key and file) that holds NaN/inf,
+        after the cast to ``dtype``; nothing is returned.
     """
     hf_dir = pathlib.Path(hf_dir)
     config = Qwen3VLConfig.from_hf_dict(_read_hf_config(hf_dir))
@@ -348,20 +403,22 @@ def load_hf_qwen3_vl(hf_dir, *, dtype=None, mesh=None, rules=None):
     flat_params = {}
     for path in tqdm(sorted(plan), desc="HF -> rmjax", unit="tensor"):
         key, layout = plan[path]
-        array = checkpoint_keys.hf_to_rmjax_array(_read_tensor(entries[key]), layout)
-        if dtype is not None:
-            array = array.astype(dtype)
-        flat_params[path] = _place(array, shardings[path])
-        del array
+        tensor = _read_tensor(entries[key])
+        if dtype is not None:  # cast before the layout change: the check reads a contiguous array
+            tensor = tensor.astype(dtype)
+        _check_finite(tensor, f"{entries[key].file}: tensor {key}", allow_non_finite)
+        flat_params[path] = _place(checkpoint_keys.hf_to_rmjax_array(tensor, layout), shardings[path])
+        del tensor
     if tied_lm_head:
-        _check_tied_lm_head(entries)
+        _check_tied_lm_head(entries, allow_non_finite)
     return config, traverse_util.unflatten_dict(flat_params, sep="/")
 
 
-def _check_tied_lm_head(entries) -> None:
+def _check_tied_lm_head(entries, allow_non_finite: bool) -> None:
     lm_head = _read_tensor(entries[LM_HEAD_KEY])
+    _check_finite(lm_head, f"{entries[LM_HEAD_KEY].file}: tensor {LM_HEAD_KEY}", allow_non_finite)
     embedding = _read_tensor(entries[EMBED_KEY])
-    if lm_head.shape != embedding.shape or not np.array_equal(lm_head, embedding):
+    if lm_head.shape != embedding.shape or not np.array_equal(lm_head, embedding, equal_nan=allow_non_finite):
         raise CheckpointMismatchError(
             f"config ties the LM head to the embedding (tie_word_embeddings=true), but the "
             f"checkpoint's {LM_HEAD_KEY} {lm_head.shape} differs from {EMBED_KEY} "
@@ -397,6 +454,7 @@ def save_hf_qwen3_vl(
     *,
     dtype=None,
     max_shard_bytes: int = DEFAULT_MAX_SHARD_BYTES,
+    allow_non_finite: bool = False,
 ) -> pathlib.Path:
     """Writes rmjax params as a Hugging Face checkpoint that ``from_pretrained`` loads.
 
@@ -407,6 +465,9 @@ def save_hf_qwen3_vl(
       dtype: cast every tensor to this dtype; None keeps each param's dtype.
       max_shard_bytes: tensors are packed into ``model-0000K-of-0000N.safetensors`` files of
         at most this many bytes (plus ``model.safetensors.index.json``); one file if it fits.
+      allow_non_finite: write tensors holding NaN/inf (with a warning) instead of raising
+        NonFiniteTensorError naming the first one (HF key and rmjax path, after the cast to
+        ``dtype``); on that error the files already written are removed.
 
     Returns the output directory. Params are fetched to the host one tensor at a time while
     the shard holding them is written, so host memory peaks at about one shard.
@@ -453,20 +514,27 @@ def save_hf_qwen3_vl(
     weight_map = {}
     saved_dtypes = set()
     bar = tqdm(total=len(layout_of), desc="rmjax -> HF", unit="tensor")
-    for name, shard in zip(names, shards):
-        tensors = {}
-        for path in shard:
-            key, layout, hf_shape = layout_of[path]
-            array = np.asarray(jax.device_get(flat_params[path]))
-            if dtype is not None:
-                array = array.astype(dtype)
-            tensors[key] = np.ascontiguousarray(checkpoint_keys.rmjax_to_hf_array(array, layout, hf_shape))
-            saved_dtypes.add(str(tensors[key].dtype))
-            weight_map[key] = name
-            bar.update()
-        save_file(tensors, out_dir / name, metadata={"format": "pt"})
-        del tensors
-    bar.close()
+    try:
+        for name, shard in zip(names, shards):
+            tensors = {}
+            for path in shard:
+                key, layout, hf_shape = layout_of[path]
+                array = np.asarray(jax.device_get(flat_params[path]))
+                if dtype is not None:
+                    array = array.astype(dtype)
+                tensors[key] = np.ascontiguousarray(checkpoint_keys.rmjax_to_hf_array(array, layout, hf_shape))
+                _check_finite(tensors[key], f"param {path} (HF {key})", allow_non_finite)
+                saved_dtypes.add(str(tensors[key].dtype))
+                weight_map[key] = name
+                bar.update()
+            save_file(tensors, out_dir / name, metadata={"format": "pt"})
+            del tensors
+    except NonFiniteTensorError:
+        for name in names:
+            (out_dir / name).unlink(missing_ok=True)
+        raise
+    finally:
+        bar.close()
     if len(shards) > 1:
         total = sum(nbytes(p) for p in layout_of)
         with open(out_dir / INDEX_FILE, "w") as f:

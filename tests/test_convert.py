@@ -12,12 +12,14 @@ import copy
 import json
 import os
 import pathlib
+import re
 import shutil
 import subprocess
 import sys
 
 import jax
 import jax.numpy as jnp
+import ml_dtypes
 import numpy as np
 import pytest
 import torch
@@ -281,6 +283,53 @@ def test_export_rejects_unmerged_lora_and_accepts_merged(tiny, tmp_path):
     convert.save_hf_qwen3_vl(config, lora.merge_lora(adapted, lora_config), tmp_path / "merged")
     _assert_identical(_safetensors_dir(src_dir), _safetensors_dir(tmp_path / "merged"))
 
+
+
+@pytest.mark.parametrize("dtype", [np.float16, ml_dtypes.bfloat16, np.float32, np.float64])
+def test_non_finite_summary_matches_numpy(dtype, monkeypatch):
+    monkeypatch.setattr(convert, "_FINITE_CHUNK", 1024)  # several chunks of a small array
+    values = np.random.default_rng(0).normal(size=(3, 40, 50)).astype(dtype)
+    assert convert.non_finite_summary(values) is None
+    values[2, 39, 49] = np.inf  # in the last chunk
+    values[2, 5, 7] = np.nan
+    values[2, 6, 0] = -np.inf
+    assert convert.non_finite_summary(values) == (
+        f"{np.isnan(values).sum()} NaN and {np.isinf(values).sum()} inf among {values.size} values "
+        f"(the first at index {tuple(int(i) for i in np.argwhere(~np.isfinite(values))[0])})")
+    assert convert.non_finite_summary(values[:, :, 1::2]).startswith("1 NaN and 1 inf")  # a strided view
+    assert convert.non_finite_summary(np.array([-1, 2**31 - 1], np.int32)) is None
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
+def test_non_finite_tensors_are_named_in_both_directions(tiny, tmp_path):
+    src_dir, _ = tiny["mha_untied_fp32"]
+    key, path = "model.language_model.layers.0.mlp.up_proj.weight", "language_model/layers_0/mlp/up_proj/kernel"
+
+    def poison(tensors):
+        tensors[key][3, 5] = np.nan
+
+    bad_dir = _rewrite_checkpoint(src_dir, tmp_path / "nan_hf", poison)
+    with pytest.raises(convert.NonFiniteTensorError,
+                       match=rf"model.safetensors: tensor {re.escape(key)} has 1 NaN and 0 inf among \d+ values "
+                             r"\(the first at index \(3, 5\)\); pass .*--allow_non_finite"):
+        convert_hf.hf_to_rmjax(bad_dir, tmp_path / "nan_rmjax")
+    assert not (tmp_path / "nan_rmjax").exists()
+    config, params = convert.load_hf_qwen3_vl(bad_dir, allow_non_finite=True)
+    assert np.isnan(np.asarray(traverse_util.flatten_dict(params, sep="/")[path])).sum() == 1
+
+    with pytest.raises(convert.NonFiniteTensorError, match=rf"param {path} \(HF {re.escape(key)}\) has 1 NaN"):
+        convert.save_hf_qwen3_vl(config, params, tmp_path / "nan_export", max_shard_bytes=20_000)
+    assert not list((tmp_path / "nan_export").glob("*.safetensors"))  # earlier shards removed
+    convert.save_hf_qwen3_vl(config, params, tmp_path / "nan_export_allowed", allow_non_finite=True)
+    assert np.isnan(_safetensors_dir(tmp_path / "nan_export_allowed")[key].numpy()).sum() == 1
+
+    # A finite value that the export's dtype cannot hold is caught after the cast.
+    config, params = convert.load_hf_qwen3_vl(src_dir)
+    flat = traverse_util.flatten_dict(params, sep="/")
+    flat[path] = flat[path].at[0, 0].set(1e6)
+    with pytest.raises(convert.NonFiniteTensorError, match=rf"param {path} .* 0 NaN and 1 inf"):
+        convert.save_hf_qwen3_vl(config, traverse_util.unflatten_dict(flat, sep="/"), tmp_path / "f16",
+                                 dtype="float16")
 
 def test_bad_directories_get_clear_errors(tiny, tmp_path):
     src_dir, _ = tiny["mha_untied_fp32"]
