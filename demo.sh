@@ -50,16 +50,24 @@ stage data "$PY" -m data_pipelines.metaworld.generate --preset tiny --out "$DATA
 
 # Stage 1 on the unlabelled corpus (held-out loss on its validation split).
 # Meta-World's robot state is 4-D (hand xyz + gripper opening).
-# Step counts: the tiny configs' defaults are sized for tests; the demo trains longer (about
-# 1.5 + 4 minutes on 2 idle cores; with 150 SFT steps the test phase accuracy was 63.7%, with 1000 73.4%).
-stage pretrain "$PY" -m launch.pretrain --config=configs/pretrain.py:tiny,total_steps=600 \
+# Step counts: the tiny configs' defaults are sized for tests; the demo trains 2.5x / 3x longer
+# than before (1500 + 3000 steps, about 4 + 12 minutes on 2 idle cores, estimated from 600 + 1000
+# steps in 93 + 237 s; the test figures of this setting are to be measured by running it).
+stage pretrain "$PY" -m launch.pretrain --config=configs/pretrain.py:tiny,total_steps=1500 \
   --workdir="$DEMO_DIR/pretrain" --config.data.dataset_dir="$DATA/pretrain/1.0.0" "${CAMERAS[@]}" \
   --config.model.state_dim=4
 
 # Stage 2: RoboMonitor = the stage-1 export + Temporal SFT on the labelled monitor set.
-stage monitor "$PY" -m launch.monitor --config=configs/monitor.py:tiny,total_steps=1000 \
+stage monitor "$PY" -m launch.monitor --config=configs/monitor.py:tiny,total_steps=3000 \
   --workdir="$DEMO_DIR/monitor" --config.data.dataset_dir="$DATA/monitor/1.0.0" "${CAMERAS[@]}" \
   --config.init.pretrained_branch="$DEMO_DIR/pretrain/export"
+
+# The alarm a robot acts on: threshold + k-of-n debounce chosen on the validation split for a
+# false-alarm budget (RUN/operating_point.json; the evaluation reports failure detection there).
+stage calibrate "$PY" -m launch.calibrate --checkpoint="$DEMO_DIR/monitor"
+echo "[demo] operating point ($DEMO_DIR/monitor/operating_point.json):"
+cat "$DEMO_DIR/monitor/operating_point.json"
+echo
 
 stage evaluate "$PY" -m launch.evaluate --checkpoint="$DEMO_DIR/monitor" --data="$DATA/test/1.0.0" \
   --out="$DEMO_DIR/eval"
@@ -75,5 +83,5 @@ print(report.summary_markdown(report.load_report(sys.argv[1])))
 PY
 echo "[demo] timelines (one PNG per test episode):"
 ls -1 "$DEMO_DIR"/eval/timelines/*.png
-echo "[demo] stage times: $(for s in data pretrain monitor evaluate; do printf '%s=%s ' "$s" "$(cat "$DEMO_DIR/.done_$s")"; done)"
+echo "[demo] stage times: $(for s in data pretrain monitor calibrate evaluate; do printf '%s=%s ' "$s" "$(cat "$DEMO_DIR/.done_$s")"; done)"
 echo "[demo] total $((SECONDS - demo_start)) s this run"

@@ -39,9 +39,15 @@ to ``ROOT/table1.md``. Nothing here is tuned on the test split.
 
 from __future__ import annotations
 
+import importlib.util
+
 MONITOR_CONFIG = "configs/monitor.py:{variant}"
 EVAL_DATA = "{data}/test/1.0.0"
 DEFAULT_VARS = {"variant": "small"}  # --var defaults
+
+# Each run's alarm is calibrated on the validation split (launch.calibrate -> operating_point.json)
+# before its evaluation; a checkout without that launcher evaluates at the fixed threshold.
+CALIBRATE = importlib.util.find_spec("launch.calibrate") is not None
 
 # The Meta-World benchmark's cameras and robot state (hand xyz + gripper), for every variant.
 CAMERAS = ["corner4", "behindGripper"]

@@ -34,7 +34,8 @@ checkpoint) and the sweep then exits; if the sweep itself is killed, its step re
 SIGTERM too (``PR_SET_PDEATHSIG``). One sweep at a time per ROOT (``ROOT/.sweep.lock``). A
 failed step is reported and its dependents skipped; the others go on (exit status 1 at the end).
 
-``--collect=DEST`` copies the small files of every finished job (``report.json``,
+``--only=PATTERN,...`` keeps the jobs whose names match (``fnmatch``) and the stage-1 jobs they
+need, e.g. ``--only='random_*'`` (no stage-1 data needed). ``--collect=DEST`` copies the small files of every finished job (``report.json``,
 ``predictions.csv``, ``operating_point.json``, ``config.json``, ``metrics.jsonl``, the
 detection curve; stage-1: ``metrics.jsonl``) to ``DEST/<job>/``, with ``table1.md`` and
 ``commands.md``.
@@ -46,6 +47,7 @@ import ctypes
 import dataclasses
 import datetime
 import fcntl
+import fnmatch
 import importlib.util
 import itertools
 import json
@@ -323,6 +325,24 @@ def jobs(module, root: str, variables: Mapping[str, str] | None = None, python: 
     return ordered
 
 
+def select(all_jobs: Sequence[Job], patterns: Sequence[str]) -> list[Job]:
+    """The jobs whose name matches one of the ``fnmatch`` ``patterns`` (all when none), with the
+    stage-1 jobs they need, in the original order."""
+    if not patterns:
+        return list(all_jobs)
+    chosen = {job.name for job in all_jobs if any(fnmatch.fnmatchcase(job.name, p) for p in patterns)}
+    if not chosen:
+        raise ValueError(f"--only {list(patterns)} matches no job; jobs: {[job.name for job in all_jobs]}")
+    by_name = {job.name: job for job in all_jobs}
+    pending = list(chosen)
+    while pending:
+        for need in by_name[pending.pop()].needs:
+            if need not in chosen:
+                chosen.add(need)
+                pending.append(need)
+    return [job for job in all_jobs if job.name in chosen]
+
+
 def table_command(runs: Sequence[Job], root: str, python: str = sys.executable) -> list[str]:
     """``launch.evaluate --table`` over the runs' eval directories, writing ``root/table1.md``
     (the evaluation launcher of the runs' own commands)."""
@@ -558,6 +578,7 @@ def define_flags():
     flags.DEFINE_bool("run", False, "Run the commands here, one after another (resumable).")
     flags.DEFINE_bool("dry_run", False, "Only print the commands (the default without --run).")
     flags.DEFINE_string("collect", None, "Copy the finished jobs' small files to this directory.")
+    flags.DEFINE_list("only", [], "Only the jobs matching these fnmatch patterns (and the stage-1 jobs they need).")
     flags.DEFINE_string("python", None, "Interpreter of the commands (default: `python` when printing, this "
                         "interpreter with --run).")
 
@@ -583,7 +604,7 @@ def main(argv):
     root = os.path.abspath(FLAGS.workdir)
     execute = FLAGS.run and not FLAGS.dry_run
     python = FLAGS.python or (sys.executable if execute else "python")
-    all_jobs = jobs(module, root, parse_vars(FLAGS.var), python=python)
+    all_jobs = select(jobs(module, root, parse_vars(FLAGS.var), python=python), FLAGS.only)
     logging.info("%s: %d jobs under %s", FLAGS.sweep, len(all_jobs), root)
     if FLAGS.collect:
         copied = collect(all_jobs, root, os.path.abspath(FLAGS.collect))

@@ -102,6 +102,16 @@ def test_each_point_configures_its_method(tmp_path):
         assert config.data.label_budget == run.labels["budget"] and config.seed == run.labels["seed"]
 
 
+def test_only_keeps_the_matching_jobs_and_their_stage1_runs(tmp_path):
+    all_jobs = sweep.jobs(sweep.load_sweep_module(STUDY), str(tmp_path), VARS)
+    assert [job.name for job in sweep.select(all_jobs, ["random_*"])] == ["random_temporal_b13_s0",
+                                                                          "random_temporal_b13_s1"]
+    assert [job.name for job in sweep.select(all_jobs, ["robomonitor_noinv_b13_s1"])] == [
+        "stage1_generic", "stage1_noinv", "robomonitor_noinv_b13_s1"]
+    with pytest.raises(ValueError, match="matches no job"):
+        sweep.select(all_jobs, ["nothing*"])
+
+
 def test_overrides_are_formatted_for_the_config_flags():
     assert sweep.format_override("config.seed", 1) == "--config.seed=1"
     assert sweep.format_override("config.loss.pointwise", True) == "--config.loss.pointwise=True"

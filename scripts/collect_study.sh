@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Copies the small files of the study's finished runs (report.json, predictions.csv,
+# operating_point.json, config.json, metrics.jsonl, the detection curve; stage-1 metrics) and
+# ROOT/table1.md + ROOT/commands.md into docs/results/study/, while the study runs or after.
+# Commit them yourself afterwards (git add docs/results/study && git commit -m ...).
+#
+# Usage: scripts/collect_study.sh [STUDY_ROOT] [DATA] [DEST]
+#   defaults: /work/study_runs, /work/data/mw_paper, docs/results/study
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=${1:-/work/study_runs}
+DATA=${2:-/work/data/mw_paper}
+DEST=${3:-docs/results/study}
+PY=${PY:-.venv/bin/python}
+OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 "$PY" -m launch.sweep --sweep=configs/study.py --workdir="$ROOT" \
+  --var=data="$DATA" --collect="$DEST"
