@@ -3,8 +3,8 @@ r"""Stage-1 train-step speed of the ``tiny`` config on 1 and 8 (simulated) CPU d
     OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python -m benchmarks.pretrain_step [--steps=10]
 
 Each device count runs in its own subprocess (``XLA_FLAGS`` must be set before JAX is
-imported) with the same random batch (``--batch_size``, default 8) through the real
-``launch.pretrain`` set-up and ``rmjax.train.step`` train step. Prints per run: compile time,
+imported) with the same random batch (``--batch_size``, default 8) through the set-up every
+training run uses (``rmjax.train.setup``: optimizer, shardings, the jitted train step). Prints per run: compile time,
 median step time, examples/s, XLA's FLOPs per example (``compiled.cost_analysis()``, per
 device for the SPMD program, so x devices for the whole step) and the ratio of the two runs.
 
@@ -31,10 +31,9 @@ import jax
 import numpy as np
 
 from configs import pretrain as pretrain_configs
-from launch import pretrain as launch
 from rmjax import sharding
 from rmjax.models import pretrain
-from rmjax.train import step
+from rmjax.train import setup, state, step
 
 H100_BF16_PEAK_FLOPS = 989e12
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -70,11 +69,12 @@ def measure(num_devices: int, steps: int, batch_size: int) -> dict:
     rules = sharding.rules_from_config(config.sharding.rules)
     host_batch = _random_batch(config, batch_size)
     with jax.set_mesh(mesh), nn.logical_axis_rules(rules):
-        run = launch.setup(config, mesh, host_batch)
-        train_state = launch.initial_state(config, run)
-        train_step = step.make_train_step(
-            pretrain.make_loss_fn(run.model, rules), run.optimizer, run.shardings, run.batch_sharding
-        )
+        model, _ = pretrain.model_from_config(config)
+        init_params = lambda rng: pretrain.init_params(model, rng, host_batch)  # noqa: E731
+        rng = jax.random.PRNGKey(config.seed)
+        run = setup.make_setup(init_params, rng, config.optim, config.total_steps, mesh, rules)
+        train_state = state.init_train_state(init_params, run.optimizer.tx, rng, run.shardings)
+        train_step = run.train_step(pretrain.make_loss_fn(model, rules))
         batch = step.shard_batch(host_batch, run.batch_sharding)
         start = time.perf_counter()
         compiled = train_step.lower(train_state, batch).compile()

@@ -164,7 +164,7 @@ def test_every_scanned_folder_has_python_files():
 
 
 @pytest.mark.parametrize("source, expected", [
-    ("from configs import sft\n", ["imports configs.sft (configs), a higher layer"]),
+    ("from configs import common\n", ["imports configs.common (configs), a higher layer"]),
     ("def f():\n    from rmjax.serve import bundle\n",
      ["imports rmjax.serve.bundle (convert, serve, orchestrator, runs), a higher layer",
       "import inside a function without a comment"]),
