@@ -1,27 +1,49 @@
 """Per-step latency of the streaming monitor vs recomputing the whole window, same bundle and frames.
 
-``StreamingMonitor`` encodes each new frame once (both towers) and C_phi once per timestep,
-then runs the LLM pass over cached tokens; ``WindowMonitor`` runs the monitor's one-shot
-forward over all H + delta frames every step (``window_step``). Both are fed the same random
-episode, interleaved step by step after a warm-up (compilation excluded), and every step's
-outputs are compared (max abs difference printed). Prints p50 / p95 per step and the ratio.
+``StreamingMonitor`` runs one ``stream_step`` per step: both towers on the new frame, C_phi on
+its pair (j - delta, j), the cached window shifted on the device and the decoder over the
+cached tokens for the final readout (its last layer computes that one row);
+``WindowMonitor`` runs the monitor's one-shot forward over all H + delta frames every step
+(``window_step``). Both are fed the same random episode, interleaved step by step after a
+warm-up (compilation excluded), and every step's outputs are compared (max abs difference
+printed). Prints p50 / p95 per step, the ratio, and a per-step cost breakdown: the pieces
+of ``stream_step`` jitted alone (new-frame encoding, C_phi, decoder pass for the final readout
+and for all H readouts), the whole ``stream_step`` on the device, and the host overhead
+(step latency minus device time), with the bound on the ratio this design allows (window
+time over encoding + C_phi + final-readout decoder, i.e. zero host overhead).
 
-  OMP_NUM_THREADS=1 python benchmarks/serving_latency.py [--bundle BUNDLE] [--steps 60]
-      [--image_size 64] [--window 4] [--delta 2]
+  OMP_NUM_THREADS=1 python benchmarks/serving_latency.py [--bundle BUNDLE] [--steps 40]
+      [--image_size 128] [--window 8] [--delta 4]
 
 Without ``--bundle`` it exports the ``configs/monitor.py:tiny`` monitor with random params and a random
-stage-1 branch (``rmjax.serve.untrained``; 64 px, H = 4, delta = 2, 2 cameras) into a temporary
-directory. ~1-2 minutes on this
-2-core CPU, most of it compiling.
+stage-1 branch (``rmjax.serve.untrained``; default 128 px, H = 8, delta = 4, 2 cameras) into a
+temporary directory (the breakdown needs the model: only with this default). ~3-5 minutes on
+this 2-core CPU, most of it compiling.
+
+``--mode concurrency`` (many robots at once): steps/s and per-step p50 / p95 over HTTP at 1, 4
+and 16 concurrent sessions, steps of different sessions batched into one device call vs one call
+at a time under a global lock (the service before batching). Both services run in this process
+over one bundle (the same compiled functions), on 127.0.0.1; every session is a keep-alive
+client thread posting raw frames as fast as it gets answers, for ``--seconds``. Prints a table
+with the ratio batched / lock. With ``--soak S`` it then soaks the batched service with 16
+sessions coming and going for S seconds and prints errors and the process RSS before/after.
+Client threads share the GIL with the server: compare the ratio, not the absolute numbers.
+
+  OMP_NUM_THREADS=1 python benchmarks/serving_latency.py --mode concurrency --image_size 64 \
+      --window 4 --delta 2 [--seconds 10] [--sessions 1,4,16] [--max_wait_ms 2] [--soak 60]
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
+import http.client
+import json
 import os
 import pathlib
 import sys
 import tempfile
+import threading
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -31,45 +53,198 @@ sys.path.insert(0, str(ROOT))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+import psutil  # noqa: E402
 
 from configs import pretrain as pretrain_configs  # noqa: E402
 from configs import monitor as monitor_configs  # noqa: E402
-from rmjax.serve import StreamingMonitor, WindowMonitor, load_bundle  # noqa: E402
+from rmjax.serve import StreamingMonitor, WindowMonitor, load_bundle, steps  # noqa: E402
+from rmjax.serve.http import ServiceLimits, make_server  # noqa: E402
 from rmjax.serve.untrained import export_random_bundle, random_monitor  # noqa: E402
 
 
 def parse_args():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--mode", choices=("streaming", "concurrency"), default="streaming",
+                        help="streaming vs window recompute, or batched vs global-lock sessions over HTTP")
+    parser.add_argument("--sessions", default="1,4,16", help="concurrency: concurrent sessions per run")
+    parser.add_argument("--seconds", type=float, default=10.0, help="concurrency: length of each run")
+    parser.add_argument("--steps_per_session", type=int, default=2000, help="concurrency: steps per client")
+    parser.add_argument("--max_wait_ms", type=float, default=2.0, help="concurrency: longest batching wait")
+    parser.add_argument("--soak", type=float, default=0.0, help="concurrency: then soak this many seconds")
     parser.add_argument("--bundle", default="", help="bundle to time (default: export the tiny random monitor)")
-    parser.add_argument("--steps", type=int, default=60, help="timed steps per monitor (>= 20)")
+    parser.add_argument("--steps", type=int, default=40, help="timed steps per monitor (>= 20)")
     parser.add_argument("--warmup_steps", type=int, default=5, help="untimed steps first (both monitors)")
-    parser.add_argument("--image_size", type=int, default=64, help="tiny bundle: frame side (multiple of 16)")
-    parser.add_argument("--window", type=int, default=4, help="tiny bundle: H")
-    parser.add_argument("--delta", type=int, default=2, help="tiny bundle: context delta")
+    parser.add_argument("--image_size", type=int, default=128, help="tiny bundle: frame side (multiple of 16)")
+    parser.add_argument("--window", type=int, default=8, help="tiny bundle: H")
+    parser.add_argument("--delta", type=int, default=4, help="tiny bundle: context delta")
     args = parser.parse_args()
     if args.steps < 20:
         parser.error("--steps must be >= 20 (for a p95)")
     return args
 
 
-def random_tiny_bundle(out_dir: str, image_size: int, window: int, delta: int) -> str:
+def random_tiny_bundle(out_dir: str, image_size: int, window: int, delta: int):
     """``configs/monitor.py:tiny`` at ``image_size``/``window``/``delta`` with random params and the
-    heads of ``configs/pretrain.py:tiny`` as its stage-1 branch, exported to ``out_dir``."""
+    heads of ``configs/pretrain.py:tiny`` as its stage-1 branch, exported to ``out_dir``;
+    returns ``(path, the RandomMonitor)``."""
     config = monitor_configs.get_config("tiny")
     config.data.image_size, config.data.window, config.data.context_delta = image_size, window, delta
     config.prompt.max_instruction_tokens = 64
     config.init.pretrained_branch = "random stage-1 branch (benchmarks/serving_latency.py)"
     untrained = random_monitor(config, pretrain_configs.get_config("tiny").model.to_dict())
-    return export_random_bundle(out_dir, untrained)
+    return export_random_bundle(out_dir, untrained), untrained
+
+
+def p50_p95_ms(function, *args, count: int = 20) -> tuple[float, float]:
+    """p50 / p95 wall time of ``function(*args)`` (blocked until ready) after one untimed call."""
+    jax.block_until_ready(function(*args))
+    times = []
+    for _ in range(count):
+        start = time.perf_counter()
+        jax.block_until_ready(function(*args))
+        times.append(1000.0 * (time.perf_counter() - start))
+    return float(np.percentile(times, 50)), float(np.percentile(times, 95))
+
+
+def breakdown(bundle, untrained, monitor) -> dict[str, tuple[float, float]]:
+    """Per-step pieces (p50, p95 ms): each ``stream_step`` component jitted alone on the shapes of
+    one step (from the training model), and the whole ``stream_step`` device call of ``monitor``."""
+    model, params = steps.merged_monitor(untrained.model, untrained.params)
+    apply = lambda method, **kw: jax.jit(  # noqa: E731
+        lambda p, *x: model.apply({"params": p}, *x, method=method, **kw))
+    state = monitor._state
+    frame = np.zeros((1, len(bundle.cameras), *bundle.image_hw, 3), np.uint8)
+    prompt = tuple(x[None] for x in monitor._prompts[bundle.window])
+    tokens = jax.tree.map(lambda x: x[None], state)
+    pieces = {"new-frame encoding (both towers)": p50_p95_ms(apply("encode_frame"), params, frame)}
+    if bundle.use_branch:
+        branch = tokens["branch_history"][:, 0]
+        pieces["C_phi pair"] = p50_p95_ms(apply("encode_pair"), params, branch, branch)
+    readouts = [tokens["vlm_tokens"], tokens["vlm_deepstack"], *prompt]
+    pieces["decoder pass (final readout)"] = p50_p95_ms(apply("readouts_from_tokens", final_only=True), params,
+                                                        *readouts)
+    pieces["decoder pass (all H readouts)"] = p50_p95_ms(apply("readouts_from_tokens"), params, *readouts)
+    step = (frame, np.zeros(1, bool), *prompt)
+    pieces["stream_step device call"] = p50_p95_ms(lambda: bundle.step_batch([state], *step[:2], step[2:]))
+    return pieces
+
+
+def frame_body(bundle, seed: int) -> bytes:
+    rng = np.random.default_rng(seed)
+    frames = {camera: rng.integers(0, 256, (*bundle.image_hw, 3), dtype=np.uint8) for camera in bundle.cameras}
+    return json.dumps({"frames": {camera: {"data": base64.b64encode(frame.tobytes()).decode(),
+                                           "shape": list(frame.shape), "dtype": "uint8"}
+                                  for camera, frame in frames.items()}}).encode()
+
+
+def call(connection, method, path, body=None):
+    connection.request(method, path, body, {"Content-Type": "application/json"})
+    response = connection.getresponse()
+    return response.status, json.loads(response.read())
+
+
+def drive(server, sessions: int, seconds: float, max_steps: int, bodies, churn: bool = False) -> dict:
+    """``sessions`` keep-alive clients stepping for ``seconds`` -> steps/s, latencies, errors."""
+    port = server.server_address[1]
+    latencies, errors, lock = [], [], threading.Lock()
+    deadline = time.monotonic() + seconds
+    barrier = threading.Barrier(sessions)
+
+    def client(index):
+        connection = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+        mine = []
+        try:
+            barrier.wait(timeout=60)
+            while time.monotonic() < deadline:
+                status, created = call(connection, "POST", "/sessions", json.dumps({"instruction": f"task {index}"}))
+                if status != 201:
+                    raise RuntimeError(f"create: {status} {created}")
+                sid = created["session_id"]
+                for step in range(max_steps if not churn else 20 + index % 7):
+                    if time.monotonic() >= deadline:
+                        break
+                    start = time.perf_counter()
+                    status, answer = call(connection, "POST", f"/sessions/{sid}/frames", bodies[(index + step) % 4])
+                    if status != 200:
+                        raise RuntimeError(f"step: {status} {answer}")
+                    mine.append(1000.0 * (time.perf_counter() - start))
+                call(connection, "DELETE", f"/sessions/{sid}")
+                if not churn:
+                    break
+        except Exception as error:  # counted and reported
+            errors.append(f"{type(error).__name__}: {error}")
+        finally:
+            connection.close()
+            with lock:
+                latencies.extend(mine)
+
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(sessions)]
+    start = time.monotonic()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=seconds + 120)
+    wall = time.monotonic() - start
+    return {"steps_per_s": len(latencies) / wall, "p50": float(np.percentile(latencies, 50)) if latencies else 0.0,
+            "p95": float(np.percentile(latencies, 95)) if latencies else 0.0, "steps": len(latencies),
+            "errors": errors}
+
+
+def concurrency(args):
+    """The concurrency mode (module docstring)."""
+    counts = [int(n) for n in args.sessions.split(",")]
+    with tempfile.TemporaryDirectory() as scratch:
+        path = args.bundle or random_tiny_bundle(os.path.join(scratch, "bundle"), args.image_size, args.window,
+                                                     args.delta)[0]
+        bundle = load_bundle(path, batch_sizes=tuple(sorted({1, 2, 4, 8, 16} | set(counts))))
+        limits = ServiceLimits(workers=max(32, 2 * max(counts)))
+        start = time.perf_counter()
+        servers = {"batched": make_server(bundle, "127.0.0.1", 0, limits=limits, max_wait_ms=args.max_wait_ms),
+                   "global lock": make_server(bundle, "127.0.0.1", 0, limits=limits, batching=False)}
+        print(f"compiled batch sizes {bundle.batch_sizes} in {time.perf_counter() - start:.1f} s; frames "
+              f"{bundle.image_hw}, H={bundle.window}, {len(bundle.cameras)} cameras; {args.seconds:.0f} s per run")
+        threads = [threading.Thread(target=server.serve_forever, daemon=True) for server in servers.values()]
+        for thread in threads:
+            thread.start()
+        bodies = [frame_body(bundle, seed) for seed in range(4)]
+        results = {}
+        for count in counts:
+            for name, server in servers.items():   # the two modes back to back at each count
+                results[name, count] = drive(server, count, args.seconds, args.steps_per_session, bodies)
+        print(f"{'sessions':>8} | {'mode':<12} | {'steps/s':>8} | {'p50 ms':>8} | {'p95 ms':>8} | errors")
+        for count in counts:
+            for name in servers:
+                result = results[name, count]
+                print(f"{count:>8} | {name:<12} | {result['steps_per_s']:8.1f} | {result['p50']:8.2f} | "
+                      f"{result['p95']:8.2f} | {len(result['errors'])}")
+            batched, locked = results["batched", count], results["global lock", count]
+            print(f"{count:>8} | {'ratio':<12} | {batched['steps_per_s'] / max(locked['steps_per_s'], 1e-9):7.2f}x | "
+                  f"{batched['p50'] / max(locked['p50'], 1e-9):7.2f}x | {batched['p95'] / max(locked['p95'], 1e-9):7.2f}x |")
+        if args.soak > 0:
+            process = psutil.Process()
+            before = process.memory_info().rss / 2**20
+            soak = drive(servers["batched"], 16, args.soak, 10**9, bodies, churn=True)
+            after = process.memory_info().rss / 2**20
+            print(f"soak {args.soak:.0f} s, 16 sessions coming and going: {soak['steps']} steps "
+                  f"({soak['steps_per_s']:.1f}/s, p50 {soak['p50']:.2f} ms, p95 {soak['p95']:.2f} ms), errors "
+                  f"{len(soak['errors'])}, RSS {before:.0f} -> {after:.0f} MiB")
+        for server in servers.values():
+            server.graceful_shutdown(timeout=30)
+        for result in results.values():
+            for error in result["errors"][:3]:
+                print("error:", error)
 
 
 def main():
     args = parse_args()
+    if args.mode == "concurrency":
+        return concurrency(args)
     with tempfile.TemporaryDirectory() as scratch:
-        path = args.bundle
+        path, untrained = args.bundle, None
         if not path:
-            path = random_tiny_bundle(os.path.join(scratch, "bundle"), args.image_size, args.window, args.delta)
-        bundle = load_bundle(path)
+            path, untrained = random_tiny_bundle(os.path.join(scratch, "bundle"), args.image_size, args.window,
+                                                 args.delta)
+        bundle = load_bundle(path, batch_sizes=(1,))
         start = time.perf_counter()
         monitors = {"streaming": StreamingMonitor(bundle), "window": WindowMonitor(bundle)}
         compile_s = time.perf_counter() - start
@@ -89,6 +264,7 @@ def main():
             stream, window = outputs["streaming"], outputs["window"]
             max_diff = max(max_diff, float(np.max(np.abs(np.subtract(stream["phase_probs"], window["phase_probs"])))),
                            abs(stream["p_fail"] - window["p_fail"]), abs(stream["p_comp"] - window["p_comp"]))
+        pieces = breakdown(bundle, untrained, monitors["streaming"]) if untrained is not None else {}
 
     print(f"bundle: {args.bundle or 'tiny random (configs/monitor.py:tiny)'}  cameras {list(bundle.cameras)}  "
           f"frames {bundle.image_hw}  H={bundle.window}  delta={bundle.context_delta}  device {jax.devices()[0]}")
@@ -101,6 +277,19 @@ def main():
     print(f"ratio window / streaming: p50 {stats['window'][0] / stats['streaming'][0]:.2f}x   "
           f"p95 {stats['window'][1] / stats['streaming'][1]:.2f}x")
     print(f"max |streaming - window| over all outputs and steps: {max_diff:.2e}")
+    if pieces:
+        print("per-step cost breakdown of the streaming step (each piece jitted alone; p50 / p95 ms):")
+        for name, (p50, p95) in pieces.items():
+            print(f"  {name:<34} {p50:8.2f}   {p95:8.2f}")
+        device = pieces["stream_step device call"]
+        print(f"  {'host overhead (step - device call)':<34} {stats['streaming'][0] - device[0]:8.2f}   "
+              f"{stats['streaming'][1] - device[1]:8.2f}")
+        floor = [sum(pieces[name][i] for name in pieces if name.startswith(("new-frame", "C_phi", "decoder pass (final")))
+                 for i in (0, 1)]
+        print(f"bound of this design (window / (encoding + C_phi + final-readout decoder), zero host overhead): "
+              f"p50 {stats['window'][0] / floor[0]:.2f}x   p95 {stats['window'][1] / floor[1]:.2f}x; the decoder "
+              "re-reads the whole window every step (a sliding window shifts every position, so only the "
+              "frames' encodings are cacheable, not the decoder's KV of the image tokens)")
 
 
 if __name__ == "__main__":

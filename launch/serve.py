@@ -1,7 +1,8 @@
 r"""Serves a bundle over HTTP/JSON (``rmjax.serve.http``; stdlib server, loopback by default).
 
     OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python -m launch.serve --bundle=BUNDLE \
-        [--host=127.0.0.1] [--port=8080]
+        [--host=127.0.0.1] [--port=8080] [--batching] [--max_wait_ms=2] [--batch_sizes=1,2,4,8,16] \
+        [--max_sessions=256] [--session_idle_s=600] [--socket_timeout_s=10] [--workers=32]
 
 Loads and verifies the bundle, compiles the step functions, then answers::
 
@@ -11,13 +12,17 @@ Loads and verifies the bundle, compiles the step functions, then answers::
        -d '{"frames": {"front": {"image": "<base64 PNG>"}, "wrist": {"image": "..."}}}'
   curl -s localhost:8080/sessions/ID;  curl -s -XDELETE localhost:8080/sessions/ID
 
-(see ``rmjax/serve/http.py`` for the frame formats and error codes). Binding to anything but
+(see ``rmjax/serve/http.py`` for the frame formats, limits and error codes; the schema is at
+``/openapi.json``). SIGTERM (or Ctrl-C) stops accepting, finishes the requests in flight and
+exits 0. Binding to anything but
 loopback exposes an unauthenticated service: put it behind your own access control.
 """
 
 from __future__ import annotations
 
 import os
+import signal
+import threading
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -33,6 +38,13 @@ def define_flags():
     flags.DEFINE_string("bundle", None, "Bundle directory (python -m launch.export).")
     flags.DEFINE_string("host", "127.0.0.1", "Address to bind (default: loopback only).")
     flags.DEFINE_integer("port", 8080, "Port (0: an ephemeral port, printed at start).")
+    flags.DEFINE_bool("batching", True, "Batch the steps of different sessions (False: one global lock).")
+    flags.DEFINE_float("max_wait_ms", 2.0, "Longest wait for more sessions' steps before a device call.")
+    flags.DEFINE_list("batch_sizes", ["1", "2", "4", "8", "16"], "Session batch sizes compiled at start.")
+    flags.DEFINE_integer("max_sessions", 256, "Session cap (a create beyond it is a 503).")
+    flags.DEFINE_float("session_idle_s", 600.0, "Idle sessions expire after this many seconds.")
+    flags.DEFINE_float("socket_timeout_s", 10.0, "A connection silent this long is closed.")
+    flags.DEFINE_integer("workers", 32, "Threads serving connections.")
 
 
 def main(argv):
@@ -42,16 +54,20 @@ def main(argv):
         raise app.UsageError("--bundle is required")
     logs.setup(None)  # console only: no run directory
     from rmjax.serve.bundle import load_bundle
-    from rmjax.serve.http import make_server
+    from rmjax.serve.http import ServiceLimits, make_server
 
-    server = make_server(load_bundle(FLAGS.bundle), FLAGS.host, FLAGS.port)
+    limits = ServiceLimits(max_sessions=FLAGS.max_sessions, session_idle_s=FLAGS.session_idle_s,
+                           socket_timeout_s=FLAGS.socket_timeout_s, workers=FLAGS.workers)
+    bundle = load_bundle(FLAGS.bundle, batch_sizes=tuple(int(n) for n in FLAGS.batch_sizes))
+    server = make_server(bundle, FLAGS.host, FLAGS.port, limits=limits, batching=FLAGS.batching,
+                         max_wait_ms=FLAGS.max_wait_ms)
+    stopping = threading.Thread(target=server.graceful_shutdown, name="graceful-shutdown")
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stopping.is_alive() or stopping.ident or stopping.start())
     print(f"serving {FLAGS.bundle} on {server.url}", flush=True)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.server_close()
+    server.serve_forever()
+    stopping.join()
+    print("stopped: every request in flight was answered", flush=True)
 
 
 if __name__ == "__main__":

@@ -1,43 +1,67 @@
-"""The HTTP service on 127.0.0.1 (ephemeral port, server in a thread): sessions, both frame
-formats, 4xx on bad requests with every session intact, concurrent sessions isolated."""
+"""The HTTP service on 127.0.0.1 (ephemeral ports, servers in threads): sessions, every frame format
+and size, the schema at /openapi.json checked against real answers, 4xx (never 5xx) for hostile
+input with every session intact, decompression bombs at flat memory, limits, keep-alive cost,
+memory after 2000 sessions, batching across sessions, graceful shutdown. Loops are bounded in
+count and time."""
 
 from __future__ import annotations
 
 import base64
+import dataclasses
+import http.client
 import io
 import json
+import random
 import re
+import socket
+import struct
 import threading
+import time
 import urllib.error
 import urllib.request
+import zlib
 
 import numpy as np
+import psutil
 import pytest
 from PIL import Image
 
 from rmjax.serve import StreamingMonitor
-from rmjax.serve.http import make_server
+from rmjax.serve.http import ServiceLimits, make_server
 from tiny_monitor import shared_loaded_tiny_bundle
 
 TIMEOUT_S = 60
+BATCH_SIZES = (1, 4)   # compiled by every server of this file (the shared bundle's jit cache)
 
 
 @pytest.fixture(scope="module")
-def service():
-    bundle = shared_loaded_tiny_bundle()
-    server = make_server(bundle, "127.0.0.1", 0)
+def bundle():
+    return dataclasses.replace(shared_loaded_tiny_bundle(), batch_sizes=BATCH_SIZES)
+
+
+def _start(bundle, **kwargs):
+    server = make_server(bundle, "127.0.0.1", 0, **kwargs)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
-    yield server, bundle
-    server.shutdown()
-    server.server_close()
+    return server, thread
+
+
+def _stop(server, thread):
+    server.graceful_shutdown(timeout=10)
     thread.join(timeout=10)
 
 
-def request(server, method, path, body=None, raw: bytes | None = None):
+@pytest.fixture(scope="module")
+def service(bundle):
+    server, thread = _start(bundle, limits=ServiceLimits(socket_timeout_s=2.0))
+    yield server, bundle
+    _stop(server, thread)
+
+
+def request(server, method, path, body=None, raw: bytes | None = None, headers=None):
     data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
     req = urllib.request.Request(server.url + path, data=data, method=method,
-                                 headers={"Content-Type": "application/json"})
+                                 headers=headers or {"Content-Type": "application/json"})
     try:
         with urllib.request.urlopen(req, timeout=TIMEOUT_S) as response:
             return response.status, json.loads(response.read())
@@ -45,20 +69,33 @@ def request(server, method, path, body=None, raw: bytes | None = None):
         return error.code, json.loads(error.read())
 
 
-def png(frame):
+def png_bytes(frame, format="PNG"):  # noqa: A002
     buffer = io.BytesIO()
-    Image.fromarray(frame).save(buffer, format="PNG")
-    return {"image": base64.b64encode(buffer.getvalue()).decode()}
+    Image.fromarray(frame).save(buffer, format=format)
+    return buffer.getvalue()
+
+
+def png(frame):
+    return {"image": base64.b64encode(png_bytes(frame)).decode()}
 
 
 def raw(frame):
     return {"data": base64.b64encode(frame.tobytes()).decode(), "shape": list(frame.shape), "dtype": "uint8"}
 
 
-def episode(bundle, count, seed):
+def multipart(parts: dict[str, tuple[str, bytes]], boundary="rmjax-test-boundary"):
+    chunks = []
+    for name, (content_type, data) in parts.items():
+        chunks.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n'
+                      f"Content-Type: {content_type}\r\n\r\n".encode() + data + b"\r\n")
+    body = b"".join(chunks) + f"--{boundary}--\r\n".encode()
+    return body, {"Content-Type": f"multipart/form-data; boundary={boundary}"}
+
+
+def episode(bundle, count, seed, hw=None):
     rng = np.random.default_rng(seed)
-    return [{camera: rng.integers(0, 256, (*bundle.image_hw, 3), dtype=np.uint8) for camera in bundle.cameras}
-            for _ in range(count)]
+    return [{camera: rng.integers(0, 256, (*(hw or bundle.image_hw), 3), dtype=np.uint8)
+             for camera in bundle.cameras} for _ in range(count)]
 
 
 def expected_steps(bundle, instruction, frames):
@@ -75,33 +112,96 @@ def assert_same(answer, expected, bundle):
                                atol=1e-6, rtol=0)
 
 
-def test_session_lifecycle_and_bad_requests(service):
+# -- a minimal validator of the OpenAPI schema subset rmjax.serve.openapi uses ------------------------
+
+
+def validate(instance, schema, document, where="$"):
+    if "$ref" in schema:
+        return validate(instance, document["components"]["schemas"][schema["$ref"].split("/")[-1]], document, where)
+    if "oneOf" in schema:
+        failures = []
+        for option in schema["oneOf"]:
+            try:
+                validate(instance, option, document, where)
+                return
+            except AssertionError as error:
+                failures.append(str(error))
+        raise AssertionError(f"{where}: matches no oneOf option: {failures}")
+    kind = schema.get("type")
+    types = {"object": dict, "array": list, "string": str, "boolean": bool, "null": type(None)}
+    if kind in ("number", "integer"):
+        assert isinstance(instance, (int, float)) and not isinstance(instance, bool), (where, instance)
+        assert kind == "number" or isinstance(instance, int), (where, instance)
+        assert schema.get("minimum", -np.inf) <= instance <= schema.get("maximum", np.inf), (where, instance)
+    elif kind:
+        assert isinstance(instance, types[kind]), f"{where}: {type(instance).__name__} is not {kind}"
+    if "enum" in schema:
+        assert instance in schema["enum"], (where, instance)
+    if kind == "object":
+        properties = schema.get("properties", {})
+        assert set(schema.get("required", [])) <= set(instance), (where, sorted(instance))
+        if schema.get("additionalProperties") is False:
+            assert set(instance) <= set(properties), (where, sorted(set(instance) - set(properties)))
+        for key, value in instance.items():
+            if key in properties:
+                validate(value, properties[key], document, f"{where}.{key}")
+    if kind == "array":
+        for index, item in enumerate(instance):
+            validate(item, schema.get("items", {}), document, f"{where}[{index}]")
+
+
+def check_answer(document, path_template, method, status, answer):
+    responses = document["paths"][path_template][method]["responses"]
+    assert str(status) in responses, (path_template, method, status)
+    validate(answer, responses[str(status)]["content"]["application/json"]["schema"], document)
+
+
+# -- tests -----------------------------------------------------------------------------------------
+
+
+def test_session_lifecycle_formats_and_schema(service):
     server, bundle = service
+    status, document = request(server, "GET", "/openapi.json")
+    assert status == 200 and document["openapi"].startswith("3.")
     status, health = request(server, "GET", "/health")
     assert status == 200 and health["status"] == "ok" and health["cameras"] == list(bundle.cameras)
-    frames = episode(bundle, 5, seed=0)
+    check_answer(document, "/health", "get", status, health)
+    assert health["batching"] and health["max_sessions"] == 256 and health["session_idle_s"] == 600.0
+
+    frames = episode(bundle, 6, seed=0)
     expected = expected_steps(bundle, "close the drawer", frames)
     status, created = request(server, "POST", "/sessions", {"instruction": "close the drawer"})
-    assert status == 201
+    check_answer(document, "/sessions", "post", status, created)
     sid = created["session_id"]
-    encoders = [png, raw, png]
-    for t in range(3):
-        status, answer = request(server, "POST", f"/sessions/{sid}/frames",
-                                 {"frames": {camera: encoders[t](frame) for camera, frame in frames[t].items()}})
+    for t in range(4):   # JSON PNG, JSON raw, multipart PNG, multipart raw: one answer
+        frame = frames[t]
+        if t < 2:
+            status, answer = request(server, "POST", f"/sessions/{sid}/frames",
+                                     {"frames": {camera: (png, raw)[t](value) for camera, value in frame.items()}})
+        else:
+            parts = {camera: ("image/png", png_bytes(value)) if t == 2 else
+                     (f'application/octet-stream; shape="{",".join(map(str, value.shape))}"', value.tobytes())
+                     for camera, value in frame.items()}
+            body, headers = multipart(parts)
+            status, answer = request(server, "POST", f"/sessions/{sid}/frames", raw=body, headers=headers)
         assert status == 200, answer
+        check_answer(document, "/sessions/{session_id}/frames", "post", status, answer)
         assert_same(answer, expected[t], bundle)
         assert answer["session_id"] == sid and answer["latency_ms"] > 0
+    status, state = request(server, "GET", f"/sessions/{sid}")
+    check_answer(document, "/sessions/{session_id}", "get", status, state)
+    assert state["num_steps"] == 4 and state["instruction"] == "close the drawer"
+    assert_same(state["last_prediction"], expected[3], bundle)
 
     camera, other = bundle.cameras
-    good = {name: png(frame) for name, frame in frames[3].items()}
-    half = frames[3][camera][: bundle.image_hw[0] // 2]
+    good = {name: png(frame) for name, frame in frames[4].items()}
     bad_requests = [
         ("POST", f"/sessions/{sid}/frames", None, b"{not json", 400, "malformed JSON"),
         ("POST", f"/sessions/{sid}/frames", [1, 2], None, 400, "JSON object"),
         ("POST", f"/sessions/{sid}/frames", {"frames": {camera: good[camera]}}, None, 400, f"missing \\['{other}'\\]"),
         ("POST", f"/sessions/{sid}/frames", {"frames": {**good, "top": good[camera]}}, None, 400, "unknown"),
-        ("POST", f"/sessions/{sid}/frames", {"frames": {**good, camera: png(half)}}, None, 400, "shape"),
-        ("POST", f"/sessions/{sid}/frames", {"frames": {**good, camera: raw(half)}}, None, 400, "shape"),
+        ("POST", f"/sessions/{sid}/frames", {"frames": {**good, camera: raw(frames[4][camera][..., :2])}}, None,
+         400, "shape"),
         ("POST", f"/sessions/{sid}/frames",
          {"frames": {**good, camera: {"data": base64.b64encode(b"abc").decode(), "shape": [4, 4, 3]}}}, None, 400,
          "do not fill"),
@@ -115,32 +215,228 @@ def test_session_lifecycle_and_bad_requests(service):
         ("GET", "/sessions/nope", None, None, 404, "unknown session"),
         ("DELETE", "/sessions/nope", None, None, 404, "unknown session"),
         ("GET", "/nowhere", None, None, 404, "no endpoint"),
+        ("PUT", "/sessions", None, b"{}", 405, "not allowed"),
         ("POST", "/sessions", {"instruction": ""}, None, 400, "instruction"),
+        ("POST", "/sessions", {"instruction": "x" * 100_000}, None, 400, "max_instruction_tokens"),
+        ("POST", "/sessions", {"instruction": "y" * 200}, None, 400, "at most 64 \\(max_instruction_tokens\\)"),
     ]
     for method, path, body, raw_body, code, message in bad_requests:
         status, answer = request(server, method, path, body, raw_body)
         assert status == code, (path, body, answer)
         assert re.search(message, answer["error"]), answer
-    status, state = request(server, "GET", f"/sessions/{sid}")
-    assert status == 200 and state["num_steps"] == 3 and state["instruction"] == "close the drawer"
-    assert_same(state["last_prediction"], expected[2], bundle)
+        validate(answer, document["components"]["schemas"]["Error"], document)
+    assert request(server, "GET", f"/sessions/{sid}")[1]["num_steps"] == 4   # untouched by every bad request
 
-    jpeg_buffer = io.BytesIO()
-    Image.fromarray(frames[3][camera]).save(jpeg_buffer, format="JPEG", quality=95)
-    jpeg = {"image": base64.b64encode(jpeg_buffer.getvalue()).decode()}
+    jpeg = {"image": base64.b64encode(png_bytes(frames[4][camera], "JPEG")).decode()}
     status, answer = request(server, "POST", f"/sessions/{sid}/frames", {"frames": {**good, camera: jpeg}})
-    assert status == 200 and answer["timestep"] == 3   # lossy: accepted, values not compared
-    assert request(server, "DELETE", f"/sessions/{sid}") == (200, {"deleted": sid})
-    assert request(server, "GET", f"/sessions/{sid}")[0] == 404
+    assert status == 200 and answer["timestep"] == 4   # lossy: accepted, values not compared
+    status, answer = request(server, "DELETE", f"/sessions/{sid}")
+    check_answer(document, "/sessions/{session_id}", "delete", status, answer)
+    assert answer == {"deleted": sid} and request(server, "GET", f"/sessions/{sid}")[0] == 404
 
 
-def test_concurrent_sessions_are_isolated(service):
+def test_any_frame_size_over_http(service):
+    """480x640 frames (PNG and raw) answer as the in-process monitor on the same frames (which
+    resizes them with the training pipeline's resize: tests/test_streaming.py)."""
     server, bundle = service
-    instructions = ["pick the red cube", "push the button", "open the door"]
+    frames = episode(bundle, 3, seed=4, hw=(480, 640))
+    expected = expected_steps(bundle, "open the door", frames)
+    sid = request(server, "POST", "/sessions", {"instruction": "open the door"})[1]["session_id"]
+    for t, frame in enumerate(frames):
+        encode = png if t % 2 else raw
+        status, answer = request(server, "POST", f"/sessions/{sid}/frames",
+                                 {"frames": {camera: encode(value) for camera, value in frame.items()}})
+        assert status == 200, answer
+        assert_same(answer, expected[t], bundle)
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def bomb_png(side: int) -> bytes:
+    """A valid 1-bit ``side`` x ``side`` all-black PNG of a few KB (compressed in row chunks)."""
+    row = b"\x00" * (1 + (side + 7) // 8)
+    compressor, pieces = zlib.compressobj(9), []
+    for start in range(0, side, 1024):
+        pieces.append(compressor.compress(row * min(1024, side - start)))
+    pieces.append(compressor.flush())
+    header = struct.pack(">IIBBBBB", side, side, 1, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", b"".join(pieces)) + _chunk(b"IEND", b"")
+
+
+def test_never_a_500_and_bombs_at_flat_memory(service):
+    server, bundle = service
+    sid = request(server, "POST", "/sessions", {"instruction": "push the button"})[1]["session_id"]
+    frame = episode(bundle, 1, seed=2)[0]
+    good = {camera: raw(value) for camera, value in frame.items()}
+    camera = bundle.cameras[0]
+    process = psutil.Process()
+    bombs = {side: bomb_png(side) for side in (9500, 20000)}
+    rss_before = process.memory_info().rss
+    for side, data in bombs.items():
+        for _ in range(3):
+            body = {"frames": {**good, camera: {"image": base64.b64encode(data).decode()}}}
+            status, answer = request(server, "POST", f"/sessions/{sid}/frames", body)
+            assert status == 413 and f"{side}x{side}" in answer["error"] and camera in answer["error"], answer
+    rss_growth = (process.memory_info().rss - rss_before) / 2**20
+    print(f"decompression bombs ({[len(b) for b in bombs.values()]} bytes): RSS +{rss_growth:.1f} MiB")
+    assert rss_growth < 40, rss_growth   # one decoded 9500x9500 RGB frame alone would be 258 MiB
+
+    many = {f"cam{i}": {"image": ""} for i in range(100_000)}
+    start = time.perf_counter()
+    status, answer = request(server, "POST", f"/sessions/{sid}/frames", {"frames": many})
+    assert status == 400 and "the bundle needs exactly" in answer["error"] and time.perf_counter() - start < 30
+
+    probes = [[2**62, 4, 1], [2**70, 0], [True, True, 3], [2**62, 4, 3], [-1, 4, 3], [0, 4, 3], [4, 4, 3.0],
+              "4,4,3", None, [], [4, 4, 3, 1], [[4], 4, 3], [{"a": 1}, 4, 3], [4, 4, 2**64]]
+    for shape in probes:
+        body = {"frames": {**good, camera: {"data": good[camera]["data"], "shape": shape, "dtype": "uint8"}}}
+        status, answer = request(server, "POST", f"/sessions/{sid}/frames", body)
+        assert 400 <= status < 500 and "shape" in answer["error"], (shape, status, answer)
+    for dtype in ("float32", 7, None, ["uint8"]):
+        body = {"frames": {**good, camera: {**good[camera], "dtype": dtype}}}
+        status, answer = request(server, "POST", f"/sessions/{sid}/frames", body)
+        assert status == 400 and "dtype" in answer["error"], (dtype, answer)
+
+    # Random mutations of a valid request (bounded: 150 of them or 30 s).
+    rng, deadline, tried = random.Random(0), time.monotonic() + 30, 0
+    values = [None, True, 0, -1, 2**63, 1.5, "", "x" * 1000, [], [1, 2], {}, {"a": {}}, "%%%", [None] * 5]
+
+    def mutate(node, depth=0):
+        if isinstance(node, dict) and node and rng.random() < 0.8:
+            key = rng.choice(sorted(node))
+            choice = rng.random()
+            if choice < 0.2:
+                return {k: v for k, v in node.items() if k != key}
+            if choice < 0.35:
+                return {**node, rng.choice(["extra", "shape", "image", "", "frames"]): rng.choice(values)}
+            return {**node, key: mutate(node[key], depth + 1)}
+        if isinstance(node, list) and node and rng.random() < 0.7:
+            index = rng.randrange(len(node))
+            return node[:index] + [mutate(node[index], depth + 1)] + node[index + 1:]
+        if isinstance(node, str) and node and rng.random() < 0.5:
+            cut = rng.randrange(len(node))
+            return node[:cut] + rng.choice(["", "=", "A", "*"]) + node[cut + 1:]
+        return rng.choice(values)
+
+    statuses = {}
+    valid = {"frames": good}
+    with_session = http.client.HTTPConnection("127.0.0.1", server.server_address[1], timeout=TIMEOUT_S)
+    while tried < 150 and time.monotonic() < deadline:
+        body = json.dumps(mutate(valid)).encode()
+        with_session.request("POST", f"/sessions/{sid}/frames", body, {"Content-Type": "application/json"})
+        response = with_session.getresponse()
+        answer = json.loads(response.read())
+        assert response.status < 500, (body[:300], answer)
+        assert response.status == 200 or "error" in answer
+        statuses[response.status] = statuses.get(response.status, 0) + 1
+        if response.getheader("Connection") == "close":
+            with_session.close()
+        tried += 1
+    with_session.close()
+    print(f"{tried} random mutations: {statuses}")
+    assert tried >= 30 and set(statuses) - {200} and all(code < 500 for code in statuses)
+    assert request(server, "GET", "/health")[0] == 200
+
+
+def test_limits_timeouts_cap_and_expiry(bundle):
+    limits = ServiceLimits(max_sessions=3, session_idle_s=1.0, socket_timeout_s=0.5, workers=4, max_pending=4)
+    server, thread = _start(bundle, limits=limits)
+    try:
+        health = request(server, "GET", "/health")[1]
+        assert health["max_sessions"] == 3 and health["session_idle_s"] == 1.0
+        assert health["limits"]["socket_timeout_s"] == 0.5 and health["limits"]["workers"] == 4
+        # Connections that announce a body and never send it are closed after the read timeout.
+        silent = []
+        for _ in range(3):
+            connection = socket.create_connection(server.server_address[:2], timeout=10)
+            connection.sendall(b"POST /sessions HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\n")
+            silent.append(connection)
+        start = time.monotonic()
+        for connection in silent:
+            assert connection.recv(100) == b""      # closed by the server, no answer owed
+            connection.close()
+        assert time.monotonic() - start < 5
+        ids = [request(server, "POST", "/sessions", {"instruction": f"task {i}"})[1]["session_id"] for i in range(3)]
+        status, answer = request(server, "POST", "/sessions", {"instruction": "one too many"})
+        assert status == 503 and "max_sessions" in answer["error"]
+        time.sleep(2.5)   # every session idles past session_idle_s
+        assert request(server, "GET", "/health")[1]["sessions"] == 0
+        assert request(server, "GET", f"/sessions/{ids[0]}")[0] == 404
+        assert request(server, "POST", "/sessions", {"instruction": "a new one"})[0] == 201
+    finally:
+        _stop(server, thread)
+
+
+def _step_ms(connection_factory, path, body, count):
+    latencies, connection = [], None
+    for _ in range(count):
+        connection = connection or connection_factory()
+        start = time.perf_counter()
+        connection.request("POST", path, body, {"Content-Type": "application/json"})
+        response = connection.getresponse()
+        response.read()
+        latencies.append(1000 * (time.perf_counter() - start))
+        assert response.status == 200
+        if connection_factory.fresh:
+            connection.close()
+            connection = None
+    return latencies
+
+
+def test_keep_alive_costs_no_more_than_a_fresh_connection(service):
+    server, bundle = service
+    sid = request(server, "POST", "/sessions", {"instruction": "wipe the table"})[1]["session_id"]
+    body = json.dumps({"frames": {camera: raw(value) for camera, value in episode(bundle, 1, seed=6)[0].items()}})
+    port = server.server_address[1]
+
+    def factory(fresh):
+        make = lambda: http.client.HTTPConnection("127.0.0.1", port, timeout=TIMEOUT_S)  # noqa: E731
+        make.fresh = fresh
+        return make
+
+    keep_alive, fresh = [], []
+    for _ in range(4):   # interleaved rounds, so machine load hits both alike
+        keep_alive += _step_ms(factory(False), f"/sessions/{sid}/frames", body, 10)
+        fresh += _step_ms(factory(True), f"/sessions/{sid}/frames", body, 10)
+    p50_keep, p50_fresh = np.median(keep_alive), np.median(fresh)
+    print(f"step p50: keep-alive {p50_keep:.2f} ms, fresh connection {p50_fresh:.2f} ms")
+    assert p50_keep <= p50_fresh + 1.0
+
+
+def test_memory_flat_after_2000_sessions(service):
+    server, _ = service
+    process = psutil.Process()
+    connection = http.client.HTTPConnection("127.0.0.1", server.server_address[1], timeout=TIMEOUT_S)
+
+    def churn(count):
+        for i in range(count):
+            connection.request("POST", "/sessions", json.dumps({"instruction": f"task {i % 50}"}),
+                               {"Content-Type": "application/json"})
+            response = connection.getresponse()
+            sid = json.loads(response.read())["session_id"]
+            connection.request("DELETE", f"/sessions/{sid}")
+            assert connection.getresponse().read()
+
+    churn(200)   # warm: caches, allocator pools
+    before = process.memory_info().rss
+    start = time.monotonic()
+    churn(2000)
+    growth = (process.memory_info().rss - before) / 2**20
+    connection.close()
+    print(f"2000 sessions created and deleted in {time.monotonic() - start:.1f} s: RSS +{growth:.1f} MiB")
+    assert growth < 10 and request(server, "GET", "/health")[1]["sessions"] <= 5
+
+
+def test_concurrent_sessions_are_isolated_and_batched(service):
+    server, bundle = service
+    instructions = ["pick the red cube", "push the button", "open the door", "close the lid"]
     frames = {name: episode(bundle, 4, seed=10 + index) for index, name in enumerate(instructions)}
     expected = {name: expected_steps(bundle, name, frames[name]) for name in instructions}
     sessions = {name: request(server, "POST", "/sessions", {"instruction": name})[1]["session_id"]
                 for name in instructions}
+    before = request(server, "GET", "/health")[1]
     answers = {name: [] for name in instructions}
     errors = []
     start = threading.Barrier(len(instructions))
@@ -166,4 +462,33 @@ def test_concurrent_sessions_are_isolated(service):
         assert len(answers[name]) == len(frames[name])
         for answer, reference in zip(answers[name], expected[name]):
             assert_same(answer, reference, bundle)
-    assert request(server, "GET", "/health")[1]["sessions"] >= len(instructions)
+    after = request(server, "GET", "/health")[1]
+    steps, calls = after["steps"] - before["steps"], after["device_calls"] - before["device_calls"]
+    print(f"{steps} steps of {len(instructions)} sessions in {calls} device calls")
+    assert steps == 16 and calls < steps   # some steps of different sessions shared a call
+
+
+def test_graceful_shutdown_finishes_the_step_in_flight(bundle, monkeypatch):
+    server, thread = _start(bundle)
+    sid = request(server, "POST", "/sessions", {"instruction": "hold the cup"})[1]["session_id"]
+    body = {"frames": {camera: raw(value) for camera, value in episode(bundle, 1, seed=9)[0].items()}}
+    started = threading.Event()
+    step_batch = bundle.step_batch
+
+    def slow_step(*args):
+        started.set()
+        time.sleep(1.0)
+        return step_batch(*args)
+
+    monkeypatch.setattr(bundle, "step_batch", slow_step)
+    result = {}
+    client = threading.Thread(target=lambda: result.update(answer=request(server, "POST", f"/sessions/{sid}/frames",
+                                                                          body)))
+    client.start()
+    assert started.wait(TIMEOUT_S)
+    _stop(server, thread)            # returns only after the step in flight was answered
+    client.join(TIMEOUT_S)
+    status, answer = result["answer"]
+    assert status == 200 and answer["timestep"] == 0
+    with pytest.raises(OSError):
+        socket.create_connection(server.server_address[:2], timeout=2).recv(1)

@@ -41,8 +41,9 @@ def test_bundle_contents(tiny_and_path):
     assert files == bundle_lib._bundle_files(path)  # every file but metadata.json is checksummed
     assert {name + bundle_lib.FUNCTION_SUFFIX for name in metadata["functions"]} == \
         {os.path.basename(f) for f in files if f.startswith(bundle_lib.FUNCTIONS_DIR + "/")}
-    signature = metadata["functions"]["encode_frame"]
-    assert signature["inputs"] == [f"uint8[{len(tiny.config.data.cameras)}, 32, 32, 3]"]
+    assert sorted(metadata["functions"]) == ["stream_step", "window_step"]
+    signature = metadata["functions"]["stream_step"]   # a symbolic batch b of sessions
+    assert signature["inputs"][1:3] == [f"uint8[b, {len(tiny.config.data.cameras)}, 32, 32, 3]", "bool[b]"]
     assert json.load(open(os.path.join(path, bundle_lib.PHASES_FILE)))["phases"] == list(schema.PHASES)
     preprocess = json.load(open(os.path.join(path, bundle_lib.PREPROCESS_FILE)))
     assert preprocess["cameras"] == list(tiny.config.data.cameras) and preprocess["image_hw"] == [32, 32]
@@ -85,7 +86,7 @@ def test_tampered_bundle_is_refused(tiny_and_path, tmp_path, damage):
     metadata = json.loads(metadata_path.read_text())
     params_file = next(name for name in sorted(metadata["files"]) if name.startswith("params/") and "/d/" in name)
     if damage == "flip_function":
-        target, message = copy / "functions/readout_step.jaxexport", "functions/readout_step.jaxexport fails"
+        target, message = copy / "functions/stream_step.jaxexport", "functions/stream_step.jaxexport fails"
     elif damage == "flip_params":
         target, message = copy / params_file, f"{params_file} fails its sha256"
     if damage in ("flip_function", "flip_params"):
@@ -106,6 +107,36 @@ def test_tampered_bundle_is_refused(tiny_and_path, tmp_path, damage):
         message = "format 'other/9'"
     with pytest.raises(BundleError, match=message):
         load_bundle(str(copy))
+
+
+def test_checksums_are_hashed_once_yet_a_flipped_byte_is_found(tiny_and_path, tmp_path, monkeypatch):
+    _, path = tiny_and_path
+    copy = shutil.copytree(path, tmp_path / "bundle")
+    hashed = []
+    sha256 = bundle_lib.sha256
+    monkeypatch.setattr(bundle_lib, "sha256", lambda file: hashed.append(file) or sha256(file))
+    listed = json.loads((copy / bundle_lib.METADATA_FILE).read_text())["files"]
+    bundle_lib.verify_bundle(str(copy))          # a copy: new inodes and ctimes, so every file is hashed
+    assert len(hashed) == len(listed) and (copy / bundle_lib.VERIFIED_FILE).exists()
+    hashed.clear()
+    bundle_lib.verify_bundle(str(copy))          # unchanged since: nothing is hashed again
+    assert hashed == []
+
+    params_file = max((name for name in listed if name.startswith("params/")), key=lambda n: listed_size(copy, n))
+    target = copy / params_file
+    stat = os.stat(target)
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0x01                 # one flipped bit, same size, mtime put back
+    target.write_bytes(bytes(data))
+    os.utime(target, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert os.stat(target).st_size == stat.st_size and os.stat(target).st_mtime_ns == stat.st_mtime_ns
+    with pytest.raises(BundleError, match=f"{params_file} fails its sha256"):
+        bundle_lib.verify_bundle(str(copy))
+    assert hashed == [str(target)]               # only the changed file was read
+
+
+def listed_size(root, name):
+    return os.path.getsize(os.path.join(root, name))
 
 
 def test_loading_needs_no_training_code(tiny_and_path):

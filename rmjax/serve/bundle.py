@@ -15,6 +15,8 @@
   functions/<name>.jaxexport   ``jax.export``-serialised ``rmjax.serve.steps`` functions
                       (``stream_step``, ``window_step``; leading batch dimension symbolic)
   hf/                 optional (``hf=True``): the VLM (merged) as HF safetensors
+  operating_point.json   optional: the run's calibrated alarm rule (``rmjax.evaluation.calibration``;
+                      ``Bundle.operating_point``, the streaming monitor's ``alarm``)
 
 ``load_bundle(BUNDLE)`` checks every checksum first (a changed, missing or unlisted file is a
 ``BundleError`` naming it; after one full check a marker ``BUNDLE/.verified.json`` binds each
@@ -48,6 +50,7 @@ import orbax.checkpoint as ocp
 import rmjax
 from rmjax.convert import save_hf_qwen3_vl
 from rmjax.data import schema
+from rmjax.evaluation import calibration
 from rmjax.models.prompt import ByteTokenizer, HFTokenizer, PromptEncoder, PromptLayout
 from rmjax.models.qwen3_vl.config import Qwen3VLConfig
 from rmjax.models.qwen3_vl.preprocess import QWEN3_VL_IMAGE_MEAN, QWEN3_VL_IMAGE_STD
@@ -59,6 +62,7 @@ CONFIG_FILE = "config.json"
 PHASES_FILE = "phases.json"
 PREPROCESS_FILE = "preprocess.json"
 PROMPT_FILE = "prompt.json"
+OPERATING_POINT_FILE = "operating_point.json"
 TOKENIZER_DIR = "tokenizer"
 PARAMS_DIR = "params"
 FUNCTIONS_DIR = "functions"
@@ -135,7 +139,7 @@ def _write_json(path: str, value) -> None:
 
 def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config, branch_document=None,
                   step: int | None = None, source: str = "", tokenizer_dir: str | None = None, hf: bool = False,
-                  platforms=None, overwrite: bool = False) -> str:
+                  platforms=None, overwrite: bool = False, operating_point: Mapping[str, Any] | None = None) -> str:
     """Writes the bundle of a monitor (layout in the module docstring); returns its absolute path.
 
     Args:
@@ -148,6 +152,7 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
       hf: also write the merged VLM as HF safetensors under ``hf/``.
       platforms: ``jax.export`` platforms, e.g. ``("cpu", "cuda")`` (None: the default backend).
       overwrite: replace an existing ``out_dir``.
+      operating_point: the run's ``operating_point.json`` dict (copied into the bundle), or None.
     """
     # Export only: loading a bundle imports no training code (rmjax.serve.steps, rmjax.models.monitor).
     from rmjax.models.monitor import method_name
@@ -202,6 +207,9 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
             for path in tokenizer_files(tokenizer_dir):
                 shutil.copy(path, os.path.join(staging, TOKENIZER_DIR, os.path.basename(path)))
         _write_json(os.path.join(staging, PROMPT_FILE), {"layout": layout, "tokenizer": tokenizer_kind})
+        if operating_point is not None:
+            calibration.as_rule(operating_point)
+            _write_json(os.path.join(staging, OPERATING_POINT_FILE), dict(operating_point))
         if hf:
             save_hf_qwen3_vl(qwen, merged_params["vlm"], os.path.join(staging, HF_DIR))
 
@@ -315,7 +323,8 @@ class Bundle:
     device call (padded up to the next of ``batch_sizes``, each size compiled once and shared by
     every session; ``warm_up()`` compiles them all); ``window_batch`` runs ``window_step``.
     Both are thread-safe and take no lock. From the bundle's JSON files: ``cameras``,
-    ``image_hw``, ``window`` (H), ``context_delta`` (D), ``phases``, ``use_branch``.
+    ``image_hw``, ``window`` (H), ``context_delta`` (D), ``phases``, ``use_branch``, and
+    ``operating_point`` (the alarm rule dict, None when the run had none).
     """
 
     path: str
@@ -327,6 +336,7 @@ class Bundle:
     params: Any
     exported: dict[str, Any]
     batch_sizes: tuple[int, ...] = BATCH_SIZES
+    operating_point: dict | None = None
 
     def __post_init__(self):
         self.batch_sizes = tuple(sorted(set(int(n) for n in self.batch_sizes)))
@@ -466,5 +476,12 @@ def load_bundle(path: str, *, device: jax.Device | None = None, batch_sizes: tup
     if phases != schema.PHASES:
         logging.warning("bundle %s has phases %s; this rmjax has %s (the bundle's are reported)", root, phases,
                         schema.PHASES)
+    operating_point = None
+    if os.path.isfile(os.path.join(root, OPERATING_POINT_FILE)):
+        operating_point = _read_json(root, OPERATING_POINT_FILE)
+        try:
+            calibration.as_rule(operating_point, where=os.path.join(root, OPERATING_POINT_FILE))
+        except ValueError as error:
+            raise BundleError(str(error)) from None
     return Bundle(root, metadata, config, _read_json(root, PREPROCESS_FILE), phases, encoder, params, exported,
-                  batch_sizes)
+                  batch_sizes, operating_point)

@@ -1,8 +1,8 @@
 """Camera frames from the wire: header-first checks, bounded decoding, the training pipeline's resize.
 
 A frame arrives as encoded bytes (PNG or JPEG) or as raw uint8 ``[h, w, 3]`` bytes with a
-shape. ``probe_image`` reads only the image header (PNG IHDR / JPEG SOF via Pillow's lazy
-open: no pixel is decoded) and ``check_shape`` validates a raw shape, so the frame size is
+shape. ``probe_image`` reads only the image header (the PNG IHDR chunk / the JPEG SOF
+segment: no pixel is decoded) and ``check_shape`` validates a raw shape, so the frame size is
 checked against ``FrameLimits`` before any pixel buffer exists: a decompression bomb (an
 11 KB PNG of 20000 x 20000 pixels) is refused at flat memory. ``decode_frame`` then decodes
 into uint8 ``[h, w, 3]`` and ``resize_frame`` brings any size and aspect to the bundle's
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import struct
 import threading
 from http import HTTPStatus
 
@@ -74,32 +75,66 @@ def check_shape(camera: str, shape, limits: FrameLimits) -> tuple[int, int, int]
     return height, width, 3
 
 
+def _png_size(data: bytes) -> tuple[int, int] | None:
+    """``(h, w)`` from a PNG's IHDR chunk (the first chunk after the signature)."""
+    if len(data) >= 24 and data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
+        width, height = struct.unpack(">II", data[16:24])
+        return height, width
+    return None
+
+
+_JPEG_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start-of-frame markers (not DHT/JPG/DAC)
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """``(h, w)`` from a JPEG's first SOF segment (walking the marker segments, no decoding)."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    position = 2
+    while position + 9 <= len(data):
+        if data[position] != 0xFF:
+            return None
+        marker = data[position + 1]
+        if marker == 0xFF:                      # fill byte
+            position += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # stand-alone markers
+            position += 2
+            continue
+        (length,) = struct.unpack(">H", data[position + 2:position + 4])
+        if marker in _JPEG_SOF:
+            height, width = struct.unpack(">HH", data[position + 5:position + 9])
+            return height, width
+        position += 2 + length
+    return None
+
+
 def probe_image(camera: str, data: bytes, limits: FrameLimits) -> tuple[int, int]:
-    """``(h, w)`` of PNG/JPEG ``data`` from its header alone (nothing is decoded); checks the limits."""
+    """``(h, w)`` of PNG/JPEG ``data`` from its header alone (PNG IHDR / JPEG SOF: nothing is
+    decoded); checks the limits."""
     if len(data) > limits.max_encoded_bytes:
         raise _bad(camera, f"encoded frame of {len(data)} bytes exceeds {limits.max_encoded_bytes}",
                    HTTPStatus.REQUEST_ENTITY_TOO_LARGE)
-    try:
-        with Image.open(io.BytesIO(data)) as image:     # lazy: parses the header only
-            kind, (width, height) = image.format, image.size
-    except Image.DecompressionBombError as error:   # Pillow's own header check (> 2 x MAX_IMAGE_PIXELS)
-        raise _bad(camera, f"field 'image': {error}", HTTPStatus.REQUEST_ENTITY_TOO_LARGE) from None
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
-        raise _bad(camera, f"field 'image': the bytes are not a PNG/JPEG image ({error})") from None
-    if kind not in FORMATS:
-        raise _bad(camera, f"field 'image': format {kind}, expected PNG or JPEG")
-    _check_size(camera, height, width, limits)
-    return height, width
+    size = _png_size(data) or _jpeg_size(data)
+    if size is None:
+        raise _bad(camera, "field 'image': the bytes are not a PNG/JPEG image (no PNG IHDR or JPEG SOF header)")
+    _check_size(camera, *size, limits)
+    return size
 
 
 def decode_image(camera: str, data: bytes, limits: FrameLimits) -> np.ndarray:
     """PNG/JPEG bytes -> uint8 ``[h, w, 3]`` RGB, after ``probe_image``'s header checks."""
     height, width = probe_image(camera, data, limits)
     try:
-        with Image.open(io.BytesIO(data)) as image:
+        with Image.open(io.BytesIO(data)) as image:     # lazy open: the header again, then the pixels
+            if image.format not in FORMATS or image.size != (width, height):
+                raise _bad(camera, f"field 'image': Pillow reads a {image.format} of {image.size[1]}x{image.size[0]}, "
+                                   f"the header says a {height}x{width} PNG/JPEG")
             decoded = np.asarray(image.convert("RGB"), np.uint8)
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as error:
-        raise _bad(camera, f"field 'image': the PNG/JPEG data is corrupt ({error})") from None
+    except FrameInputError:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as error:
+        raise _bad(camera, f"field 'image': the bytes are not a valid PNG/JPEG image ({error})") from None
     if decoded.shape != (height, width, 3):
         raise _bad(camera, f"field 'image': decoded to {decoded.shape}, its header says {height}x{width}")
     return decoded

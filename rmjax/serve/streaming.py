@@ -10,6 +10,8 @@ cached tokens for the final readout, in one device call::
   out = monitor.step({"front": frame_uint8_hw3, "wrist": ...})   # any frame size: resized
   out == {"timestep": 0, "phase": "reach", "phase_probs": [K floats, bundle.phases order],
           "p_fail": 0.03, "p_comp": 0.01, "latency_ms": 4.2}
+  # + "alarm": bool when the bundle carries an operating point: the run's calibrated k-of-n rule
+  #   over this episode's p_fail so far (rmjax.evaluation.calibration.AlarmState)
 
 The answer at timestep t is the final readout of the window ending at t, the offline
 evaluator's prediction at t: before the episode has H frames the window is left-padded with
@@ -43,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from rmjax.evaluation.calibration import AlarmState
 from rmjax.models.prompt import user_turn
 from rmjax.serve.bundle import Bundle, load_bundle
 from rmjax.serve.frames import resize_frame
@@ -245,6 +248,7 @@ class _Session(abc.ABC):
         self.last_prediction: dict | None = None
         self._prompts: dict[int, tuple] = {}
         self._lock = threading.Lock()
+        self._alarm = AlarmState(bundle.operating_point) if bundle.operating_point else None
 
     @classmethod
     def load(cls, path: str, **kwargs):
@@ -259,6 +263,8 @@ class _Session(abc.ABC):
             self.instruction, self._prompts = instruction, prompts
             self.num_steps, self.last_prediction = 0, None
             self._reset_cache()
+            if self._alarm is not None:
+                self._alarm.reset()
 
     def step(self, frames: Mapping[str, np.ndarray]) -> dict:
         """One frame per camera at the next timestep -> the monitor's prediction (module docstring)."""
@@ -281,6 +287,8 @@ class _Session(abc.ABC):
                 "p_comp": float(outputs["p_comp"]),
                 "latency_ms": 1000.0 * (time.perf_counter() - start),
             }
+            if self._alarm is not None:
+                self.last_prediction["alarm"] = self._alarm.update(self.last_prediction["p_fail"])
             return dict(self.last_prediction)
 
     def state(self) -> dict:
