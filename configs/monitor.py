@@ -106,6 +106,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.qwen = ml_collections.ConfigDict(qwen)
     config.dtype = stage1.dtype
     config.remat = stage1.remat
+    config.attention_impl = stage1.attention_impl
     config.lora = ml_collections.ConfigDict(
         {"rank": pick(4, 16, 16), "alpha": pick(8.0, 32.0, 32.0), "targets": list(LORA_TARGETS)})
     config.init = ml_collections.ConfigDict({

@@ -159,6 +159,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.qwen = ml_collections.ConfigDict(pick(TINY_QWEN3_VL, SMALL_QWEN3_VL, QWEN3_VL_4B))
     config.dtype = "float32" if cpu else "bfloat16"
     config.remat = not cpu
+    config.attention_impl = "xla"  # or "cudnn" on NVIDIA GPUs (Qwen3VLConfig.attention_impl)
     config.lora = ml_collections.ConfigDict(
         {"rank": pick(4, 16, 16), "alpha": pick(8.0, 32.0, 32.0), "targets": list(VISION_LORA_TARGETS)}
     )

@@ -212,7 +212,8 @@ class MonitorModel(nn.Module):
             if self.branch_pretrain.num_cameras != config.num_cameras:
                 raise ValueError(f"stage-1 branch has {self.branch_pretrain.num_cameras} cameras, monitor "
                                  f"{config.num_cameras}")
-            self.branch_visual = Qwen3VisionModel(self.branch_vision, dtype=qwen.dtype, param_dtype=qwen.param_dtype)
+            self.branch_visual = Qwen3VisionModel(self.branch_vision, dtype=qwen.dtype, param_dtype=qwen.param_dtype,
+                                                  attention_impl=qwen.attention_impl)
             self.context_encoder = ContextEncoder(self.branch_pretrain)
             self.fusion = {target: ContextFusion(config.fusion_heads, config.adapter_hidden)
                            for target in FUSION_TARGETS}  # params fusion_prog / fusion_fail

@@ -450,20 +450,21 @@ def build_pretrain_model(config: PretrainConfig, qwen_config: Qwen3VLConfig) -> 
     """The stage-1 model around the vision tower of ``qwen_config`` (its dtype, remat, LoRA)."""
     visual = Qwen3VisionModel(
         qwen_config.vision, dtype=qwen_config.dtype, param_dtype=qwen_config.param_dtype,
-        remat=qwen_config.remat, lora=qwen_config.lora,
+        remat=qwen_config.remat, lora=qwen_config.lora, attention_impl=qwen_config.attention_impl,
     )
     return PretrainModel(config, visual)
 
 
 def qwen_config_from(config) -> Qwen3VLConfig:
     """The Qwen3-VL config of a ``configs/pretrain.py`` config (``qwen``, ``lora``, ``dtype``,
-    ``remat``); ``lora`` None or rank 0 disables LoRA."""
+    ``remat``, ``attention_impl``); ``lora`` None or rank 0 disables LoRA."""
     lora = config.get("lora")
     lora_config = None
     if lora is not None and int(lora.get("rank", 0)) > 0:
         lora_config = LoRAConfig(int(lora.rank), float(lora.alpha), tuple(lora.targets))
     return Qwen3VLConfig.from_hf_dict(
-        _plain(config.qwen), dtype=config.dtype, remat=bool(config.remat), lora=lora_config
+        _plain(config.qwen), dtype=config.dtype, remat=bool(config.remat), lora=lora_config,
+        attention_impl=config.get("attention_impl", "xla"),
     )
 
 
