@@ -1,17 +1,26 @@
-"""Input-pipeline throughput: Temporal SFT windows/s, pre-training examples/s, generation steps/s.
+"""Input-pipeline throughput and start-up: windows/s, examples/s per reader count, start-up vs size.
 
-Reference, measured in the same process: the raw decode rate of plain tfds
-(``builder.as_dataset`` decoding every frame of every episode), in frames/s. Each pipeline is
-reported in examples/s and as decoded frames/s relative to that reference (a ratio near 1
-means the pipeline costs about what decoding its frames costs).
+References, measured in the same process:
+
+* throughput: the raw decode rate of plain tfds (``builder.as_dataset`` decoding every frame
+  of every episode), in frames/s; each pipeline is reported in examples/s and as decoded
+  frames/s relative to it (a ratio near 1: the pipeline costs about what decoding its frames
+  costs);
+* start-up (building the pre-training iterator and its first batch) on a dataset of N and of
+  10 N episodes, with the episode index and without it (the scan), as the ratio 10 N / N
+  (1: flat in the number of episodes);
+* readers: pre-training examples/s with 1, 2 and 4 readers (``num_parallel_reads`` =
+  ``num_parallel_calls``), as ratios to 1 reader, with the index and without (whole-episode
+  reads); on a machine with few cores decoding bounds the gain.
 
   OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python benchmarks/input_pipeline.py \
-      [--dataset DIR --cameras a,b,c] [--image-size 128] [--batches 20] [--generation-episodes 2]
+      [--dataset DIR --cameras a,b,c] [--image-size 128] [--batches 20] [--startup-episodes 20] \
+      [--generation-episodes 2]
 
 Without ``--dataset`` it writes a synthetic dataset (3 cameras, 128 px, 8 x 60 steps) to a
-temporary directory. Generation steps/s comes from
-``data_pipelines.metaworld.generate.generate_corpus(write=False)`` on the first episodes of
-the tiny preset, when that module imports (0 episodes skips it).
+temporary directory; the start-up datasets are synthetic (1 camera, 64 px, 40 steps). Generation
+steps/s comes from ``data_pipelines.metaworld.generate.generate_corpus(write=False)`` on the first
+episodes of the tiny preset, when that module imports (0 episodes skips it).
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -31,6 +41,7 @@ import tensorflow_datasets as tfds  # noqa: E402
 
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
+from rmjax.data.index import INDEX_DIR  # noqa: E402
 from rmjax.data.pipeline import make_pretrain_iterator, make_sft_iterator  # noqa: E402
 
 
@@ -56,6 +67,50 @@ def iterator_rate(make, config: DataConfig, batches: int) -> tuple[float, float]
     return batches * config.batch_size / (time.perf_counter() - start), build
 
 
+def without_index(dataset_dir: str) -> str:
+    """A copy of the dataset without its episode index (the pipelines then scan it)."""
+    copy = os.path.join(tempfile.mkdtemp(), "no_index")
+    shutil.copytree(dataset_dir, copy, ignore=shutil.ignore_patterns(INDEX_DIR))
+    return copy
+
+
+def startup_seconds(config: DataConfig, repeats: int = 2) -> float:
+    """Best of ``repeats``: seconds to build the pre-training iterator and get its first batch."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        next(make_pretrain_iterator(config))
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def startup_scaling(episodes: int) -> None:
+    camera, size = ("front",), 64
+    sizes = {}
+    for scale in (1, 10):
+        data = make_synthetic_episodes(scale * episodes, T=40, cameras=camera, image_size=size, seed=scale)
+        indexed = write_synthetic_dataset(tempfile.mkdtemp(), data, cameras=camera, image_size=size, name="startup")
+        sizes[scale] = {"index": indexed, "scan": without_index(indexed)}
+    for kind in ("index", "scan"):
+        seconds = {scale: startup_seconds(DataConfig(paths[kind], cameras=camera, image_size=size, batch_size=8))
+                   for scale, paths in sizes.items()}
+        print(f"start-up with {'the episode index' if kind == 'index' else 'the scan (no index)'}: "
+              f"{seconds[1]:.2f} s at {episodes} episodes, {seconds[10]:.2f} s at {10 * episodes}: "
+              f"ratio 10x/1x {seconds[10] / seconds[1]:.2f}")
+
+
+def reader_scaling(config: DataConfig, batches: int) -> None:
+    labels = {"index": "episode index: only the frames read", "scan": "no index: whole episodes read"}
+    for kind, dataset_dir in (("index", config.dataset_dir), ("scan", without_index(config.dataset_dir))):
+        rates = {}
+        for readers in (1, 2, 4):
+            reader_config = dataclasses.replace(config, dataset_dir=dataset_dir, num_parallel_reads=readers,
+                                                num_parallel_calls=readers)
+            rates[readers], _ = iterator_rate(make_pretrain_iterator, reader_config, batches)
+        print(f"pretrain examples/s by readers ({labels[kind]}): "
+              + ", ".join(f"{r}: {rate:.1f} (x{rate / rates[1]:.2f})" for r, rate in rates.items()))
+
+
 def generation_rate(episodes: int) -> float | None:
     try:  # optional: Meta-World and MuJoCo come with the [sim] extra
         from data_pipelines.metaworld import generate
@@ -78,6 +133,7 @@ def main():
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--batches", type=int, default=20)
     parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--startup-episodes", type=int, default=20, help="N of the start-up comparison (0: skip)")
     parser.add_argument("--generation-episodes", type=int, default=2)
     args = parser.parse_args()
 
@@ -105,12 +161,14 @@ def main():
     no_aug = dataclasses.replace(config, augment=False, pairs=False)
     plain, _ = iterator_rate(make_sft_iterator, no_aug, args.batches)
     print(f"sft windows without pairs/augmentation: {plain:.1f} windows/s")
+    reader_scaling(config, args.batches)
+    if args.startup_episodes > 0:
+        startup_scaling(args.startup_episodes)
     if args.generation_episodes > 0:
         steps = generation_rate(args.generation_episodes)
         if steps is not None:
             print(f"generation: {steps:.1f} steps/s (Meta-World tiny, {args.generation_episodes} episodes, "
                   "rendering all cameras, 2 workers)")
-
 
 
 if __name__ == "__main__":

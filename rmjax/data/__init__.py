@@ -5,7 +5,9 @@
   statistics  state/action statistics stored beside the data
   budgets     label-budget manifests (``label_budgets.json``)
   config      ``DataConfig`` (one pipeline) and ``DatasetSpec`` (key mapping of a dataset)
-  reader      random access to an RLDS split and the one-time checking scan
+  records     TFRecord / tf.train.Example bytes: headers, ranged reads (etils.epath), layouts
+  index       the episode index written beside the data (start-up without a scan)
+  reader      random access to an RLDS split, the table from the index or the checking scan
   sampling    deterministic example plans (order, resume, host slices)
   pipeline    ``make_pretrain_iterator``, ``make_sft_iterator``, ``make_eval_iterator``,
               ``global_batch``
