@@ -61,9 +61,10 @@ class ConsoleFilter(logging.Filter):
 
 
 def _console_handlers(root: logging.Logger) -> list[logging.Handler]:
-    streams = [h for h in root.handlers if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler)]
-    absl = [h for h in root.handlers if type(h).__name__ == "ABSLHandler"]
-    return streams + absl
+    """absl's handler and any stream handler on the root logger (file handlers are not consoles)."""
+    return [handler for handler in root.handlers
+            if type(handler).__name__ == "ABSLHandler"
+            or (isinstance(handler, logging.StreamHandler) and not isinstance(handler, logging.FileHandler))]
 
 
 def _verbosity() -> int:

@@ -170,8 +170,9 @@ def test_every_scanned_folder_has_python_files():
       "import inside a function without a comment"]),
     ("def f():\n    import torch  # optional heavy dependency\n", []),
     ("def f():\n    # optional heavy dependency\n    import torch\n", []),
-    ("def f():\n    # optional heavy dependencies\n    import torch\n    from transformers import (\n        A,\n    )\n"
-     "\n    import cv2\n", []),
+    ("def f():\n    # optional heavy dependencies\n    import torch\n"
+     "    from transformers import (\n        A,\n    )\n\n    import cv2\n", []),
+    ("class C:\n    def method(self):\n        import numpy\n", ["import inside a function without a comment"]),
     ("def f():\n    import torch  # optional\n    x = 1\n    import cv2\n", ["import inside a function"]),
     ("def f():\n    import numpy\n", ["import inside a function without a comment"]),
     ("import tiny_monitor\n", ["imports tiny_monitor (tests), a higher layer"]),
