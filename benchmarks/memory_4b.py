@@ -2,8 +2,8 @@ r"""Per-device memory of the 4B training steps (stage 1 and stage 2) on the conf
 
     OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python -m benchmarks.memory_4b [--stage 1|2|both]
 
-Builds each stage exactly as its launcher does (``launch.pretrain.build``; for stage 2
-``monitor.monitor_from_config`` with a stage-1 branch document, ``rmjax.train.setup``), with
+Builds each stage as its launcher does (``pretrain.model_from_config`` / ``monitor.monitor_from_config``
+with a stage-1 branch document, ``rmjax.train.setup.make_setup``, the loss of each stage), with
 abstract parameters only (``jax.eval_shape``: nothing is allocated), lowers and compiles the
 jitted train step (state donated) for the global batch of ``configs/pretrain.py:qwen3vl_4b``
 / ``configs/monitor.py:qwen3vl_4b`` on 8 simulated CPU devices, and prints XLA's
@@ -35,12 +35,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import ml_collections  # noqa: E402
 import numpy as np  # noqa: E402
 
 from configs import monitor as monitor_configs  # noqa: E402
 from configs import pretrain as pretrain_configs  # noqa: E402
-from launch import monitor as monitor_launch  # noqa: E402
-from launch import pretrain as pretrain_launch  # noqa: E402
 from rmjax import sharding  # noqa: E402
 from rmjax.data.validation import image_hw  # noqa: E402
 from rmjax.losses.monitor import MonitorLossWeights  # noqa: E402
@@ -74,10 +73,12 @@ def pretrain_step(variant: str):
     mesh = setup.make_mesh(config.mesh, NUM_DEVICES)
     rules = sharding.rules_from_config(config.sharding.rules)
     with jax.set_mesh(mesh), nn.logical_axis_rules(rules):
-        stage1 = pretrain_launch.build(config, mesh, example)
-        train_step = stage1.run.train_step(pretrain.make_loss_fn(stage1.model, rules))
-        batch = _abstract(example, config.batch_size, stage1.run.batch_sharding)
-        return _compile(train_step, stage1.run.abstract_state(), batch), config.batch_size, config
+        stage1, _ = pretrain.model_from_config(config)
+        run = setup.make_setup(lambda rng: pretrain.init_params(stage1, rng, example), jax.random.PRNGKey(0),
+                               config.optim, config.total_steps, mesh, rules)
+        train_step = run.train_step(pretrain.make_loss_fn(stage1, rules))
+        batch = _abstract(example, config.batch_size, run.batch_sharding)
+        return _compile(train_step, run.abstract_state(), batch), config.batch_size, config
 
 
 def monitor_step(variant: str):
@@ -108,10 +109,12 @@ def monitor_step(variant: str):
     example = {key: jnp.asarray(value[:1]) for key, value in device_batch.items() if key in monitor.MODEL_INPUT_KEYS}
     mesh = setup.make_mesh(config.mesh, NUM_DEVICES)
     rules = sharding.rules_from_config(config.sharding.rules)
+    optim_config = ml_collections.ConfigDict(config.optim.to_dict())  # with the branch: fusion trainable too
+    optim_config.trainable = list(config.optim.trainable) + list(config.optim.trainable_with_branch)
+    del optim_config.trainable_with_branch
     with jax.set_mesh(mesh), nn.logical_axis_rules(rules):
         run = setup.make_setup(lambda key: monitor.init_monitor_params(model, key, example), jax.random.PRNGKey(0),
-                               monitor_launch.optimizer_config(config, use_branch=True), config.total_steps, mesh,
-                               rules)
+                               optim_config, config.total_steps, mesh, rules)
         train_step = run.train_step(monitor.make_loss_fn(model, MonitorLossWeights.from_dict(config.loss), rules))
         batch = _abstract(device_batch, config.batch_size, run.batch_sharding)
         return _compile(train_step, run.abstract_state(), batch), config.batch_size, config
