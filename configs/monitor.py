@@ -6,12 +6,17 @@ Run (CPU, ``tiny``: a few minutes for 150 steps on this 2-core machine)::
         --config=configs/monitor.py:tiny,data_path=DATA/monitor/1.0.0 --workdir=/tmp/monitor_tiny \
         [--config.init.pretrained_branch=PRETRAIN_WORKDIR/export] [--config.data.label_budget=2]
 
-The method of a run follows from two keys (no separate switch to keep in sync):
+The method of a run follows from what it starts from and ``loss.pointwise``
+(``rmjax.models.monitor.method_name``, with the stage-1 export's document; no separate switch):
 
-  ``robomonitor``     ``init.pretrained_branch`` set (stage-1 init + frozen branch + fusion)
-                      and ``loss.pointwise=False``: Temporal SFT.
-  ``qwen_temporal``   no branch, Temporal SFT (every labelled readout + consistency terms).
-  ``qwen_pointwise``  no branch, ``loss.pointwise=True`` (final readout only).
+  ``robomonitor``       ``init.pretrained_branch`` (stage-1 tower + frozen branch + fusion),
+                        Temporal SFT; ``robomonitor_noinv`` / ``_nomask`` from an ablated stage 1.
+  ``qwen_temporal``     the VLM from ``init.hf_dir`` / ``orbax_path``, or its stand-in here:
+                        ``init.vision_tower`` = the generic pre-training's export (stage 1 with
+                        ``objectives=mask``); Temporal SFT (every readout + consistency terms).
+  ``qwen_pointwise``    the same, ``loss.pointwise=True`` (final readout only).
+  ``robomonitor_nofusion``  ``init.vision_tower`` = a predictive stage-1 export, no branch.
+  ``random_temporal``   nothing loaded (random tower and decoder).
 
 Variants (``--config=configs/monitor.py:VARIANT,key=value``):
 
@@ -19,6 +24,13 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
                   decoder), byte-level tokenizer, H=4 window, 64 px, the cameras of the stage-1
                   tiny config. Needs ``data_path`` (the tiny Meta-World ``monitor/1.0.0`` or a
                   synthetic RLDS set with ``train`` / ``validation`` splits).
+  ``small``       the stage-1 small tower (configs/pretrain.py) + a 3-layer decoder of width 192
+                  (3x tiny), byte-level tokenizer, H=8, delta 4, 128 px, the Meta-World cameras
+                  ``corner4``, ``behindGripper``; LoRA rank 16, batch 8, 300 steps, validation
+                  at steps 150 and 300. Cost (ESTIMATED for 2 idle cores, not measured idle: the
+                  machine ran 7 other jobs): ~1.5 s/step -> ~8 min of steps + ~2 min per
+                  validation pass (~1.7k windows), from FLOP ratios to ``tiny`` (idle 0.24
+                  s/step) and the stage-1 measurements in configs/pretrain.py.
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B from ``init.hf_dir`` (weights + tokenizer) or
                   ``init.orbax_path``, visual + language LoRA rank 16, H=8, 3 cameras at 224 px,
                   bf16, remat, mesh fsdp over 8 GPUs. Not run here.
@@ -53,8 +65,8 @@ TRAINABLE = (
 # Trained as well when the stage-1 branch is present (RoboMonitor).
 TRAINABLE_WITH_BRANCH = (r"fusion_(prog|fail)/.*",)
 METHODS = ("robomonitor", "qwen_temporal", "qwen_pointwise")
-# ``small``'s SFT steps, sized from measured step times (see the module docstring).
-SMALL_STEPS = 600
+# ``small``'s SFT steps at batch 8 (see the module docstring for how they were sized).
+SMALL_STEPS = 300
 
 
 def method_name(config) -> str:
@@ -87,7 +99,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.total_steps = arg.total_steps or pick(150, SMALL_STEPS, 8_000)
     config.batch_size = arg.batch_size or pick(8, 8, 64)
     config.log_every = pick(10, 25, 50)
-    config.eval_every = pick(50, SMALL_STEPS // 3, 500)
+    config.eval_every = pick(50, SMALL_STEPS // 2, 500)
     config.eval_batches = 0  # 0: the whole validation split
     config.checkpoint_every = pick(50, 100, 500)
     config.keep_checkpoints = 2

@@ -12,6 +12,18 @@ Variants (``--config=configs/pretrain.py:VARIANT,key=value``):
                   images, 2 cameras (``front``, ``wrist``: the synthetic RLDS of
                   tests/data_utils.py; set ``data.cameras`` for the tiny Meta-World set),
                   heads of width 32. One CPU device or the 8 simulated ones.
+  ``small``       sized for 2 CPU cores on the paper preset of the Meta-World benchmark (the
+                  Qwen3-VL-shaped tower of ``SMALL_QWEN3_VL``: depth 3, hidden 96 = 3x tiny,
+                  patch 16 at 128 px -> 16 merged tokens per image; LoRA rank 16), its cameras
+                  ``corner4``, ``behindGripper`` and 4-D state, delta 4, tau up to 8, heads of
+                  width 96, batch 16. Steps: 2000 for the generic pre-training
+                  (``objectives=mask``), 1500 otherwise. Cost (~N min on 2 idle cores,
+                  ESTIMATED, not measured idle: the machine ran 7 other jobs, load 14-20; same-run
+                  ratios to ``tiny`` measured under that load, scaled by tiny's idle ~0.1 s/step):
+                  generic ~0.15 s/step -> ~5 min, full objectives ~0.65 s/step -> ~16 min, so
+                  the study's stage 1 (generic, then full from it) ~21 min. Measured under the
+                  load: tiny 2.0-4.4 s/step, the first small draft (2x this tower's FLOPs per
+                  image) 5.7 s/step generic.
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B vision tower (415M params) + visual LoRA
                   (rank 16 on qkv/proj/MLP of every block) from ``init.hf_dir`` (a local HF
                   checkpoint directory) or ``init.orbax_path``, 3 cameras at 224 px, bf16
@@ -19,7 +31,12 @@ Variants (``--config=configs/pretrain.py:VARIANT,key=value``):
                   (set ``mesh.fsdp`` / ``mesh.data`` to the slice). Not run here; a test builds
                   it with ``jax.eval_shape``.
 
-Arguments: ``total_steps``, ``batch_size``, ``lr``, ``data_path``, ``hf_dir``.
+Arguments: ``total_steps``, ``batch_size``, ``lr``, ``data_path``, ``hf_dir``, ``objectives``
+(``+``-joined subset of ``future``, ``inv``, ``mask``; sets ``model.objectives`` and the trainable
+modules: ``objectives=mask`` is the generic visual pre-training, without actions or state, the
+baselines' stand-in for a pre-trained VLM), ``vision_tower`` (``init.vision_tower``: start the
+tower from a stage-1 export, e.g. the generic one; its LoRA is merged and a fresh LoRA trains,
+so E_0 is that tower).
 """
 
 from __future__ import annotations
@@ -89,19 +106,19 @@ TINY_QWEN3_VL = {
     "vision_end_token_id": 253, "tie_word_embeddings": True,
 }
 
-# The ``small`` tower and decoder: 4x tiny's widths, 128 px / patch 16 -> 8x8 patches, 16 merged
-# tokens per image (the text part is built in stage 2 only).
+# The ``small`` tower and decoder: 3x tiny's widths (vision 96, text 192), depth 3, 128 px /
+# patch 16 -> 8x8 patches, 16 merged tokens per image (the text part is built in stage 2 only).
 SMALL_QWEN3_VL = {
     **TINY_QWEN3_VL,
     "vision_config": {
         **TINY_QWEN3_VL["vision_config"],
-        "depth": 4, "hidden_size": 128, "intermediate_size": 256, "num_heads": 4, "patch_size": 16,
-        "out_hidden_size": 256,
+        "depth": 3, "hidden_size": 96, "intermediate_size": 192, "num_heads": 4, "patch_size": 16,
+        "out_hidden_size": 192,
     },
     "text_config": {
         **TINY_QWEN3_VL["text_config"],
-        "hidden_size": 256, "intermediate_size": 512, "num_hidden_layers": 4,
-        "num_attention_heads": 4, "num_key_value_heads": 2, "head_dim": 64,
+        "hidden_size": 192, "intermediate_size": 384, "num_hidden_layers": 3,
+        "num_attention_heads": 3, "num_key_value_heads": 1, "head_dim": 64,
         "rope_scaling": {"rope_type": "default", "mrope_section": [16, 8, 8], "mrope_interleaved": True},
     },
 }
@@ -112,9 +129,9 @@ QWEN3_VL_4B = json.loads(QWEN3_VL_4B_CONFIG_FILE.read_text())
 
 # The Meta-World benchmark's two cameras (data_pipelines/metaworld: --cameras corner4,behindGripper).
 METAWORLD_CAMERAS = ("corner4", "behindGripper")
-# ``small``'s step counts {generic (objectives=mask): ..., otherwise: ...}, sized from measured
-# step times (see the module docstring).
-SMALL_STEPS = {True: 1500, False: 1500}
+# ``small``'s step counts {generic (objectives=mask): ..., otherwise: ...} at batch 16 (see the
+# module docstring for how they were sized).
+SMALL_STEPS = {True: 2000, False: 1500}
 
 
 VARIANTS = ("tiny", "small", "qwen3vl_4b")
@@ -141,9 +158,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.total_steps = arg.total_steps or pick(200, SMALL_STEPS[objectives == ("mask",)], 60_000)
     config.batch_size = arg.batch_size or pick(8, 16, 256)
     config.log_every = pick(10, 25, 50)
-    config.eval_every = pick(50, 250, 2_000)
+    config.eval_every = pick(50, 500, 2_000)
     config.eval_batches = pick(2, 4, 50)
-    config.checkpoint_every = pick(50, 100, 1_000)
+    config.checkpoint_every = pick(50, 250, 1_000)
     config.keep_checkpoints = 3
     config.tensorboard = True
     config.progress = True
@@ -174,11 +191,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # xyz + gripper opening). Set it to your robot's state size for other data.
     config.model = ml_collections.ConfigDict(dict(
         num_cameras=num_cameras, state_dim=pick(8, 4, 4), action_dim=4, tau_max=pick(4, 8, 16),
-        width=pick(32, 128, 1024), num_heads=pick(2, 4, 16), mlp_dim=pick(64, 256, 4096),
+        width=pick(32, 96, 1024), num_heads=pick(2, 4, 16), mlp_dim=pick(64, 192, 4096),
         context_layers=pick(2, 2, 4),
-        predictor_width=pick(32, 128, 512), predictor_heads=pick(2, 4, 8),
+        predictor_width=pick(32, 96, 512), predictor_heads=pick(2, 4, 8),
         predictor_layers=pick(2, 2, 6), decoder_layers=pick(1, 1, 2),
-        inverse_hidden=pick(64, 256, 1024),
+        inverse_hidden=pick(64, 192, 1024),
         mask_num_blocks=pick(2, 2, 4), mask_max_block=pick(2, 2, 3),
         lambda_inv=1.0, lambda_mask=1.0, huber_delta=1.0, dtype=config.dtype,
         objectives=list(objectives),
