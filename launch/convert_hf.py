@@ -22,7 +22,7 @@ import shutil
 
 from absl import app, flags, logging
 
-from rmjax import logs
+from rmjax import convert, logs, sharding
 
 FLAGS = flags.FLAGS
 
@@ -43,8 +43,6 @@ def define_flags():
 
 def parse_mesh(spec: str | None):
     """``'data=1,fsdp=-1,tensor=1'`` -> a ``rmjax.sharding.make_mesh`` mesh (None for None/'')."""
-    from rmjax import sharding
-
     if not spec:
         return None
     shape = {}
@@ -58,8 +56,6 @@ def parse_mesh(spec: str | None):
 
 def copy_side_files(src, dst) -> list[str]:
     """Copies tokenizer / processor / generation files from ``src`` to ``dst``."""
-    from rmjax import convert
-
     src, dst = pathlib.Path(src), pathlib.Path(dst)
     copied = []
     for name in convert.SIDE_FILES:
@@ -72,8 +68,6 @@ def copy_side_files(src, dst) -> list[str]:
 
 def hf_to_rmjax(hf_dir, out, *, dtype=None, mesh_spec=None, allow_non_finite=False) -> pathlib.Path:
     """HF directory -> ``out/params`` (orbax) + ``out/config.json`` + tokenizer files."""
-    from rmjax import convert
-
     logging.info("reading %s", hf_dir)
     config, params = convert.load_hf_qwen3_vl(hf_dir, dtype=dtype, mesh=parse_mesh(mesh_spec),
                                               allow_non_finite=allow_non_finite)
@@ -87,8 +81,6 @@ def hf_to_rmjax(hf_dir, out, *, dtype=None, mesh_spec=None, allow_non_finite=Fal
 def rmjax_to_hf(ckpt_dir, out, *, dtype=None, mesh_spec=None, max_shard_bytes=None,
                 allow_non_finite=False) -> pathlib.Path:
     """``ckpt_dir`` (written by :func:`hf_to_rmjax`) -> HF safetensors + config.json."""
-    from rmjax import convert
-
     logging.info("restoring %s", ckpt_dir)
     config, params = convert.load_params(ckpt_dir, mesh=parse_mesh(mesh_spec))
     kwargs = {} if max_shard_bytes is None else {"max_shard_bytes": max_shard_bytes}
