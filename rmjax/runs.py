@@ -38,7 +38,7 @@ import numpy as np
 from rmjax import convert, sharding
 from rmjax.data import schema
 from rmjax.data.validation import image_hw
-from rmjax.evaluation import calibration
+from rmjax.evaluation import calibration, offline
 from rmjax.models import monitor, pretrain
 from rmjax.models.prompt import PromptEncoder
 from rmjax.train import checkpoint
@@ -274,12 +274,12 @@ def calibrate_run(path: str, *, target_false_alarms_per_episode: float = calibra
                   grid=calibration.DEFAULT_GRID, data_config=None, batch_size: int | None = None,
                   progress: bool = False) -> dict[str, Any]:
     """Chooses the operating point (alarm rule) of the stage-2 run at ``path`` on its validation
-    split (``calibration.calibrate_monitor``; ``data_config`` default: the run's ``eval_split``)
+    split (``offline.calibrate_monitor``; ``data_config`` default: the run's ``eval_split``)
     with its best-by-validation params, writes ``WORKDIR/operating_point.json``; returns it."""
     loaded = load_monitor(path)
-    data_config = data_config or calibration.run_validation_data_config(loaded.config, batch_size=batch_size)
-    point = calibration.calibrate_monitor(loaded.predict_fn, data_config, grid=grid, progress=progress,
-                                          target_false_alarms_per_episode=target_false_alarms_per_episode)
+    data_config = data_config or offline.run_validation_data_config(loaded.config, batch_size=batch_size)
+    point = offline.calibrate_monitor(loaded.predict_fn, data_config, grid=grid, progress=progress,
+                                      target_false_alarms_per_episode=target_false_alarms_per_episode)
     point["provenance"].update(checkpoint=loaded.workdir, step=loaded.step)
     write_operating_point(loaded.workdir, point)
     return point

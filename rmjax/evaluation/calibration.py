@@ -30,6 +30,10 @@ highest validation failure-detection recall wins (ties: the smaller mean delay, 
 fewer false alarms, then the smaller n and k). The bound holds for each candidate; since
 the choice looks at the same validation set, the bound for the chosen one is (union bound)
 ``conformal_bound_over_grid`` = min(1, grid size x bound).
+
+Pure NumPy over per-episode predictions. A monitor over its validation split:
+``rmjax.evaluation.offline.calibrate_monitor``; a stage-2 run, written to its
+``operating_point.json``: ``rmjax.runs.calibrate_run`` (``python -m launch.calibrate``).
 """
 
 from __future__ import annotations
@@ -44,9 +48,6 @@ from typing import Any
 import numpy as np
 
 from rmjax import metrics
-from rmjax.data.config import DataConfig
-from rmjax.data.pipeline import make_eval_iterator
-from rmjax.evaluation import runner
 
 DEFAULT_TARGET_FALSE_ALARMS = 0.1
 # Every (k, n) with 1 <= k <= n <= 4: 10 candidates; a k-of-n alarm lags a jump by k - 1 steps.
@@ -276,38 +277,3 @@ def detection_curve(episodes: Sequence[metrics.EpisodePredictions], k: int, n: i
     return {"threshold": thresholds,
             **{key: np.array([row[key] for row in rows], np.float64)
                for key in ("failure_detection_recall", "false_alarms_per_nominal_episode")}}
-
-
-# ----------------------------------------------------------------------------- a monitor's operating point
-
-
-def run_validation_data_config(config, *, batch_size: int | None = None) -> DataConfig:
-    """The validation split a stage-2 run names (``config.data`` on ``config.eval_split``), as
-    one ordered pass with the run's window, delta, cameras and image size (``DataConfig.held_out``)."""
-    data = DataConfig.from_dict(config.data)
-    if not data.dataset_dir:
-        raise ValueError("the run's config.data.dataset_dir is empty: it names no dataset to calibrate on")
-    return data.held_out(config.eval_split, **({"batch_size": int(batch_size)} if batch_size else {}))
-
-
-def split_episodes(predict_fn: runner.PredictFn, data_config: DataConfig, *,
-                   progress: bool = False) -> list[metrics.EpisodePredictions]:
-    """The monitor's per-step predictions over every episode of ``data_config``'s split (no frames kept)."""
-    iterator = make_eval_iterator(data_config)
-    lengths = dict(zip(iterator.table.episode_ids, iterator.table.num_steps.tolist()))
-    results = runner.collect_episodes(iterator, predict_fn, episode_lengths=lengths, strip_frames=0,
-                                      progress=progress)
-    return [result.predictions for result in results]
-
-
-def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *,
-                      target_false_alarms_per_episode: float = DEFAULT_TARGET_FALSE_ALARMS,
-                      grid: Sequence[tuple[int, int]] = DEFAULT_GRID, progress: bool = False) -> dict[str, Any]:
-    """``calibrate`` on a monitor's predictions over the validation split ``data_config``; the
-    point's ``provenance`` names the data and split. ``predict_fn`` as in ``runner.collect_episodes``."""
-    if data_config.split == "test":
-        raise ValueError("calibration reads the validation split, never the test split (got split 'test')")
-    episodes = split_episodes(predict_fn, data_config, progress=progress)
-    point = calibrate(episodes, target_false_alarms_per_episode=target_false_alarms_per_episode, grid=grid)
-    point["provenance"] = {"data": data_config.dataset_dir, "split": data_config.split}
-    return point

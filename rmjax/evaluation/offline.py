@@ -1,5 +1,7 @@
 """One offline evaluation end to end: held-out split -> predictions -> report, CSV and plots.
 
+``calibrate_monitor(predict_fn, validation_config)`` chooses a run's operating point on its
+validation split (what ``python -m launch.calibrate`` stores in the run).
 ``evaluate_split(predict_fn, data_config, out_dir)`` is what ``python -m launch.evaluate``
 runs once it has built the monitor's ``predict_fn`` from a checkpoint; tests call it with a
 fake predictor. It writes into ``out_dir``::
@@ -36,6 +38,42 @@ def eval_data_config(base: DataConfig, *, dataset_dir: str, split: str, batch_si
     """The training run's data config pointed at the held-out split: same window, delta,
     cameras and image size; one ordered pass, no pairs, no augmentation, no label budget."""
     return base.held_out(split, dataset_dir=dataset_dir, batch_size=batch_size or base.batch_size)
+
+
+def run_validation_data_config(config, *, batch_size: int | None = None) -> DataConfig:
+    """The validation split a stage-2 run names (``config.data`` on ``config.eval_split``), as
+    one ordered pass with the run's window, delta, cameras and image size (``DataConfig.held_out``)."""
+    data = DataConfig.from_dict(config.data)
+    if not data.dataset_dir:
+        raise ValueError("the run's config.data.dataset_dir is empty: it names no dataset to calibrate on")
+    return data.held_out(config.eval_split, **({"batch_size": int(batch_size)} if batch_size else {}))
+
+
+def collect_split(predict_fn: runner.PredictFn, data_config: DataConfig, *, strip_frames: int = runner.STRIP_FRAMES,
+                  progress: bool = True) -> tuple[list[runner.EpisodeResult], int]:
+    """``(every episode of data_config's split through predict_fn, the number of skipped episodes)``
+    (``runner.collect_episodes``; ``strip_frames`` frames kept per episode for the timelines)."""
+    iterator = make_eval_iterator(data_config)
+    if iterator.report.num_skipped:
+        logging.warning("evaluation split: %s", iterator.report.summary())
+    lengths = dict(zip(iterator.table.episode_ids, iterator.table.num_steps.tolist()))
+    results = runner.collect_episodes(iterator, predict_fn, episode_lengths=lengths, strip_frames=strip_frames,
+                                      progress=progress)
+    return results, iterator.report.num_skipped
+
+
+def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *,
+                      target_false_alarms_per_episode: float = calibration.DEFAULT_TARGET_FALSE_ALARMS,
+                      grid=calibration.DEFAULT_GRID, progress: bool = False) -> dict[str, Any]:
+    """The operating point (``calibration.calibrate``) of a monitor on the validation split
+    ``data_config`` (never ``test``); its ``provenance`` names the data and split."""
+    if data_config.split == "test":
+        raise ValueError("calibration reads the validation split, never the test split (got split 'test')")
+    results, _ = collect_split(predict_fn, data_config, strip_frames=0, progress=progress)
+    point = calibration.calibrate([result.predictions for result in results], grid=grid,
+                                  target_false_alarms_per_episode=target_false_alarms_per_episode)
+    point["provenance"] = {"data": data_config.dataset_dir, "split": data_config.split}
+    return point
 
 
 @dataclasses.dataclass
@@ -75,15 +113,11 @@ def evaluate_split(
     if operating_point is None:
         operating_point = {"threshold": float(threshold), "k": 1, "n": 1, "chosen_on": "threshold argument"}
     rule = calibration.as_rule(operating_point)
-    iterator = make_eval_iterator(data_config)
-    if iterator.report.num_skipped:
-        logging.warning("evaluation split: %s", iterator.report.summary())
-    lengths = dict(zip(iterator.table.episode_ids, iterator.table.num_steps.tolist()))
-    results = runner.collect_episodes(iterator, predict_fn, episode_lengths=lengths, progress=progress)
+    results, num_skipped = collect_split(predict_fn, data_config, progress=progress)
     episodes = [result.predictions for result in results]
     values = metrics.compute_report(episodes, alarms=[calibration.alarm_sequence(e.p_fail, rule) for e in episodes])
     values["num_windows"] = sum(result.num_steps for result in results)
-    values["num_skipped_episodes"] = iterator.report.num_skipped
+    values["num_skipped_episodes"] = num_skipped
     full_provenance = {"data": data_config.dataset_dir, "split": data_config.split, "window": data_config.window,
                        **(provenance or {})}
     built = report.build_report(values, threshold=rule.threshold, provenance=full_provenance,

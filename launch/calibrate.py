@@ -1,0 +1,71 @@
+r"""Chooses a stage-2 run's operating point (its alarm rule) on the validation split and stores it.
+
+    OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python -m launch.calibrate --checkpoint=RUN \
+        [--target_false_alarms=0.1] [--max_n=4] [--batch_size=N]
+
+Runs RUN's best-by-validation monitor over every step of the validation split its
+``config.json`` names (``config.data.dataset_dir`` + ``config.eval_split``; never the test
+split), chooses the alarm "at least k of the last n steps have p_fail >= threshold" for the
+false-alarm budget (``rmjax.evaluation.calibration``: a split-conformal threshold on the
+nominal validation episodes per (k, n), then the (k, n) with the best validation
+failure-detection recall) and writes ``RUN/operating_point.json``, which ``launch.evaluate``,
+``launch.export`` (the serving bundle) and the streaming monitor use. Prints the point.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+from absl import app, flags  # noqa: E402
+
+from rmjax import logs, runs  # noqa: E402
+from rmjax.evaluation import calibration  # noqa: E402
+
+FLAGS = flags.FLAGS
+
+
+def define_flags():
+    """The command-line flags (defined only when run as a script, so modules import side by side)."""
+    flags.DEFINE_string("checkpoint", None, "Stage-2 run directory (launch.monitor workdir).")
+    flags.DEFINE_float("target_false_alarms", calibration.DEFAULT_TARGET_FALSE_ALARMS,
+                       "False-alarm budget per nominal episode (alpha of the conformal bound).")
+    flags.DEFINE_integer("max_n", 4, "Debounce windows tried: every (k, n) with 1 <= k <= n <= max_n.")
+    flags.DEFINE_integer("batch_size", 0, "Evaluation batch size (0: the run's).")
+
+
+def summary(point) -> str:
+    """The operating point in three lines (rule, guarantee, validation metrics)."""
+    validation = point["validation"]
+    return "\n".join([
+        f"alarm: {point['k']} of the last {point['n']} steps with p_fail >= {point['threshold']:.4f}",
+        f"P(false alarm on a new nominal episode) <= {point['conformal_bound']:.3f} (target "
+        f"{point['target_false_alarms_per_episode']:g}, {point['num_nominal_episodes']} nominal validation "
+        f"episodes{'' if point['meets_target'] else ': too few for the target'}; over the grid "
+        f"<= {point['conformal_bound_over_grid']:.3f})",
+        "validation: " + ", ".join(f"{key} {validation[key]}" for key in calibration.DETECTION_KEYS),
+    ])
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    if not FLAGS.checkpoint:
+        raise app.UsageError("--checkpoint is required (a stage-2 run directory)")
+    if FLAGS.max_n < 1:
+        raise app.UsageError(f"--max_n must be >= 1, got {FLAGS.max_n}")
+    logs.setup(FLAGS.checkpoint)
+    grid = tuple((k, n) for n in range(1, FLAGS.max_n + 1) for k in range(1, n + 1))
+    point = runs.calibrate_run(FLAGS.checkpoint, target_false_alarms_per_episode=FLAGS.target_false_alarms,
+                               grid=grid, batch_size=FLAGS.batch_size or None, progress=True)
+    print(summary(point))
+    print(json.dumps({key: point[key] for key in ("threshold", "k", "n", "conformal_bound")}))
+    print(f"operating point: {os.path.join(runs.resolve(FLAGS.checkpoint).workdir, runs.OPERATING_POINT_FILE)}")
+
+
+if __name__ == "__main__":
+    define_flags()
+    app.run(main)
