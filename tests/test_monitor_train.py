@@ -139,7 +139,7 @@ def test_stage1_export_must_match_the_data_config(tmp_path):
                                                metadata={"cameras": ["front", "wrist"], "image_size": 64, "delta": 2})
     config = monitor_configs.get_config(f"tiny,pretrained_branch={export}")
     _, run = launch.load_stage1(config)
-    assert run.branch_document["pretrain"] == model.config.to_dict()
+    assert pretrain.PretrainConfig.from_dict(run.branch_document["pretrain"]) == model.config
     config.data.image_size = 32
     with pytest.raises(ValueError, match="image_size=64"):
         launch.load_stage1(config)
