@@ -7,8 +7,9 @@ r"""Exports a trained monitor as a self-contained serving bundle (``rmjax.serve.
 or one step directory inside it (``WORKDIR/best/<step>`` or ``WORKDIR/checkpoints/<step>``;
 ``rmjax.runs.resolve``).
 The bundle holds the merged params (LoRA folded in), the config, phase vocabulary,
-preprocessing, tokenizer, and the ``jax.export``-serialised step functions with
-``metadata.json`` (versions, sha256 of every file). ``--hf`` also writes the merged VLM as
+preprocessing, tokenizer, the run's ``operating_point.json`` (its alarm rule, when calibrated)
+and the ``jax.export``-serialised step functions with ``metadata.json`` (versions, sha256 of
+every file). ``--hf`` also writes the merged VLM as
 HF safetensors (``BUNDLE/hf``). ``--platforms`` lowers the functions for several backends
 (default: this machine's). Serve it with ``python -m launch.serve --bundle=BUNDLE``.
 """
@@ -45,7 +46,8 @@ def export_checkpoint(checkpoint: str, out: str, *, hf: bool = False, platforms=
     return export_bundle(out, model=loaded.model, encoder=loaded.encoder, params=loaded.params, config=config,
                          branch_document=loaded.branch_document, step=loaded.step,
                          source=os.path.abspath(checkpoint), tokenizer_dir=tokenizer_dir, hf=hf,
-                         platforms=tuple(platforms or ()) or None, overwrite=overwrite)
+                         platforms=tuple(platforms or ()) or None, overwrite=overwrite,
+                         operating_point=runs.read_operating_point(loaded.workdir))
 
 
 def main(argv):

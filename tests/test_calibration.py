@@ -18,7 +18,7 @@ import pytest
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
 from rmjax import metrics
 from rmjax.data.config import DataConfig
-from rmjax.evaluation import calibration
+from rmjax.evaluation import calibration, offline
 
 GRID = calibration.DEFAULT_GRID
 
@@ -321,11 +321,49 @@ def test_calibrate_monitor_runs_a_predictor_over_the_validation_split(tmp_path):
         return {"phase_probs": np.ones(batch["phase"].shape + (4,), np.float32) / 4, "p_fail": p_fail,
                 "p_comp": np.zeros_like(p_fail)}
 
-    point = calibration.calibrate_monitor(labels_as_p_fail, config, grid=[(1, 1), (2, 2)])
+    point = offline.calibrate_monitor(labels_as_p_fail, config, grid=[(1, 1), (2, 2)])
     assert point["num_failure_episodes"] == sum(e.failure_type != "none" for e in generated) > 0
     assert point["validation"]["failure_detection_recall"] == 100.0
     assert point["validation"]["failure_detection_delay"] == 0.0 and (point["k"], point["n"]) == (1, 1)
     assert point["validation"]["false_alarms_per_nominal_episode"] == 0.0
     assert point["provenance"] == {"data": path, "split": "validation"}
     with pytest.raises(ValueError, match="never the test split"):
-        calibration.calibrate_monitor(labels_as_p_fail, dataclasses.replace(config, split="test"))
+        offline.calibrate_monitor(labels_as_p_fail, dataclasses.replace(config, split="test"))
+
+
+def test_operating_point_file_round_trip_through_the_run_directory(tmp_path):
+    from rmjax import runs
+
+    point = calibration.calibrate(validation_set(9, nominal=9, failures=3))
+    path = runs.write_operating_point(str(tmp_path), point)
+    assert path.endswith("operating_point.json") and runs.read_operating_point(str(tmp_path)) == point
+    assert runs.read_operating_point(str(tmp_path / "elsewhere")) is None
+    (tmp_path / "operating_point.json").write_text(json.dumps({"threshold": 0.5, "k": 2}))
+    with pytest.raises(ValueError, match=r"operating_point.json: lacks \['n'\]"):
+        runs.read_operating_point(str(tmp_path))
+    with pytest.raises(ValueError, match="1 <= k <= n"):
+        runs.write_operating_point(str(tmp_path), {"threshold": 0.5, "k": 0, "n": 1})
+
+
+def test_bundle_carries_the_operating_point_and_streaming_reports_the_alarm(tmp_path):
+    """export_bundle copies operating_point.json (checksummed); the streaming monitor's ``alarm``
+    is ``alarm_sequence`` over the p_fail it returned so far, and restarts with each episode."""
+    from rmjax.serve import StreamingMonitor
+    from rmjax.serve.bundle import BundleError, load_bundle
+    from tiny_monitor import export_tiny_bundle, tiny_monitor
+
+    tiny = tiny_monitor()
+    point = {"threshold": 0.0, "k": 2, "n": 3, "chosen_on": "validation"}   # any p_fail counts: alarms from t = 1
+    bundle = load_bundle(export_tiny_bundle(str(tmp_path / "bundle"), tiny, operating_point=point))
+    assert bundle.operating_point == point and "operating_point.json" in bundle.metadata["files"]
+    monitor = StreamingMonitor(bundle, warm_up=False)
+    rng = np.random.default_rng(0)
+    for steps in (4, 2):
+        monitor.reset("pick up the block")
+        outputs = [monitor.step({camera: rng.integers(0, 256, (*bundle.image_hw, 3), dtype=np.uint8)
+                                 for camera in bundle.cameras}) for _ in range(steps)]
+        expected = calibration.alarm_sequence([out["p_fail"] for out in outputs], point)
+        assert [out["alarm"] for out in outputs] == expected.tolist() == [False] + [True] * (steps - 1)
+    with pytest.raises(BundleError, match="operating_point.json"):
+        (tmp_path / "bundle" / "operating_point.json").write_text(json.dumps(dict(point, k=5)))
+        load_bundle(str(tmp_path / "bundle"))
