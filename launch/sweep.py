@@ -395,7 +395,8 @@ class Executor:
             signal.signal(signum, self._on_signal)
 
     def run(self, command: Sequence[str], log_path: str) -> int:
-        """Runs ``command`` (output appended to ``log_path``); its exit status. Raises Stopped."""
+        """Runs ``command`` (output appended to ``log_path``); its exit status (-1 from ``run_step``:
+    a training that exited before its last step). Raises Stopped."""
         if self.stop_signal is not None:
             raise Stopped()
         os.makedirs(os.path.dirname(log_path), exist_ok=True)
@@ -427,6 +428,19 @@ def _write_marker(job: Job, step: str, seconds: float, command: Sequence[str]) -
     os.replace(path + ".tmp", path)
 
 
+def trained_to_the_end(workdir: str) -> bool:
+    """Whether a ``launch.monitor`` run logged its last step (``config.json``'s total_steps in
+    ``metrics.jsonl``): a run stopped by a preemption request exits with 0 too."""
+    try:
+        with open(os.path.join(workdir, "config.json")) as f:
+            total = int(json.load(f)["total_steps"])
+        with open(os.path.join(workdir, "metrics.jsonl")) as f:
+            steps = [json.loads(line).get("step") for line in f if line.strip()]
+    except (OSError, ValueError, KeyError):
+        return False
+    return total in steps
+
+
 def run_step(executor: Executor, job: Job, step: str) -> tuple[int, float]:
     """One step of ``job`` (evaluation through ``eval.partial``); (exit status, seconds)."""
     command = job.command(step)
@@ -438,6 +452,8 @@ def run_step(executor: Executor, job: Job, step: str) -> tuple[int, float]:
     start = time.monotonic()
     code = executor.run(command, os.path.join(job.workdir, LOG_FILE))
     seconds = time.monotonic() - start
+    if code == 0 and step == "train" and not trained_to_the_end(job.workdir):
+        code = -1  # stopped early (e.g. SIGTERM sent to the step alone): not finished
     if code == 0:
         if step == "evaluate":
             shutil.rmtree(final, ignore_errors=True)

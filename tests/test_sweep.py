@@ -175,6 +175,9 @@ FAKE_LAUNCHER = textwrap.dedent('''
         json.dump({}, open(os.path.join(out, "export", "config.json"), "w"))
     elif step == "evaluate":
         json.dump({"phase_accuracy": 50.0, "provenance": {}}, open(os.path.join(out, "report.json"), "w"))
+    elif step == "train":
+        json.dump({"total_steps": 2}, open(os.path.join(out, "config.json"), "w"))
+        open(os.path.join(out, "metrics.jsonl"), "w").write('{"step": 1}\\n{"step": 2}\\n')
     elif step == "calibrate":
         json.dump({"threshold": 0.5, "k": 1, "n": 1}, open(os.path.join(out, "operating_point.json"), "w"))
 ''')
