@@ -13,6 +13,7 @@ run (``rmjax.runs``) and initialising a model from another one's weights (both s
       unexpected and mis-shaped path, or None
   merge_params(target, source, where=...) -> target with every leaf taken from source
       except the kept (LoRA) ones; any difference raises with the mismatch report
+  check_finite(tree, what=...) -> raises naming the first leaf holding a NaN or inf
 """
 
 from __future__ import annotations
@@ -125,3 +126,20 @@ def merge_params(target, source, *, where: str, keep: Collection[str] = LORA_KEY
         return _replace(node, given)
 
     return graft(target, source)
+
+
+def check_finite(tree, *, what: str) -> None:
+    """Raises ``ValueError`` naming the first leaf (in path order) of ``tree`` that holds a NaN
+    or an inf, and how many leaves do; integer leaves are skipped. ``what`` says whose params
+    these are (e.g. "the stage-1 export /runs/a/export"). One jitted reduction per float leaf."""
+    bad = [path for path, leaf in flat(tree).items()
+           if jnp.issubdtype(leaf.dtype, jnp.inexact) and not bool(_all_finite(leaf))]
+    if bad:
+        raise ValueError(f"{what}: {len(bad)} parameter leaves hold NaN or inf, the first is {bad[0]!r}; "
+                         "refusing to start from them (a damaged file or a diverged run)")
+
+
+@jax.jit
+def _all_finite(leaf) -> jax.Array:
+    return jnp.all(jnp.isfinite(leaf))
+

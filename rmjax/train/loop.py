@@ -20,6 +20,14 @@ Per step: the next host batch -> ``prepare`` -> sharded -> the jitted train step
 * ``after_step(step, state)`` (e.g. a test's pause), and once the last step is reached
   ``on_finish(step, state)`` (stage 1: the branch export).
 
+Non-finite guard: a step whose loss, loss terms or gradient norm is NaN/inf applies no update
+(``rmjax.train.step``). Before anything is logged, evaluated or saved, the loop reads the
+steps' ``finite`` flags: with ``on_non_finite="stop"`` (default) the first bad step ends the run
+with ``NonFiniteError`` naming the step and its non-finite terms, after the last good
+checkpoint (nothing is saved from then on: no NaN ``best/`` or export); with ``"skip"`` the bad
+steps are skipped and counted (``skipped_steps`` in the metrics). The params of a restored
+checkpoint and the step-0 params are checked for NaN/inf before the first step.
+
 Re-running on the same ``workdir`` resumes: the newest readable checkpoint restores the state
 and the data position (``data.set_state``), and ``init_state()`` is only called without one.
 """
@@ -31,10 +39,19 @@ import logging
 from collections.abc import Callable, Iterator
 from typing import Any, Protocol
 
+import jax.numpy as jnp
+
 from rmjax.config_dataclass import DictConfig
 from rmjax.train import checkpoint, metrics_writer, step
 from rmjax.train.setup import Setup
 from rmjax.train.state import TrainState
+from rmjax.tree import check_finite
+
+NON_FINITE_MODES = ("stop", "skip")
+
+
+class NonFiniteError(FloatingPointError):
+    """A train step produced a NaN or inf loss term or gradient norm (``on_non_finite="stop"``)."""
 
 
 class DataIterator(Protocol):
@@ -57,6 +74,7 @@ class LoopConfig(DictConfig):
       keep_checkpoints: regular checkpoints kept.  async_save: write them in the background.
       best_metric / best_mode: an evaluation metric whose best params are kept in ``best/``.
       tensorboard / progress: TensorBoard events and a progress bar besides ``metrics.jsonl``.
+      on_non_finite: "stop" (raise at the first non-finite step) or "skip" (skip and count it).
     """
 
     total_steps: int
@@ -70,8 +88,11 @@ class LoopConfig(DictConfig):
     best_mode: str = "max"
     tensorboard: bool = True
     progress: bool = True
+    on_non_finite: str = "stop"
 
     def __post_init__(self):
+        if self.on_non_finite not in NON_FINITE_MODES:
+            raise ValueError(f"config.on_non_finite must be one of {NON_FINITE_MODES}, got {self.on_non_finite!r}")
         for name in ("total_steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"config.{name} must be >= 1, got {getattr(self, name)}")
@@ -87,11 +108,45 @@ class LoopConfig(DictConfig):
 
 @dataclasses.dataclass
 class LoopResult:
-    """``state`` after the last step run, its ``step``, and ``finished`` (False: stopped early)."""
+    """``state`` after the last step run, its ``step``, ``finished`` (False: stopped early) and
+    ``skipped_steps`` (non-finite steps skipped by this call, ``on_non_finite="skip"``)."""
 
     state: TrainState
     step: int
     finished: bool
+    skipped_steps: int = 0
+
+
+class _FiniteGuard:
+    """The steps' ``finite`` flags, read on the host only when ``check`` is called (before
+    anything is logged or saved), so the loop does not wait for the device every step."""
+
+    def __init__(self, mode: str):
+        self.mode = mode
+        self.skipped = 0
+        self._pending: list[tuple[int, dict[str, Any]]] = []
+
+    def add(self, current_step: int, metrics: dict[str, Any]) -> dict[str, Any]:
+        """Keeps the step's metrics for ``check``; returns them without the flag."""
+        self._pending.append((current_step, metrics))
+        return {name: value for name, value in metrics.items() if name != step.FINITE_METRIC}
+
+    def check(self) -> None:
+        """Raises ``NonFiniteError`` (stop) or counts the bad steps (skip) since the last check."""
+        pending, self._pending = self._pending, []
+        for current_step, metrics in pending:
+            if float(metrics[step.FINITE_METRIC]) == 1.0:
+                continue
+            bad = [name for name, value in metrics.items()
+                   if name != step.FINITE_METRIC and not bool(jnp.all(jnp.isfinite(value)))]
+            if self.mode == "stop":
+                raise NonFiniteError(
+                    f"train step {current_step}: non-finite {', '.join(bad)} (first: {bad[0]}); no update was "
+                    "applied and nothing was saved after the last good checkpoint. Lower the learning rate, "
+                    "check the data, or set --config.on_non_finite=skip to skip such steps")
+            self.skipped += 1
+            logging.warning("train step %d: non-finite %s; skipped (%d so far)", current_step, ", ".join(bad),
+                            self.skipped)
 
 
 def train(
@@ -130,41 +185,53 @@ def train(
     restored = ckpt.restore_latest(run.abstract_state())
     if restored is None:
         train_state = init_state()
+        check_finite(train_state.params, what=f"the step-0 params of {workdir}")
     else:
         train_state, data_state = restored
         data.set_state(data_state)
+        check_finite(train_state.params, what=f"the checkpoint at step {int(train_state.step)} of {workdir}")
     current_step = int(train_state.step)
     logging.info("starting at step %d of %d on mesh %s", current_step, config.total_steps, dict(run.mesh.shape))
     train_step = run.train_step(loss_fn)
     writer = metrics_writer.MetricsWriter(workdir, total_steps=config.total_steps, batch_size=config.batch_size,
                                           resume_step=current_step, tensorboard=config.tensorboard,
                                           progress=config.progress)
+    guard = _FiniteGuard(config.on_non_finite)
     finished = True
-    while current_step < config.total_steps:
-        batch = step.shard_batch(prepare(next(data)), run.batch_sharding)
-        train_state, metrics = train_step(train_state, batch)
-        current_step += 1
-        last = current_step == config.total_steps
-        evaluated = evaluate is not None and bool(config.eval_every) and (
-            current_step % config.eval_every == 0 or last)
-        if evaluated:
-            eval_metrics = evaluate(train_state.params)
-            if config.best_metric is not None:
-                ckpt.save_best(current_step, train_state.params, eval_metrics)
-            metrics = {**metrics, **eval_metrics}
-        if evaluated or current_step % config.log_every == 0 or last:
-            writer.write(current_step, metrics)
-        if ckpt.should_stop(current_step) or current_step == stop_at_step:
-            ckpt.save(current_step, train_state, data.get_state(), force=True)
-            logging.warning("stopping at step %d (preemption request)", current_step)
-            finished = False
-            break
-        ckpt.save(current_step, train_state, data.get_state(), force=last)
-        if after_step is not None:
-            after_step(current_step, train_state)
-    ckpt.wait_until_finished()
-    ckpt.close()
-    writer.close()
+    try:
+        while current_step < config.total_steps:
+            batch = step.shard_batch(prepare(next(data)), run.batch_sharding)
+            train_state, metrics = train_step(train_state, batch)
+            current_step += 1
+            metrics = guard.add(current_step, metrics)
+            last = current_step == config.total_steps
+            evaluated = evaluate is not None and bool(config.eval_every) and (
+                current_step % config.eval_every == 0 or last)
+            stopping = ckpt.should_stop(current_step) or current_step == stop_at_step
+            logged = evaluated or current_step % config.log_every == 0 or last
+            if logged or stopping or current_step % config.checkpoint_every == 0:
+                guard.check()
+            if config.on_non_finite == "skip":
+                metrics["skipped_steps"] = guard.skipped
+            if evaluated:
+                eval_metrics = evaluate(train_state.params)
+                if config.best_metric is not None:
+                    ckpt.save_best(current_step, train_state.params, eval_metrics)
+                metrics = {**metrics, **eval_metrics}
+            if logged:
+                writer.write(current_step, metrics)
+            if stopping:
+                ckpt.save(current_step, train_state, data.get_state(), force=True)
+                logging.warning("stopping at step %d (preemption request)", current_step)
+                finished = False
+                break
+            ckpt.save(current_step, train_state, data.get_state(), force=last)
+            if after_step is not None:
+                after_step(current_step, train_state)
+    finally:  # a NonFiniteError too: the last good checkpoint's write completes
+        ckpt.wait_until_finished()
+        ckpt.close()
+        writer.close()
     if finished and on_finish is not None:
         on_finish(current_step, train_state)
-    return LoopResult(train_state, current_step, finished)
+    return LoopResult(train_state, current_step, finished, guard.skipped)

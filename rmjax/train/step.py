@@ -12,6 +12,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.sharding import NamedSharding, PartitionSpec
@@ -19,6 +20,9 @@ from jax.sharding import NamedSharding, PartitionSpec
 from rmjax import sharding
 from rmjax.train.optim import Optimizer
 from rmjax.train.state import TrainState
+
+# The train step's metric that is 1.0 when every other metric of the step is finite.
+FINITE_METRIC = "finite"
 
 LossFn = Callable[[Any, Any, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
 
@@ -90,7 +94,10 @@ def make_train_step(
     """A jitted ``(state, batch) -> (state, metrics)`` with explicit shardings, state donated.
 
     ``metrics`` holds ``loss_fn``'s metrics plus ``loss``, ``grad_norm`` (global norm of the
-    trainable gradients, before clipping) and ``learning_rate`` (of this update), replicated.
+    trainable gradients, before clipping), ``learning_rate`` (of this update) and ``finite``
+    (1.0 when every other metric is finite), replicated. A non-finite step applies no update:
+    params and optimizer state come back unchanged (only ``step`` and ``rng`` advance), so a
+    NaN never enters the state; the loop decides whether to stop or to skip on (``finite``).
     """
 
     def train_step(state: TrainState, batch):
@@ -111,8 +118,11 @@ def make_train_step(
             "grad_norm": optax.tree.norm(_trainable_leaves(grads, optimizer.trainable_mask)),
             "learning_rate": optimizer.schedule(state.step),
         }
-        new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state, rng=rng)
-        return new_state, metrics
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(value)) for value in metrics.values()]))
+        updated = state.replace(step=state.step + 1, params=params, opt_state=opt_state, rng=rng)
+        unchanged = state.replace(step=state.step + 1, rng=rng)
+        new_state = jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, unchanged)
+        return new_state, {**metrics, FINITE_METRIC: finite.astype(jnp.float32)}
 
     return jax.jit(
         train_step,
