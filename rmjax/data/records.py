@@ -6,8 +6,8 @@ the same way as one on disk.
 
 * ``index_tfrecord`` walks a TFRecord file's record headers (``[length u64][masked crc u32]
   [data][masked crc u32]``), checking each length's CRC32C.
-* ``RangeReader`` reads byte ranges of files, one open handle per file and thread (tf.data
-  calls it from several threads at once), and checks each range's CRC32C.
+* ``RangeReader`` reads byte ranges of files from several threads at once (tf.data's), each
+  read on a handle no other read holds, and checks each range's CRC32C.
 * ``example_layout`` finds, inside one serialized ``tf.train.Example`` (a tfds episode), the
   byte range of every feature and of every value of chosen ``BytesList`` features (the
   encoded frames of a camera), by walking the protobuf wire format; ``join_entries`` turns
@@ -16,6 +16,8 @@ the same way as one on disk.
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import dataclasses
 import struct
 import threading
@@ -91,28 +93,38 @@ def _lost(path, offset, what, found, expected):
 class RangeReader:
     """Reads byte ranges of files through ``epath``; safe to call from several threads.
 
-    Each thread keeps its own open handle per file (a handle has one file position, so
-    handles are never shared between threads).
+    A handle has one file position, so each read borrows a handle of its file that no other
+    read holds (opening one when none is free) and gives it back; the ``max_idle`` most recently
+    used idle handles stay open (tf.data threads come and go: nothing is tied to a thread).
     """
 
-    def __init__(self):
-        self._local = threading.local()
+    def __init__(self, max_idle: int = 64):
         self._lock = threading.Lock()
-        self._opened = []
+        self._idle: collections.OrderedDict = collections.OrderedDict()  # handle -> path, least recent first
+        self._max_idle = max_idle
 
+    @contextlib.contextmanager
     def _handle(self, path: str):
-        handles = self._local.__dict__.setdefault("handles", {})
-        if path not in handles:
-            handles[path] = epath.Path(path).open("rb")
+        with self._lock:
+            handle = next((h for h, p in reversed(self._idle.items()) if p == path), None)
+            if handle is not None:
+                del self._idle[handle]
+        if handle is None:
+            handle = epath.Path(path).open("rb")
+        try:
+            yield handle
+        finally:
             with self._lock:
-                self._opened.append(handles[path])
-        return handles[path]
+                self._idle[handle] = path
+                evicted = self._idle.popitem(last=False)[0] if len(self._idle) > self._max_idle else None
+            if evicted is not None:
+                evicted.close()
 
     def read(self, path: str, offset: int, length: int, what: str) -> bytes:
         """``length`` bytes at ``offset``; EpisodeError(``what``) when the file is shorter."""
-        handle = self._handle(path)
-        handle.seek(offset)
-        data = handle.read(length)
+        with self._handle(path) as handle:
+            handle.seek(offset)
+            data = handle.read(length)
         if len(data) != length:
             raise EpisodeError(what, "record", f"truncated record: {path} ends before byte {offset + length} (or "
                                "the episode index is stale: rebuild it with python -m data_pipelines.build_index)")
@@ -150,12 +162,12 @@ class RangeReader:
         return out
 
     def close(self) -> None:
-        """Closes every handle of every thread (only once no thread reads any more)."""
+        """Closes the idle handles (a read still running keeps its own until it ends)."""
         with self._lock:
-            for handle in self._opened:
-                handle.close()
-            self._opened.clear()
-        self._local = threading.local()
+            handles = list(self._idle)
+            self._idle.clear()
+        for handle in handles:
+            handle.close()
 
 
 # --------------------------------------------------------------------------------------------
