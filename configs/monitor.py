@@ -27,10 +27,11 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
   ``small``       the stage-1 small tower (configs/pretrain.py) + a 3-layer decoder of width 192
                   (3x tiny), byte-level tokenizer, H=8, delta 4, 128 px, the Meta-World cameras
                   ``corner4``, ``behindGripper``; LoRA rank 16, batch 8, 300 steps, validation
-                  at steps 150 and 300. Cost (ESTIMATED for 2 idle cores, not measured idle: the
-                  machine ran 7 other jobs): ~1.5 s/step -> ~8 min of steps + ~2 min per
-                  validation pass (~1.7k windows), from FLOP ratios to ``tiny`` (idle 0.24
-                  s/step) and the stage-1 measurements in configs/pretrain.py.
+                  at steps 150 and 300. Cost: ~1 s/step -> ~5 min of steps + ~2 min per
+                  validation pass (~1.7k windows), so ~10 min on 2 idle cores, ESTIMATED: measured
+                  only under load (7 other jobs, load ~18): small 19 s/step (12 steps, batch 8)
+                  against tiny 3.7-5.3 s/step just before (40 steps), a ratio of ~3.6-5, times
+                  tiny's idle 0.24 s/step; the validation pass from its FLOPs.
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B from ``init.hf_dir`` (weights + tokenizer) or
                   ``init.orbax_path``, visual + language LoRA rank 16, H=8, 3 cameras at 224 px,
                   bf16, remat, mesh fsdp over 8 GPUs. Not run here.
