@@ -16,9 +16,12 @@ import numpy as np
 import pytest
 
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
-from rmjax import metrics
+from rmjax import metrics, runs
 from rmjax.data.config import DataConfig
 from rmjax.evaluation import calibration, offline
+from rmjax.serve import StreamingMonitor
+from rmjax.serve.bundle import BundleError, load_bundle
+from tiny_monitor import export_tiny_bundle, tiny_monitor
 
 GRID = calibration.DEFAULT_GRID
 
@@ -332,8 +335,6 @@ def test_calibrate_monitor_runs_a_predictor_over_the_validation_split(tmp_path):
 
 
 def test_operating_point_file_round_trip_through_the_run_directory(tmp_path):
-    from rmjax import runs
-
     point = calibration.calibrate(validation_set(9, nominal=9, failures=3))
     path = runs.write_operating_point(str(tmp_path), point)
     assert path.endswith("operating_point.json") and runs.read_operating_point(str(tmp_path)) == point
@@ -348,10 +349,6 @@ def test_operating_point_file_round_trip_through_the_run_directory(tmp_path):
 def test_bundle_carries_the_operating_point_and_streaming_reports_the_alarm(tmp_path):
     """export_bundle copies operating_point.json (checksummed); the streaming monitor's ``alarm``
     is ``alarm_sequence`` over the p_fail it returned so far, and restarts with each episode."""
-    from rmjax.serve import StreamingMonitor
-    from rmjax.serve.bundle import BundleError, load_bundle
-    from tiny_monitor import export_tiny_bundle, tiny_monitor
-
     tiny = tiny_monitor()
     point = {"threshold": 0.0, "k": 2, "n": 3, "chosen_on": "validation"}   # any p_fail counts: alarms from t = 1
     bundle = load_bundle(export_tiny_bundle(str(tmp_path / "bundle"), tiny, operating_point=point))

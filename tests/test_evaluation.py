@@ -18,7 +18,7 @@ from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_da
 from rmjax.data import schema
 from rmjax.data.config import DataConfig
 from rmjax.data.pipeline import make_eval_iterator
-from rmjax.evaluation import offline, plots, report, runner
+from rmjax.evaluation import calibration, offline, plots, report, runner
 from rmjax.metrics import compute_report
 
 CAMERAS = ("front", "wrist")
@@ -268,8 +268,6 @@ def test_checkpoint_argument_resolves_to_the_monitor_workdir(tmp_path):
 
 def test_evaluate_split_reports_failure_detection_at_the_operating_point(dataset, tmp_path):
     """The k-of-n rule of operating_point.json gives the detection metrics; the curve PNG is written."""
-    from rmjax.evaluation import calibration
-
     _, config = dataset
     point = {"threshold": 0.05, "k": 2, "n": 3, "target_false_alarms_per_episode": 0.1, "chosen_on": "validation",
              "candidates": [{"k": 1, "n": 1}]}
