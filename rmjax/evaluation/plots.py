@@ -123,7 +123,7 @@ def plot_detection_curve(curve, at_point, operating_point, path: str) -> str:
     axis.set_ylim(-2, 102)
     axis.set_xlim(left=-0.02 * max(1.0, float(np.nanmax(curve["false_alarms_per_nominal_episode"]))))
     axis.grid(alpha=0.3)
-    axis.legend(loc="lower right", fontsize=8)
+    axis.legend(loc="best", fontsize=8)
     fig.tight_layout()
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     fig.savefig(path, dpi=DPI)
