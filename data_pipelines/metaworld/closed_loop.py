@@ -20,12 +20,15 @@ parameters where they can be overcome) in a form a recovery can physically overc
   * knocked_away: a shove of 0.5-0.9 m/s along the table when the hand comes within 3-8 cm
     of the object (it slides out from under the hand, but stays on the table).
 
-Ground truth (`Trial.truth`): at each control step the nominal skill chain is continued from
-the current state in a copy of the simulator (the running skill with its latched targets, the
-remaining skills perceiving correctly; only faults already under way persist: a jam, a slip
-window) for the task's step budget; truth = 1 when it cannot complete the task — the plan
-needs a recovery. During a recovery the truth of its first step is kept. The orchestrator
-never sees it; scoring (`rmjax.orchestrator.scoring`) and the oracle row do.
+Ground truth (`Trial.truth`): the nominal skill chain is continued from the current state in a
+copy of the simulator (the running skill with its latched targets, the remaining skills
+perceiving correctly; only faults already under way persist: a jam, a slip window) for the
+task's step budget; truth = 1 when it cannot complete the task — the plan needs a recovery.
+It is evaluated at every skill start and every `truth_stride` control steps while 0 (a 1
+persists until the orchestrator starts another skill), carried through a recovery, and every
+change is bisected afterwards to the exact step (`_Truth`). The orchestrator never sees it;
+scoring (`rmjax.orchestrator.scoring`) and the oracle row (which sees the carried value, so it
+may lag by up to `truth_stride - 1` steps) do.
 """
 
 from __future__ import annotations
@@ -184,6 +187,7 @@ class World:
         self.faults = RecoverableFaults(faults_lib.FaultPlan(), 0)
         self.sim_step = 0
         self.recent: collections.deque = collections.deque(maxlen=RECENT_COMMANDS)
+        self.layouts: dict[int, int] = {}    # trial seed -> its layout seed (`nominal_layout`)
 
     @property
     def control_period_ms(self) -> float:
@@ -402,15 +406,20 @@ def _seeds(setup: TrialSetup, layout_attempt: int) -> tuple[int, int, int]:
 
 
 def nominal_layout(world: World, setup: TrialSetup) -> int:
-    """First layout seed (of ``LAYOUT_ATTEMPTS``) on which the nominal chain succeeds unfaulted."""
+    """First layout seed (of ``LAYOUT_ATTEMPTS``) on which the nominal chain succeeds unfaulted
+    (remembered by the world, so rows replaying the trial do not search again)."""
+    if setup.seed in world.layouts:
+        return world.layouts[setup.seed]
     budget = world.task.max_steps // world.action_repeat
     for attempt in range(LAYOUT_ATTEMPTS):
         layout, _, _ = _seeds(setup, attempt)
         world.reset(layout, RecoverableFaults(faults_lib.FaultPlan(), 0))
         if not plan_fails(world, None, 0, budget):
-            return layout
-    logging.warning("trial %s: the nominal skill chain fails on %d layouts; using the last", setup.trial_id,
-                    LAYOUT_ATTEMPTS)
+            break
+    else:
+        logging.warning("trial %s: the nominal skill chain fails on %d layouts; using the last", setup.trial_id,
+                        LAYOUT_ATTEMPTS)
+    world.layouts[setup.seed] = layout
     return layout
 
 

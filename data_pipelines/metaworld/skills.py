@@ -3,8 +3,8 @@
 Each skill is a proportional controller toward a waypoint, with the gain, offsets and gripper
 rule of the task's scripted expert (`metaworld.policies.Sawyer*V3Policy`); the expert's single
 branching policy is cut into the skills of the task graph (reach, grasp, transport, place /
-insert / push / press; reaching toward an object to pick opens the gripper, which the expert
-only does at reset). Unlike the expert, a skill perceives the object once, when it starts
+insert / push / press; reaching toward the object opens the gripper, which the expert only
+does at reset). Unlike the expert, a skill perceives the object once, when it starts
 (`start(view, recent)`: `view` is the [39] observation as perception reports it, faults
 included) and then executes toward that latched target, as a conventional robot skill does: a
 knocked or mis-perceived object is not followed, it needs a recovery (a new perception).
@@ -100,6 +100,37 @@ class Reach(Skill):
 
     def finished(self, obs):
         return self._index == len(self._waypoints) - 1 and self._reached(obs[:3], self._index)
+
+
+@dataclasses.dataclass
+class Push(Reach):
+    """`Reach`'s waypoints (skipped if the hand is already down at the last one: within 2 cm xy
+    and 4 cm z), then to the latched goal with `grip_near`; done within `tol` of the goal or
+    after `settle_steps` steps without moving."""
+
+    tol: float = 0.02
+    settle_steps: int = 6
+
+    def _begin(self, view, recent):
+        super()._begin(view, recent)
+        self._goal = view[36:39].copy()
+        error = view[:3] - self._waypoints[-1]
+        self._pushing = np.linalg.norm(error[:2]) < 0.02 and abs(error[2]) < 0.04
+        self._still, self._last = 0, None
+
+    def _act(self, obs):
+        hand = obs[:3]
+        if self._last is not None:
+            self._still = self._still + 1 if np.linalg.norm(hand - self._last) < 5e-4 else 0
+        self._last = hand.copy()
+        if not self._pushing:
+            self._pushing = Reach.finished(self, obs)
+        if not self._pushing:
+            return Reach._act(self, obs)
+        return np.r_[_move(hand, self._goal, self.gain), self.grip_near]
+
+    def finished(self, obs):
+        return self._pushing and (np.linalg.norm(obs[:3] - self._goal) < self.tol or self._still >= self.settle_steps)
 
 
 @dataclasses.dataclass
@@ -260,12 +291,14 @@ _FACTORIES = {
     },
     "push": {
         "reach": lambda: Reach("reach", 10.0, ((*_PUCK, 0.2), (*_PUCK, 0.03)), xy_tol=0.015, z_tol=0.01,
-                               grip_near=0.6, grip_radius=0.1),
-        "push": lambda: MoveTo("push", 10.0, lambda goal, obj: goal, grip=0.6, tol=0.02),
+                               grip_far=-1.0, grip_near=0.6, grip_radius=0.1),
+        "push": lambda: Push("push", 10.0, ((*_PUCK, 0.2), (*_PUCK, 0.03)), xy_tol=0.015, z_tol=0.01,
+                             grip_far=-1.0, grip_near=0.6, grip_radius=0.1),
     },
     "button-press-topdown": {
         "reach": lambda: Reach("reach", 25.0, ((0.0, 0.0, 0.1),), xy_tol=0.01, z_tol=0.02, grip_far=1.0),
-        "press": lambda: MoveTo("press", 25.0, lambda goal, obj: obj, grip=1.0, tol=0.005),
+        # down to the goal height (the expert's moving target, the button top, ends there)
+        "press": lambda: MoveTo("press", 25.0, lambda goal, obj: np.r_[obj[:2], goal[2]], grip=1.0, tol=0.005),
     },
 }
 _RECOVERIES = {"regrasp": Regrasp, "back_off": BackOff}

@@ -89,7 +89,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
               make_world: Callable[[str, bool], closed_loop.World], *, monitor=None,
               make_alarm: Callable[[], object], out_dir: str, films: set[str] = frozenset(),
               settings: Mapping, truth_stride: int = 3, log=print) -> dict:
-    """Plays ``setups`` in every row, writes OUT (module docstring) and returns table2.json's dict.
+    """Plays ``setups`` in every row, writes OUT (module docstring; after each row) and returns
+    table2.json's dict.
 
     Args:
       make_world: (task, with_monitor_cameras) -> a `closed_loop.World` (cached by the caller).
@@ -120,11 +121,11 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
             if trial.film:
                 _film(trial, os.path.join(out_dir, "filmstrips",
                                           f"{row}_{setup.task}_{setup.index:02d}.jpg"))
-    table = _table(results, settings)
-    with open(os.path.join(out_dir, "table2.json"), "w") as f:
-        json.dump(table, f, indent=1)
-    with open(os.path.join(out_dir, "table2.md"), "w") as f:
-        f.write(_markdown(table))
+        table = _table(results, settings)     # rewritten after every row: a cut run keeps its rows
+        with open(os.path.join(out_dir, "table2.json"), "w") as f:
+            json.dump(table, f, indent=1)
+        with open(os.path.join(out_dir, "table2.md"), "w") as f:
+            f.write(_markdown(table))
     return table
 
 
@@ -151,11 +152,12 @@ def _table(results: Mapping[str, RowResult], settings: Mapping) -> dict:
 
 
 def _markdown(table: Mapping) -> str:
-    lines = ["# Table II: closed-loop Meta-World trials", "", scoring.table_markdown(table["rows"]),
+    ordered = lambda rows: {name: rows[name] for name in ROWS if name in rows}  # noqa: E731
+    lines = ["# Table II: closed-loop Meta-World trials", "", scoring.table_markdown(ordered(table["rows"])),
              "Counts over all trials (every row plays the same seeds); definitions in "
              "`rmjax/orchestrator/scoring.py`.", "", "## Per task", ""]
     for task, rows in table["per_task"].items():
-        lines += [f"### {task}", "", scoring.table_markdown(rows)]
+        lines += [f"### {task}", "", scoring.table_markdown(ordered(rows))]
     lines += ["## Missed failures and false recovery triggers (control steps)", ""]
     for row, listed in table["incidents"].items():
         text = "; ".join(f"{i['trial']} ({i['failure_type']}) {i['kind']} at step {i['step']} "

@@ -14,9 +14,10 @@ it decides which skill runs next:
     the object was lost). When the recovery skill finishes and the monitor now reports the
     object lost, the node's ``recovery_if_lost`` follows (once; e.g. back off, then see that a
     drop happened and re-grasp); otherwise the graph resumes at the node of the phase the
-    monitor then reports. The alarm re-arms after it has cleared once (a monitor
-    that keeps alarming through a recovery does not start another one); after
-    ``max_recoveries`` recoveries a further alarm aborts the trial (the orchestrator gives up);
+    monitor then reports. The alarm re-arms once it has cleared, or ``rearm_steps`` steps after
+    the resume (a monitor still alarming then says the recovery did not remove the failure);
+    after ``max_recoveries`` recoveries a further alarm aborts the trial (the orchestrator
+    gives up);
   * open loop (``prediction is None``): the next node starts when the running skill finishes,
     DONE after the last one; no alarm, no recovery.
 
@@ -73,6 +74,8 @@ class TaskGraph:
       max_recoveries: recoveries per trial before the orchestrator gives up.
       confirm_steps: consecutive steps a phase / completion must be predicted to take an edge.
       completion_threshold: p_comp at or above which a step counts as "complete".
+      rearm_steps: after a recovery, the alarm re-arms once it has cleared, or after this many
+        steps of the resumed graph (the recovery did not remove the failure: try again).
     """
 
     task: str
@@ -80,6 +83,7 @@ class TaskGraph:
     max_recoveries: int = 3
     confirm_steps: int = 2
     completion_threshold: float = 0.5
+    rearm_steps: int = 8
 
     def __post_init__(self):
         if not self.nodes:
@@ -140,6 +144,7 @@ class Orchestrator:
         self._candidate: int | None = None
         self._candidate_run = 0
         self._complete_run = 0
+        self._since_resume = 0
 
     @property
     def finished(self) -> bool:
@@ -168,9 +173,10 @@ class Orchestrator:
             if skill_done:
                 self._after_recovery(step, prediction)
             return
-        if not alarm:
+        self._since_resume += 1
+        if not alarm or self._since_resume > self.graph.rearm_steps:
             self._armed = True
-        elif self._armed:
+        if alarm and self._armed:
             self._armed = False
             self.events.append(Event(step, "alarm", f"p_fail {prediction.p_fail:.2f} at {self.skill}"))
             if self.recoveries >= self.graph.max_recoveries:
@@ -195,6 +201,7 @@ class Orchestrator:
             return
         self.node = self.node if reported is None else reported
         self.mode = RUN
+        self._since_resume = 0
         self._start(step, "resume", graph.nodes[self.node].skill,
                     f"monitor reports {prediction.phase!r}: resume at {graph.nodes[self.node].skill}")
 

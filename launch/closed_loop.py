@@ -1,0 +1,131 @@
+r"""Closed-loop Meta-World trials with the skill-graph orchestrator: Table II and filmstrips.
+
+    OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 MUJOCO_GL=egl python -m launch.closed_loop \
+        --bundle=BUNDLE --trials=40 --out=DIR [--http] [--tasks=pick-place,push] \
+        [--cameras=corner4,behindGripper] [--image_size=64] [--operating_point=FILE] \
+        [--rows=open_loop,rmjax,oracle] [--action_repeat=2] [--films=1] [--seed=0]
+
+Rows on the same seeds: open loop (no monitor), rmjax (the bundle, in process or with
+``--http`` through the HTTP service on a loopback port) and oracle (the simulator's phase,
+success and failure truth as the monitor). Alarms follow the run's calibrated operating point:
+``--operating_point`` (an ``operating_point.json``), else the bundle's own. The bundle is
+refused before the first trial when its cameras, frame size or phase vocabulary do not match
+the simulator (``--cameras``, ``--image_size``) and the task graphs. Writes DIR/table2.json,
+DIR/table2.md and DIR/filmstrips/ (``data_pipelines/metaworld/table2.py``); one line per trial
+on the console.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from absl import app, flags  # noqa: E402
+
+from data_pipelines.metaworld import closed_loop, render, table2  # noqa: E402
+from data_pipelines.metaworld.tasks import get_task  # noqa: E402
+from rmjax.evaluation.calibration import AlarmState, as_rule  # noqa: E402
+from rmjax.orchestrator import monitors  # noqa: E402
+from rmjax.serve.bundle import load_bundle  # noqa: E402
+from rmjax.serve.http import make_server  # noqa: E402
+from rmjax.serve.streaming import StreamingMonitor  # noqa: E402
+
+FLAGS = flags.FLAGS
+OPERATING_POINT_FILE = "operating_point.json"
+
+
+def define_flags():
+    """The command-line flags (defined only when run as a script, so modules import side by side)."""
+    flags.DEFINE_string("bundle", None, "Serving bundle (python -m launch.export); needed for the rmjax row.")
+    flags.DEFINE_integer("trials", 40, "Trials per task (each row plays the same ones).")
+    flags.DEFINE_string("out", None, "Output directory.")
+    flags.DEFINE_bool("http", False, "Reach the bundle through the HTTP service (a loopback port) instead of "
+                      "in process.")
+    flags.DEFINE_list("tasks", ["pick-place", "peg-insert-side", "push", "button-press-topdown"], "Monitor tasks.")
+    flags.DEFINE_list("rows", ["open_loop", "rmjax", "oracle"], "Rows of the table.")
+    flags.DEFINE_list("cameras", ["corner4", "behindGripper"], "Simulator cameras shown to the monitor.")
+    flags.DEFINE_integer("image_size", 64, "Simulator frame size (pixels, square).")
+    flags.DEFINE_string("operating_point", None, "operating_point.json of the run (default: the bundle's).")
+    flags.DEFINE_integer("action_repeat", 2, "Simulator steps (12.5 ms) per control step and monitor call.")
+    flags.DEFINE_integer("films", 1, "Filmstrips: the first N faulted trials of each task, in every row.")
+    flags.DEFINE_integer("truth_stride", 3, "Ground truth evaluated every N control steps (changes bisected).")
+    flags.DEFINE_integer("seed", 0, "Base seed of the trials.")
+
+
+def _operating_point(path: str | None, bundle: str | None) -> dict:
+    candidates = [path] if path else ([os.path.join(bundle, OPERATING_POINT_FILE)] if bundle else [])
+    for candidate in candidates:
+        if os.path.isfile(candidate):
+            with open(candidate) as f:
+                return json.load(f)
+    raise app.UsageError(f"no operating point: pass --operating_point=operating_point.json (looked at {candidates})")
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    if not FLAGS.out:
+        raise app.UsageError("--out is required")
+    rows = tuple(FLAGS.rows)
+    if "rmjax" in rows and not FLAGS.bundle:
+        raise app.UsageError("the rmjax row needs --bundle (or leave it out of --rows)")
+    logging.getLogger().setLevel(logging.WARNING)
+    render.check_cameras(FLAGS.cameras)
+    tasks = tuple(get_task(name).name for name in FLAGS.tasks)
+    point = _operating_point(FLAGS.operating_point, FLAGS.bundle) if (FLAGS.bundle or FLAGS.operating_point) \
+        else {"threshold": 0.5, "k": 1, "n": 1}
+    rule = as_rule(point, FLAGS.operating_point or "the bundle's operating point")
+    cameras, size = tuple(FLAGS.cameras), FLAGS.image_size
+    monitor, server = None, None
+    if "rmjax" in rows:
+        bundle = load_bundle(FLAGS.bundle)
+        if FLAGS.http:
+            server = make_server(bundle, "127.0.0.1", 0)
+            threading.Thread(target=server.serve_forever, daemon=True).start()
+            monitor = monitors.HTTPMonitor(server.url)
+        else:
+            monitor = monitors.InProcessMonitor(StreamingMonitor(bundle))
+        # Refused here, before any simulator is built, when the bundle does not fit.
+        monitors.check_compatible(monitor.spec, cameras, (size, size), table2.task_phases(tasks),
+                                  source=f"bundle {FLAGS.bundle}")
+    worlds = {}
+
+    def make_world(task, with_cameras):
+        key = (task, with_cameras)
+        if key not in worlds:
+            worlds[key] = closed_loop.World(get_task(task), cameras if with_cameras else (), size,
+                                            FLAGS.action_repeat, film_camera=cameras[0])
+        return worlds[key]
+
+    setups = closed_loop.plan_trials(tasks, FLAGS.trials, FLAGS.seed)
+    period = 1000.0 * closed_loop.SIM_DT * FLAGS.action_repeat
+    settings = {"bundle": FLAGS.bundle, "transport": "http" if FLAGS.http else "in_process", "tasks": list(tasks),
+                "trials_per_task": FLAGS.trials, "seed": FLAGS.seed, "cameras": list(cameras), "image_size": size,
+                "action_repeat": FLAGS.action_repeat, "control_period_ms": period, "truth_stride": FLAGS.truth_stride,
+                "operating_point": {"threshold": rule.threshold, "k": rule.k, "n": rule.n}}
+    try:
+        table = table2.run_table(setups, rows, make_world, monitor=monitor, make_alarm=lambda: AlarmState(rule),
+                                 out_dir=FLAGS.out, films=table2.film_trials(setups, FLAGS.films),
+                                 settings=settings, truth_stride=FLAGS.truth_stride,
+                                 log=lambda line: print(line, flush=True))
+    finally:
+        if monitor is not None:
+            monitor.close()
+        if server is not None:
+            server.shutdown()
+            server.server_close()
+        for world in worlds.values():
+            world.close()
+    print(open(os.path.join(FLAGS.out, "table2.md")).read().split("## Per task")[0], flush=True)
+    print(json.dumps(table["rows"], indent=1))
+
+
+if __name__ == "__main__":
+    define_flags()
+    app.run(main)
