@@ -352,7 +352,11 @@ class Bundle:
         self._stream = jax.jit(stream_batch)
         self._window = jax.jit(window.call)
         state_avals = self.input_avals("stream_step")[0]
-        self.initial_state = jax.tree.map(lambda aval: jnp.zeros(aval.shape[1:], aval.dtype), state_avals)
+        # Committed to the params' device, as every state stream_step returns: one jit cache entry per
+        # batch size for new and running sessions alike (an uncommitted zeros would compile again).
+        device = jax.tree.leaves(self.params)[0].sharding
+        self.initial_state = jax.tree.map(lambda aval: jax.device_put(jnp.zeros(aval.shape[1:], aval.dtype), device),
+                                          state_avals)
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -421,7 +425,8 @@ class Bundle:
             prompts = (np.zeros((size, length), np.int32), np.ones((size, length), np.int32),
                        np.zeros((size, 3, length), np.int32))
             frames = np.zeros((size, len(self.cameras), *self.image_hw, 3), np.uint8)
-            self.step_batch([self.initial_state] * size, frames, np.ones(size, bool), prompts)
+            _, states = self.step_batch([self.initial_state] * size, frames, np.ones(size, bool), prompts)
+            self.step_batch(states, frames, np.zeros(size, bool), prompts)   # running sessions: same compile
         if window:
             frames = np.zeros((1, self.window + self.context_delta, len(self.cameras), *self.image_hw, 3), np.uint8)
             self.window_batch(frames, (np.zeros((1, length), np.int32), np.ones((1, length), np.int32),

@@ -54,13 +54,14 @@ def _bad(camera: str, message: str, status: HTTPStatus = HTTPStatus.BAD_REQUEST)
     return FrameInputError(status, f"camera {camera!r}: {message}")
 
 
-def _check_size(camera: str, height: int, width: int, limits: FrameLimits) -> None:
+def _check_size(camera: str, height: int, width: int, limits: FrameLimits, field: str) -> None:
+    """``field``: where the size came from (``shape``, or the ``image`` header)."""
     if height < 1 or width < 1 or height > MAX_SIDE or width > MAX_SIDE:
-        raise _bad(camera, f"frame size {height}x{width}: each side must be in [1, {MAX_SIDE}]",
+        raise _bad(camera, f"field {field!r}: frame size {height}x{width}, each side must be in [1, {MAX_SIDE}]",
                    HTTPStatus.REQUEST_ENTITY_TOO_LARGE if max(height, width) > MAX_SIDE else HTTPStatus.BAD_REQUEST)
     if height * width > limits.max_pixels:
-        raise _bad(camera, f"frame of {height}x{width} = {height * width} pixels exceeds the limit of "
-                           f"{limits.max_pixels} pixels per frame", HTTPStatus.REQUEST_ENTITY_TOO_LARGE)
+        raise _bad(camera, f"field {field!r}: frame of {height}x{width} = {height * width} pixels exceeds the limit "
+                           f"of {limits.max_pixels} pixels per frame", HTTPStatus.REQUEST_ENTITY_TOO_LARGE)
 
 
 def check_shape(camera: str, shape, limits: FrameLimits) -> tuple[int, int, int]:
@@ -71,7 +72,7 @@ def check_shape(camera: str, shape, limits: FrameLimits) -> tuple[int, int, int]
     height, width, channels = shape
     if channels != 3:
         raise _bad(camera, f"field 'shape' must end in 3 channels (RGB), got {channels}")
-    _check_size(camera, height, width, limits)
+    _check_size(camera, height, width, limits, "shape")
     return height, width, 3
 
 
@@ -118,7 +119,7 @@ def probe_image(camera: str, data: bytes, limits: FrameLimits) -> tuple[int, int
     size = _png_size(data) or _jpeg_size(data)
     if size is None:
         raise _bad(camera, "field 'image': the bytes are not a PNG/JPEG image (no PNG IHDR or JPEG SOF header)")
-    _check_size(camera, *size, limits)
+    _check_size(camera, *size, limits, "image")
     return size
 
 
