@@ -1,0 +1,219 @@
+"""The skill-graph orchestrator (issue 11): graph logic on a scripted fake monitor, Table II
+scoring, refusal of a mismatched bundle, and one short real Meta-World trial on a tiny bundle
+(in process and over HTTP: the same numbers)."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from rmjax.evaluation.calibration import AlarmState
+from rmjax.orchestrator import graph as graph_lib
+from rmjax.orchestrator import monitors, scoring
+from rmjax.orchestrator.graph import Node, Prediction, TaskGraph
+
+GRAPH = TaskGraph("pick-place", (
+    Node("reach", "reach", "back_off"), Node("grasp", "pick", "regrasp"),
+    Node("transport", "transport", "back_off", "regrasp"), Node("place", "place", "back_off", "regrasp")),
+    max_recoveries=2, confirm_steps=2)
+
+
+def _play(orchestrator, script):
+    """script: [(phase, p_fail, p_comp, skill_done)] -> the skill run after each step."""
+    ran = []
+    for step, (phase, p_fail, p_comp, done) in enumerate(script):
+        orchestrator.update(step, Prediction(phase, p_fail, p_comp), done)
+        ran.append(orchestrator.skill if not orchestrator.finished else orchestrator.mode)
+    return ran
+
+
+def _orchestrator(graph=GRAPH, k=1, n=1):
+    return graph_lib.Orchestrator(graph, AlarmState({"threshold": 0.5, "k": k, "n": n}))
+
+
+def test_edges_follow_the_monitor_with_confirmation():
+    ran = _play(_orchestrator(), [
+        ("reach", 0, 0, False), ("pick", 0, 0, False),          # one step of 'pick' is not enough
+        ("reach", 0, 0, False), ("pick", 0, 0, False), ("pick", 0, 0, False),
+        ("place", 0, 0, False), ("place", 0, 0, False),           # a forward jump over transport
+        ("place", 0, 0.9, False), ("reach", 0, 0.2, False),       # completion needs 2 steps in a row
+        ("place", 0, 0.9, True), ("place", 0, 0.95, True)])
+    assert ran == ["reach", "reach", "reach", "reach", "grasp", "grasp", "place", "place", "place", "place",
+                   graph_lib.DONE]
+
+
+def test_skill_done_does_not_advance_a_monitored_graph_and_backward_phases_are_ignored():
+    orchestrator = _orchestrator()
+    ran = _play(orchestrator, [("pick", 0, 0, True), ("pick", 0, 0, True), ("reach", 0, 0, True),
+                               ("reach", 0, 0, True)])
+    assert ran == ["reach", "grasp", "grasp", "grasp"]
+    assert [event.kind for event in orchestrator.events] == ["edge"]
+
+
+def test_drop_backs_off_then_regrasps_and_resumes_where_the_monitor_says():
+    orchestrator = _orchestrator()
+    ran = _play(orchestrator, [
+        ("pick", 0, 0, False), ("pick", 0, 0, False), ("transport", 0, 0, False), ("transport", 0, 0, False),
+        ("transport", 0.9, 0, False),                      # alarm while the object still looks held
+        ("transport", 0.9, 0, False), ("reach", 0.9, 0, True),   # back_off done: now the object is lost
+        ("reach", 0.9, 0, False), ("reach", 0.9, 0, True),       # regrasp done
+        ("reach", 0.9, 0, False),                          # still alarming: no second recovery ...
+        ("pick", 0.1, 0, False), ("pick", 0.1, 0, False)])  # ... the alarm clears, edges resume
+    assert ran == ["reach", "grasp", "grasp", "transport", "back_off", "back_off", "regrasp", "regrasp", "reach",
+                   "reach", "reach", "grasp"]
+    kinds = [(event.step, event.kind) for event in orchestrator.events]
+    assert (4, "alarm") in kinds and (6, "recovery") in kinds and (8, "resume") in kinds
+    assert orchestrator.recoveries == 1
+
+
+def test_alarm_with_the_object_already_lost_regrasps_directly_and_stall_resumes_in_place():
+    orchestrator = _orchestrator()
+    _play(orchestrator, [("transport", 0, 0, False), ("transport", 0, 0, False)])
+    assert orchestrator.skill == "transport"
+    ran = _play(orchestrator, [("pick", 0.8, 0, False)])
+    assert ran == ["regrasp"]
+    stalled = _orchestrator()
+    ran = _play(stalled, [("transport", 0, 0, False), ("transport", 0, 0, False), ("transport", 0.7, 0, False),
+                          ("transport", 0.7, 0, True), ("transport", 0.2, 0, False)])
+    assert ran == ["reach", "transport", "back_off", "transport", "transport"]
+    assert stalled.events[-1].kind == "resume" and stalled.node == 2
+
+
+def test_debounced_alarm_and_retry_limit():
+    orchestrator = _orchestrator(k=2, n=3)
+    alarm_then_clear = [("reach", 0.9, 0, False), ("reach", 0.0, 0, False), ("reach", 0.9, 0, False),
+                        ("reach", 0.0, 0, True)]          # 2 of 3 -> alarm at the 3rd step, back_off done
+    clear = [("reach", 0.0, 0, False)] * 3
+    ran = _play(orchestrator, alarm_then_clear + clear + alarm_then_clear + clear + alarm_then_clear[:3])
+    assert ran[:4] == ["reach", "reach", "back_off", "reach"]
+    assert orchestrator.mode == graph_lib.ABORTED and orchestrator.recoveries == 2
+    assert [event.kind for event in orchestrator.events].count("alarm") == 3
+    assert orchestrator.events[-1].kind == "give_up"
+
+
+def test_a_persisting_alarm_retries_after_rearm_steps():
+    graph = TaskGraph("push", (Node("reach", "reach", "back_off"), Node("push", "push", "back_off")),
+                      max_recoveries=3, rearm_steps=3)
+    orchestrator = _orchestrator(graph)
+    ran = _play(orchestrator, [("push", 0.9, 0, False), ("push", 0.9, 0, True)] + [("push", 0.9, 0, False)] * 4)
+    assert ran == ["back_off", "push", "push", "push", "push", "back_off"]
+    assert orchestrator.recoveries == 2
+
+
+def test_open_loop_advances_on_skill_done_only():
+    orchestrator = graph_lib.Orchestrator(GRAPH, None)
+    for step, done in enumerate([False, True, False, True, True, False, True]):
+        orchestrator.update(step, None, done)
+    assert orchestrator.mode == graph_lib.DONE
+    assert [event.kind for event in orchestrator.events] == ["edge", "edge", "edge", "done"]
+    with pytest.raises(ValueError, match="open loop"):
+        graph_lib.Orchestrator(GRAPH, None).update(0, Prediction("reach", 0, 0), False)
+
+
+def test_graph_checks_its_phases():
+    with pytest.raises(ValueError, match="distinct"):
+        TaskGraph("x", (Node("a", "reach", "back_off"), Node("b", "reach", "back_off")))
+    with pytest.raises(ValueError, match="distinct"):
+        TaskGraph("x", (Node("a", "handover", "back_off"),))
+    assert GRAPH.recovery_for(2, "pick") == "regrasp" and GRAPH.recovery_for(2, "transport") == "back_off"
+    assert GRAPH.recovery_for(0, "none") == "back_off"
+
+
+# --------------------------------------------------------------------------------- scoring
+
+
+def test_scoring_events_detection_false_triggers_recovery():
+    truth = [0, 0, 1, 1, 0, 1, 1, 1, 0, 0, 0, 1, 1]
+    assert scoring.failure_runs(truth, merge_gap=2) == [(2, 8), (11, 13)]
+    assert scoring.failure_runs(truth, merge_gap=1) == [(2, 4), (5, 8), (11, 13)]
+    score = scoring.score_trial(truth, alarms=[1, 9, 12], success=False, early_tolerance=1)
+    assert [(e.start, e.end, e.detected_at, e.recovered) for e in score.events] == [(2, 8, 1, True),
+                                                                                      (11, 13, 12, False)]
+    assert score.false_alarms == (9,)
+    recovered = scoring.score_trial([0, 1, 1, 0, 0], alarms=[2], success=True)
+    assert recovered.events[0].recovered and recovered.false_alarms == ()
+    row = scoring.table_row([score, recovered, scoring.score_trial([0, 0], [], True)])
+    assert row == {"failure_events": 3, "failures_detected": 3, "false_recovery_triggers": 1, "recovery_success": 2,
+                   "task_completion": 2, "trials": 3}
+    summary = scoring.latency_summary([1.0, 2.0, 3.0, 5.0], 25.0)
+    assert summary == {"latency_p50_ms": 2.5, "latency_p95_ms": 4.7, "control_period_ms": 25.0}
+    text = scoring.table_markdown({"open_loop": row, "rmjax": {**row, **summary}})
+    assert "3/3 (100.0%)" in text and "2.5 / 4.7 ms" in text and "| Task completion | 2/3 (66.7%) |" in text
+
+
+# ------------------------------------------------------------------ bundle refusal, real trial
+
+
+SIM_CAMERAS = ("corner4", "behindGripper")
+
+
+def test_mismatched_monitor_is_refused_naming_the_mismatch():
+    spec = monitors.MonitorSpec(("front", "wrist"), (32, 32), ("none", "reach", "pick", "transport"))
+    phases = {"pick-place": GRAPH.phases}
+    with pytest.raises(monitors.IncompatibleMonitor) as error:
+        monitors.check_compatible(spec, SIM_CAMERAS, (64, 64), phases, source="bundle B")
+    message = str(error.value)
+    assert "bundle B" in message and "cameras ['front', 'wrist']" in message and "image size [32, 32]" in message
+    assert "['place']" in message
+    good = monitors.MonitorSpec(SIM_CAMERAS[::-1], (64, 64), ("none", "reach", "pick", "transport", "place"))
+    monitors.check_compatible(good, SIM_CAMERAS, (64, 64), phases)
+
+
+@pytest.fixture(scope="module")
+def metaworld_bundle(tmp_path_factory):
+    from tiny_monitor import export_tiny_bundle, tiny_monitor
+    from rmjax.serve.bundle import load_bundle
+
+    path = export_tiny_bundle(str(tmp_path_factory.mktemp("bundle") / "b"),
+                              tiny_monitor(cameras=SIM_CAMERAS, image_size=32))
+    return load_bundle(path)
+
+
+def test_real_trial_on_a_tiny_bundle_in_process_and_over_http(metaworld_bundle):
+    from data_pipelines.metaworld import closed_loop
+    from data_pipelines.metaworld.tasks import get_task
+    from rmjax.serve.http import make_server
+    from rmjax.serve.streaming import StreamingMonitor
+
+    local = monitors.InProcessMonitor(StreamingMonitor(metaworld_bundle))
+    with pytest.raises(monitors.IncompatibleMonitor, match=r"cameras .* vs the simulator's \['corner', 'topview'\]"):
+        monitors.check_compatible(local.spec, ("corner", "topview"), (32, 32), {"pick-place": GRAPH.phases})
+    with pytest.raises(monitors.IncompatibleMonitor, match=r"image size \[32, 32\] vs the simulator's \[64, 64\]"):
+        monitors.check_compatible(local.spec, SIM_CAMERAS, (64, 64), {"pick-place": GRAPH.phases})
+    monitors.check_compatible(local.spec, SIM_CAMERAS, (32, 32), {"pick-place": GRAPH.phases})
+    world = closed_loop.World(get_task("pick-place"), SIM_CAMERAS, 32, action_repeat=2)
+    setup = closed_loop.TrialSetup("pick-place", 0, 7, "drop")
+    rule = {"threshold": 0.99, "k": 1, "n": 1}
+
+    def trial(monitor):
+        return closed_loop.run_trial(world, setup, "rmjax", monitor, AlarmState(rule), max_steps=6, truth_stride=6)
+
+    first = trial(local)
+    # The random monitor may declare completion at once (p_comp >= 0.5 twice): the trial ends.
+    assert 2 <= first.steps <= 6 and len(first.predictions) == first.steps == first.truth.shape[0]
+    assert all(p.phase in metaworld_bundle.phases and 0 <= p.p_fail <= 1 and p.latency_ms > 0
+               for p in first.predictions)
+    assert first.truth.tolist() == [0] * first.steps    # the drop happens in transport, after step 6
+    assert not first.success and (first.outcome == "done") == (first.events[-1].kind == "done")
+    server = make_server(metaworld_bundle, "127.0.0.1", 0)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        remote = monitors.HTTPMonitor(server.url)
+        assert remote.spec == local.spec
+        second = trial(remote)
+        remote.close()
+    finally:
+        server.shutdown()
+        server.server_close()
+        world.close()
+    assert [(p.phase, p.p_fail, p.p_comp) for p in second.predictions] == \
+        [(p.phase, p.p_fail, p.p_comp) for p in first.predictions]
+    assert second.events == first.events and second.skills == first.skills
+
+
+def test_http_client_checks_its_url():
+    with pytest.raises(ValueError, match="http://host:port"):
+        monitors.HTTPMonitor("ftp://x")
+
