@@ -7,7 +7,7 @@ time; ``operating_point.json`` and ``report.json`` must come out byte for byte t
 passes run in this process (a fresh interpreter per pass would add ~20 s of imports each), so
 a dependence on the interpreter itself (hash seeds) would not show here; the data order,
 initialisation, training steps, checkpoint choice, calibration and metrics would. Cost: the
-XLA compiles of both passes dominate, ~200 s of CPU measured on the shared 2-core machine
+XLA compiles of both passes dominate, 200-240 s of CPU measured on the shared 2-core machine
 under load (hence ``slow``).
 """
 
