@@ -16,7 +16,10 @@ A section read by a config dataclass (``DataConfig.from_dict(config.data)``) is 
 name (``None`` defaults become typed placeholders), so each one can be set from the command
 line. ``define_config_flag`` defines a launcher's ``--config`` flag with list fields settable
 whole: ``--config.data.cameras=corner4,behindGripper`` (or a Python literal,
-``--config.sharding.rules="[['act_batch', 'data']]"``).
+``--config.sharding.rules="[['act_batch', 'data']]"``). ``run(main)`` is ``absl.app.run`` with
+config errors a person can read: an unknown key names the closest known ones, an index past
+the end of a list says how to set the whole list, a schedule that cannot run (warm-up >=
+total steps) is refused, all before anything heavy starts.
 """
 
 from __future__ import annotations
@@ -24,12 +27,19 @@ from __future__ import annotations
 import ast
 import collections.abc
 import dataclasses
+import difflib
+import importlib.util
+import re
+import sys
 import typing
+from collections.abc import Callable
 from typing import Any
 
 import ml_collections
-from absl import flags
+from absl import app, flags
 from ml_collections import config_flags
+
+from rmjax.train import optim
 
 _TRUE = ("1", "true", "yes", "y", "on")
 _FALSE = ("0", "false", "no", "n", "off")
@@ -183,3 +193,103 @@ def define_config_flag(name: str = "config", help_string: str = "config file: FI
     config_flags.register_flag_parser_for_type(list, ListParser())
     return config_flags.DEFINE_config_file(name, None, help_string, flag_values=flag_values, lock_config=True,
                                            sys_argv=sys_argv)
+
+
+# --------------------------------------------------------------------------------------------
+# Config errors a person can read
+# --------------------------------------------------------------------------------------------
+
+_PATH_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(-?\d+)\]")
+
+
+def override_problem(config, path: str) -> str | None:
+    """What is wrong with the override ``--config.<path>=...`` of ``config`` (None: nothing).
+
+    ``path`` is ``a.b.c`` or ``a.b[2]``: an unknown key names the closest known ones, an index
+    past the end says how many items the list has and how to set it whole."""
+    node, walked = config, "config"
+    for match in _PATH_TOKEN.finditer(path):
+        key, index = match.group(1), match.group(2)
+        if key is not None:
+            if not isinstance(node, (ml_collections.ConfigDict, collections.abc.Mapping)):
+                return f"{walked} is a {type(node).__name__}, it has no field {key!r}"
+            if key not in node:
+                known = sorted(node.keys())
+                close = difflib.get_close_matches(key, known, n=3, cutoff=0.5)
+                hint = f" Did you mean {' or '.join(close)}?" if close else ""
+                return f"{walked} has no field {key!r}.{hint} Its fields: {', '.join(known)}"
+            node, walked = node[key], f"{walked}.{key}"
+        else:
+            position = int(index)
+            if not isinstance(node, (list, tuple)):
+                return f"{walked} is a {type(node).__name__}, not a list: it takes no [{position}]"
+            if not -len(node) <= position < len(node):
+                return (f"{walked} has {len(node)} items ({list(node)}), so [{position}] is past the end; "
+                        f"set the whole list instead: --{walked}=a,b,c")
+            node, walked = node[position], f"{walked}[{position}]"
+    return None
+
+
+def check_schedule(config) -> None:
+    """Refuses a schedule that cannot run (``rmjax.train.optim``'s checks: a warm-up that does
+    not end before ``total_steps``), before anything heavy starts."""
+    optim.warmup_cosine_schedule(float(config.optim.lr), int(config.total_steps),
+                                 int(config.optim.get("warmup_steps", 0)))
+
+
+def _load_config_file(spec: str):
+    """``get_config(arg)`` of ``FILE.py[:arg]`` (what ``--config=FILE.py:arg`` loads)."""
+    path, _, arg = spec.partition(":")
+    module_spec = importlib.util.spec_from_file_location("_rmjax_config_file", path)
+    if module_spec is None or module_spec.loader is None:
+        return None
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    return module.get_config(arg) if arg else module.get_config()
+
+
+def _config_problem(argv: list[str], name: str) -> str | None:
+    """The first override in ``argv`` that does not fit the ``--<name>`` config file it loads
+    (ml_collections applies the overrides while it loads the file, so its own value is unset)."""
+    specs = [argument.split("=", 1)[1] for argument in argv[1:] if argument.startswith(f"--{name}=")]
+    if not specs:
+        return None
+    try:
+        config = _load_config_file(specs[-1])
+    except Exception as error:  # noqa: BLE001 - the config file's own error is the message then
+        return f"--{name}={specs[-1]}: {type(error).__name__}: {error}"
+    if config is None:
+        return None
+    prefix = f"--{name}."
+    for argument in argv[1:]:
+        if argument.startswith(prefix):
+            path = argument[len(prefix):].split("=", 1)[0]
+            problem = override_problem(config, path)
+            if problem:
+                return f"{argument}: {problem}"
+    return None
+
+
+def parse_flags(argv: list[str], config_flag: str = "config") -> list[str]:
+    """``absl.app``'s flag parsing, with config override and schedule errors as one readable line
+    (exit 2) instead of an ml_collections traceback."""
+    try:
+        remaining = flags.FLAGS(argv)
+        if config_flag in flags.FLAGS and flags.FLAGS[config_flag].value is not None:
+            config = flags.FLAGS[config_flag].value
+            if "total_steps" in config and "optim" in config:
+                check_schedule(config)
+        return remaining
+    except flags.Error as error:
+        sys.stderr.write(f"FATAL Flags parsing error: {error}\nPass --helpshort or --helpfull to see help on flags.\n")
+        sys.exit(1)
+    except (AttributeError, KeyError, IndexError, TypeError, ValueError) as error:
+        problem = _config_problem(argv, config_flag) or str(error).strip("'\"")
+        sys.stderr.write(f"FATAL config error: {problem}\n")
+        sys.exit(2)
+
+
+def run(main: Callable[[list[str]], Any], config_flag: str = "config") -> None:
+    """``absl.app.run(main)`` with ``parse_flags`` (readable config errors)."""
+    app.run(main, flags_parser=lambda argv: parse_flags(argv, config_flag))
+

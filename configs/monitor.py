@@ -70,13 +70,6 @@ METHODS = ("robomonitor", "qwen_temporal", "qwen_pointwise")
 SMALL_STEPS = 300
 
 
-def method_name(config) -> str:
-    """The study method a config runs (see the module docstring)."""
-    if config.init.pretrained_branch:
-        return "robomonitor"
-    return "qwen_pointwise" if config.loss.pointwise else "qwen_temporal"
-
-
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     """The config of ``variant`` (``tiny`` or ``qwen3vl_4b``), see the module docstring."""
     arg = common.parse_arg(
@@ -108,6 +101,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.num_devices = 0  # 0: all of jax.devices()
     config.tensorboard = True
     config.progress = True
+    config.on_non_finite = "stop"  # or "skip": skip (and count) a step with a NaN/inf loss or gradient
 
     config.mesh = stage1.mesh
     config.sharding = stage1.sharding

@@ -164,6 +164,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.keep_checkpoints = 3
     config.tensorboard = True
     config.progress = True
+    config.on_non_finite = "stop"  # or "skip": skip (and count) a step with a NaN/inf loss or gradient
     config.num_devices = 0  # use the first N devices (0: all)
 
     # Device mesh (data, fsdp, tensor); -1 takes the remaining devices.

@@ -22,7 +22,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from absl import app, flags  # noqa: E402
 
-from rmjax import logs, runs  # noqa: E402
+from rmjax import logs, paths, runs  # noqa: E402
 from rmjax.evaluation import calibration  # noqa: E402
 
 FLAGS = flags.FLAGS
@@ -57,6 +57,7 @@ def main(argv):
         raise app.UsageError("--checkpoint is required (a stage-2 run directory)")
     if FLAGS.max_n < 1:
         raise app.UsageError(f"--max_n must be >= 1, got {FLAGS.max_n}")
+    paths.exit_unless_writable(FLAGS.checkpoint, "--checkpoint")
     logs.setup(FLAGS.checkpoint)
     grid = tuple((k, n) for n in range(1, FLAGS.max_n + 1) for k in range(1, n + 1))
     point = runs.calibrate_run(FLAGS.checkpoint, target_false_alarms_per_episode=FLAGS.target_false_alarms,

@@ -22,7 +22,7 @@ import shutil
 
 from absl import app, flags, logging
 
-from rmjax import convert, logs, sharding
+from rmjax import convert, logs, paths, sharding
 
 FLAGS = flags.FLAGS
 
@@ -93,6 +93,7 @@ def rmjax_to_hf(ckpt_dir, out, *, dtype=None, mesh_spec=None, max_shard_bytes=No
 def main(argv) -> None:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    paths.exit_unless_writable(FLAGS.out, "--out")
     logs.setup(None)  # console only: --out is a checkpoint directory
     if FLAGS.to_hf:
         if not FLAGS.ckpt_dir:

@@ -27,7 +27,7 @@ import sys
 
 from absl import app, flags, logging
 
-from rmjax import logs, runs
+from rmjax import logs, paths, runs
 from rmjax.data.config import DataConfig
 from rmjax.evaluation import offline, report
 
@@ -98,6 +98,7 @@ def main(argv):
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     if not FLAGS.out:
         raise app.UsageError("--out is required")
+    paths.exit_unless_writable(FLAGS.out, "--out")
     logs.setup(FLAGS.out)
     if FLAGS.table:
         write_table(argv[1:], FLAGS.out)

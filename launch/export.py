@@ -23,7 +23,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from absl import app, flags  # noqa: E402
 
-from rmjax import logs, runs  # noqa: E402
+from rmjax import logs, paths, runs  # noqa: E402
 from rmjax.serve.bundle import export_bundle  # noqa: E402
 
 FLAGS = flags.FLAGS
@@ -55,6 +55,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     if not FLAGS.checkpoint or not FLAGS.out:
         raise app.UsageError("--checkpoint and --out are required")
+    paths.exit_unless_writable(FLAGS.out, "--out", new=True, overwrite=FLAGS.overwrite)
     logs.setup(None)  # console only: --out must stay the bundle's own files
     path = export_checkpoint(FLAGS.checkpoint, FLAGS.out, hf=FLAGS.hf, platforms=FLAGS.platforms,
                              overwrite=FLAGS.overwrite)

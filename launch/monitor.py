@@ -32,10 +32,10 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 import jax  # noqa: E402
 import ml_collections  # noqa: E402
-from absl import app, flags  # noqa: E402
+from absl import flags  # noqa: E402
 
 from configs import common  # noqa: E402
-from rmjax import logs, runs, sharding  # noqa: E402
+from rmjax import logs, paths, runs, sharding  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
 from rmjax.data.pipeline import make_eval_iterator, make_sft_iterator  # noqa: E402
 from rmjax.losses.monitor import MonitorLossWeights  # noqa: E402
@@ -156,6 +156,7 @@ FLAGS = flags.FLAGS
 
 def main(argv):
     del argv
+    paths.exit_unless_writable(FLAGS.workdir, "--workdir")
     logs.setup(FLAGS.workdir)
     train(FLAGS.config, FLAGS.workdir)
 
@@ -163,4 +164,4 @@ def main(argv):
 if __name__ == "__main__":
     common.define_config_flag("config", "configs/monitor.py:VARIANT")
     flags.DEFINE_string("workdir", None, "run directory (config, checkpoints, best, metrics)", required=True)
-    app.run(main)
+    common.run(main)

@@ -35,10 +35,10 @@ import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import ml_collections  # noqa: E402
-from absl import app, flags  # noqa: E402
+from absl import flags  # noqa: E402
 
 from configs import common  # noqa: E402
-from rmjax import logs, runs, sharding  # noqa: E402
+from rmjax import logs, paths, runs, sharding  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
 from rmjax.data.pipeline import make_pretrain_iterator  # noqa: E402
 from rmjax.models import pretrain  # noqa: E402
@@ -144,6 +144,7 @@ FLAGS = flags.FLAGS
 
 def main(argv):
     del argv
+    paths.exit_unless_writable(FLAGS.workdir, "--workdir")
     logs.setup(FLAGS.workdir)
     train(FLAGS.config, FLAGS.workdir)
 
@@ -151,4 +152,4 @@ def main(argv):
 if __name__ == "__main__":
     common.define_config_flag("config", "configs/pretrain.py:VARIANT")
     flags.DEFINE_string("workdir", None, "run directory (checkpoints, metrics, export)", required=True)
-    app.run(main)
+    common.run(main)

@@ -20,9 +20,13 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
+import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
-from rmjax import logs  # noqa: E402
+from rmjax import logs, paths  # noqa: E402
+from rmjax.evaluation import plots, report  # noqa: E402
+from rmjax.serve import StreamingMonitor, load_bundle  # noqa: E402
+from rmjax.serve.replay import parse_episode_arg, read_rlds_episode, read_videos, replay_episode  # noqa: E402
 
 FLAGS = flags.FLAGS
 
@@ -40,12 +44,6 @@ def replay(bundle, out_dir: str, *, episode: str | None = None, videos=(), instr
            threshold: float = 0.5) -> dict:
     """Runs the replay (module docstring) with ``bundle`` (a path or a loaded ``Bundle``); returns
     ``{"predictions", "latency", "timeline", "p50_ms", "p95_ms"}``."""
-    import numpy as np
-
-    from rmjax.evaluation import plots, report
-    from rmjax.serve import StreamingMonitor, load_bundle
-    from rmjax.serve.replay import parse_episode_arg, read_rlds_episode, read_videos, replay_episode
-
     if bool(episode) == bool(videos):
         raise app.UsageError("pass exactly one of --episode and --videos")
     pairs = [item.split("=", 1) for item in videos]
@@ -81,6 +79,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     if not FLAGS.bundle or not FLAGS.out:
         raise app.UsageError("--bundle and --out are required")
+    paths.exit_unless_writable(FLAGS.out, "--out")
     logs.setup(FLAGS.out)
     outputs = replay(FLAGS.bundle, FLAGS.out, episode=FLAGS.episode, videos=FLAGS.videos,
                      instruction=FLAGS.instruction, threshold=FLAGS.threshold)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import threading
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -32,6 +33,21 @@ from absl import app, flags  # noqa: E402
 from rmjax import logs  # noqa: E402
 
 FLAGS = flags.FLAGS
+
+
+def check_port(host: str, port: int) -> None:
+    """Ends the process at once, before the bundle loads, when ``host:port`` cannot be listened on
+    (taken by another server, or a privileged port); port 0 picks a free one later."""
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server itself binds
+        try:
+            probe.bind((host, port))
+        except OSError as error:
+            raise SystemExit(f"FATAL: --host={host} --port={port}: cannot listen there ({error.strerror}); "
+                             "choose another --port (0: any free one)") from None
+
 
 def define_flags():
     """The command-line flags (defined only when run as a script, so modules import side by side)."""
@@ -52,6 +68,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     if not FLAGS.bundle:
         raise app.UsageError("--bundle is required")
+    check_port(FLAGS.host, FLAGS.port)
     logs.setup(None)  # console only: no run directory
     from rmjax.serve.bundle import load_bundle
     from rmjax.serve.http import ServiceLimits, make_server

@@ -65,7 +65,7 @@ from typing import Any
 
 from absl import app, flags, logging
 
-from rmjax import logs
+from rmjax import logs, paths
 
 EVAL_SUBDIR = "eval"
 PARTIAL_SUFFIX = ".partial"
@@ -615,6 +615,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     if not FLAGS.sweep or not FLAGS.workdir:
         raise app.UsageError("--sweep and --workdir are required")
+    paths.exit_unless_writable(FLAGS.workdir, "--workdir")
     logs.setup(FLAGS.workdir)
     module = load_sweep_module(FLAGS.sweep)
     root = os.path.abspath(FLAGS.workdir)

@@ -42,7 +42,7 @@ from rmjax.evaluation import calibration, offline
 from rmjax.models import monitor, pretrain
 from rmjax.models.prompt import PromptEncoder
 from rmjax.train import checkpoint
-from rmjax.tree import unboxed
+from rmjax.tree import check_finite, unboxed
 
 EXPORT_DIR = "export"
 CONFIG_FILE = "config.json"
@@ -94,7 +94,9 @@ def read_export_document(directory: str) -> dict:
 
 def read_branch_export(directory: str) -> tuple[pretrain.PretrainedBranch, dict]:
     """``(PretrainedBranch, its config.json document)`` of a stage-1 export directory."""
-    return pretrain.load_pretrained_branch(directory), read_export_document(directory)
+    branch = pretrain.load_pretrained_branch(directory)
+    check_finite(branch.params, what=f"the stage-1 export {directory}")
+    return branch, read_export_document(directory)
 
 
 # --------------------------------------------------------------------------------------------
@@ -316,11 +318,13 @@ def load_init(init: Mapping[str, Any], *, mesh, rules, qwen_config, check_text: 
     kind, source = sources[0], init[sources[0]]
     if kind == "vision_tower":
         tower = pretrain.load_vision_tower(source, qwen_config.vision)
+        check_finite(tower, what=f"config.init.vision_tower {source}")
         return InitWeights({"visual": jax.device_put(tower, sharding.replicated(mesh))}, source, True)
     if kind == "hf_dir":
         loaded_config, params = convert.load_hf_qwen3_vl(source, mesh=mesh, rules=rules)
     else:
         loaded_config, params = convert.load_params(source, mesh=mesh, rules=rules)
+    check_finite(params, what=f"config.init.{kind} {source}")
     if loaded_config.vision != qwen_config.vision:
         raise ValueError(f"config.init: the vision tower of {source} ({loaded_config.vision}) differs from "
                          f"config.qwen.vision_config ({qwen_config.vision})")

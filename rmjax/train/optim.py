@@ -44,9 +44,10 @@ def warmup_cosine_schedule(
     """0 -> ``peak_lr`` linearly over ``warmup_steps``, then cosine to ``end_lr_factor * peak_lr``
     at ``total_steps``."""
     if total_steps <= 0:
-        raise ValueError(f"total_steps must be positive, got {total_steps}")
-    if not 0 <= warmup_steps <= total_steps:
-        raise ValueError(f"warmup_steps={warmup_steps} must be in [0, total_steps={total_steps}]")
+        raise ValueError(f"config.total_steps must be positive, got {total_steps}")
+    if not 0 <= warmup_steps < total_steps:  # the cosine needs decay_steps - warmup_steps > 0
+        raise ValueError(f"config.optim.warmup_steps={warmup_steps} must be in [0, config.total_steps={total_steps}): "
+                         "lower the warm-up or train longer")
     return optax.warmup_cosine_decay_schedule(
         init_value=0.0,
         peak_value=peak_lr,
