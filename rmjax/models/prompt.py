@@ -239,6 +239,8 @@ class PromptEncoder:
             ids = ids[:budget]
         padded = np.full((budget,), self.layout.pad_token_id, np.int32)
         padded[budget - len(ids):] = ids
+        if len(self._instructions) >= 4096:  # bounded: a service sees unboundedly many instructions
+            self._instructions.pop(next(iter(self._instructions)))
         self._instructions[instruction] = (padded, len(ids))
         return padded, len(ids)
 
