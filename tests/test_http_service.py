@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import functools
 import http.client
 import io
 import json
@@ -34,9 +35,15 @@ TIMEOUT_S = 60
 BATCH_SIZES = (1, 4)   # compiled by every server of this file (the shared bundle's jit cache)
 
 
+@functools.lru_cache(maxsize=None)
+def shared_service_bundle():
+    """The shared tiny bundle compiled at ``BATCH_SIZES`` (once per process: test_http_soak.py too)."""
+    return dataclasses.replace(shared_loaded_tiny_bundle(), batch_sizes=BATCH_SIZES)
+
+
 @pytest.fixture(scope="module")
 def bundle():
-    return dataclasses.replace(shared_loaded_tiny_bundle(), batch_sizes=BATCH_SIZES)
+    return shared_service_bundle()
 
 
 def _start(bundle, **kwargs):
@@ -397,9 +404,9 @@ def test_keep_alive_costs_no_more_than_a_fresh_connection(service):
         return make
 
     keep_alive, fresh = [], []
-    for _ in range(4):   # interleaved rounds, so machine load hits both alike
-        keep_alive += _step_ms(factory(False), f"/sessions/{sid}/frames", body, 10)
-        fresh += _step_ms(factory(True), f"/sessions/{sid}/frames", body, 10)
+    for _ in range(12):   # interleaved rounds, so machine load hits both alike
+        keep_alive += _step_ms(factory(False), f"/sessions/{sid}/frames", body, 6)
+        fresh += _step_ms(factory(True), f"/sessions/{sid}/frames", body, 6)
     p50_keep, p50_fresh = np.median(keep_alive), np.median(fresh)
     print(f"step p50: keep-alive {p50_keep:.2f} ms, fresh connection {p50_fresh:.2f} ms")
     assert p50_keep <= p50_fresh + 1.0

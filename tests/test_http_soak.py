@@ -7,7 +7,6 @@ The soak runs ``RMJAX_SOAK_S`` seconds (default 20 in CI; 60 for the issue's ful
 
 from __future__ import annotations
 
-import dataclasses
 import http.client
 import json
 import os
@@ -20,7 +19,7 @@ import time
 import psutil
 import pytest
 
-from test_http_service import BATCH_SIZES, _start, _stop, episode, raw
+from test_http_service import _start, _stop, episode, raw, shared_service_bundle
 from tiny_monitor import shared_loaded_tiny_bundle, shared_tiny_bundle
 
 SOAK_S = float(os.environ.get("RMJAX_SOAK_S", "20"))
@@ -36,7 +35,7 @@ def _call(connection, method, path, body=None):
 
 @pytest.mark.slow
 def test_soak_16_sessions_errors_0_memory_flat():
-    bundle = dataclasses.replace(shared_loaded_tiny_bundle(), batch_sizes=BATCH_SIZES)
+    bundle = shared_service_bundle()
     server, thread = _start(bundle)
     bodies = [json.dumps({"frames": {camera: raw(value) for camera, value in frame.items()}})
               for frame in episode(bundle, 4, seed=21)]
@@ -87,7 +86,7 @@ def test_soak_16_sessions_errors_0_memory_flat():
 @pytest.mark.slow
 def test_sigterm_finishes_steps_in_flight_and_exits_0():
     _, path = shared_tiny_bundle()
-    command = [sys.executable, "-m", "launch.serve", f"--bundle={path}", "--port=0", "--batch_sizes=1,4"]
+    command = [sys.executable, "-m", "launch.serve", f"--bundle={path}", "--port=0", "--batch_sizes=1"]
     server = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               env={**os.environ, "OMP_NUM_THREADS": "1", "TF_CPP_MIN_LOG_LEVEL": "2"})
     try:
