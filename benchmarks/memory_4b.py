@@ -16,7 +16,10 @@ jitted train step (state donated) for the global batch of ``configs/pretrain.py:
 with the ratio to an 80 GB H100 (79.6 GiB; the 0.92 memory fraction of docs/launching.md
 leaves 73.2 GiB to XLA). The CPU backend's buffer assignment stands in for the GPU's (other
 fusions, no cuDNN attention), so read the numbers as an estimate, not a guarantee.
-Compiling the 4B steps here takes minutes and several GiB of RAM.
+Measured here (2 shared, heavily loaded cores; nice 5): stage 1 (batch 256) lowered in 184 s and
+compiled in 1145 s (289 s of CPU, 2.0 GiB RSS): per device arguments 0.43 GiB, temporaries 285 GiB,
+peak 286 GiB = 3.6 H100s; stage 2 (batch 64) 272 s + 3461 s: arguments 2.73 GiB, temporaries
+339 GiB, peak 342 GiB = 4.3 H100s. Neither fits as configured by the CPU backend's account.
 """
 
 from __future__ import annotations
