@@ -5,6 +5,9 @@ set -euo pipefail
 cd "$(dirname "$0")"
 bash scripts/setup_env.sh
 export OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 MUJOCO_GL=egl
+# Tests touch only 127.0.0.1: the accelerator-extras resolution (it asks the package registry)
+# is a separate CI step (.ci/run); RMJAX_NO_REGISTRY=0 ./test.sh tests/test_accelerator_extras.py runs it by hand.
+export RMJAX_NO_REGISTRY=${RMJAX_NO_REGISTRY:-1}
 set +e
 .venv/bin/python -m pytest -q "$@"
 status=$?
