@@ -87,6 +87,9 @@ def pretrain_step(variant: str):
 def monitor_step(variant: str):
     """(lowered-and-compiled stage-2 RoboMonitor step, with the stage-1 branch; batch size; config)."""
     config = monitor_configs.get_config(variant)
+    # The token ids do not change the step's memory: no tokenizer files needed (the layout's
+    # length comes from the prompt and image sizes, the readout id stays inside the table).
+    config.prompt.tokenizer = "byte"
     stage1_config = pretrain_configs.get_config(variant)
     stage1_model, qwen_config = pretrain.model_from_config(stage1_config)
     branch_document = {"qwen3_vl": qwen_config.to_hf_dict(), "pretrain": stage1_model.config.to_dict()}

@@ -33,8 +33,10 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
                   against tiny 3.7-5.3 s/step just before (40 steps), a ratio of ~3.6-5, times
                   tiny's idle 0.24 s/step; the validation pass from its FLOPs.
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B from ``init.hf_dir`` (weights + tokenizer) or
-                  ``init.orbax_path``, visual + language LoRA rank 16, H=8, 3 cameras at 224 px,
-                  bf16, remat, mesh fsdp over 8 GPUs. Not run here.
+                  ``init.orbax_path`` (``launch.convert_hf`` output: its tokenizer copy is found
+                  beside it; else set ``init.tokenizer_dir``: without a tokenizer it stops), visual
+                  + language LoRA rank 16, H=8, 3 cameras at 224 px, bf16, remat, mesh fsdp over 8
+                  GPUs. Not run here.
 
 Arguments: ``pointwise``, ``pretrained_branch``, ``data_path``, ``budget``, ``seed``,
 ``total_steps``, ``batch_size``, ``lr``, ``hf_dir``. The best checkpoint (kept under
@@ -119,7 +121,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.init = ml_collections.ConfigDict({
         "hf_dir": arg.hf_dir,          # HF Qwen3-VL checkpoint (weights; tokenizer unless tokenizer_dir)
         "orbax_path": "",              # or rmjax.convert.save_params output
-        "tokenizer_dir": "",           # default: hf_dir; empty for tiny/small: byte-level fallback
+        "tokenizer_dir": "",           # HF tokenizer files (prompt.tokenizer="hf"); default: hf_dir, else
+                                       # orbax_path when launch.convert_hf copied them there
         "pretrained_branch": arg.pretrained_branch,   # stage-1 WORKDIR/export (RoboMonitor)
         "vision_tower": arg.vision_tower,   # a stage-1 export's E_theta for the VLM's tower only (no branch)
     })
@@ -128,7 +131,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # rmjax.models.monitor.MonitorConfig's own fields; its sizes (cameras, window H, delta) and
     # use_branch follow config.data and config.init.
     config.model = ml_collections.ConfigDict({"fusion_heads": pick(2, 4, 8), "adapter_hidden": 0})
-    config.prompt = ml_collections.ConfigDict({"max_instruction_tokens": pick(64, 48, 48)})
+    # tokenizer: "byte" (tiny/small: random decoders, no tokenizer files) or "hf" (the 4B release's
+    # tokenizer, from init.tokenizer_dir / hf_dir / orbax_path: rmjax.models.monitor.tokenizer_source;
+    # none of them is an error naming the flag to set).
+    config.prompt = ml_collections.ConfigDict({"max_instruction_tokens": pick(64, 48, 48),
+                                               "tokenizer": pick("byte", "byte", "hf")})
 
     # Data: rmjax.data.config.DataConfig of the training split (every field, under its own name);
     # validation reads ``eval_split`` of the same dataset in order (DataConfig.held_out).

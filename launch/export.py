@@ -24,6 +24,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 from absl import app, flags  # noqa: E402
 
 from rmjax import logs, paths, runs  # noqa: E402
+from rmjax.models.monitor import tokenizer_source  # noqa: E402
 from rmjax.serve.bundle import export_bundle  # noqa: E402
 
 FLAGS = flags.FLAGS
@@ -42,10 +43,10 @@ def export_checkpoint(checkpoint: str, out: str, *, hf: bool = False, platforms=
     """Loads ``checkpoint`` (``runs.load_monitor``) and writes its bundle to ``out``; returns the bundle path."""
     loaded = runs.load_monitor(checkpoint)
     config = loaded.config
-    tokenizer_dir = config.init.get("tokenizer_dir") or config.init.get("hf_dir") or None
+    _, tokenizer_dir = tokenizer_source(config)  # the files the run's encoder was built from
     return export_bundle(out, model=loaded.model, encoder=loaded.encoder, params=loaded.params, config=config,
                          branch_document=loaded.branch_document, step=loaded.step,
-                         source=os.path.abspath(checkpoint), tokenizer_dir=tokenizer_dir, hf=hf,
+                         source=str(paths.as_path(checkpoint, "--checkpoint")), tokenizer_dir=tokenizer_dir, hf=hf,
                          platforms=tuple(platforms or ()) or None, overwrite=overwrite,
                          operating_point=runs.read_operating_point(loaded.workdir))
 

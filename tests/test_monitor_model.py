@@ -26,6 +26,7 @@ from rmjax.models.qwen3_vl.config import Qwen3VLConfig
 from rmjax.models.qwen3_vl.text import attention_mask_4d
 from rmjax.train.optim import trainable_mask
 from rmjax.train.step import value_and_trainable_grad
+from tiny_tokenizer import save_tiny_tokenizer
 
 H, DELTA, C, SIZE, P = 4, 2, 2, 32, 16
 PAD_ROW, NUM_PADDED = 1, 2  # row 1 of the batch starts 2 steps before its episode
@@ -56,7 +57,7 @@ def _host_batch(seed=0):
 class Setup:
     def __init__(self):
         self.qwen = _qwen_config()
-        tokenizer = prompt.make_tokenizer(self.qwen)
+        tokenizer = prompt.make_tokenizer(self.qwen, "byte")
         self.layout = prompt.layout_for(self.qwen, tokenizer, num_steps=H, num_cameras=C, image_size=(SIZE, SIZE),
                                         max_instruction_tokens=P)
         self.encoder = prompt.PromptEncoder(self.layout, tokenizer, self.qwen)
@@ -118,20 +119,19 @@ def test_layout_ids_and_byte_tokenizer(setup):
 
 
 def test_hf_tokenizer_gets_the_next_free_id_for_the_readout(setup, tmp_path):
-    from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import PreTrainedTokenizerFast
-
-    vocab = {"[PAD]": 0, "[UNK]": 1, "user": 2, "pick": 3, "up": 4}
-    backend = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))
-    backend.pre_tokenizer = pre_tokenizers.Whitespace()
-    hf = PreTrainedTokenizerFast(tokenizer_object=backend, unk_token="[UNK]", pad_token="[PAD]")
-    hf.add_special_tokens({"additional_special_tokens": [prompt.IM_START]})
-    hf.save_pretrained(tmp_path)
-    tokenizer = prompt.make_tokenizer(setup.qwen, str(tmp_path))
+    hf = save_tiny_tokenizer(tmp_path, words=("[PAD]", "[UNK]", "user", "pick", "up"))
+    tokenizer = prompt.make_tokenizer(setup.qwen, "hf", str(tmp_path))
     assert tokenizer.readout_token_id == len(hf) == 6 and tokenizer.pad_token_id == 0
     assert tokenizer.encode(prompt.user_turn("pick up")) == [5, 2, 3, 4]
     with pytest.raises(ValueError, match="outside the model's embedding table"):
         prompt.HFTokenizer(hf, setup.qwen.replace(text=dataclasses.replace(setup.qwen.text, vocab_size=6)))
+    # The kind is explicit: neither kind stands in for the other.
+    with pytest.raises(ValueError, match="needs tokenizer_dir"):
+        prompt.make_tokenizer(setup.qwen, "hf", "")
+    with pytest.raises(ValueError, match="reads no files"):
+        prompt.make_tokenizer(setup.qwen, "byte", str(tmp_path))
+    with pytest.raises(ValueError, match="unknown tokenizer kind 'bpe'"):
+        prompt.make_tokenizer(setup.qwen, "bpe", str(tmp_path))
 
 
 def test_long_instruction_is_truncated_with_a_warning(setup, caplog):

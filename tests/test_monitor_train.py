@@ -98,14 +98,17 @@ def test_train_resume_and_beat_the_majority_baseline(dataset, tmp_path):
     assert accuracy > majority + 0.1, (accuracy, majority)
 
 
-def test_qwen3vl_4b_robomonitor_builds():
+def test_qwen3vl_4b_robomonitor_builds(tmp_path):
     """The paper-scale config builds (abstractly): 4B VLM + frozen 0.4B branch; ~94M trainable."""
     import jax
 
     from configs import pretrain as pretrain_configs
     from rmjax.train.optim import trainable_mask
+    from tiny_tokenizer import save_tiny_tokenizer
 
     config = monitor_configs.get_config("qwen3vl_4b")
+    save_tiny_tokenizer(tmp_path)  # the real one is not here; any HF tokenizer gives the same shapes
+    config.init.tokenizer_dir = str(tmp_path)
     stage1 = pretrain_configs.get_config("qwen3vl_4b")
     model, encoder = monitor.monitor_from_config(
         config, {"qwen3_vl": stage1.qwen.to_dict(), "pretrain": stage1.model.to_dict()})

@@ -32,6 +32,7 @@ def tiny_config(*, image_size: int = 32, window: int = 4, delta: int = 2, camera
     config.data.cameras = list(cameras)
     config.prompt.max_instruction_tokens = int(max_instruction_tokens)
     config.init.tokenizer_dir = tokenizer_dir
+    config.prompt.tokenizer = "hf" if tokenizer_dir else "byte"
     config.init.pretrained_branch = "random tiny stage-1 branch (tests/tiny_monitor.py)"
     config.qwen.vision_config.deepstack_visual_indexes = [0]  # exercise the deepstack path too
     return config

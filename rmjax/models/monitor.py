@@ -44,6 +44,7 @@ Public API::
   predict(params, batch, model) -> {phase_probs [B,H,K], p_fail [B,H], p_comp [B,H]}
   make_predict_fn(model, encoder, rules) -> predict(params, host_batch)
   monitor_from_config(config, branch_document=None) -> (MonitorModel, PromptEncoder)
+  tokenizer_source(config) -> ("byte", None) | ("hf", tokenizer directory)
   method_name(config, stage1_document) -> "robomonitor" | "qwen_temporal" | "random_temporal" ...
 
 Loading a trained run (config, best-by-validation params, predict_fn): ``rmjax.runs.load_monitor``.
@@ -68,6 +69,7 @@ from rmjax.lora import Dense, init_lora
 from rmjax.losses.monitor import MonitorLossWeights, monitor_objective
 from rmjax.models.pretrain import MASKED, OBJECTIVES, ContextEncoder, PretrainConfig, qwen_config_from
 from rmjax.models.prompt import PromptEncoder, PromptLayout, layout_for, make_tokenizer
+from rmjax.models.tokenizer import TOKENIZER_FILES, tokenizer_files
 from rmjax.models.qwen3_vl.config import Qwen3VLConfig, Qwen3VLVisionConfig
 from rmjax.models.qwen3_vl.model import Qwen3VL
 from rmjax.models.qwen3_vl.preprocess import images_to_patches
@@ -529,6 +531,42 @@ def method_name(config, stage1_document: Mapping[str, Any] | None = None) -> str
     return name + ("_pointwise" if config.loss.pointwise else "")
 
 
+def tokenizer_source(config) -> tuple[str, str | None]:
+    """``(kind, directory)`` of the tokenizer a ``configs/monitor.py`` config names.
+
+    ``config.prompt.tokenizer`` says the kind: ``"byte"`` (the tiny/small random configs; no
+    files) or ``"hf"`` (a real Qwen3-VL), whose files come from, in order,
+    ``init.tokenizer_dir``, ``init.hf_dir``, or ``init.orbax_path`` when it holds them
+    (``launch.convert_hf`` copies them beside its orbax output). An ``"hf"`` config with none of
+    them is a ValueError naming the flags to set. A config saved before the field existed
+    keeps the tokenizer it was trained with (HF when ``tokenizer_dir`` / ``hf_dir`` was set).
+    """
+    init = config.init
+    kind = config.prompt.get("tokenizer")
+    if kind is None:  # a run written before config.prompt.tokenizer: the rule it was trained with
+        legacy = init.get("tokenizer_dir") or init.get("hf_dir")
+        return ("hf", legacy) if legacy else ("byte", None)
+    if kind == "byte":
+        if init.get("tokenizer_dir"):
+            raise ValueError(f"config.init.tokenizer_dir={init.tokenizer_dir!r} is set but config.prompt.tokenizer is "
+                             "'byte' (the byte-level tokenizer reads no files): set --config.prompt.tokenizer=hf "
+                             "to use it, or clear tokenizer_dir")
+        return kind, None
+    if kind != "hf":
+        raise ValueError(f"config.prompt.tokenizer={kind!r}: expected 'byte' or 'hf'")
+    for field in ("tokenizer_dir", "hf_dir"):
+        if init.get(field):
+            return kind, str(init[field])
+    orbax = init.get("orbax_path")
+    if orbax and tokenizer_files(orbax):
+        return kind, str(orbax)
+    where = (f" config.init.orbax_path={orbax!r} holds no tokenizer files ({', '.join(TOKENIZER_FILES)}): it "
+             "was not written by launch.convert_hf, or they were not copied." if orbax else "")
+    raise ValueError(f"config.prompt.tokenizer='hf' (a real Qwen3-VL) needs its Hugging Face tokenizer and none is "
+                     f"configured.{where} Set --config.init.tokenizer_dir=DIR (the tokenizer files) or "
+                     "--config.init.hf_dir=DIR (the Hugging Face checkpoint, weights and tokenizer)")
+
+
 def monitor_from_config(config, branch_document: Mapping[str, Any] | None = None):
     """``(MonitorModel, PromptEncoder)`` of a ``configs/monitor.py`` config.
 
@@ -536,7 +574,7 @@ def monitor_from_config(config, branch_document: Mapping[str, Any] | None = None
     ``export_pretrained_branch``) for RoboMonitor, or None for the Qwen3-VL baselines.
     """
     qwen_config = qwen_config_from(config)
-    tokenizer = make_tokenizer(qwen_config, config.init.get("tokenizer_dir") or config.init.get("hf_dir") or None)
+    tokenizer = make_tokenizer(qwen_config, *tokenizer_source(config))
     cameras = list(config.data.cameras)
     layout = layout_for(qwen_config, tokenizer, num_steps=int(config.data.window), num_cameras=len(cameras),
                         image_size=image_hw(config.data.image_size),

@@ -25,8 +25,8 @@ trainable parameter of the monitor (passed to Qwen3-VL as ``token_embedding_over
   * with a Hugging Face tokenizer its id is the tokenizer's next free id ``len(tokenizer)``
     (what ``add_special_tokens`` would assign); Qwen3-VL's embedding table has spare rows
     past the tokenizer (151,936 rows vs 151,669 ids), so the id stays inside the table;
-  * with the byte-level fallback (tiny random configs, no tokenizer files), see
-    :class:`ByteTokenizer`.
+  * with the byte-level tokenizer (the tiny random configs choose it explicitly; it reads no
+    files), see :class:`ByteTokenizer`.
 
 ``PromptEncoder.device_batch(batch)`` turns a host batch of ``rmjax.data.pipeline``
 (``instruction`` bytes, ``pad_mask``) into the arrays the jitted model reads::
@@ -110,11 +110,23 @@ class HFTokenizer:
         return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
 
 
-def make_tokenizer(qwen_config: Qwen3VLConfig, tokenizer_dir: str | None = None):
-    """The HF tokenizer saved in ``tokenizer_dir``, or the :class:`ByteTokenizer` fallback."""
-    if tokenizer_dir:
-        return HFTokenizer(load_tokenizer(tokenizer_dir), qwen_config)
-    return ByteTokenizer(qwen_config)
+# ``make_tokenizer``'s kinds: the byte-level tokenizer of the tiny random configs, or a real HF one.
+TOKENIZER_KINDS = ("byte", "hf")
+
+
+def make_tokenizer(qwen_config: Qwen3VLConfig, kind: str, tokenizer_dir: str | None = None):
+    """The tokenizer of ``kind``: ``"byte"`` (:class:`ByteTokenizer`, no files) or ``"hf"`` (the
+    HF tokenizer saved in ``tokenizer_dir``, required). Never one in place of the other."""
+    if kind not in TOKENIZER_KINDS:
+        raise ValueError(f"unknown tokenizer kind {kind!r}; known: {', '.join(TOKENIZER_KINDS)}")
+    if kind == "byte":
+        if tokenizer_dir:
+            raise ValueError(f"the byte-level tokenizer reads no files, but tokenizer_dir={tokenizer_dir!r} was "
+                             "given: use kind 'hf' for a Hugging Face tokenizer")
+        return ByteTokenizer(qwen_config)
+    if not tokenizer_dir:
+        raise ValueError("a Hugging Face tokenizer (kind 'hf') needs tokenizer_dir, the directory of its files")
+    return HFTokenizer(load_tokenizer(tokenizer_dir), qwen_config)
 
 
 @dataclasses.dataclass(frozen=True)
