@@ -6,7 +6,8 @@ Every launcher calls ``setup(directory)`` at the start of ``main()``. Afterwards
     and above from everything, INFO from rmjax and the launcher itself (``rmjax``, ``launch``,
     ``configs``, ``data_pipelines``, ``__main__``); the INFO chatter of libraries (orbax, absl,
     jax, tensorflow, ...) is held back;
-  * ``directory/log.txt`` (``LOG_FILE``, appended to): every record at INFO and above;
+  * ``directory/log.txt`` (``LOG_FILE``, appended to, through ``etils.epath`` so a ``gs://`` run
+    directory gets its log there): every record at INFO and above;
   * ``--verbosity=1`` (absl's flag, ``-v 1``) or ``show_libraries=True``: libraries' INFO lines
     on the console too.
 
@@ -24,6 +25,7 @@ import sys
 from absl import flags
 
 import rmjax
+from rmjax import paths
 
 LOG_FILE = "log.txt"
 OWN_PACKAGES = ("rmjax", "launch", "configs", "data_pipelines", "benchmarks", "__main__")
@@ -74,7 +76,7 @@ def _verbosity() -> int:
         return 0
 
 
-def setup(directory: str | None, *, show_libraries: bool | None = None) -> str | None:
+def setup(directory: str | os.PathLike | None, *, show_libraries: bool | None = None) -> str | None:
     """Console and file logging for a launcher (module docstring); returns the log file's path
     (None without ``directory``). Calling it again replaces what an earlier call set up."""
     if show_libraries is None:
@@ -95,17 +97,24 @@ def setup(directory: str | None, *, show_libraries: bool | None = None) -> str |
             handler.addFilter(console_filter)
     if not directory:
         return None
-    os.makedirs(directory, exist_ok=True)
-    path = os.path.join(os.path.abspath(directory), LOG_FILE)
+    directory = paths.as_path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / LOG_FILE
     file_handler = _RunLogFile(path)
     file_handler.setLevel(logging.INFO)
     file_handler.setFormatter(logging.Formatter(FILE_FORMAT))
     root.addHandler(file_handler)
-    return path
+    return str(path)
 
 
 class _RunLogFile(logging.FileHandler):
-    """The run's ``log.txt`` (a type of its own so ``setup`` can find and replace it)."""
+    """The run's ``log.txt`` (a type of its own so ``setup`` can find and replace it), opened
+    through epath: a ``logging.FileHandler`` whose stream is ``epath.Path.open("a")``."""
 
-    def __init__(self, path: str):
+    def __init__(self, path):
+        self._path = path
         super().__init__(path, mode="a", encoding="utf-8")
+        self.baseFilename = str(path)  # FileHandler's os.path.abspath would mangle a URI
+
+    def _open(self):
+        return self._path.open(self.mode)

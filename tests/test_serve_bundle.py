@@ -132,7 +132,7 @@ def test_checksums_are_hashed_once_yet_a_flipped_byte_is_found(tiny_and_path, tm
     assert os.stat(target).st_size == stat.st_size and os.stat(target).st_mtime_ns == stat.st_mtime_ns
     with pytest.raises(BundleError, match=f"{params_file} fails its sha256"):
         bundle_lib.verify_bundle(str(copy))
-    assert hashed == [str(target)]               # only the changed file was read
+    assert list(map(str, hashed)) == [str(target)]  # only the changed file was read
 
 
 def listed_size(root, name):

@@ -24,6 +24,12 @@ file's digest to its size, mtime, ctime and inode, so later loads hash only file
 changed: a rewritten byte changes the ctime, which no ``touch`` can restore), deserialises the functions, restores the params into the
 functions' own input signature and rebuilds the host-side prompt encoder. It never builds the
 Flax model: everything computed on device runs through the deserialised functions.
+
+Every file is written and read through ``rmjax.paths`` (``etils.epath``), so a bundle may live
+at a URI (``gs://bucket/bundle``). The verified-once marker is kept for local bundles only: its
+stat key needs ctime and inode, which an object store does not give, so a remote bundle is
+hashed in full at every load. Exporting writes ``.bundle-<random>/`` beside ``out_dir`` and
+renames it into place when complete (atomic on a local disk; an object store copies).
 """
 
 from __future__ import annotations
@@ -35,8 +41,8 @@ import importlib.metadata
 import json
 import logging
 import os
-import shutil
 import tempfile
+import uuid
 from collections.abc import Mapping
 from typing import Any
 
@@ -46,8 +52,10 @@ import jax.numpy as jnp
 import jaxlib
 import numpy as np
 import orbax.checkpoint as ocp
+from etils import epath
 
 import rmjax
+from rmjax import paths
 from rmjax.convert import save_hf_qwen3_vl
 from rmjax.data import schema
 from rmjax.evaluation import calibration
@@ -89,23 +97,18 @@ def versions() -> dict[str, str]:
             "rmjax": _rmjax_version(), "bundle_format": BUNDLE_FORMAT}
 
 
-def sha256(path: str) -> str:
+def sha256(path: str | os.PathLike) -> str:
     digest = hashlib.sha256()
-    with open(path, "rb") as f:
+    with paths.as_path(path).open("rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()
 
 
-def _bundle_files(root: str) -> list[str]:
-    """Every file under ``root`` except metadata.json, as sorted ``/``-joined relative paths."""
-    found = []
-    for directory, _, names in os.walk(root):
-        for name in names:
-            relative = os.path.relpath(os.path.join(directory, name), root).replace(os.sep, "/")
-            if relative != METADATA_FILE and not relative.startswith(VERIFIED_FILE.split(".json")[0]):
-                found.append(relative)
-    return sorted(found)
+def _bundle_files(root: epath.Path) -> list[str]:
+    """Every file under ``root`` except metadata.json and the marker, as sorted ``/``-joined relative paths."""
+    return [relative for relative in paths.relative_files(root, (METADATA_FILE,))
+            if not relative.startswith(VERIFIED_FILE.split(".json")[0])]
 
 
 def _aval_text(aval) -> str:
@@ -132,9 +135,8 @@ def _image_hw(image_size) -> tuple[int, int]:
     return tuple(int(n) for n in image_size)
 
 
-def _write_json(path: str, value) -> None:
-    with open(path, "w") as f:
-        json.dump(value, f, indent=1, sort_keys=True)
+def _write_json(path: epath.Path, value) -> None:
+    path.write_text(json.dumps(value, indent=1, sort_keys=True))
 
 
 def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config, branch_document=None,
@@ -158,8 +160,8 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
     from rmjax.models.monitor import method_name
     from rmjax.serve import steps  # export only, see above
 
-    out_dir = os.path.abspath(out_dir)
-    if os.path.exists(out_dir) and os.listdir(out_dir) and not overwrite:
+    out_dir = paths.as_path(out_dir, "out_dir")
+    if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
         raise FileExistsError(f"{out_dir} exists and is not empty (pass overwrite=True / --overwrite)")
     image_hw = _image_hw(config.data.image_size)
     merged_model, merged_params = steps.merged_monitor(model, params)
@@ -167,28 +169,27 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
     logging.info("exporting the monitor's step functions (jax.export, platforms %s)", platforms or "default")
     exported = steps.export_functions(merged_model, merged_params, image_hw, platforms=platforms)
 
-    parent = os.path.dirname(out_dir)
-    os.makedirs(parent, exist_ok=True)
-    staging = tempfile.mkdtemp(prefix=".bundle-", dir=parent)  # renamed into place when complete
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging = out_dir.parent / f".bundle-{uuid.uuid4().hex}"  # renamed into place when complete
+    staging.mkdir()
     try:
-        os.makedirs(os.path.join(staging, FUNCTIONS_DIR))
+        (staging / FUNCTIONS_DIR).mkdir()
         for name, function in exported.items():
-            with open(os.path.join(staging, FUNCTIONS_DIR, name + FUNCTION_SUFFIX), "wb") as f:
-                f.write(function.serialize())
+            (staging / FUNCTIONS_DIR / (name + FUNCTION_SUFFIX)).write_bytes(function.serialize())
         with ocp.StandardCheckpointer() as checkpointer:
-            checkpointer.save(os.path.join(staging, PARAMS_DIR), merged_params)
+            checkpointer.save(staging / PARAMS_DIR, merged_params)
             checkpointer.wait_until_finished()
 
         qwen = merged_model.qwen_config
         vision = qwen.vision
-        _write_json(os.path.join(staging, CONFIG_FILE), {
+        _write_json(staging / CONFIG_FILE, {
             "training_config": _plain(config), "branch_document": branch_document,
             "monitor": merged_model.config.to_dict(), "qwen3_vl": qwen.to_hf_dict(), "dtype": qwen.dtype,
             "method": method_name(config, branch_document),
             "step": step,
         })
-        _write_json(os.path.join(staging, PHASES_FILE), {"phases": list(schema.PHASES)})
-        _write_json(os.path.join(staging, PREPROCESS_FILE), {
+        _write_json(staging / PHASES_FILE, {"phases": list(schema.PHASES)})
+        _write_json(staging / PREPROCESS_FILE, {
             "cameras": list(config.data.cameras), "image_hw": list(image_hw), "channels": "RGB", "dtype": "uint8",
             "value_range": [0, 255], "rescale": 1.0 / 255.0, "image_mean": list(QWEN3_VL_IMAGE_MEAN),
             "image_std": list(QWEN3_VL_IMAGE_STD), "patch_size": vision.patch_size,
@@ -203,18 +204,18 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
         if tokenizer_kind == "hf":
             if not tokenizer_dir:
                 raise ValueError("the encoder uses a HF tokenizer: pass tokenizer_dir (its files go into the bundle)")
-            os.makedirs(os.path.join(staging, TOKENIZER_DIR))
+            (staging / TOKENIZER_DIR).mkdir()
             for path in tokenizer_files(tokenizer_dir):
-                shutil.copy(path, os.path.join(staging, TOKENIZER_DIR, os.path.basename(path)))
-        _write_json(os.path.join(staging, PROMPT_FILE), {"layout": layout, "tokenizer": tokenizer_kind})
+                paths.copy_file(path, staging / TOKENIZER_DIR / path.name)
+        _write_json(staging / PROMPT_FILE, {"layout": layout, "tokenizer": tokenizer_kind})
         if operating_point is not None:
             calibration.as_rule(operating_point)
-            _write_json(os.path.join(staging, OPERATING_POINT_FILE), dict(operating_point))
+            _write_json(staging / OPERATING_POINT_FILE, dict(operating_point))
         if hf:
-            save_hf_qwen3_vl(qwen, merged_params["vlm"], os.path.join(staging, HF_DIR))
+            save_hf_qwen3_vl(qwen, merged_params["vlm"], staging / HF_DIR)
 
-        files = {relative: sha256(os.path.join(staging, relative)) for relative in _bundle_files(staging)}
-        _write_json(os.path.join(staging, METADATA_FILE), {
+        files = {relative: sha256(staging / relative) for relative in _bundle_files(staging)}
+        _write_json(staging / METADATA_FILE, {
             "format": BUNDLE_FORMAT, "versions": versions(),
             "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "source": {"checkpoint": source, "step": step},
@@ -222,14 +223,17 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
                           for name, function in exported.items()},
             "files": files,
         })
-        if os.path.exists(out_dir):
-            shutil.rmtree(out_dir)
-        os.replace(staging, out_dir)
+        if out_dir.exists():
+            out_dir.rmtree()
+        staging.rename(out_dir)
     except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
+        try:
+            staging.rmtree(missing_ok=True)
+        except OSError as error:
+            logging.warning("could not remove the staging directory %s (%s)", staging, error)
         raise
     logging.info("wrote bundle %s (%d files)", out_dir, len(files) + 1)
-    return out_dir
+    return str(out_dir)
 
 
 # --------------------------------------------------------------------------------------------
@@ -237,53 +241,54 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
 # --------------------------------------------------------------------------------------------
 
 
-def _read_json(root: str, name: str):
-    path = os.path.join(root, name)
+def _read_json(root: epath.Path, name: str):
+    path = root / name
     try:
-        with open(path) as f:
+        with path.open() as f:
             return json.load(f)
     except json.JSONDecodeError as error:
         raise BundleError(f"{path} is not valid JSON: {error}") from None
 
 
-def _stat_key(path: str) -> list[int]:
-    """``[size, mtime_ns, ctime_ns, inode]``: any write to the file changes its ctime."""
+def _stat_key(path: epath.Path) -> list[int]:
+    """``[size, mtime_ns, ctime_ns, inode]`` of a local file: any write to the file changes its
+    ctime. (epath's stat has whole-second mtimes and neither ctime nor inode: local bundles only.)"""
     stat = os.stat(path)
     return [stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns, stat.st_ino]
 
 
-def _read_marker(root: str) -> dict:
+def _read_marker(root: epath.Path) -> dict:
     """``{relative: [sha256, *stat key]}`` of the files verified at the last load ({} if none/unreadable)."""
     try:
-        with open(os.path.join(root, VERIFIED_FILE)) as f:
+        with (root / VERIFIED_FILE).open() as f:
             marker = json.load(f)
     except (OSError, ValueError):
         return {}
     return marker if isinstance(marker, dict) else {}
 
 
-def _write_marker(root: str, verified: dict) -> None:
+def _write_marker(root: epath.Path, verified: dict) -> None:
     """Writes the marker atomically; a read-only bundle is simply re-hashed at every load."""
     if verified == _read_marker(root):
         return
+    temporary = root / f".verified-{uuid.uuid4().hex}"
     try:
-        handle, temporary = tempfile.mkstemp(prefix=".verified-", dir=root)
-        with os.fdopen(handle, "w") as f:
-            json.dump(verified, f, sort_keys=True)
-        os.replace(temporary, os.path.join(root, VERIFIED_FILE))
+        temporary.write_text(json.dumps(verified, sort_keys=True))
+        temporary.replace(root / VERIFIED_FILE)
     except OSError as error:
         logging.info("bundle %s: no verified-once marker written (%s); every load re-hashes", root, error)
 
 
-def verify_bundle(root: str) -> dict:
+def verify_bundle(root: str | os.PathLike) -> dict:
     """Checks ``root/metadata.json`` and every checksum in it; returns the metadata.
 
     Raises ``BundleError`` naming the first missing, changed or unlisted file. Files whose stat
-    matches the verified-once marker are not hashed again (module docstring).
+    matches the verified-once marker are not hashed again (module docstring; local bundles).
     """
-    root = os.path.abspath(root)
-    metadata_path = os.path.join(root, METADATA_FILE)
-    if not os.path.isfile(metadata_path):
+    root = paths.as_path(root, "bundle")
+    local = paths.is_local(root)
+    metadata_path = root / METADATA_FILE
+    if not metadata_path.is_file():
         raise BundleError(f"{metadata_path} not found: {root} is not an rmjax serving bundle "
                           "(write one with python -m launch.export)")
     metadata = _read_json(root, METADATA_FILE)
@@ -293,18 +298,20 @@ def verify_bundle(root: str) -> dict:
     listed = metadata.get("files")
     if not isinstance(listed, dict) or not listed:
         raise BundleError(f"{metadata_path} lists no file checksums")
-    verified = _read_marker(root)
+    verified = _read_marker(root) if local else {}
     stats = {}
     for relative, digest in sorted(listed.items()):
-        path = os.path.join(root, relative)
-        if not os.path.isfile(path):
+        path = root / relative
+        if not path.is_file():
             raise BundleError(f"bundle file {relative} is missing from {root}")
-        stats[relative] = _stat_key(path)
-        if verified.get(relative) == [digest, *stats[relative]]:
-            continue  # hashed before and unchanged since (same size, mtime, ctime, inode)
+        if local:
+            stats[relative] = _stat_key(path)
+            if verified.get(relative) == [digest, *stats[relative]]:
+                continue  # hashed before and unchanged since (same size, mtime, ctime, inode)
         if sha256(path) != digest:
             raise BundleError(f"bundle file {relative} fails its sha256 check (changed since export): {path}")
-    _write_marker(root, {relative: [digest, *stats[relative]] for relative, digest in listed.items()})
+    if local:
+        _write_marker(root, {relative: [digest, *stats[relative]] for relative, digest in listed.items()})
     unlisted = sorted(set(_bundle_files(root)) - set(listed))
     if unlisted:
         raise BundleError(f"bundle {root} holds files that metadata.json does not list: {unlisted[:5]}")
@@ -433,28 +440,39 @@ class Bundle:
                                        np.zeros((1, 3, length), np.int32)))
 
 
-def _prompt_encoder(root: str, prompt: Mapping[str, Any], qwen_config: Qwen3VLConfig) -> PromptEncoder:
+def _load_bundle_tokenizer(directory: epath.Path):
+    """``load_tokenizer`` of the bundle's ``tokenizer/``; transformers reads local files only, so
+    a remote bundle's tokenizer files are copied to a temporary local directory first."""
+    if paths.is_local(directory):
+        return load_tokenizer(directory)
+    with tempfile.TemporaryDirectory(prefix="rmjax-tokenizer-") as local:
+        for file in directory.iterdir():
+            paths.copy_file(file, os.path.join(local, file.name))
+        return load_tokenizer(local)
+
+
+def _prompt_encoder(root: epath.Path, prompt: Mapping[str, Any], qwen_config: Qwen3VLConfig) -> PromptEncoder:
     layout = PromptLayout(**prompt["layout"])
     if prompt["tokenizer"] == "hf":
-        tokenizer = HFTokenizer(load_tokenizer(os.path.join(root, TOKENIZER_DIR)), qwen_config)
+        tokenizer = HFTokenizer(_load_bundle_tokenizer(root / TOKENIZER_DIR), qwen_config)
     elif prompt["tokenizer"] == "byte":
         tokenizer = ByteTokenizer(qwen_config)
     else:
-        raise BundleError(f"{os.path.join(root, PROMPT_FILE)}: unknown tokenizer kind {prompt['tokenizer']!r}")
+        raise BundleError(f"{root / PROMPT_FILE}: unknown tokenizer kind {prompt['tokenizer']!r}")
     if tokenizer.readout_token_id != layout.readout_token_id:
         raise BundleError(f"{root}: the tokenizer's readout id {tokenizer.readout_token_id} differs from the "
                           f"layout's {layout.readout_token_id} (prompt.json / tokenizer/ mismatch)")
     return PromptEncoder(layout, tokenizer, qwen_config)
 
 
-def load_bundle(path: str, *, device: jax.Device | None = None, batch_sizes: tuple[int, ...] = BATCH_SIZES) -> Bundle:
+def load_bundle(path: str | os.PathLike, *, device: jax.Device | None = None, batch_sizes: tuple[int, ...] = BATCH_SIZES) -> Bundle:
     """Verifies and loads the bundle at ``path`` onto ``device`` (default: the first device);
     ``batch_sizes``: the session batch sizes ``Bundle.step_batch`` compiles."""
-    root = os.path.abspath(path)
+    root = paths.as_path(path, "bundle")
     metadata = verify_bundle(root)
     exported = {}
     for name, entry in metadata["functions"].items():
-        with open(os.path.join(root, entry["file"]), "rb") as f:
+        with (root / entry["file"]).open("rb") as f:
             try:
                 exported[name] = jax.export.deserialize(bytearray(f.read()))
             except Exception as error:  # a checksum-valid file from an incompatible jax
@@ -473,7 +491,7 @@ def load_bundle(path: str, *, device: jax.Device | None = None, batch_sizes: tup
     target = jax.tree.map(lambda aval: jax.ShapeDtypeStruct(aval.shape, aval.dtype, sharding=placement), args[0])
     with ocp.StandardCheckpointer() as checkpointer:
         try:
-            params = checkpointer.restore(os.path.join(root, PARAMS_DIR), target)
+            params = checkpointer.restore(root / PARAMS_DIR, target)
         except Exception as error:
             raise BundleError(f"{root}/{PARAMS_DIR}: the params do not match the exported functions' signature "
                               f"({type(error).__name__}: {error})") from error
@@ -482,11 +500,11 @@ def load_bundle(path: str, *, device: jax.Device | None = None, batch_sizes: tup
         logging.warning("bundle %s has phases %s; this rmjax has %s (the bundle's are reported)", root, phases,
                         schema.PHASES)
     operating_point = None
-    if os.path.isfile(os.path.join(root, OPERATING_POINT_FILE)):
+    if (root / OPERATING_POINT_FILE).is_file():
         operating_point = _read_json(root, OPERATING_POINT_FILE)
         try:
-            calibration.as_rule(operating_point, where=os.path.join(root, OPERATING_POINT_FILE))
+            calibration.as_rule(operating_point, where=str(root / OPERATING_POINT_FILE))
         except ValueError as error:
             raise BundleError(str(error)) from None
-    return Bundle(root, metadata, config, _read_json(root, PREPROCESS_FILE), phases, encoder, params, exported,
+    return Bundle(str(root), metadata, config, _read_json(root, PREPROCESS_FILE), phases, encoder, params, exported,
                   batch_sizes, operating_point)

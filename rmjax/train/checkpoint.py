@@ -35,14 +35,15 @@ Layout under a run's ``workdir``::
   ``checkpoints/``. Checksummed like the regular steps; ``restore_best`` moves a damaged best
   step to ``best_corrupt/`` with a warning and returns None (no earlier best is kept).
 
-No pickle anywhere: orbax StandardSave/StandardRestore (arrays) and JSON.
+No pickle anywhere: orbax StandardSave/StandardRestore (arrays) and JSON. The workdir may be a
+URI (``gs://bucket/run``): it reaches orbax intact as an ``epath.Path`` (``rmjax.paths.as_path``),
+and moving a step aside and its checksums go through epath too.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import shutil
 import signal
 import threading
 import time
@@ -51,8 +52,10 @@ from typing import Any
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from etils import epath
 from jax.experimental import multihost_utils
 
+from rmjax import paths
 from rmjax import tree as param_tree
 from rmjax.train import checksums
 from rmjax.train.state import TrainState
@@ -68,13 +71,13 @@ ORBAX_STEP_FILES = ("_CHECKPOINT_METADATA", "commit_success.txt")
 STEP_KINDS = (CHECKPOINTS_DIR, BEST_DIR)
 
 
-def parse_step_dir(path: str) -> tuple[str, str, int] | None:
+def parse_step_dir(path: str | os.PathLike) -> tuple[str, str, int] | None:
     """``(workdir, "checkpoints" or "best", step)`` of a step directory ``WORKDIR/checkpoints/<step>``
     or ``WORKDIR/best/<step>``; None for any other path. Only the path is read."""
-    parent, name = os.path.split(os.path.abspath(path))
-    workdir, kind = os.path.split(parent)
+    step_dir = paths.as_path(path)
+    name, kind = step_dir.name, step_dir.parent.name
     if name.isdigit() and kind in STEP_KINDS:
-        return workdir, kind, int(name)
+        return str(step_dir.parent.parent), kind, int(name)
     return None
 
 
@@ -82,7 +85,7 @@ class Checkpointer:
     """Save / resume / best-tracking for one run directory.
 
     Args:
-      workdir: the run directory (local path or a path orbax understands, e.g. gs://).
+      workdir: the run directory (a local path or a URI ``rmjax.paths.as_path`` accepts, e.g. gs://).
       save_every: save period in steps (``save`` with ``force=False`` skips other steps).
       keep: number of regular checkpoints kept (older ones deleted).
       async_save: write in the background (default True).
@@ -93,7 +96,7 @@ class Checkpointer:
 
     def __init__(
         self,
-        workdir: str,
+        workdir: str | os.PathLike,
         *,
         save_every: int,
         keep: int = 3,
@@ -107,12 +110,12 @@ class Checkpointer:
         if best_mode not in ("max", "min"):
             raise ValueError(f"best_mode must be 'max' or 'min', got {best_mode!r}")
         self.save_every = save_every
-        workdir = os.path.abspath(workdir)  # orbax refuses relative paths
-        self.directory = os.path.join(workdir, CHECKPOINTS_DIR)
-        self.corrupt_directory = os.path.join(workdir, CORRUPT_DIR)
+        workdir = paths.as_path(workdir, "workdir")  # absolute when local: orbax refuses relative paths
+        self.directory = workdir / CHECKPOINTS_DIR
+        self.corrupt_directory = workdir / CORRUPT_DIR
         self._async_save = async_save
         self._checksums = _StepChecksums(self.directory)
-        self.best_directory = os.path.join(workdir, BEST_DIR)
+        self.best_directory = workdir / BEST_DIR
         self._best_checksums = _StepChecksums(self.best_directory)
         self._manager = ocp.CheckpointManager(
             self.directory,
@@ -276,14 +279,14 @@ class Checkpointer:
             **{STATE_ITEM: ocp.args.StandardRestore(target)}))
         return restored[STATE_ITEM]["params"]
 
-    def _damage(self, directory: str, step: int) -> str | None:
+    def _damage(self, directory: epath.Path, step: int) -> str | None:
         """What ``directory/<step>/checksums.json`` finds changed; None when intact or unchecksummed.
 
         Process 0 reads the step's files once; every host gets its verdict.
         """
         damage = None
         if jax.process_index() == 0:
-            step_dir = os.path.join(directory, str(step))
+            step_dir = directory / str(step)
             try:
                 manifest = checksums.read_manifest(step_dir)
                 if manifest is not None:
@@ -308,11 +311,10 @@ class Checkpointer:
         self._move_aside(self._manager, self.directory, self.corrupt_directory, step)
 
     @staticmethod
-    def _move_aside(manager, directory: str, corrupt_directory: str, step: int) -> None:
+    def _move_aside(manager, directory: epath.Path, corrupt_directory: epath.Path, step: int) -> None:
         if jax.process_index() == 0:
-            os.makedirs(corrupt_directory, exist_ok=True)
-            destination = os.path.join(corrupt_directory, f"{step}-{int(time.time())}")
-            shutil.move(os.path.join(directory, str(step)), destination)
+            corrupt_directory.mkdir(parents=True, exist_ok=True)
+            (directory / str(step)).rename(corrupt_directory / f"{step}-{int(time.time())}")
         if jax.process_count() > 1:
             multihost_utils.sync_global_devices(f"rmjax_checkpoint_move_aside_{step}")
         manager.reload()
@@ -371,7 +373,7 @@ class Checkpointer:
             return None
         damage = self._damage(self.best_directory, best_step)
         if damage is not None:
-            corrupt = self.best_directory + "_corrupt"
+            corrupt = self.best_directory.parent / (BEST_DIR + "_corrupt")
             logging.warning("best checkpoint step %d could not be restored (%s); moving it to %s "
                             "(no earlier best is kept)", best_step, damage, corrupt)
             self._move_aside(self._best_manager, self.best_directory, corrupt, best_step)
@@ -410,14 +412,14 @@ class _StepChecksums:
     while no save is in flight (orbax runs one save at a time per manager).
     """
 
-    def __init__(self, directory: str):
+    def __init__(self, directory: epath.Path):
         self.directory = directory
         self.step: int | None = None
 
     def __call__(self) -> None:
         if jax.process_index() != 0:
             return
-        final = os.path.join(self.directory, str(self.step))
-        temporary = final + ocp.path.atomicity.TMP_DIR_SUFFIX
-        step_dir = temporary if os.path.isdir(temporary) else final
+        final = self.directory / str(self.step)
+        temporary = self.directory / (str(self.step) + ocp.path.atomicity.TMP_DIR_SUFFIX)
+        step_dir = temporary if temporary.is_dir() else final
         checksums.write_manifest(step_dir, checksums.compute_manifest(step_dir, exclude=ORBAX_STEP_FILES))

@@ -11,7 +11,8 @@ Manifest (JSON)::
 
 Paths are relative to the directory, ``/``-separated, sorted. CRC32C (the checksum of
 TFRecord and GCS) runs at ~1 ms/MB on one core with its C implementation; every file is read
-once per ``compute_manifest`` and once per ``first_mismatch``.
+once per ``compute_manifest`` and once per ``first_mismatch``. Files are read through
+``etils.epath`` (``rmjax.paths``), so a checkpoint on ``gs://`` is checked where it lies.
 """
 
 from __future__ import annotations
@@ -22,59 +23,54 @@ from collections.abc import Collection
 
 import google_crc32c
 
+from rmjax import paths
+
 MANIFEST_FILE = "checksums.json"
 ALGORITHM = "crc32c"
 FORMAT = 1
 _CHUNK_BYTES = 8 << 20
 
 
-def file_crc32c(path: str) -> str:
+def file_crc32c(path: str | os.PathLike) -> str:
     """CRC32C of a file's bytes as 8 hex digits, read in 8 MiB chunks."""
     checksum = google_crc32c.Checksum()
-    with open(path, "rb") as f:
+    with paths.as_path(path).open("rb") as f:
         while chunk := f.read(_CHUNK_BYTES):
             checksum.update(chunk)
     return checksum.hexdigest().decode()
 
 
-def _relative_files(directory: str, exclude: Collection[str]) -> list[str]:
-    files = []
-    for root, _, names in os.walk(directory):
-        for name in names:
-            relative = os.path.relpath(os.path.join(root, name), directory).replace(os.sep, "/")
-            if relative != MANIFEST_FILE and relative not in exclude:
-                files.append(relative)
-    return sorted(files)
-
-
-def compute_manifest(directory: str, *, exclude: Collection[str] = ()) -> dict:
+def compute_manifest(directory: str | os.PathLike, *, exclude: Collection[str] = ()) -> dict:
     """The manifest of every file under ``directory`` except ``exclude`` (relative paths)."""
+    directory = paths.as_path(directory)
     files = {}
-    for relative in _relative_files(directory, exclude):
-        path = os.path.join(directory, relative)
-        files[relative] = {"bytes": os.path.getsize(path), ALGORITHM: file_crc32c(path)}
+    for relative in paths.relative_files(directory, (MANIFEST_FILE, *exclude)):
+        path = directory / relative
+        files[relative] = {"bytes": path.stat().length, ALGORITHM: file_crc32c(path)}
     return {"format": FORMAT, "algorithm": ALGORITHM, "files": files}
 
 
-def write_manifest(directory: str, manifest: dict) -> str:
-    """Writes ``directory/checksums.json`` atomically (temporary file + rename); returns its path."""
-    path = os.path.join(directory, MANIFEST_FILE)
-    temporary = path + ".tmp"
-    with open(temporary, "w") as f:
+def write_manifest(directory: str | os.PathLike, manifest: dict) -> str:
+    """Writes ``directory/checksums.json`` atomically (temporary file + rename; fsync'd when
+    local); returns its path."""
+    path = paths.as_path(directory) / MANIFEST_FILE
+    temporary = path.parent / (path.name + ".tmp")
+    with temporary.open("w") as f:
         json.dump(manifest, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(temporary, path)
-    return path
+        if paths.is_local(path):
+            f.flush()
+            os.fsync(f.fileno())
+    temporary.replace(path)
+    return str(path)
 
 
-def read_manifest(directory: str) -> dict | None:
+def read_manifest(directory: str | os.PathLike) -> dict | None:
     """The manifest in ``directory``, None when it has none; ValueError when it is unreadable."""
-    path = os.path.join(directory, MANIFEST_FILE)
-    if not os.path.exists(path):
+    path = paths.as_path(directory) / MANIFEST_FILE
+    if not path.exists():
         return None
     try:
-        with open(path) as f:
+        with path.open() as f:
             manifest = json.load(f)
         entries = manifest["files"]
         if manifest["algorithm"] != ALGORITHM or not all(
@@ -86,23 +82,24 @@ def read_manifest(directory: str) -> dict | None:
     return manifest
 
 
-def first_mismatch(directory: str, manifest: dict) -> str | None:
+def first_mismatch(directory: str | os.PathLike, manifest: dict) -> str | None:
     """None when every file of ``manifest`` is in ``directory`` with its size and checksum.
 
     Otherwise a sentence naming the first file (in path order) that is missing, has another size
     or another checksum. Sizes are checked for all files before any file is read. Files that
     the manifest does not list are not checked.
     """
+    directory = paths.as_path(directory)
     entries = sorted(manifest["files"].items())
     for relative, entry in entries:
-        path = os.path.join(directory, relative)
-        if not os.path.isfile(path):
+        path = directory / relative
+        if not path.is_file():
             return f"{relative} is missing"
-        size = os.path.getsize(path)
+        size = path.stat().length
         if size != entry["bytes"]:
             return f"{relative} has {size} bytes, {entry['bytes']} when saved"
     for relative, entry in entries:
-        actual = file_crc32c(os.path.join(directory, relative))
+        actual = file_crc32c(directory / relative)
         if actual != entry[ALGORITHM]:
             return f"{relative} has crc32c {actual}, {entry[ALGORITHM]} when saved"
     return None

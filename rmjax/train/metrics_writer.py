@@ -5,7 +5,9 @@ One JSON object per line: ``{"step": 20, "loss": ..., <each loss term>, "grad_no
 ``step`` > the restored step (they were computed after the checkpoint and will be recomputed),
 so the file never holds a step twice. TensorBoard events go to ``DIR/tensorboard`` through
 ``tf.summary.write`` (TensorFlow's core writer; the ``tensorboard`` package is not needed).
-Only process 0 writes; on other processes every method is a no-op.
+Only process 0 writes; on other processes every method is a no-op. The run directory may be a
+URI (``gs://bucket/run``): the file goes through ``etils.epath`` (``rmjax.paths``) and
+``tf.summary`` gets the URI as it is (TensorFlow's own filesystems).
 """
 
 from __future__ import annotations
@@ -21,13 +23,15 @@ import jax
 import numpy as np
 import tqdm
 
+from rmjax import paths
+
 METRICS_FILE = "metrics.jsonl"
 
 
-def read_metrics(path: str) -> list[dict[str, Any]]:
+def read_metrics(path: str | os.PathLike) -> list[dict[str, Any]]:
     """Parses a metrics.jsonl; a torn last line (killed mid-write) is skipped with a warning."""
     records = []
-    with open(path) as f:
+    with paths.as_path(path).open() as f:
         for number, line in enumerate(f, 1):
             if not line.strip():
                 continue
@@ -59,7 +63,7 @@ class MetricsWriter:
 
     def __init__(
         self,
-        workdir: str,
+        workdir: str | os.PathLike,
         *,
         total_steps: int,
         batch_size: int,
@@ -68,7 +72,8 @@ class MetricsWriter:
         progress: bool = True,
     ):
         self.enabled = jax.process_index() == 0
-        self.path = os.path.join(workdir, METRICS_FILE)
+        workdir = paths.as_path(workdir, "workdir")
+        self.path = workdir / METRICS_FILE
         self.batch_size = batch_size
         self._last_step = resume_step
         self._last_time = time.perf_counter()
@@ -77,14 +82,14 @@ class MetricsWriter:
         self._progress = None
         if not self.enabled:
             return
-        os.makedirs(workdir, exist_ok=True)
+        workdir.mkdir(parents=True, exist_ok=True)
         self._truncate_after(resume_step)
-        self._file = open(self.path, "a")
+        self._file = self.path.open("a")
         if tensorboard:
             import tensorflow as tf  # lazy: heavy, and only process 0 needs it
 
             self._tf = tf
-            self._summary_writer = tf.summary.create_file_writer(os.path.join(workdir, "tensorboard"))
+            self._summary_writer = tf.summary.create_file_writer(str(workdir / "tensorboard"))
             self._scalar_metadata = _scalar_summary_metadata()
         if progress:
             self._progress = tqdm.tqdm(
@@ -92,14 +97,10 @@ class MetricsWriter:
             )
 
     def _truncate_after(self, resume_step: int) -> None:
-        if not os.path.exists(self.path):
+        if not self.path.exists():
             return
         kept = [record for record in read_metrics(self.path) if record.get("step", 0) <= resume_step]
-        dropped_file = self.path + ".tmp"
-        with open(dropped_file, "w") as f:
-            for record in kept:
-                f.write(json.dumps(record) + "\n")
-        os.replace(dropped_file, self.path)
+        paths.write_text_atomic(self.path, "".join(json.dumps(record) + "\n" for record in kept))
 
     def write(self, step: int, metrics: Mapping[str, Any]) -> dict[str, Any]:
         """Logs ``metrics`` (scalars, e.g. the train step's output) at ``step``.
