@@ -13,14 +13,14 @@ rmjax -> HF (safetensors + config.json that ``transformers`` loads, tokenizer fi
 Tensors stream one at a time (a tqdm bar per direction); with ``--mesh`` each is placed
 straight into its sharded ``jax.Array`` under the default logical rules. A tensor holding NaN
 or inf (read, or written after ``--dtype``) is an error naming it, unless ``--allow_non_finite``.
+``--out`` (and ``--ckpt_dir``) may be URIs (``gs://...``, through ``rmjax.paths``); ``--hf_dir``
+is read from local disk.
 """
 
 from __future__ import annotations
 
-import pathlib
-import shutil
-
 from absl import app, flags, logging
+from etils import epath
 
 from rmjax import convert, logs, paths, sharding
 
@@ -56,17 +56,17 @@ def parse_mesh(spec: str | None):
 
 def copy_side_files(src, dst) -> list[str]:
     """Copies tokenizer / processor / generation files from ``src`` to ``dst``."""
-    src, dst = pathlib.Path(src), pathlib.Path(dst)
+    src, dst = paths.as_path(src, "the source directory"), paths.as_path(dst, "--out")
     copied = []
     for name in convert.SIDE_FILES:
         if (src / name).is_file():
             dst.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src / name, dst / name)
+            paths.copy_file(src / name, dst / name)
             copied.append(name)
     return copied
 
 
-def hf_to_rmjax(hf_dir, out, *, dtype=None, mesh_spec=None, allow_non_finite=False) -> pathlib.Path:
+def hf_to_rmjax(hf_dir, out, *, dtype=None, mesh_spec=None, allow_non_finite=False) -> epath.Path:
     """HF directory -> ``out/params`` (orbax) + ``out/config.json`` + tokenizer files."""
     logging.info("reading %s", hf_dir)
     config, params = convert.load_hf_qwen3_vl(hf_dir, dtype=dtype, mesh=parse_mesh(mesh_spec),
@@ -75,11 +75,11 @@ def hf_to_rmjax(hf_dir, out, *, dtype=None, mesh_spec=None, allow_non_finite=Fal
     convert.save_params(out, params, config)
     copied = copy_side_files(hf_dir, out)
     logging.info("copied %s", copied or "no tokenizer/processor files")
-    return pathlib.Path(out)
+    return paths.as_path(out)
 
 
 def rmjax_to_hf(ckpt_dir, out, *, dtype=None, mesh_spec=None, max_shard_bytes=None,
-                allow_non_finite=False) -> pathlib.Path:
+                allow_non_finite=False) -> epath.Path:
     """``ckpt_dir`` (written by :func:`hf_to_rmjax`) -> HF safetensors + config.json."""
     logging.info("restoring %s", ckpt_dir)
     config, params = convert.load_params(ckpt_dir, mesh=parse_mesh(mesh_spec))
@@ -87,7 +87,7 @@ def rmjax_to_hf(ckpt_dir, out, *, dtype=None, mesh_spec=None, max_shard_bytes=No
     convert.save_hf_qwen3_vl(config, params, out, dtype=dtype, allow_non_finite=allow_non_finite, **kwargs)
     copied = copy_side_files(ckpt_dir, out)
     logging.info("copied %s", copied or "no tokenizer/processor files")
-    return pathlib.Path(out)
+    return paths.as_path(out)
 
 
 def main(argv) -> None:

@@ -44,10 +44,12 @@ import jax.numpy as jnp
 import ml_dtypes
 import numpy as np
 import orbax.checkpoint as ocp
+from etils import epath
 from flax import traverse_util
-from safetensors.numpy import save_file
+from safetensors.numpy import save, save_file
 from tqdm import tqdm
 
+from rmjax import paths
 from rmjax import sharding as rm_sharding
 from rmjax import tree as param_tree
 from rmjax.lora import LORA_KEYS
@@ -455,13 +457,13 @@ def save_hf_qwen3_vl(
     dtype=None,
     max_shard_bytes: int = DEFAULT_MAX_SHARD_BYTES,
     allow_non_finite: bool = False,
-) -> pathlib.Path:
+) -> epath.Path:
     """Writes rmjax params as a Hugging Face checkpoint that ``from_pretrained`` loads.
 
     Args:
       config: the ``Qwen3VLConfig`` the params belong to (written as ``config.json``).
       params: nested dict of arrays (boxed or not); LoRA must already be merged.
-      out_dir: output directory (created).
+      out_dir: output directory (created; a local path or a URI, written through ``rmjax.paths``).
       dtype: cast every tensor to this dtype; None keeps each param's dtype.
       max_shard_bytes: tensors are packed into ``model-0000K-of-0000N.safetensors`` files of
         at most this many bytes (plus ``model.safetensors.index.json``); one file if it fits.
@@ -500,7 +502,7 @@ def save_hf_qwen3_vl(
         shards[-1].append(path)
         shard_bytes += size
 
-    out_dir = pathlib.Path(out_dir)
+    out_dir = paths.as_path(out_dir, "out_dir")
     stale = sorted(p.name for p in out_dir.glob("*.safetensors*")) if out_dir.is_dir() else []
     if stale:
         raise FileExistsError(f"{out_dir} already holds a checkpoint ({stale[:3]}...); "
@@ -527,7 +529,10 @@ def save_hf_qwen3_vl(
                 saved_dtypes.add(str(tensors[key].dtype))
                 weight_map[key] = name
                 bar.update()
-            save_file(tensors, out_dir / name, metadata={"format": "pt"})
+            if paths.is_local(out_dir):
+                save_file(tensors, str(out_dir / name), metadata={"format": "pt"})
+            else:  # safetensors writes local files only: the shard's bytes go through epath
+                (out_dir / name).write_bytes(save(tensors, metadata={"format": "pt"}))
             del tensors
     except NonFiniteTensorError:
         for name in names:
@@ -537,13 +542,11 @@ def save_hf_qwen3_vl(
         bar.close()
     if len(shards) > 1:
         total = sum(nbytes(p) for p in layout_of)
-        with open(out_dir / INDEX_FILE, "w") as f:
-            json.dump({"metadata": {"total_size": total}, "weight_map": dict(sorted(weight_map.items()))},
-                      f, indent=2)
+        (out_dir / INDEX_FILE).write_text(json.dumps(
+            {"metadata": {"total_size": total}, "weight_map": dict(sorted(weight_map.items()))}, indent=2))
     if len(saved_dtypes) == 1:
         hf_config["dtype"] = saved_dtypes.pop()
-    with open(out_dir / CONFIG_FILE, "w") as f:
-        json.dump(hf_config, f, indent=2)
+    (out_dir / CONFIG_FILE).write_text(json.dumps(hf_config, indent=2))
     log.info("wrote %d tensors in %d file(s) to %s", len(layout_of), len(shards), out_dir)
     return out_dir
 
@@ -553,13 +556,13 @@ def save_hf_qwen3_vl(
 # ---------------------------------------------------------------------------------------
 
 
-def save_params(path, params, config) -> pathlib.Path:
+def save_params(path, params, config) -> epath.Path:
     """Writes ``path/params`` (orbax, StandardSave) and ``path/config.json`` (HF form).
 
     The config is JSON (``config.to_hf_dict()``), so ``Qwen3VLConfig.from_hf_dict`` reads it
-    back; no pickle. ``path/params`` must not exist yet.
+    back; no pickle. ``path/params`` must not exist yet. ``path`` may be a URI (``rmjax.paths``).
     """
-    path = pathlib.Path(path).absolute()
+    path = paths.as_path(path)
     params_dir = path / PARAMS_SUBDIR
     if params_dir.exists():
         raise FileExistsError(f"{params_dir} already exists; refusing to overwrite a checkpoint")
@@ -567,8 +570,7 @@ def save_params(path, params, config) -> pathlib.Path:
     with ocp.StandardCheckpointer() as checkpointer:
         checkpointer.save(params_dir, nn.meta.unbox(params))
         checkpointer.wait_until_finished()
-    with open(path / CONFIG_FILE, "w") as f:
-        json.dump(config.to_hf_dict(), f, indent=2)
+    (path / CONFIG_FILE).write_text(json.dumps(config.to_hf_dict(), indent=2))
     log.info("saved orbax params + %s to %s", CONFIG_FILE, path)
     return path
 
@@ -580,13 +582,12 @@ def load_params(path, *, mesh=None, rules=None):
     model's logical names under ``rules``; otherwise onto ``jax.devices()[0]``. Dtypes are
     the saved ones. The saved tree is checked against the config's model first.
     """
-    path = pathlib.Path(path).absolute()
+    path = paths.as_path(path)
     config_path, params_dir = path / CONFIG_FILE, path / PARAMS_SUBDIR
     if not config_path.is_file() or not params_dir.is_dir():
         raise FileNotFoundError(
             f"{path} is not an rmjax checkpoint (needs {CONFIG_FILE} and {PARAMS_SUBDIR}/)")
-    with open(config_path) as f:
-        config = Qwen3VLConfig.from_hf_dict(json.load(f))
+    config = Qwen3VLConfig.from_hf_dict(json.loads(config_path.read_text()))
     abstract = abstract_params(config)
     with ocp.StandardCheckpointer() as checkpointer:
         saved = _flat(checkpointer.metadata(params_dir).item_metadata.tree)
