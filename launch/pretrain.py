@@ -62,6 +62,24 @@ def model_batch(batch: dict) -> dict:
     return {key: batch[key] for key in pretrain.BATCH_KEYS}
 
 
+def make_evaluate(eval_step, eval_data, num_batches: int, batch_sharding, rng) -> Callable[[object], dict]:
+    """``evaluate(params) -> {eval_*: mean}`` over the first ``num_batches`` batches of ``eval_data``
+    (a ``make_pretrain_iterator`` of the held-out split), streamed: each batch is read, placed,
+    evaluated and freed in turn (``step.mean_eval_metrics`` with ``place``), so one batch is on
+    the devices at a time. ``eval_data`` restarts at batch 0 after every evaluation (dropping
+    what its pipeline prefetched), so every evaluation sees the same batches."""
+
+    def evaluate(params) -> dict:
+        batches = (model_batch(batch) for _, batch in zip(range(num_batches), eval_data))
+        try:
+            return step.mean_eval_metrics(eval_step, params, batches, rng, "eval_",
+                                          place=lambda batch: step.shard_batch(batch, batch_sharding))
+        finally:
+            eval_data.set_state({"batches_consumed": 0})
+
+    return evaluate
+
+
 @dataclasses.dataclass
 class Stage1:
     """The model and everything built before the loop (tests and benchmarks reuse it)."""
@@ -116,13 +134,14 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int 
     train_config, eval_config = data_configs(config)
     train_data = make_pretrain_iterator(train_config)
     eval_data = make_pretrain_iterator(eval_config)
-    eval_host_batches = [model_batch(next(eval_data)) for _ in range(max(1, config.eval_batches))]
+    example = model_batch(next(eval_data))  # the shapes; evaluations stream from batch 0
+    eval_data.set_state({"batches_consumed": 0})
     with jax.set_mesh(mesh), nn.logical_axis_rules(sharding.rules_from_config(config.sharding.rules)):
-        stage1 = build(config, mesh, eval_host_batches[0])
+        stage1 = build(config, mesh, example)
+        del example
         loss_fn = pretrain.make_loss_fn(stage1.model, stage1.run.rules)
-        eval_step = stage1.run.eval_step(loss_fn)
-        eval_batches = [step.shard_batch(batch, stage1.run.batch_sharding) for batch in eval_host_batches]
-        eval_rng = jax.random.PRNGKey(EVAL_RNG_SEED)
+        evaluate = make_evaluate(stage1.run.eval_step(loss_fn), eval_data, max(1, config.eval_batches),
+                                 stage1.run.batch_sharding, jax.random.PRNGKey(EVAL_RNG_SEED))
 
         def export(last_step, train_state):
             path = runs.write_branch_export(
@@ -135,7 +154,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int 
         return loop.train(
             workdir, stage1.run, loop.LoopConfig.from_config(config), loss_fn=loss_fn, data=train_data,
             init_state=lambda: initial_state(config, stage1), prepare=model_batch,
-            evaluate=lambda params: step.mean_eval_metrics(eval_step, params, eval_batches, eval_rng, "eval_"),
+            evaluate=evaluate,
             on_finish=export, stop_at_step=stop_at_step)
 
 

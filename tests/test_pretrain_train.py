@@ -148,6 +148,40 @@ def test_overfitting_one_batch_lowers_the_loss_and_frozen_params_stay(single_dev
     assert len(moments) >= 2 * frozen
 
 
+@pytest.mark.slow  # 52-98 s (call; + the module's fixtures) on the loaded 2-core machine: one eval-step compile
+def test_evaluation_streams_its_batches_with_the_all_at_once_numbers(data_path, single_device):
+    """``launch.pretrain.make_evaluate`` reads, places and frees one held-out batch at a time, and
+    gives exactly (bit-equal: the same sums in the same order) the mean of the former way, all
+    ``eval_batches`` sharded up front; a second evaluation sees the same batches."""
+    num_batches = 3
+    config, mesh = _config(data_path, eval_batches=num_batches), single_device["mesh"]
+    eval_config = launch.data_configs(config)[1]
+    eval_data = make_pretrain_iterator(eval_config)
+    rng = jax.random.PRNGKey(launch.EVAL_RNG_SEED)
+    batches_on_device = []  # at each eval step: batches on the devices (2 image arrays each)
+    with jax.set_mesh(mesh), nn.logical_axis_rules(sharding.rules_from_config(config.sharding.rules)):
+        stage1 = launch.build(config, mesh, launch.model_batch(next(eval_data)))
+        eval_data.set_state({"batches_consumed": 0})
+        compiled = stage1.run.eval_step(pretrain.make_loss_fn(stage1.model, stage1.run.rules))
+
+        def counting_step(params, batch, key):
+            shape = batch["context_images"].shape  # = future_images'
+            batches_on_device.append(sum(array.shape == shape for array in jax.live_arrays()) / 2)
+            return compiled(params, batch, key)
+
+        evaluate = launch.make_evaluate(counting_step, eval_data, num_batches, stage1.run.batch_sharding, rng)
+        params = single_device["state"].params
+        streamed, again = jax.device_get(evaluate(params)), jax.device_get(evaluate(params))
+        fresh = make_pretrain_iterator(eval_config)
+        up_front = [step.shard_batch(launch.model_batch(next(fresh)), stage1.run.batch_sharding)
+                    for _ in range(num_batches)]
+        at_once = jax.device_get(step.mean_eval_metrics(counting_step, params, up_front, rng, "eval_"))
+    assert batches_on_device == [1] * (2 * num_batches) + [num_batches] * num_batches
+    assert set(streamed) == set(at_once) >= {"eval_loss", "eval_loss_future", "eval_loss_inv", "eval_loss_mask"}
+    for name, value in at_once.items():  # tolerance 0
+        assert float(streamed[name]) == float(value) == float(again[name]), (name, streamed[name], value)
+
+
 def _start(workdir, data_path, cache_dir, **overrides):
     """``python -m launch.pretrain`` in a subprocess; the runs share a persistent XLA cache
     (the same program compiles once, not three times)."""

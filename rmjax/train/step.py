@@ -147,10 +147,25 @@ def make_eval_step(loss_fn: LossFn, state_shardings: TrainState, batch_sharding:
     )
 
 
-def mean_eval_metrics(eval_step, params, batches, rng, prefix: str) -> dict:
-    """``{prefix + name: mean}`` of ``eval_step(params, batch, rng)`` over ``batches`` (sharded)."""
+def mean_eval_metrics(eval_step, params, batches, rng, prefix: str, place: Callable[[Any], Any] | None = None
+                      ) -> dict:
+    """``{prefix + name: mean}`` of ``eval_step(params, batch, rng)`` over ``batches``.
+
+    ``batches``: any iterable, read once; already sharded, or host batches that ``place`` (e.g.
+    ``shard_batch`` for a sharding) puts on the devices one at a time: each is placed only
+    after the previous step has finished, so one batch is on the devices at a time, however
+    many are evaluated. The sums run in batch order either way (the same numbers)."""
     totals: dict = {}
+    count, previous = 0, None
     for batch in batches:
-        for name, value in eval_step(params, batch, rng).items():
+        if place is not None:
+            jax.block_until_ready(previous)  # the previous step's batch is freed before this one is placed
+            batch = place(batch)
+        previous = eval_step(params, batch, rng)
+        del batch
+        for name, value in previous.items():
             totals[name] = totals.get(name, 0.0) + value
-    return {f"{prefix}{name}": value / len(batches) for name, value in totals.items()}
+        count += 1
+    if not count:
+        raise ValueError("mean_eval_metrics: no evaluation batches")
+    return {f"{prefix}{name}": value / count for name, value in totals.items()}
