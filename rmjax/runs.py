@@ -20,6 +20,7 @@ Kept apart from the pure model modules (as Octo's ``OctoModel.save_pretrained`` 
 ``load_monitor(path)`` loads a stage-2 run (best-by-validation or a step) for evaluation,
 export and calibration; ``load_init(config.init, ...)`` reads the weights a run starts from (a
 Hugging Face directory, an orbax checkpoint of ``rmjax.convert`` or a stage-1 vision tower).
+Every path goes through ``rmjax.paths`` (``etils.epath``): a workdir may be a ``gs://`` URI.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from rmjax import convert, sharding
+from rmjax import convert, paths, sharding
 from rmjax.data import schema
 from rmjax.data.validation import image_hw
 from rmjax.evaluation import calibration, offline
@@ -52,18 +53,13 @@ PHASES_FILE = "phases.json"
 OPERATING_POINT_FILE = "operating_point.json"
 
 
-def _write_json(path: str, value) -> str:
+def _write_json(path, value) -> str:
     """Writes ``value`` to ``path`` atomically (a reader never sees half a file)."""
-    staging = path + ".tmp"
-    with open(staging, "w") as f:
-        json.dump(value, f, indent=1, allow_nan=False)
-        f.write("\n")
-    os.replace(staging, path)
-    return path
+    return str(paths.write_text_atomic(path, json.dumps(value, indent=1, allow_nan=False) + "\n"))
 
 
-def _read_json(path: str):
-    with open(path) as f:
+def _read_json(path):
+    with paths.as_path(path).open() as f:
         try:
             return json.load(f)
         except json.JSONDecodeError as error:
@@ -75,9 +71,9 @@ def _read_json(path: str):
 # --------------------------------------------------------------------------------------------
 
 
-def export_dir(workdir: str) -> str:
+def export_dir(workdir: str | os.PathLike) -> str:
     """``WORKDIR/export``: where a stage-1 run writes its branch."""
-    return os.path.join(os.path.abspath(workdir), EXPORT_DIR)
+    return str(paths.as_path(workdir, "workdir") / EXPORT_DIR)
 
 
 def write_branch_export(workdir: str, params, model: pretrain.PretrainModel, qwen_config,
@@ -89,7 +85,7 @@ def write_branch_export(workdir: str, params, model: pretrain.PretrainModel, qwe
 
 def read_export_document(directory: str) -> dict:
     """The ``config.json`` of a stage-1 export (its model, LoRA, heads and metadata)."""
-    return _read_json(os.path.join(os.path.abspath(directory), pretrain.BRANCH_CONFIG_FILE))
+    return _read_json(paths.as_path(directory) / pretrain.BRANCH_CONFIG_FILE)
 
 
 def read_branch_export(directory: str) -> tuple[pretrain.PretrainedBranch, dict]:
@@ -124,51 +120,51 @@ def write_monitor_run(workdir: str, run: MonitorRun) -> None:
     ``load_monitor`` rebuilds the model from. Process 0 writes; the others return."""
     if jax.process_index() != 0:
         return
-    os.makedirs(workdir, exist_ok=True)
-    with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
-        f.write(run.config.to_json(indent=1))
-    _write_json(os.path.join(workdir, PHASES_FILE), {"phases": list(schema.PHASES)})
+    workdir = paths.as_path(workdir, "workdir")
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / CONFIG_FILE).write_text(run.config.to_json(indent=1))
+    _write_json(workdir / PHASES_FILE, {"phases": list(schema.PHASES)})
     for name, document in ((BRANCH_DOCUMENT_FILE, run.branch_document), (TOWER_DOCUMENT_FILE, run.tower_document)):
         if document is not None:
-            _write_json(os.path.join(workdir, name), dict(document))
+            _write_json(workdir / name, dict(document))
 
 
-def read_monitor_run(workdir: str) -> MonitorRun:
+def read_monitor_run(workdir: str | os.PathLike) -> MonitorRun:
     """The ``MonitorRun`` of a stage-2 workdir; checks its phase vocabulary against the schema's."""
-    workdir = os.path.abspath(workdir)
-    config_path = os.path.join(workdir, CONFIG_FILE)
-    if not os.path.exists(config_path):
+    workdir = paths.as_path(workdir, "workdir")
+    config_path = workdir / CONFIG_FILE
+    if not config_path.exists():
         raise FileNotFoundError(f"{config_path} not found: {workdir} is not a launch.monitor workdir")
-    phases_path = os.path.join(workdir, PHASES_FILE)
-    if os.path.exists(phases_path):
+    phases_path = workdir / PHASES_FILE
+    if phases_path.exists():
         phases = tuple(_read_json(phases_path)["phases"])
         if phases != schema.PHASES:
             raise ValueError(f"{phases_path}: the run was trained on the phases {phases}, this code has "
                              f"{schema.PHASES}")
 
     def document(name):
-        path = os.path.join(workdir, name)
-        return _read_json(path) if os.path.exists(path) else None
+        path = workdir / name
+        return _read_json(path) if path.exists() else None
 
     return MonitorRun(ml_collections.ConfigDict(_read_json(config_path)), document(BRANCH_DOCUMENT_FILE),
                       document(TOWER_DOCUMENT_FILE))
 
 
-def write_operating_point(workdir: str, point: Mapping[str, Any]) -> str:
+def write_operating_point(workdir: str | os.PathLike, point: Mapping[str, Any]) -> str:
     """Writes ``WORKDIR/operating_point.json`` (the calibrated alarm rule, a JSON dict; its
     threshold, k, n checked by ``calibration.as_rule``); returns the path."""
-    path = os.path.join(os.path.abspath(workdir), OPERATING_POINT_FILE)
-    calibration.as_rule(point, where=path)
+    path = paths.as_path(workdir, "workdir") / OPERATING_POINT_FILE
+    calibration.as_rule(point, where=str(path))
     return _write_json(path, dict(point))
 
 
-def read_operating_point(workdir: str) -> dict[str, Any] | None:
+def read_operating_point(workdir: str | os.PathLike) -> dict[str, Any] | None:
     """``WORKDIR/operating_point.json`` as a dict (its rule checked), or None when the run has none."""
-    path = os.path.join(os.path.abspath(workdir), OPERATING_POINT_FILE)
-    if not os.path.exists(path):
+    path = paths.as_path(workdir, "workdir") / OPERATING_POINT_FILE
+    if not path.exists():
         return None
     point = _read_json(path)
-    calibration.as_rule(point, where=path)
+    calibration.as_rule(point, where=str(path))
     return point
 
 
@@ -187,17 +183,16 @@ class RunRef:
     step: int | None = None
 
 
-def resolve(path: str) -> RunRef:
+def resolve(path: str | os.PathLike) -> RunRef:
     """``WORKDIR``, ``WORKDIR/best``, ``WORKDIR/best/<step>`` or ``WORKDIR/checkpoints/<step>`` ->
     ``RunRef``; anything else is a FileNotFoundError saying what is accepted."""
-    path = os.path.abspath(path)
-    if os.path.isfile(os.path.join(path, CONFIG_FILE)):
-        return RunRef(path)
-    parent, name = os.path.split(path)
-    if name == checkpoint.BEST_DIR and os.path.isfile(os.path.join(parent, CONFIG_FILE)):
-        return RunRef(parent)
+    path = paths.as_path(path)
+    if (path / CONFIG_FILE).is_file():
+        return RunRef(str(path))
+    if path.name == checkpoint.BEST_DIR and (path.parent / CONFIG_FILE).is_file():
+        return RunRef(str(path.parent))
     step_dir = checkpoint.parse_step_dir(path)
-    if step_dir is not None and os.path.isfile(os.path.join(step_dir[0], CONFIG_FILE)):
+    if step_dir is not None and (paths.as_path(step_dir[0]) / CONFIG_FILE).is_file():
         return RunRef(*step_dir)
     raise FileNotFoundError(
         f"{path} is neither a launch.monitor workdir (with {CONFIG_FILE}) nor its {checkpoint.BEST_DIR}/, "

@@ -25,7 +25,7 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
-from rmjax import metrics
+from rmjax import metrics, paths
 from rmjax.data.config import DataConfig
 from rmjax.data.pipeline import make_eval_iterator
 from rmjax.evaluation import calibration, plots, report, runner
@@ -90,7 +90,7 @@ class EvaluationOutput:
 def evaluate_split(
     predict_fn: runner.PredictFn,
     data_config: DataConfig,
-    out_dir: str,
+    out_dir: str | os.PathLike,
     *,
     threshold: float = 0.5,
     operating_point: Mapping[str, Any] | None = None,
@@ -122,12 +122,13 @@ def evaluate_split(
                        **(provenance or {})}
     built = report.build_report(values, threshold=rule.threshold, provenance=full_provenance,
                                 operating_point=operating_point)
-    os.makedirs(out_dir, exist_ok=True)
-    report_path = report.write_report(os.path.join(out_dir, report.REPORT_FILE), built)
-    predictions_path = report.write_predictions_csv(os.path.join(out_dir, report.PREDICTIONS_FILE), results)
+    out_dir = paths.as_path(out_dir, "out_dir")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report_path = report.write_report(str(out_dir / report.REPORT_FILE), built)
+    predictions_path = report.write_predictions_csv(str(out_dir / report.PREDICTIONS_FILE), results)
     curve_path = (plots.plot_detection_curve(calibration.detection_curve(episodes, rule.k, rule.n), values,
-                                             operating_point, os.path.join(out_dir, CURVE_FILE)) if plot else None)
-    timeline_paths = (plots.plot_timelines(results, os.path.join(out_dir, TIMELINES_DIR), threshold=rule.threshold,
+                                             operating_point, str(out_dir / CURVE_FILE)) if plot else None)
+    timeline_paths = (plots.plot_timelines(results, out_dir / TIMELINES_DIR, threshold=rule.threshold,
                                            cameras=data_config.camera_names) if plot else [])
     logging.info("wrote %s, %s and %d timelines", report_path, predictions_path, len(timeline_paths))
     return EvaluationOutput(built, report_path, predictions_path, timeline_paths, curve_path)

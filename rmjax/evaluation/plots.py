@@ -4,7 +4,8 @@ detection curve of a split (failure-detection recall vs false alarms per nominal
 Three panels sharing the time axis: true vs predicted phase (step plots over the PHASES
 labels), p_fail and p_comp with the alarm threshold and the true failure onset, and a strip of
 camera frames (every camera stacked per column) at evenly spaced timesteps. Rendered with
-matplotlib's Agg backend (no display needed).
+matplotlib's Agg backend (no display needed), written to a file object opened through
+``rmjax.paths`` (``etils.epath``), so an output directory may be a ``gs://`` URI.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from rmjax import metrics  # noqa: E402
+from rmjax import metrics, paths  # noqa: E402
 from rmjax.data.schema import PHASES  # noqa: E402
 from rmjax.evaluation.runner import EpisodeResult  # noqa: E402
 
@@ -29,6 +30,16 @@ DPI = 100
 def safe_filename(episode_id: str) -> str:
     """An episode id as a file name: anything outside ``[A-Za-z0-9._-]`` becomes ``_``."""
     return re.sub(r"[^A-Za-z0-9._-]", "_", episode_id) or "episode"
+
+
+def _save(fig, path: str | os.PathLike) -> str:
+    """``fig`` as PNG at ``path`` (parents created), then closed; returns the path."""
+    target = paths.as_path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with target.open("wb") as f:
+        fig.savefig(f, dpi=DPI, format="png")
+    plt.close(fig)
+    return os.fspath(path)
 
 
 def _strip_image(strip: dict[int, np.ndarray]) -> np.ndarray | None:
@@ -89,15 +100,12 @@ def plot_timeline(result: EpisodeResult, path: str, *, threshold: float = 0.5, c
         frame_axis.set_title(f"camera frames (top to bottom: {', '.join(cameras) or 'cameras in dataset order'})",
                              fontsize=8)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
-def plot_timelines(results, out_dir: str, *, threshold: float = 0.5, cameras=()) -> list[str]:
+def plot_timelines(results, out_dir: str | os.PathLike, *, threshold: float = 0.5, cameras=()) -> list[str]:
     """One ``<out_dir>/<episode id>.png`` per episode; returns the paths."""
-    return [plot_timeline(result, os.path.join(out_dir, safe_filename(result.episode_id) + ".png"),
+    return [plot_timeline(result, str(paths.as_path(out_dir) / (safe_filename(result.episode_id) + ".png")),
                           threshold=threshold, cameras=cameras)
             for result in tqdm(list(results), desc="timelines", unit="plot")]
 
@@ -125,7 +133,4 @@ def plot_detection_curve(curve, at_point, operating_point, path: str) -> str:
     axis.grid(alpha=0.3)
     axis.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from rmjax import paths
 from rmjax.data.schema import PHASES
 from rmjax.evaluation.runner import EpisodeResult
 
@@ -83,22 +84,24 @@ def build_report(metric_values: Mapping[str, float], *, threshold: float,
     return report
 
 
-def write_report(path: str, report: Mapping[str, Any]) -> str:
+def write_report(path: str | os.PathLike, report: Mapping[str, Any]) -> str:
     """Writes ``report`` as JSON (NaN -> null); returns the path."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(_nan_to_none(report), f, indent=1, allow_nan=False)
-        f.write("\n")
-    return path
+    text = json.dumps(_nan_to_none(report), indent=1, allow_nan=False) + "\n"
+    target = paths.as_path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(text)
+    return os.fspath(path)
 
 
-def load_report(path: str) -> dict[str, Any]:
+def load_report(path: str | os.PathLike) -> dict[str, Any]:
     """A report.json (or the run directory holding ``REPORT_FILE``); null metrics become NaN."""
-    if os.path.isdir(path):
-        path = os.path.join(path, REPORT_FILE)
-    if not os.path.exists(path):
+    source = paths.as_path(path)
+    if source.is_dir():
+        source = source / REPORT_FILE
+    path = str(source)
+    if not source.exists():
         raise FileNotFoundError(f"{path} does not exist (run `python -m launch.evaluate` on that run first)")
-    with open(path) as f:
+    with source.open() as f:
         report = json.load(f)
     if not isinstance(report, dict) or not isinstance(report.get("provenance"), dict):
         raise ValueError(f"{path}: not an rmjax report (expected a JSON object with a 'provenance' object)")
@@ -110,10 +113,11 @@ def load_report(path: str) -> dict[str, Any]:
     return report
 
 
-def write_predictions_csv(path: str, results: Iterable[EpisodeResult]) -> str:
+def write_predictions_csv(path: str | os.PathLike, results: Iterable[EpisodeResult]) -> str:
     """One row per (episode, t): true/predicted phase (names), labels, p_fail, p_comp."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    with open(path, "w", newline="") as f:
+    target = paths.as_path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with target.open("w") as f:  # csv's "\r\n" rows pass through (no newline translation on POSIX)
         writer = csv.writer(f)
         writer.writerow(["episode", "t", "true_phase", "pred_phase", "p_fail", "true_fail", "p_comp", "true_comp",
                          "label_mask"])
@@ -123,7 +127,7 @@ def write_predictions_csv(path: str, results: Iterable[EpisodeResult]) -> str:
                 writer.writerow([result.episode_id, t, PHASES[e.true_phase[t]], PHASES[e.pred_phase[t]],
                                  f"{e.p_fail[t]:.6f}", int(e.true_fail[t]), f"{e.p_comp[t]:.6f}",
                                  int(e.true_comp[t]), int(e.label_mask[t])])
-    return path
+    return os.fspath(path)
 
 
 # Every metric of one report with its unit, in the order ``summary_markdown`` prints them.

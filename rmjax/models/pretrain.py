@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from typing import Any, Mapping
 
 import flax.linen as nn
@@ -46,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
-from rmjax import sharding
+from rmjax import paths, sharding
 from rmjax.config_dataclass import DictConfig
 from rmjax.lora import LoRAConfig, init_lora, merge_lora, strip_lora
 from rmjax.losses import pretrain as pretrain_losses
@@ -659,10 +658,11 @@ def export_pretrained_branch(directory: str, params, model: PretrainModel,
     ``config.json`` holds the Qwen3-VL config (HF layout), the LoRA config, the stage-1 head
     config and ``metadata`` (JSON-serialisable: cameras, image size, delta, step). Params go
     through orbax (no pickle). Call it on every process (the orbax save is collective for
-    arrays sharded over hosts); process 0 writes the JSON. Returns the absolute directory.
+    arrays sharded over hosts); process 0 writes the JSON. Returns the directory (absolute when
+    local; a URI stays one: the files go through ``rmjax.paths``).
     """
-    directory = os.path.abspath(directory)
-    os.makedirs(directory, exist_ok=True)
+    directory = paths.as_path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
     lora = qwen_config.lora
     document = {
         "format": BRANCH_FORMAT,
@@ -675,22 +675,20 @@ def export_pretrained_branch(directory: str, params, model: PretrainModel,
     }
     branch = {key: params[key] for key in ("visual", "context_encoder") if key in params}
     checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(os.path.join(directory, BRANCH_PARAMS_DIR), branch, force=True)
+    checkpointer.save(directory / BRANCH_PARAMS_DIR, branch, force=True)
     checkpointer.wait_until_finished()
     if jax.process_index() == 0:
-        with open(os.path.join(directory, BRANCH_CONFIG_FILE), "w") as f:
-            json.dump(document, f, indent=1)
-    return directory
+        (directory / BRANCH_CONFIG_FILE).write_text(json.dumps(document, indent=1))
+    return str(directory)
 
 
 def load_pretrained_branch(directory: str) -> PretrainedBranch:
     """Reads what ``export_pretrained_branch`` wrote (e.g. ``WORKDIR/export``)."""
-    directory = os.path.abspath(directory)
-    config_path = os.path.join(directory, BRANCH_CONFIG_FILE)
-    if not os.path.exists(config_path):
+    directory = paths.as_path(directory)
+    config_path = directory / BRANCH_CONFIG_FILE
+    if not config_path.exists():
         raise FileNotFoundError(f"{config_path} not found: not a pre-trained branch export")
-    with open(config_path) as f:
-        document = json.load(f)
+    document = json.loads(config_path.read_text())
     if document.get("format") != BRANCH_FORMAT:
         raise ValueError(f"{config_path}: format {document.get('format')!r}, expected {BRANCH_FORMAT!r}")
     lora = document["lora"]
@@ -700,7 +698,7 @@ def load_pretrained_branch(directory: str) -> PretrainedBranch:
                                                   tuple(lora["targets"])),
     )
     model = build_pretrain_model(PretrainConfig.from_dict(document["pretrain"]), qwen_config)
-    params = ocp.StandardCheckpointer().restore(os.path.join(directory, BRANCH_PARAMS_DIR))
+    params = ocp.StandardCheckpointer().restore(directory / BRANCH_PARAMS_DIR)
     return PretrainedBranch(model, qwen_config, params, document["metadata"])
 
 
