@@ -64,7 +64,7 @@ def main(argv):
                                grid=grid, batch_size=FLAGS.batch_size or None, progress=True)
     print(summary(point))
     print(json.dumps({key: point[key] for key in ("threshold", "k", "n", "conformal_bound")}))
-    print(f"operating point: {os.path.join(runs.resolve(FLAGS.checkpoint).workdir, runs.OPERATING_POINT_FILE)}")
+    print(f"operating point: {paths.as_path(runs.resolve(FLAGS.checkpoint).workdir) / runs.OPERATING_POINT_FILE}")
 
 
 if __name__ == "__main__":

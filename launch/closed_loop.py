@@ -30,6 +30,7 @@ from absl import app, flags  # noqa: E402
 
 from data_pipelines.metaworld import closed_loop, render, table2  # noqa: E402
 from data_pipelines.metaworld.tasks import get_task  # noqa: E402
+from rmjax import paths  # noqa: E402
 from rmjax.evaluation.calibration import AlarmState, as_rule  # noqa: E402
 from rmjax.orchestrator import monitors  # noqa: E402
 from rmjax.serve.bundle import load_bundle  # noqa: E402
@@ -59,12 +60,12 @@ def define_flags():
 
 
 def _operating_point(path: str | None, bundle: str | None) -> dict:
-    candidates = [path] if path else ([os.path.join(bundle, OPERATING_POINT_FILE)] if bundle else [])
+    candidates = ([paths.as_path(path, "--operating_point")] if path else
+                  [paths.as_path(bundle, "--bundle") / OPERATING_POINT_FILE] if bundle else [])
     for candidate in candidates:
-        if os.path.isfile(candidate):
-            with open(candidate) as f:
-                return json.load(f)
-    raise app.UsageError(f"no operating point: pass --operating_point=operating_point.json (looked at {candidates})")
+        if candidate.is_file():
+            return json.loads(candidate.read_text())
+    raise app.UsageError(f"no operating point: pass --operating_point=operating_point.json (looked at {[str(c) for c in candidates]})")
 
 
 def main(argv):
@@ -72,6 +73,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     if not FLAGS.out:
         raise app.UsageError("--out is required")
+    paths.exit_unless_writable(FLAGS.out, "--out")
     rows = tuple(FLAGS.rows)
     if "rmjax" in rows and not FLAGS.bundle:
         raise app.UsageError("the rmjax row needs --bundle (or leave it out of --rows)")
@@ -122,7 +124,7 @@ def main(argv):
             server.server_close()
         for world in worlds.values():
             world.close()
-    print(open(os.path.join(FLAGS.out, "table2.md")).read().split("## Per task")[0], flush=True)
+    print((paths.as_path(FLAGS.out, "--out") / "table2.md").read_text().split("## Per task")[0], flush=True)
     print(json.dumps(table["rows"], indent=1))
 
 

@@ -54,13 +54,12 @@ def write_table(run_dirs, out_dir: str) -> str:
     if not run_dirs:
         raise app.UsageError("--table needs at least one run directory (holding report.json)")
     table = report.table_markdown([report.load_report(path) for path in run_dirs])
-    os.makedirs(out_dir, exist_ok=True)
-    path = os.path.join(out_dir, report.TABLE_FILE)
-    with open(path, "w") as f:
-        f.write(table)
+    path = paths.as_path(out_dir, "--out") / report.TABLE_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(table)
     print(table)
     print(f"Table I: {path}")
-    return path
+    return str(path)
 
 
 def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):
@@ -88,7 +87,7 @@ def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):
     if output.curve_path:
         print(f"detection curve: {output.curve_path}")
     if output.timeline_paths:
-        print(f"timelines ({len(output.timeline_paths)}): {os.path.dirname(output.timeline_paths[0])}/")
+        print(f"timelines ({len(output.timeline_paths)}): {paths.as_path(output.timeline_paths[0]).parent}/")
         for path in output.timeline_paths:
             print(f"  {path}")
     return output
@@ -107,8 +106,9 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]} (run directories go with --table)")
     if not FLAGS.checkpoint or not FLAGS.data:
         raise app.UsageError("--checkpoint and --data are required (or --table RUN_DIRS...)")
-    if not os.path.exists(FLAGS.checkpoint):
+    if not paths.as_path(paths.exit_unless_supported(FLAGS.checkpoint, "--checkpoint")).exists():
         sys.exit(f"--checkpoint {FLAGS.checkpoint} does not exist")
+    paths.exit_unless_supported(FLAGS.data, "--data")
     evaluate_checkpoint(FLAGS.checkpoint, FLAGS.data, FLAGS.out)
 
 

@@ -157,6 +157,7 @@ FLAGS = flags.FLAGS
 def main(argv):
     del argv
     paths.exit_unless_writable(FLAGS.workdir, "--workdir")
+    paths.exit_unless_supported(FLAGS.config.data.dataset_dir, "--config.data.dataset_dir")
     logs.setup(FLAGS.workdir)
     train(FLAGS.config, FLAGS.workdir)
 

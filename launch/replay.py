@@ -58,15 +58,16 @@ def replay(bundle, out_dir: str, *, episode: str | None = None, videos=(), instr
     else:
         recorded = read_videos(dict(pairs), instruction)
     result, latencies = replay_episode(monitor, recorded)
-    os.makedirs(out_dir, exist_ok=True)
+    directory = paths.as_path(out_dir, "--out")
+    directory.mkdir(parents=True, exist_ok=True)
     outputs = {
-        "predictions": report.write_predictions_csv(os.path.join(out_dir, report.PREDICTIONS_FILE), [result]),
-        "timeline": plots.plot_timeline(result, os.path.join(out_dir, "timelines",
-                                                             plots.safe_filename(result.episode_id) + ".png"),
+        "predictions": report.write_predictions_csv(str(directory / report.PREDICTIONS_FILE), [result]),
+        "timeline": plots.plot_timeline(result, str(directory / "timelines" /
+                                                    (plots.safe_filename(result.episode_id) + ".png")),
                                         threshold=threshold),
-        "latency": os.path.join(out_dir, "latency.csv"),
+        "latency": str(directory / "latency.csv"),
     }
-    with open(outputs["latency"], "w", newline="") as f:
+    with paths.as_path(outputs["latency"]).open("w") as f:  # csv's "\r\n" rows pass through on POSIX
         writer = csv.writer(f)
         writer.writerow(["t", "latency_ms"])
         writer.writerows([t, f"{value:.3f}"] for t, value in enumerate(latencies))

@@ -615,6 +615,9 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     if not FLAGS.sweep or not FLAGS.workdir:
         raise app.UsageError("--sweep and --workdir are required")
+    if not paths.is_local(FLAGS.workdir):  # the sweep locks, logs and marks its jobs on local disk
+        raise SystemExit(f"FATAL: --workdir={FLAGS.workdir}: launch.sweep keeps its lock, logs and done markers "
+                         "on this machine's disk and needs a local directory (the launchers take gs:// workdirs)")
     paths.exit_unless_writable(FLAGS.workdir, "--workdir")
     logs.setup(FLAGS.workdir)
     module = load_sweep_module(FLAGS.sweep)
