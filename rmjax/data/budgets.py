@@ -17,6 +17,8 @@ import json
 import os
 from collections.abc import Mapping, Sequence
 
+from rmjax import paths
+
 BUDGET_MANIFEST = "label_budgets.json"
 
 
@@ -34,23 +36,21 @@ def check_budgets(budgets: Mapping[str, Sequence[str]], nested: Sequence[str] = 
             raise ValueError(f"label budget {small!r} is not inside {large!r}: {outside[:5]} are only in {small!r}")
 
 
-def write_budget_manifest(dataset_dir: str, budgets: Mapping[str, Sequence[str]], nested: Sequence[str] = ()) -> str:
+def write_budget_manifest(dataset_dir: str | os.PathLike, budgets: Mapping[str, Sequence[str]], nested: Sequence[str] = ()) -> str:
     """Writes the manifest beside the data after checking it; returns its path."""
     budgets = {str(name): [str(i) for i in ids] for name, ids in budgets.items()}
     check_budgets(budgets, nested)
-    path = os.path.join(dataset_dir, BUDGET_MANIFEST)
-    with open(path, "w") as f:
-        json.dump({"budgets": budgets, "nested": [str(n) for n in nested]}, f, indent=1)
-    return path
+    path = paths.as_path(dataset_dir, "dataset_dir") / BUDGET_MANIFEST
+    path.write_text(json.dumps({"budgets": budgets, "nested": [str(n) for n in nested]}, indent=1))
+    return str(path)
 
 
-def load_budget(dataset_dir: str, name: str) -> frozenset[str]:
+def load_budget(dataset_dir: str | os.PathLike, name: str) -> frozenset[str]:
     """The episode ids of budget ``name`` (errors name the manifest path and the budgets)."""
-    path = os.path.join(dataset_dir, BUDGET_MANIFEST)
-    if not os.path.exists(path):
+    path = paths.as_path(dataset_dir, "dataset_dir") / BUDGET_MANIFEST
+    if not path.exists():
         raise FileNotFoundError(f"label budget {name!r} requested but {path} does not exist")
-    with open(path) as f:
-        manifest = json.load(f)
+    manifest = json.loads(path.read_text())
     budgets = manifest.get("budgets")
     if not isinstance(budgets, dict):
         raise ValueError(f"{path}: expected {{'budgets': {{name: [episode ids]}}}}")

@@ -17,6 +17,7 @@ import os
 
 import numpy as np
 
+from rmjax import paths
 from rmjax.data import schema
 
 STD_EPS = 1e-6
@@ -49,20 +50,23 @@ class RunningStatistics:
                 "min": self.minimum.tolist(), "max": self.maximum.tolist()}
 
 
-def save_statistics(dataset_dir: str, statistics: dict) -> str:
-    path = os.path.join(dataset_dir, schema.STATISTICS_FILE)
-    with open(path, "w") as f:
-        json.dump(statistics, f, indent=1)
-    return path
+def statistics_path(dataset_dir: str | os.PathLike):
+    """``DATASET/dataset_statistics.json`` as an ``epath.Path`` (``rmjax.paths``: a ``gs://`` dataset too)."""
+    return paths.as_path(dataset_dir, "dataset_dir") / schema.STATISTICS_FILE
 
 
-def load_statistics(dataset_dir: str) -> dict:
+def save_statistics(dataset_dir: str | os.PathLike, statistics: dict) -> str:
+    path = statistics_path(dataset_dir)
+    path.write_text(json.dumps(statistics, indent=1))
+    return str(path)
+
+
+def load_statistics(dataset_dir: str | os.PathLike) -> dict:
     """Reads the statistics JSON beside an RLDS dataset (``FileNotFoundError`` names the path)."""
-    path = os.path.join(dataset_dir, schema.STATISTICS_FILE)
-    if not os.path.exists(path):
+    path = statistics_path(dataset_dir)
+    if not path.exists():
         raise FileNotFoundError(f"dataset statistics {path} not found (written by write_rlds_dataset)")
-    with open(path) as f:
-        return json.load(f)
+    return json.loads(path.read_text())
 
 
 def normalize(values: np.ndarray, stats: dict) -> np.ndarray:
