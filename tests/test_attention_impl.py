@@ -4,7 +4,9 @@ No GPU here, so the arguments built for ``implementation="cudnn"`` are run with
 ``implementation="xla"`` and compared with the dense causal & key-padding mask, for no padding,
 right padding, the monitor's left padding with padded timesteps inside the sequence, and the
 serving path's query rows; and a whole Qwen3-VL forward with ``attention_impl="cudnn"`` hands
-``cudnn`` to every attention call and (run as XLA) computes the same logits.
+``cudnn`` to every attention call and (run as XLA) computes the same logits. The XLA path's
+``blocked_causal_attention`` (query blocks against their causal keys only) equals the dense mask
+to 1e-6 at every query that attends a key, for a block that does not divide L and one block.
 """
 
 import jax
@@ -14,7 +16,7 @@ import pytest
 
 from data_pipelines import synthetic_hf
 from rmjax.models.qwen3_vl import Qwen3VL, Qwen3VLConfig, dummy_inputs, init_variables
-from rmjax.models.qwen3_vl.text import attention_arguments, attention_mask_4d
+from rmjax.models.qwen3_vl.text import attention_arguments, attention_mask_4d, blocked_causal_attention
 
 B, L, HEADS, KV_HEADS, HEAD_DIM = 3, 12, 4, 2, 8
 MASKS = {
@@ -30,15 +32,21 @@ def _as_xla(arguments):
     return {**arguments, "implementation": "xla"}
 
 
-@pytest.mark.parametrize("name", sorted(MASKS))
-@pytest.mark.parametrize("rows", [None, np.array([10, 11])])
-def test_cudnn_arguments_attend_like_the_dense_mask(name, rows):
-    q_key, k_key, v_key = jax.random.split(jax.random.key(0), 3)
+def _attention_inputs(seed: int, name: str):
+    """Random ``(query, key, value)``, the ``[B, L]`` padding mask ``MASKS[name]`` and its dense
+    causal & key-padding mask."""
+    q_key, k_key, v_key = jax.random.split(jax.random.key(seed), 3)
     query = jax.random.normal(q_key, (B, L, HEADS, HEAD_DIM))
     key = jax.random.normal(k_key, (B, L, KV_HEADS, HEAD_DIM))
     value = jax.random.normal(v_key, (B, L, KV_HEADS, HEAD_DIM))
     mask = None if MASKS[name] is None else jnp.asarray(MASKS[name])
-    dense = attention_mask_4d(mask, B, L)
+    return (query, key, value), mask, attention_mask_4d(mask, B, L)
+
+
+@pytest.mark.parametrize("name", sorted(MASKS))
+@pytest.mark.parametrize("rows", [None, np.array([10, 11])])
+def test_cudnn_arguments_attend_like_the_dense_mask(name, rows):
+    (query, key, value), mask, dense = _attention_inputs(0, name)
     queries = query if rows is None else query[:, rows]
     expected = jax.nn.dot_product_attention(queries, key, value, mask=dense if rows is None else dense[:, :, rows])
     cudnn = attention_arguments(mask, B, L, "cudnn", rows)
@@ -52,6 +60,17 @@ def test_cudnn_arguments_attend_like_the_dense_mask(name, rows):
     xla = attention_arguments(mask, B, L, "xla", rows)
     np.testing.assert_array_equal(np.asarray(jax.nn.dot_product_attention(queries, key, value, **xla)),
                                   np.asarray(expected))
+
+
+@pytest.mark.parametrize("name", sorted(MASKS))
+@pytest.mark.parametrize("block", [5, 12])
+def test_blocked_causal_attention_equals_the_dense_mask(name, block):
+    qkv, mask, dense = _attention_inputs(2, name)
+    expected = np.asarray(jax.nn.dot_product_attention(*qkv, mask=dense))
+    got = np.asarray(jax.jit(blocked_causal_attention, static_argnums=4)(*qkv, mask, block))
+    attends = np.asarray(dense).any(axis=-1)[:, 0]               # [B, L]: the query sees some key
+    assert attends.sum() > B * L // 2
+    np.testing.assert_allclose(got[attends], expected[attends], rtol=1e-6, atol=1e-6)
 
 
 def test_unknown_implementation_is_refused():

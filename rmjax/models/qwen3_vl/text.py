@@ -5,7 +5,9 @@ overrides), pre-norm decoder layers with GQA attention (q/k RMSNorm over head_di
 interleaved multimodal RoPE), SwiGLU MLP, deepstack injection after the first layers, and a
 final RMSNorm. Attention is causal plus a key padding mask through
 ``jax.nn.dot_product_attention``, whose arguments ``attention_arguments`` builds for the
-configured implementation (``Qwen3VLConfig.attention_impl``).
+configured implementation (``Qwen3VLConfig.attention_impl``); with ``"xla"`` a full sequence
+is attended in blocks of queries (``blocked_causal_attention``: the masked upper half of the
+logits is never computed).
 """
 
 from __future__ import annotations
@@ -94,8 +96,11 @@ class TextAttention(nn.Module):
         query = nn.with_logical_constraint(query, ("act_batch", "act_length", "act_heads", None))
         key = nn.with_logical_constraint(key, ("act_batch", "act_length", "act_kv_heads", None))
         value = nn.with_logical_constraint(value, ("act_batch", "act_length", "act_kv_heads", None))
-        arguments = attention_arguments(attention_mask, b, length, self.attention_impl, rows)
-        out = jax.nn.dot_product_attention(query, key, value, **arguments)
+        if self.attention_impl == "xla" and rows is None:
+            out = blocked_causal_attention(query, key, value, attention_mask)
+        else:
+            arguments = attention_arguments(attention_mask, b, length, self.attention_impl, rows)
+            out = jax.nn.dot_product_attention(query, key, value, **arguments)
         out = out.reshape(b, queries.shape[1], cfg.num_attention_heads * hd)
         return dense(cfg.hidden_size, ("heads", "embed"), name="o_proj")(out)
 
@@ -148,14 +153,42 @@ def attention_mask_4d(attention_mask: jax.Array | None, batch: int, length: int)
     return causal & attention_mask.astype(bool)[:, None, None, :]
 
 
+QUERY_BLOCK = 128   # queries per block of ``blocked_causal_attention``
+
+
+def blocked_causal_attention(query, key, value, attention_mask: jax.Array | None, block: int = QUERY_BLOCK):
+    """Causal & key-padding attention, ``query [B, L, N, hd]``, ``key`` / ``value [B, L, K, hd]``
+    -> ``[B, L, N, hd]``, in blocks of ``block`` queries, each against the keys up to its last
+    query only.
+
+    Equal to ``jax.nn.dot_product_attention`` with ``attention_mask_4d`` up to float summation
+    order at every query that attends a key (a key past a block's last query has weight exactly
+    0 there; a padding query before the first token, which attends none, averages the values of
+    its block's keys instead of all L: no token reads it). It never computes the masked upper
+    half of the ``[L, L]`` logits, and each block's logits stay cache-sized: the monitor's
+    decoder over a 128 px, H = 8 window (L = 1128) runs ~3x faster on CPU.
+    """
+    batch, length = query.shape[:2]
+    outputs = []
+    for start in range(0, length, block):
+        stop = min(start + block, length)
+        causal = (np.arange(stop)[None, :] <= np.arange(start, stop)[:, None])[None, None]   # [1, 1, q, stop]
+        mask = (jnp.broadcast_to(causal, (batch, 1, stop - start, stop)) if attention_mask is None
+                else causal & attention_mask[:, None, None, :stop].astype(bool))
+        outputs.append(jax.nn.dot_product_attention(query[:, start:stop], key[:, :stop], value[:, :stop],
+                                                    mask=mask, implementation="xla"))
+    return outputs[0] if len(outputs) == 1 else jnp.concatenate(outputs, axis=1)
+
+
 def attention_arguments(attention_mask: jax.Array | None, batch: int, length: int, implementation: str,
                         rows: np.ndarray | None = None) -> dict:
     """Keyword arguments of ``jax.nn.dot_product_attention`` for causal attention over the tokens
     of ``attention_mask [B, L]`` (1 = token; None: no padding), queries at ``rows`` (None: all).
 
-    ``"xla"``: the dense causal & key-padding ``mask [B, 1, L, L]`` (XLA materialises the
-    logits anyway). ``"cudnn"``: ``is_causal=True``, so cuDNN's fused kernel never computes the
-    masked half, plus only the key padding, as a mask (jax hands it to cuDNN as a bias). The
+    ``"xla"``: the dense causal & key-padding ``mask [B, 1, L, L]`` (``TextAttention`` attends a
+    full sequence with ``blocked_causal_attention`` instead: the same keys). ``"cudnn"``:
+    ``is_causal=True``, so cuDNN's fused kernel never computes the masked half, plus only the
+    key padding, as a mask (jax hands it to cuDNN as a bias). The
     padding cannot be sequence lengths: the monitor's prompts are left-padded and pad whole
     timesteps inside the sequence, which ``key_value_seq_lengths`` (padding at the end only)
     would attend to. With ``rows`` (queries not aligned with keys) the dense mask's rows.
