@@ -143,6 +143,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.data = common.section(
         DataConfig,
         dataset_dir=arg.data_path,
+        spec="",      # SPEC.json: the keys of a foreign RLDS dataset (data_pipelines.ingest.dataset_specs)
+        mixture=[],   # or [{dataset_dir, spec, weight}, ...] instead of dataset_dir + spec
         split="train",
         cameras=list(stage1.data.cameras),
         image_size=stage1.data.image_size,

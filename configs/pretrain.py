@@ -4,7 +4,9 @@ Run (CPU: ``tiny`` takes ~0.25 s/step at batch 8 after ~40 s of compilation here
 
     OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python -m launch.pretrain \
         --config=configs/pretrain.py:tiny --workdir=/tmp/pretrain_tiny \
-        [--config.total_steps=20] [--config.data.path=/path/to/rlds]
+        [--config.total_steps=20] [--config.data.dataset_dir=/path/to/rlds] \
+        [--config.data.spec=SPEC.json: another RLDS layout, e.g. Open X-Embodiment] \
+        [--config.data.mixture="[{'dataset_dir': A, 'spec': A.json, 'weight': 2}, {'dataset_dir': B}]"]
 
 Variants (``--config=configs/pretrain.py:VARIANT,key=value``):
 
@@ -208,6 +210,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.data = common.section(
         DataConfig,
         dataset_dir=arg.data_path,
+        spec="",      # SPEC.json: the keys of a foreign RLDS dataset (data_pipelines.ingest.dataset_specs)
+        mixture=[],   # or [{dataset_dir, spec, weight}, ...] instead of dataset_dir + spec
         split="train",
         cameras=pick(["front", "wrist"], list(METAWORLD_CAMERAS), ["corner", "corner4", "behindGripper"]),
         image_size=pick(64, 128, 224),

@@ -4,7 +4,8 @@ One run (paper "Offline Evaluation": the monitor runs causally over every window
 readout of the window ending at t is the prediction at t)::
 
   python -m launch.evaluate --checkpoint=SFT_WORKDIR --data=TEST_RLDS_DIR --out=DIR \
-      [--split=test] [--threshold=0.5] [--batch_size=N] [--method=robomonitor --budget=13 --seed=0]
+      [--split=test] [--spec=SPEC.json] [--threshold=0.5] [--batch_size=N] \
+      [--method=robomonitor --budget=13 --seed=0]
 
 ``--checkpoint`` is a ``launch.monitor`` workdir (its best-by-validation params are used), its
 ``best/``, or one of its step directories (``best/<step>``, ``checkpoints/<step>``; ``rmjax.runs.resolve``). Writes ``DIR/report.json`` (metrics in percent, counts,
@@ -39,6 +40,8 @@ def define_flags():
     flags.DEFINE_string("checkpoint", None, "launch.monitor workdir, or one step directory inside it.")
     flags.DEFINE_string("data", None, "Held-out RLDS dataset directory (e.g. <generate --out>/test/1.0.0).")
     flags.DEFINE_string("split", "test", "Split of --data to evaluate.")
+    flags.DEFINE_string("spec", None, "DatasetSpec JSON of --data when it is not in the rmjax layout "
+                        "(python -m data_pipelines.ingest.dataset_specs; default: the training data's spec).")
     flags.DEFINE_string("out", None, "Output directory.")
     flags.DEFINE_float("threshold", 0.5, "p_fail alarm threshold when the run has no operating_point.json.")
     flags.DEFINE_integer("batch_size", 0, "Evaluation batch size (0: the training config's).")
@@ -78,7 +81,7 @@ def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):
         logging.warning("--method=%s labels a run whose config is %s", provenance["method"], loaded.method)
     logging.info("evaluating %s (step %d, %s) on %s[%s]", workdir, loaded.step, loaded.method, data, FLAGS.split)
     data_config = offline.eval_data_config(DataConfig.from_dict(config.data), dataset_dir=data,
-                                           split=FLAGS.split, batch_size=FLAGS.batch_size or None)
+                                           split=FLAGS.split, batch_size=FLAGS.batch_size or None, spec=FLAGS.spec)
     output = offline.evaluate_split(loaded.predict_fn, data_config, out_dir, threshold=FLAGS.threshold,
                                     operating_point=runs.read_operating_point(workdir), provenance=provenance,
                                     plot=FLAGS.plots)

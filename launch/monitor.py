@@ -5,8 +5,10 @@ r"""Stage-2 Temporal SFT of the causal monitor: config -> model, data, set-up ->
         --config.data.dataset_dir=DATA/monitor/1.0.0 \
         [--config.init.pretrained_branch=PRETRAIN_WORKDIR/export] [--config.data.label_budget=2]
 
-``data.dataset_dir`` is a labelled RLDS dataset (``data_pipelines.rlds_writer`` layout) with
-the ``data.split`` training split and the ``eval_split`` validation split. With
+``data.dataset_dir`` is a labelled RLDS dataset (``data_pipelines.rlds_writer`` layout, or
+another with ``--config.data.spec=SPEC.json``; several with ``--config.data.mixture``, see
+``launch/pretrain.py``) with the ``data.split`` training split and the ``eval_split`` validation
+split. With
 ``init.pretrained_branch`` the run is RoboMonitor (the VLM's vision tower starts from stage-1
 E_theta; a frozen E_theta + C_phi copy feeds the fusion modules); ``init.vision_tower`` starts
 only the VLM's tower from a stage-1 export; without either a Qwen3-VL baseline
@@ -48,9 +50,10 @@ def data_configs(config: ml_collections.ConfigDict) -> tuple[DataConfig, DataCon
     """Temporal SFT windows of ``config.data`` (budget, pairs, shuffle) and the whole
     ``config.eval_split`` in order (validation)."""
     train = DataConfig.from_dict(config.data)
-    if not train.dataset_dir:
+    if not train.members:
         raise ValueError("config.data.dataset_dir is empty: pass --config.data.dataset_dir=DIR with a labelled "
-                         "RLDS dataset (e.g. the tiny Meta-World set's monitor/1.0.0)")
+                         "RLDS dataset (e.g. the tiny Meta-World set's monitor/1.0.0; another RLDS layout with "
+                         "--config.data.spec=SPEC.json), or --config.data.mixture")
     return train, train.held_out(config.eval_split)
 
 

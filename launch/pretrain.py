@@ -7,6 +7,11 @@ r"""Stage-1 predictive pre-training: config -> model, data, set-up -> ``rmjax.tr
 ``data.dataset_dir`` is an RLDS dataset written by ``data_pipelines.rlds_writer`` (the
 Meta-World generator's tiny set, or ``data_pipelines.synthetic.write_synthetic_dataset``) with
 the ``data.split`` training split and the ``eval_split`` held-out split (the evaluation loss).
+Any other RLDS layout (Open X-Embodiment ...) is read through ``--config.data.spec=SPEC.json``
+(``python -m data_pipelines.ingest.dataset_specs`` suggests one; several state keys are
+concatenated, and their total size must be ``config.model.state_dim``); several datasets with
+``--config.data.mixture="[{'dataset_dir': A, 'spec': A.json, 'weight': 3}, {'dataset_dir': B}]"``
+(``rmjax.data.config.DataConfig.mixture``).
 The ``tiny`` config runs ~0.25 s/step (batch 8) after ~40 s of compilation on this 2-core CPU;
 ``qwen3vl_4b`` is the paper's 8-GPU run (see configs/pretrain.py, and docs/launching.md for TPU
 pod slices and SLURM: every host runs this same command; ``jax.distributed.initialize`` is
@@ -40,7 +45,7 @@ from absl import flags  # noqa: E402
 from configs import common  # noqa: E402
 from rmjax import logs, paths, runs, sharding  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
-from rmjax.data.pipeline import make_pretrain_iterator  # noqa: E402
+from rmjax.data.pipeline import check_state_dim, make_pretrain_iterator  # noqa: E402
 from rmjax.models import pretrain  # noqa: E402
 from rmjax.train import distributed, loop, setup, state, step  # noqa: E402
 from rmjax.tree import merge_params, unboxed  # noqa: E402
@@ -51,9 +56,10 @@ EVAL_RNG_SEED = 12345  # fixed masking key of the held-out loss, the same at eve
 def data_configs(config: ml_collections.ConfigDict) -> tuple[DataConfig, DataConfig]:
     """The training pipeline (``config.data``) and the held-out one (``config.eval_split``)."""
     train = DataConfig.from_dict(config.data)
-    if not train.dataset_dir:
+    if not train.members:
         raise ValueError("config.data.dataset_dir is empty: pass --config.data.dataset_dir=DIR with an RLDS "
-                         "dataset (data_pipelines.rlds_writer output, e.g. the tiny Meta-World set)")
+                         "dataset (data_pipelines.rlds_writer output, e.g. the tiny Meta-World set; another "
+                         "RLDS layout with --config.data.spec=SPEC.json), or --config.data.mixture")
     return train, train.held_out(config.eval_split)
 
 
@@ -133,6 +139,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int 
     mesh = setup.make_mesh(config.mesh, config.num_devices)
     train_config, eval_config = data_configs(config)
     train_data = make_pretrain_iterator(train_config)
+    check_state_dim(train_data, config.model.state_dim, "config.model.state_dim")
     eval_data = make_pretrain_iterator(eval_config)
     example = model_batch(next(eval_data))  # the shapes; evaluations stream from batch 0
     eval_data.set_state({"batches_consumed": 0})
@@ -148,7 +155,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int 
                 workdir, train_state.params, stage1.model, stage1.qwen_config,
                 metadata={"cameras": list(train_config.camera_names), "image_size": train_config.image_size,
                           "delta": train_config.context_delta, "step": last_step,
-                          "dataset": train_config.dataset_dir})
+                          "dataset": train_config.dataset_dir or [m.dataset_dir for m in train_config.members]})
             logging.info("exported E_theta + C_phi to %s", path)
 
         return loop.train(

@@ -6,7 +6,8 @@ r"""Replays a recorded episode through a bundle's streaming monitor: timeline pl
         --instruction="pick up the block" --out=DIR
 
 ``--episode`` reads one episode of an rmjax RLDS dataset (default split ``test``, index 0),
-with its labels; ``--videos`` one video file per bundle camera (no labels). Writes
+with its labels (another RLDS layout with ``--spec=SPEC.json``); ``--videos`` one video file
+per bundle camera (no labels). Writes
 ``DIR/predictions.csv`` (the evaluator's columns, one row per timestep),
 ``DIR/latency.csv`` (per-step latency), ``DIR/timelines/<episode>.png`` (the evaluator's
 timeline plot) and prints the p50 / p95 step latency.
@@ -34,6 +35,8 @@ def define_flags():
     """The command-line flags (defined only when run as a script, so modules import side by side)."""
     flags.DEFINE_string("bundle", None, "Bundle directory (python -m launch.export).")
     flags.DEFINE_string("episode", None, "RLDS_DIR[:split[index]], e.g. DATA/monitor/1.0.0:test[3].")
+    flags.DEFINE_string("spec", None, "DatasetSpec JSON of --episode's dataset when it is not in the rmjax layout "
+                        "(python -m data_pipelines.ingest.dataset_specs; its cameras named as the bundle's).")
     flags.DEFINE_list("videos", [], "camera=path.mp4,... one video per bundle camera.")
     flags.DEFINE_string("instruction", None, "Task instruction (with --videos).")
     flags.DEFINE_string("out", None, "Output directory.")
@@ -41,7 +44,7 @@ def define_flags():
 
 
 def replay(bundle, out_dir: str, *, episode: str | None = None, videos=(), instruction: str | None = None,
-           threshold: float = 0.5) -> dict:
+           threshold: float = 0.5, spec: str | None = None) -> dict:
     """Runs the replay (module docstring) with ``bundle`` (a path or a loaded ``Bundle``); returns
     ``{"predictions", "latency", "timeline", "p50_ms", "p95_ms"}``."""
     if bool(episode) == bool(videos):
@@ -54,7 +57,7 @@ def replay(bundle, out_dir: str, *, episode: str | None = None, videos=(), instr
     monitor = StreamingMonitor(load_bundle(bundle) if isinstance(bundle, str) else bundle)
     if episode:
         dataset_dir, split, index = parse_episode_arg(episode)
-        recorded = read_rlds_episode(dataset_dir, split, index, monitor.bundle.cameras)
+        recorded = read_rlds_episode(dataset_dir, split, index, monitor.bundle.cameras, spec)
     else:
         recorded = read_videos(dict(pairs), instruction)
     result, latencies = replay_episode(monitor, recorded)
@@ -83,7 +86,7 @@ def main(argv):
     paths.exit_unless_writable(FLAGS.out, "--out")
     logs.setup(FLAGS.out)
     outputs = replay(FLAGS.bundle, FLAGS.out, episode=FLAGS.episode, videos=FLAGS.videos,
-                     instruction=FLAGS.instruction, threshold=FLAGS.threshold)
+                     instruction=FLAGS.instruction, threshold=FLAGS.threshold, spec=FLAGS.spec)
     for key in ("predictions", "latency", "timeline"):
         print(f"{key}: {outputs[key]}")
     print(f"step latency p50 {outputs['p50_ms']:.2f} ms, p95 {outputs['p95_ms']:.2f} ms")

@@ -11,12 +11,17 @@ with one camera and no episode ids::
    "instruction_key": "steps/observation/natural_language_instruction",
    "episode_id_key": null, "task_key": null}
 
-used as ``DataConfig(dataset_dir, spec=load_dataset_spec("spec.json"), ...)``. To start one,
+used as ``DataConfig(dataset_dir, spec="spec.json", ...)`` or from the command line,
+``--config.data.spec=spec.json`` (``launch.pretrain``, ``launch.monitor``; ``launch.evaluate``
+and ``launch.replay`` take ``--spec``). ``state_key`` may list several keys, concatenated in
+that order (e.g. ``["steps/observation/joint_state", "steps/observation/gripper_state"]``).
+To start one,
 
   python -m data_pipelines.ingest.dataset_specs --dataset DIR [--out spec.json]
 
-lists the dataset's keys and writes a suggested spec (image features under ``steps/``, a
-state/proprio key, ``steps/action``, an ``*instruction*`` text key, rmjax label keys).
+lists the dataset's keys and writes a suggested spec (image features under ``steps/``, the
+float state vectors: state/proprio/joint_pos/robot_state or ``*_state`` keys, sorted,
+``steps/action``, an ``*instruction*`` text key, rmjax label keys).
 """
 
 from __future__ import annotations
@@ -24,31 +29,23 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
+import numpy as np
 import tensorflow_datasets as tfds
+from etils import epath
 
 from rmjax.data import schema
-from rmjax.data.config import DatasetSpec
+from rmjax.data.config import DatasetSpec, load_dataset_spec  # noqa: F401 - load_dataset_spec: this module's API
 
+# Float observation vectors taken as robot state: these names, or names ending in "_state"
+# (Open X-Embodiment's joint_state + gripper_state ...), concatenated in sorted key order
+# (reorder them in the spec as the model should see them).
 _STATE_NAMES = ("state", "proprio", "joint_pos", "robot_state")
 
 
-def load_dataset_spec(spec: str | Mapping) -> DatasetSpec:
-    """A spec from a JSON path or a dict (unknown fields are an error naming them)."""
-    if isinstance(spec, str):
-        with open(spec) as f:
-            spec = json.load(f)
-    known = {field.name for field in dataclasses.fields(DatasetSpec)}
-    unknown = set(spec) - known
-    if unknown:
-        raise ValueError(f"dataset spec has unknown fields {sorted(unknown)}; fields are {sorted(known)}")
-    return DatasetSpec(**spec)
-
-
 def save_dataset_spec(spec: DatasetSpec, path: str) -> None:
-    with open(path, "w") as f:
-        json.dump(dataclasses.asdict(spec), f, indent=1)
+    epath.Path(path).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
 
 
 def suggest_spec(dataset_dir: str) -> DatasetSpec:
@@ -59,7 +56,10 @@ def suggest_spec(dataset_dir: str) -> DatasetSpec:
               if key.startswith("steps/") and isinstance(feature, tfds.features.Image)}
     if not images:
         raise ValueError(f"{dataset_dir} has no image features under steps/: {sorted(flat)}")
-    state = next((k for k in flat if k.startswith("steps/observation/") and k.rsplit("/", 1)[-1] in _STATE_NAMES), None)
+    states = [key for key, feature in flat.items() if key.startswith("steps/observation/")
+              and isinstance(feature, tfds.features.Tensor) and np.dtype(feature.np_dtype).kind == "f"
+              and len(feature.shape) <= 1 and _is_state_name(key.rsplit("/", 1)[-1])]
+    state = states[0] if len(states) == 1 else (states or None)
     texts = [k for k, f in flat.items() if isinstance(f, tfds.features.Text)]
     instruction = next((k for k in texts if "instruction" in k), None)
     episode_id = next((k for k in texts if k.endswith("episode_id")), None)
@@ -71,12 +71,18 @@ def suggest_spec(dataset_dir: str) -> DatasetSpec:
                        label_keys=labels)
 
 
+def _is_state_name(name: str) -> bool:
+    return name in _STATE_NAMES or name.endswith("_state")
+
+
 def _flat_features(feature, prefix: str = "") -> dict:
+    """``{flat key: feature}`` in sorted key order (a FeaturesDict read back from a dataset
+    directory does not keep one order from run to run)."""
     if isinstance(feature, tfds.features.Dataset):
         feature = feature.feature
     if isinstance(feature, tfds.features.FeaturesDict):
         flat = {}
-        for name, child in feature.items():
+        for name, child in sorted(feature.items()):
             flat.update(_flat_features(child, f"{prefix}{name}/"))
         return flat
     return {prefix.rstrip("/"): feature}

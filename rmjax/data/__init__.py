@@ -4,11 +4,12 @@
   validation  ``validate_episode`` / ``EpisodeError`` (errors name the episode and field)
   statistics  state/action statistics stored beside the data
   budgets     label-budget manifests (``label_budgets.json``)
-  config      ``DataConfig`` (one pipeline) and ``DatasetSpec`` (key mapping of a dataset)
+  config      ``DataConfig`` (one pipeline), ``DatasetSpec`` (key mapping of a dataset, or its
+              JSON file: ``load_dataset_spec``) and ``MixtureMember`` (a weighted dataset)
   records     TFRecord / tf.train.Example bytes: headers, ranged reads (etils.epath), layouts
   index       the episode index written beside the data (start-up without a scan)
   reader      random access to an RLDS split, the table from the index or the checking scan
-  sampling    deterministic example plans (order, resume, host slices)
+  sampling    deterministic example plans (order, resume, host slices, weighted mixtures)
   pipeline    ``make_pretrain_iterator``, ``make_sft_iterator``, ``make_eval_iterator``,
               ``global_batch``
 """

@@ -4,17 +4,24 @@
 rmjax's (cameras, state, action, instruction, labels), Octo's per-dataset configs in one
 small dataclass: ``rmjax_spec(cameras)`` is the identity for datasets rmjax wrote, and
 ``DatasetSpec(image_keys={"front": "steps/observation/image"}, ...)`` adapts an Open
-X-Embodiment one. ``DataConfig`` holds the sampling (window H, context interval delta,
-tau range), image size, augmentation, batch size, seed, label budget and bad-episode policy.
-Both are frozen dataclasses; ``DataConfig.from_dict`` builds one from an ml_collections
-``ConfigDict`` (``config.data.to_dict()``).
+X-Embodiment one (several state keys are concatenated in order). A spec is also a JSON file
+(``load_dataset_spec``; ``python -m data_pipelines.ingest.dataset_specs`` suggests one), which
+``DataConfig.spec`` may name (``--config.data.spec=SPEC.json``). ``DataConfig`` holds the
+sampling (window H, context interval delta, tau range), image size, augmentation, batch size,
+seed, label budget and bad-episode policy, and either one dataset (``dataset_dir`` + ``spec``)
+or a weighted ``mixture`` of them (``MixtureMember``). All are frozen dataclasses;
+``DataConfig.from_dict`` builds one from an ml_collections ``ConfigDict`` (``config.data``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
+
+from etils import epath
 
 from rmjax.config_dataclass import check_fields
 from rmjax.data import schema
@@ -26,7 +33,9 @@ class DatasetSpec:
 
     Attributes:
       image_keys: rmjax camera name -> image key, e.g. ``{"front": "steps/observation/image"}``.
-      state_key: ``[T, S]`` float key, or None when the dataset has no state (stage 2 only).
+      state_key: ``[T, S]`` float key, or several (``[T, S_i]`` or ``[T]`` each) whose values are
+        concatenated in this order into ``[T, sum S_i]``, or None when the dataset has no
+        state (stage 2 only).
       action_key: ``[T, A]`` float key.
       instruction_key: ``[T]`` or scalar string key, or None to use ``instruction``.
       instruction: the instruction of every episode when ``instruction_key`` is None.
@@ -37,7 +46,7 @@ class DatasetSpec:
     """
 
     image_keys: Mapping[str, str]
-    state_key: str | None = f"steps/observation/{schema.STATE_KEY}"
+    state_key: str | tuple[str, ...] | None = f"steps/observation/{schema.STATE_KEY}"
     action_key: str = f"steps/{schema.ACTION_KEY}"
     instruction_key: str | None = f"steps/{schema.INSTRUCTION_KEY}"
     instruction: str | None = None
@@ -53,6 +62,18 @@ class DatasetSpec:
         unknown = set(self.label_keys) - set(schema.LABEL_KEYS + (schema.LABEL_MASK_KEY,))
         if unknown:
             raise ValueError(f"DatasetSpec.label_keys has unknown labels {sorted(unknown)}")
+        if isinstance(self.state_key, (list, tuple)):
+            keys = tuple(self.state_key)
+            if not keys or not all(isinstance(key, str) and key for key in keys) or len(set(keys)) < len(keys):
+                raise ValueError(f"DatasetSpec.state_key {list(keys)}: expected distinct, non-empty keys")
+            object.__setattr__(self, "state_key", keys[0] if len(keys) == 1 else keys)
+
+    @property
+    def state_keys(self) -> tuple[str, ...]:
+        """The state keys in concatenation order (empty without state)."""
+        if self.state_key is None:
+            return ()
+        return (self.state_key,) if isinstance(self.state_key, str) else tuple(self.state_key)
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -70,6 +91,62 @@ def rmjax_spec(cameras: Sequence[str], labelled: bool = True) -> DatasetSpec:
         image_keys={camera: f"steps/observation/{schema.image_key(camera)}" for camera in cameras},
         label_keys=labels,
     )
+
+
+def load_dataset_spec(spec: str | Mapping, where: str = "dataset spec") -> DatasetSpec:
+    """A spec from a JSON file's path or a dict (unknown fields are an error naming them and
+    the file)."""
+    if isinstance(spec, str):
+        path = epath.Path(spec)
+        if not path.exists():
+            raise FileNotFoundError(f"{where}: {spec} does not exist (a DatasetSpec JSON file, e.g. written by "
+                                    "python -m data_pipelines.ingest.dataset_specs --dataset DIR --out SPEC.json)")
+        try:
+            values = json.loads(path.read_text())
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{where}: {spec} is not JSON: {error}") from None
+        where = f"{where} {spec}"
+    else:
+        values = dict(spec)
+    if not isinstance(values, Mapping):
+        raise ValueError(f"{where}: expected a JSON object of DatasetSpec fields, got {type(values).__name__}")
+    known = {field.name for field in dataclasses.fields(DatasetSpec)}
+    unknown = set(values) - known
+    if unknown:
+        raise ValueError(f"{where} has unknown fields {sorted(unknown)}; fields are {sorted(known)}")
+    if "image_keys" not in values:
+        raise ValueError(f"{where} has no image_keys (camera name -> image key)")
+    return DatasetSpec(**values)
+
+
+def spec_or_none(spec, where: str) -> DatasetSpec | None:
+    """``DataConfig.spec`` / ``MixtureMember.spec`` as given: None or "" (the rmjax schema keys),
+    a DatasetSpec, a dict of its fields, or the path of its JSON file."""
+    if spec is None or isinstance(spec, DatasetSpec):
+        return spec
+    if isinstance(spec, str) and not spec:
+        return None
+    return load_dataset_spec(spec, where)
+
+
+@dataclasses.dataclass(frozen=True)
+class MixtureMember:
+    """One dataset of ``DataConfig.mixture``: its directory, key mapping (None or "": the rmjax
+    schema keys; a DatasetSpec, dict or JSON path) and sampling weight (> 0, relative)."""
+
+    dataset_dir: str
+    spec: DatasetSpec | None = None
+    weight: float = 1.0
+
+    def __post_init__(self):
+        if not self.dataset_dir:
+            raise ValueError("DataConfig.mixture: a member has an empty dataset_dir")
+        object.__setattr__(self, "spec", spec_or_none(self.spec, f"DataConfig.mixture[{self.dataset_dir}].spec"))
+        weight = self.weight
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not math.isfinite(weight) or weight <= 0:
+            raise ValueError(f"DataConfig.mixture[{self.dataset_dir}].weight={weight!r}: weights must be finite "
+                             "numbers > 0 (relative sampling rates)")
+        object.__setattr__(self, "weight", float(weight))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +173,14 @@ class DataConfig:
         instead of raising.
       verify_episodes: read and check every episode at start-up even when the split has an
         episode index (``rmjax.data.index``; without one the pipelines always do).
-      spec: key mapping (None: the rmjax schema keys for ``cameras``).
+      spec: key mapping (None or "": the rmjax schema keys for ``cameras``; a dict of
+        DatasetSpec fields or the path of its JSON file become a DatasetSpec).
+      mixture: instead of ``dataset_dir`` + ``spec``, several datasets (``MixtureMember``s, or
+        dicts ``{dataset_dir, spec, weight}``) sampled with probabilities proportional to their
+        weights: each training epoch holds, from every member, its share of the members'
+        examples in total (members cycled or cut to it), shuffled together; deterministic and
+        resumable like one dataset. Evaluation reads every member's split in order, one after
+        the other. All members must give the same cameras, state and action sizes.
       num_parallel_reads: examples read at once (I/O: the threads reading their frames'
         bytes; raise it for remote storage).
       num_parallel_calls: examples decoded at once (CPU: image decoding and augmentation);
@@ -124,6 +208,7 @@ class DataConfig:
     skip_bad_episodes: bool = False
     verify_episodes: bool = False
     spec: DatasetSpec | None = None
+    mixture: tuple[MixtureMember, ...] = ()
     num_parallel_reads: int = 4
     num_parallel_calls: int = 2
     prefetch: int = 2
@@ -140,15 +225,35 @@ class DataConfig:
                 raise ValueError(f"{name} ({getattr(self, name)}) must be >= 1, or -1 for tf.data.AUTOTUNE")
         if not 0.0 < self.crop_scale <= 1.0:
             raise ValueError(f"crop_scale {self.crop_scale} must be in (0, 1]")
-        if self.cameras is not None and self.spec is not None:
-            missing = set(self.cameras) - set(self.spec.cameras)
-            if missing:
-                raise ValueError(f"cameras {sorted(missing)} are not in the spec's {self.spec.cameras}")
+        object.__setattr__(self, "spec", spec_or_none(self.spec, "DataConfig.spec"))
+        members = tuple(member if isinstance(member, MixtureMember) else _member(member, index)
+                        for index, member in enumerate(self.mixture or ()))
+        object.__setattr__(self, "mixture", members)
+        if members and (self.dataset_dir or self.spec is not None):
+            raise ValueError("DataConfig: give dataset_dir (+ spec) or a mixture, not both (dataset_dir="
+                             f"{self.dataset_dir!r}, mixture of {len(members)})")
+        if len({member.dataset_dir for member in members}) < len(members):
+            raise ValueError(f"DataConfig.mixture names a dataset twice: {[m.dataset_dir for m in members]}")
+        for member in self.members:
+            if self.cameras is not None and member.spec is not None:
+                missing = set(self.cameras) - set(member.spec.cameras)
+                if missing:
+                    raise ValueError(f"cameras {sorted(missing)} are not in the spec's {member.spec.cameras} "
+                                     f"({member.dataset_dir})")
+
+    @property
+    def members(self) -> tuple[MixtureMember, ...]:
+        """The datasets read: the mixture's, or the one ``dataset_dir`` (weight 1)."""
+        if self.mixture:
+            return self.mixture
+        return (MixtureMember(self.dataset_dir, self.spec),) if self.dataset_dir else ()
 
     @property
     def dataset_spec(self) -> DatasetSpec:
-        if self.spec is not None:
-            return self.spec
+        """The spec of the (first) dataset: its own, or the rmjax schema keys of ``cameras``."""
+        spec = self.members[0].spec if self.members else self.spec
+        if spec is not None:
+            return spec
         if self.cameras is None:
             raise ValueError("DataConfig needs `cameras` (or a `spec`)")
         return rmjax_spec(self.cameras)
@@ -166,10 +271,10 @@ class DataConfig:
         check_fields(cls, values)
         if isinstance(values.get("spec"), Mapping):
             check_fields(DatasetSpec, values["spec"])
-            values["spec"] = DatasetSpec(**values["spec"])
         for key in ("cameras", "image_size"):
             if isinstance(values.get(key), list):
                 values[key] = tuple(values[key])
+        values["mixture"] = tuple(values.get("mixture") or ())
         return cls(**values)
 
     def held_out(self, split: str, **changes) -> "DataConfig":
@@ -177,3 +282,16 @@ class DataConfig:
         one ordered pass, no pairs, no augmentation, no label budget (``changes`` on top)."""
         return dataclasses.replace(self, **{"split": split, "shuffle": False, "pairs": False, "augment": False,
                                             "label_budget": None, **changes})
+
+
+def _member(values, index: int) -> MixtureMember:
+    """A ``MixtureMember`` from a ``{dataset_dir, spec, weight}`` mapping (errors name the entry)."""
+    values = values.to_dict() if hasattr(values, "to_dict") else values  # a ConfigDict entry
+    if not isinstance(values, Mapping):
+        raise ValueError(f"DataConfig.mixture[{index}]: expected a dict {{dataset_dir, spec, weight}}, got {values!r}")
+    values = dict(values)
+    known = {field.name for field in dataclasses.fields(MixtureMember)}
+    if set(values) - known or "dataset_dir" not in values:
+        raise ValueError(f"DataConfig.mixture[{index}] has fields {sorted(values)}; expected dataset_dir and "
+                         f"optionally spec, weight")
+    return MixtureMember(**values)

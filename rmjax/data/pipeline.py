@@ -42,12 +42,18 @@ at batch k without reading earlier data), ``report`` (episodes skipped, see
 ``reader.ScanReport``), ``table`` (the episodes used), ``statistics`` (the state/action
 statistics used to normalise; save them with the model) and ``num_batches`` (evaluation).
 ``global_batch`` turns a host batch into global ``jax.Array``s for a sharding.
+
+A ``DataConfig.mixture`` reads several datasets as one: their episode tables one after the
+other (episode ids ``m<i>/<id>``), each row parsed with its own dataset's spec and normalised
+with its own statistics (``statistics`` is then ``{dataset_dir: statistics}``), training
+epochs weighted by ``sampling.MixturePlan``. ``state_dim`` / ``state_parts`` say the size of
+the concatenated state (``check_state_dim`` compares it with a model's).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
-import os
 from collections.abc import Callable, Iterator
 
 import jax
@@ -56,10 +62,12 @@ import tensorflow as tf
 
 from rmjax.data import schema
 from rmjax.data.budgets import load_budget
-from rmjax.data.config import DataConfig, DatasetSpec
-from rmjax.data.reader import EpisodeSource, index_table, parse_spec, resolve_spec, scan_split
-from rmjax.data.sampling import PRETRAIN_COLUMNS, SFT_COLUMNS, ExamplePlan, eval_rows, pretrain_epoch, sft_epoch
-from rmjax.data.statistics import STD_EPS, load_statistics
+from rmjax.data.config import DataConfig, DatasetSpec, MixtureMember
+from rmjax.data.reader import (EpisodeSource, EpisodeTable, ScanReport, index_table, parse_spec, resolve_spec,
+                               scan_split, state_dims)
+from rmjax.data.sampling import (PRETRAIN_COLUMNS, SFT_COLUMNS, ExamplePlan, MixturePlan, eval_rows, pretrain_epoch,
+                                 sft_epoch)
+from rmjax.data.statistics import STD_EPS, load_statistics, statistics_path
 from rmjax.data.validation import image_hw
 
 class DataIterator:
@@ -72,7 +80,9 @@ class DataIterator:
         self.report = context.table.report
         self.table = context.table
         self.statistics = context.statistics  # state/action statistics used to normalise (save with the model)
-        self.indexed = context.source.index is not None  # started from an episode index (no scan)
+        self.indexed = context.indexed  # started from episode indexes (no scan)
+        self.state_parts = context.state_parts  # [(state key, size)] in concatenation order
+        self.state_dim = sum(dim for _, dim in self.state_parts) if self.state_parts else None
         self.num_batches = num_batches
         self.set_state({"batches_consumed": start_batch})
 
@@ -107,54 +117,137 @@ def global_batch(batch: dict, sharding: jax.sharding.Sharding) -> dict:
 # Shared set-up: scan, statistics, record reading.
 
 
-class _Context:
-    """Everything a pipeline needs that is computed once: source, spec, table, statistics."""
+class _Member:
+    """One dataset of a pipeline, computed once: source, spec, usable episodes, statistics."""
 
-    def __init__(self, config: DataConfig, *, min_steps: int, need_state: bool, need_labels: bool):
+    def __init__(self, config: DataConfig, member: MixtureMember, cameras: tuple[str, ...], *, min_steps: int,
+                 need_state: bool, need_labels: bool):
         self.config = config
-        self.source = EpisodeSource(config.dataset_dir, config.split)
-        self.cameras = config.camera_names
-        self.spec: DatasetSpec = resolve_spec(config.spec, config.cameras, self.source)
+        self.dataset_dir = member.dataset_dir
+        self.source = EpisodeSource(member.dataset_dir, config.split)
+        self.spec: DatasetSpec = resolve_spec(member.spec, config.cameras, self.source)
         if need_labels and not self.spec.labelled:
-            raise ValueError(f"{config.dataset_dir} split {config.split!r} has no labels (phase/failure/completion); "
+            raise ValueError(f"{member.dataset_dir} split {config.split!r} has no labels (phase/failure/completion); "
                              "Temporal SFT and evaluation need a labelled dataset")
         if need_state and self.spec.state_key is None:
-            raise ValueError("pre-training needs robot state: the DatasetSpec has state_key=None")
-        budget = None if config.label_budget is None else load_budget(config.dataset_dir, config.label_budget)
+            raise ValueError(f"pre-training needs robot state: the DatasetSpec of {member.dataset_dir} has "
+                             "state_key=None")
+        budget = None if config.label_budget is None else load_budget(member.dataset_dir, config.label_budget)
         if self.source.index is not None and not config.verify_episodes:
             self.table = index_table(self.source, self.spec, min_steps=min_steps, budget=budget,
                                      skip_bad_episodes=config.skip_bad_episodes)
         else:
-            self.table = scan_split(self.source, self.spec, self.cameras, min_steps=min_steps, budget=budget,
+            self.table = scan_split(self.source, self.spec, cameras, min_steps=min_steps, budget=budget,
                                     skip_bad_episodes=config.skip_bad_episodes)
-        self.image_keys = [self.spec.image_keys[camera] for camera in self.cameras]
+        self.image_keys = [self.spec.image_keys[camera] for camera in cameras]
         self.parse = {key: value for key, value in
-                      parse_spec(self.spec, self.source.example_spec, self.cameras, with_text=False).items()
+                      parse_spec(self.spec, self.source.example_spec, cameras, with_text=False).items()
                       if key not in self.image_keys}
-        self.image_size = image_hw(config.image_size)
+        self.state_parts = list(zip(self.spec.state_keys, state_dims(self.spec, self.source.example_spec)))
+        self.action_dim = int(np.prod(self.source.example_spec[self.spec.action_key].shape))
         self.statistics = self._statistics()
+
+    def _statistics(self) -> dict:
+        if statistics_path(self.dataset_dir).exists():
+            return load_statistics(self.dataset_dir)
+        logging.info("%s has no %s: normalising with statistics of the split", self.dataset_dir,
+                     schema.STATISTICS_FILE)
+        return self.table.statistics
+
+    def normaliser(self, key: str) -> Callable[[tf.Tensor], tf.Tensor]:
+        if not self.config.normalize:
+            return lambda values: values
+        stats = self.statistics[key]
+        mean = tf.constant(stats["mean"], tf.float32)
+        std = tf.constant(np.maximum(np.asarray(stats["std"], np.float32), STD_EPS))
+        return lambda values: (values - mean) / std
+
+    def state(self, parsed: dict) -> tf.Tensor:
+        """``[T, S]`` float32: the spec's state keys side by side, in order."""
+        num_steps = tf.shape(parsed[self.spec.action_key])[0]
+        return tf.concat([tf.reshape(tf.cast(parsed[key], tf.float32), [num_steps, -1])
+                          for key in self.spec.state_keys], axis=1)
+
+
+def _mixture_table(members: list[_Member]) -> EpisodeTable:
+    """The members' episode tables one after the other (episode ids prefixed ``m<i>/``)."""
+    tables = [member.table for member in members]
+    report = ScanReport(num_records=sum(t.report.num_records for t in tables),
+                        num_used=sum(t.report.num_used for t in tables),
+                        num_outside_budget=sum(t.report.num_outside_budget for t in tables),
+                        skipped=[entry for t in tables for entry in t.report.skipped])
+    return EpisodeTable(np.concatenate([t.record_index for t in tables]), np.concatenate([t.num_steps for t in tables]),
+                        [f"m{i}/{e}" for i, t in enumerate(tables) for e in t.episode_ids],
+                        [text for t in tables for text in t.instructions], [text for t in tables for text in t.tasks],
+                        {}, report)
+
+
+class _Context:
+    """Everything a pipeline needs that is computed once: its members (one per dataset), the
+    episode table over all of them (member i's episodes at ``offsets[i]:offsets[i + 1]``)."""
+
+    def __init__(self, config: DataConfig, *, min_steps: int, need_state: bool, need_labels: bool):
+        if not config.members:
+            raise ValueError("DataConfig names no dataset: set dataset_dir (or a mixture)")
+        self.config = config
+        self.cameras = config.camera_names
+        self.members = [_Member(config, member, self.cameras, min_steps=min_steps, need_state=need_state,
+                                need_labels=need_labels) for member in config.members]
+        self.weights = [member.weight for member in config.members]
+        self.offsets = np.cumsum([0] + [len(member.table.num_steps) for member in self.members])
+        if need_state:
+            _check_same_sizes(self.members)
+        first = self.members[0]
+        self.table = first.table if len(self.members) == 1 else _mixture_table(self.members)
+        # statistics used to normalise: the one dataset's, or {dataset_dir: statistics} of a mixture
+        self.statistics = first.statistics if len(self.members) == 1 else {
+            member.dataset_dir: member.statistics for member in self.members}
+        self.state_parts = first.state_parts
+        self.indexed = all(member.source.index is not None for member in self.members)
+        self.image_size = image_hw(config.image_size)
         self.episode_ids = tf.constant(self.table.episode_ids)
         self.instructions = tf.constant(self.table.instructions)
 
-    def _statistics(self) -> dict:
-        path = os.path.join(self.config.dataset_dir, schema.STATISTICS_FILE)
-        if os.path.exists(path):
-            return load_statistics(self.config.dataset_dir)
-        logging.info("%s has no %s: normalising with statistics of the split", self.config.dataset_dir,
-                     schema.STATISTICS_FILE)
-        return self.table.statistics
+    def member_of(self, episode: int) -> tuple[_Member, int]:
+        """(member, its own episode index) of a table episode."""
+        index = int(np.searchsorted(self.offsets, episode, side="right")) - 1
+        return self.members[index], episode - int(self.offsets[index])
 
     def read(self, row: np.ndarray, frame_times: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """One plan row -> (serialized Example of the non-image features, encoded frames ``[C, N]``).
 
         ``frame_times(row)``: the N timesteps the example shows (clamped into the episode here).
         """
-        episode = int(row[0])  # column 0 is the episode in every plan
-        num_steps = int(self.table.num_steps[episode])
+        member, episode = self.member_of(int(row[0]))  # column 0 is the episode in every plan
+        num_steps = int(member.table.num_steps[episode])
         times = np.clip(frame_times(row), 0, num_steps - 1)
-        serialized, frames = self.source.read_parts(int(self.table.record_index[episode]), list(self.parse),
-                                                    {key: times for key in self.image_keys})
+        serialized, frames = member.source.read_parts(int(member.table.record_index[episode]), list(member.parse),
+                                                      {key: times for key in member.image_keys})
         return np.asarray(serialized, object), np.asarray(frames, object).reshape(len(self.cameras), len(times))
+
+    def per_member(self, make_example: Callable[[_Member], Callable]) -> Callable:
+        """``example(serialized, encoded, row)`` that parses each row with its own member's
+        ``make_example(member)`` (a ``tf.switch_case`` on the row's episode for a mixture)."""
+        examples = [make_example(member) for member in self.members]
+        if len(examples) == 1:
+            return examples[0]
+        bounds = tf.constant(self.offsets[1:-1], tf.int64)
+
+        def example(serialized, encoded, row):
+            index = tf.cast(tf.searchsorted(bounds, row[:1], side="right")[0], tf.int32)
+            return tf.switch_case(index, [functools.partial(fn, serialized, encoded, row) for fn in examples])
+
+        return example
+
+    def epoch_fn(self, member_epoch: Callable[[_Member, int], np.ndarray], *, aug_column: int, shuffle: bool,
+                 unit: int = 1) -> Callable[[int], np.ndarray]:
+        """``epoch -> rows`` of the table: ``member_epoch(member, epoch)`` itself for one dataset,
+        else ``sampling.MixturePlan``'s weighted epochs of the members'."""
+        if len(self.members) == 1:
+            return lambda epoch: member_epoch(self.members[0], epoch)
+        return MixturePlan([functools.partial(member_epoch, member) for member in self.members], self.weights,
+                           self.offsets[:-1], seed=self.config.seed, shuffle=shuffle, aug_column=aug_column,
+                           unit=unit).epoch
 
     def dataset(self, plan: ExamplePlan, start_batch: int, num_columns: int, num_frames: int,
                 frame_times: Callable[[np.ndarray], np.ndarray], example_fn) -> tf.data.Dataset:
@@ -176,14 +269,6 @@ class _Context:
                                                      + max(1, self.config.num_parallel_calls))
         return dataset.with_options(options).prefetch(self.config.prefetch)
 
-    def normaliser(self, key: str) -> Callable[[tf.Tensor], tf.Tensor]:
-        if not self.config.normalize:
-            return lambda values: values
-        stats = self.statistics[key]
-        mean = tf.constant(stats["mean"], tf.float32)
-        std = tf.constant(np.maximum(np.asarray(stats["std"], np.float32), STD_EPS))
-        return lambda values: (values - mean) / std
-
     def frames(self, encoded: tf.Tensor, aug_seed: tf.Tensor, augment: bool) -> tf.Tensor:
         """Encoded frames ``[C, N]`` (from ``read``) -> decoded uint8 ``[N, C, h, w, 3]``."""
         per_camera = []
@@ -192,6 +277,23 @@ class _Context:
                                 fn_output_signature=tf.TensorSpec([None, None, 3], tf.uint8))
             per_camera.append(_resize_and_augment(decoded, self.image_size, aug_seed, augment, self.config))
         return tf.stack(per_camera, axis=1)
+
+
+def _check_same_sizes(members: list[_Member]) -> None:
+    """The members of a mixture give the same state and action sizes (else a ValueError naming them)."""
+    sizes = {member.dataset_dir: (sum(dim for _, dim in member.state_parts), member.action_dim) for member in members}
+    if len(set(sizes.values())) > 1:
+        raise ValueError("DataConfig.mixture: the datasets give different (state, action) sizes: "
+                         + ", ".join(f"{name}: {size}" for name, size in sizes.items()))
+
+
+def check_state_dim(iterator: "DataIterator", expected: int, field: str) -> None:
+    """Raises a ValueError naming the state keys and their sizes when the data's concatenated
+    state is not ``expected`` long (``field``: the config field that sets it)."""
+    if iterator.state_dim != int(expected):
+        parts = " + ".join(f"{key} ({dim})" for key, dim in iterator.state_parts) or "no state keys"
+        raise ValueError(f"the data's state has {iterator.state_dim} dimensions ({parts}, concatenated in the "
+                         f"spec's order) but {field}={expected}: set --{field}={iterator.state_dim}")
 
 
 def _decode_image(encoded: tf.Tensor) -> tf.Tensor:
@@ -242,14 +344,14 @@ def _host(process_index, process_count):
 # Stage 2 and evaluation: causal windows.
 
 
-def _window_example_fn(context: _Context, *, augment: bool, pairs: bool):
-    config, spec = context.config, context.spec
+def _window_example_fn(context: _Context, member: _Member, *, augment: bool, pairs: bool):
+    config, spec = context.config, member.spec
     window, delta = config.window, config.context_delta
     column = {name: index for index, name in enumerate(SFT_COLUMNS)}
     num_overlap = window - 1
 
     def example(serialized, encoded, row):
-        parsed = tf.io.parse_single_example(serialized, context.parse)
+        parsed = tf.io.parse_single_example(serialized, member.parse)
         end = row[column["end"]]
         times = end - (window + delta) + 1 + tf.range(window + delta, dtype=tf.int64)   # [H + D]
         frame_pad_mask = times >= 0
@@ -294,23 +396,26 @@ def _window_example_fn(context: _Context, *, augment: bool, pairs: bool):
 def _window_iterator(config: DataConfig, *, evaluation: bool, start_batch: int, process_index, process_count):
     process_index, process_count = _host(process_index, process_count)
     context = _Context(config, min_steps=config.window, need_state=False, need_labels=True)
-    num_steps = context.table.num_steps
     pairs = config.pairs and not evaluation
-    if evaluation:
-        rows = eval_rows(num_steps)
+    if evaluation:  # one ordered pass over every member's episodes, one member after the other
+        rows = eval_rows(context.table.num_steps)
 
-        def epoch_fn(epoch):  # one pass
+        def epoch_fn(epoch):
             del epoch
             return rows
     else:
 
-        def epoch_fn(epoch):
-            return sft_epoch(num_steps, window=config.window, seed=config.seed, epoch=epoch, shuffle=config.shuffle,
-                             pairs=pairs)
+        def member_epoch(member, epoch):
+            return sft_epoch(member.table.num_steps, window=config.window, seed=config.seed, epoch=epoch,
+                             shuffle=config.shuffle, pairs=pairs)
+
+        epoch_fn = context.epoch_fn(member_epoch, aug_column=SFT_COLUMNS.index("aug_id"), shuffle=config.shuffle,
+                                    unit=2 if pairs else 1)
 
     plan = ExamplePlan(epoch_fn, batch_size=config.batch_size, process_index=process_index,
                        process_count=process_count, repeat=not evaluation, pair_rows=pairs)
-    example_fn = _window_example_fn(context, augment=config.augment and not evaluation, pairs=pairs)
+    example_fn = context.per_member(functools.partial(_window_example_fn, context, augment=config.augment
+                                                      and not evaluation, pairs=pairs))
     row_offset = process_index * plan.local_batch_size
 
     def postprocess(batch):
@@ -349,14 +454,14 @@ def make_eval_iterator(config: DataConfig, *, start_batch: int = 0, process_inde
 # Stage 1: predictive pre-training examples.
 
 
-def _pretrain_example_fn(context: _Context):
-    config, spec = context.config, context.spec
+def _pretrain_example_fn(context: _Context, member: _Member):
+    config, spec = context.config, member.spec
     tau_max = config.tau_max
     column = {name: index for index, name in enumerate(PRETRAIN_COLUMNS)}
-    normalise_state, normalise_action = context.normaliser("state"), context.normaliser("action")
+    normalise_state, normalise_action = member.normaliser("state"), member.normaliser("action")
 
     def example(serialized, encoded, row):
-        parsed = tf.io.parse_single_example(serialized, context.parse)
+        parsed = tf.io.parse_single_example(serialized, member.parse)
         time, tau = row[column["time"]], row[column["tau"]]
         seed = tf.stack([tf.constant(config.seed, tf.int64), row[column["aug_id"]]])
         frames = context.frames(encoded, seed, config.augment)                        # [4, C, h, w, 3]
@@ -368,7 +473,7 @@ def _pretrain_example_fn(context: _Context):
         return {
             "context_images": frames[:2],
             "future_images": frames[2:],
-            "state": normalise_state(tf.gather(parsed[spec.state_key], time)),
+            "state": normalise_state(tf.gather(member.state(parsed), time)),
             "actions": tf.where(action_mask[:, None], window_actions, 0.0),
             "action_mask": action_mask,
             "tau": tf.cast(tau, tf.int32),
@@ -386,13 +491,14 @@ def make_pretrain_iterator(config: DataConfig, *, start_batch: int = 0, process_
     min_steps = config.context_delta + config.tau_min + 1
     context = _Context(config, min_steps=min_steps, need_state=True, need_labels=False)
 
-    def epoch_fn(epoch):
-        return pretrain_epoch(context.table.num_steps, delta=config.context_delta, tau_min=config.tau_min,
+    def member_epoch(member, epoch):
+        return pretrain_epoch(member.table.num_steps, delta=config.context_delta, tau_min=config.tau_min,
                               tau_max=config.tau_max, seed=config.seed, epoch=epoch, shuffle=config.shuffle)
 
+    epoch_fn = context.epoch_fn(member_epoch, aug_column=PRETRAIN_COLUMNS.index("aug_id"), shuffle=config.shuffle)
     plan = ExamplePlan(epoch_fn, batch_size=config.batch_size, process_index=process_index,
                        process_count=process_count, repeat=True)
-    example_fn = _pretrain_example_fn(context)
+    example_fn = context.per_member(functools.partial(_pretrain_example_fn, context))
     time, tau = PRETRAIN_COLUMNS.index("time"), PRETRAIN_COLUMNS.index("tau")
 
     def frame_times(row):  # context pair (t - D, t), future pair (t + tau - D, t + tau)

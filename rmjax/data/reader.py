@@ -159,7 +159,9 @@ def resolve_spec(spec: DatasetSpec | None, cameras: Sequence[str] | None, source
             raise ValueError("pass `cameras` or a DatasetSpec")
         spec = rmjax_spec(cameras, labelled=f"steps/{schema.LABEL_MASK_KEY}" in source.example_spec)
     keys = {f"image_keys[{c!r}]": key for c, key in spec.image_keys.items()}
-    keys.update(state_key=spec.state_key, action_key=spec.action_key, instruction_key=spec.instruction_key,
+    keys.update({"state_key" if isinstance(spec.state_key, str) else f"state_key[{i}]": key
+                 for i, key in enumerate(spec.state_keys)})
+    keys.update(action_key=spec.action_key, instruction_key=spec.instruction_key,
                 episode_id_key=spec.episode_id_key, task_key=spec.task_key)
     keys.update({f"label_keys[{name!r}]": key for name, key in spec.label_keys.items()})
     missing = {field: key for field, key in keys.items() if key is not None and key not in source.example_spec}
@@ -176,9 +178,19 @@ def parse_spec(spec: DatasetSpec, example_spec: dict, cameras: Sequence[str], *,
     """
     keys = [spec.image_keys[c] for c in cameras] + [spec.action_key]
     text_keys = (spec.instruction_key, spec.episode_id_key, spec.task_key) if with_text else ()
-    keys += [k for k in (spec.state_key, *text_keys) if k is not None]
+    keys += [k for k in (*spec.state_keys, *text_keys) if k is not None]
     keys += list(spec.label_keys.values())
     return {key: example_spec[key] for key in dict.fromkeys(keys)}
+
+
+def state_dims(spec: DatasetSpec, example_spec: dict) -> list[int]:
+    """Per-step size of each state key (a ``[T]`` key counts 1), in ``spec.state_keys`` order."""
+    return [int(np.prod(example_spec[key].shape)) if example_spec[key].shape else 1 for key in spec.state_keys]
+
+
+def concat_state(parsed: Mapping[str, np.ndarray], spec: DatasetSpec, num_steps: int) -> np.ndarray:
+    """``[T, sum S_i]``: the state keys' values side by side (``[T]`` keys become one column)."""
+    return np.concatenate([np.reshape(parsed[key], (num_steps, -1)) for key in spec.state_keys], axis=1)
 
 
 def declared_image_shape(source: EpisodeSource, spec: DatasetSpec, camera: str) -> tuple[int, int] | None:
@@ -248,8 +260,8 @@ def check_episode(parsed: dict, spec: DatasetSpec, cameras: Sequence[str], episo
         raise EpisodeError(episode_id, "steps", f"has {num_steps} steps, fewer than the {min_steps} the "
                            "window needs")
     fields = {spec.action_key: action}
-    if spec.state_key is not None:
-        fields[spec.state_key] = parsed[spec.state_key]
+    for key in spec.state_keys:
+        fields[key] = parsed[key]
     for key, values in fields.items():
         if values.shape[0] != num_steps:
             raise EpisodeError(episode_id, key, f"has {values.shape[0]} steps, {spec.action_key} has {num_steps}")
@@ -311,7 +323,7 @@ def scan_split(
     declared_shapes = {c: declared_image_shape(source, spec, c) for c in cameras}
     declared_shapes = {c: s for c, s in declared_shapes.items() if s is not None}
     subset = parse_spec(spec, source.example_spec, cameras)
-    state_dim = None if spec.state_key is None else int(subset[spec.state_key].shape[0])
+    state_dim = sum(state_dims(spec, subset))
     action_dim = int(subset[spec.action_key].shape[0])
     state_stats = RunningStatistics(state_dim) if state_dim else None
     action_stats = RunningStatistics(action_dim)
@@ -347,7 +359,7 @@ def scan_split(
         instructions.append(_text(parsed[spec.instruction_key]) if spec.instruction_key else spec.instruction)
         tasks.append(_text(parsed[spec.task_key]) if spec.task_key else instructions[-1])
         if state_stats is not None:
-            state_stats.update(parsed[spec.state_key])
+            state_stats.update(concat_state(parsed, spec, length))
         action_stats.update(parsed[spec.action_key])
     _check_budget(budget, found_in_budget, report, source)
     report.num_used = len(episode_ids)
@@ -404,9 +416,14 @@ def index_table(source: EpisodeSource, spec: DatasetSpec, *, min_steps: int, bud
     _check_budget(budget, found_in_budget, report, source)
     report.num_used = len(episode_ids)
     _log_and_check(report, source)
+    missing = [key for key in (spec.action_key, *spec.state_keys) if key not in index.statistics]
+    if missing:
+        raise ValueError(f"{source.dataset_dir}/{source.split}: the episode index has no statistics of {missing} "
+                         f"(it has them for float32 step features: {sorted(index.statistics)})")
     statistics = {"action": index.statistics[spec.action_key]}
-    if spec.state_key is not None:
-        statistics["state"] = index.statistics[spec.state_key]
+    if spec.state_keys:  # per-dimension statistics: those of the concatenation are the parts' side by side
+        statistics["state"] = {name: [v for key in spec.state_keys for v in index.statistics[key][name]]
+                               for name in ("mean", "std", "min", "max")}
     record_index = np.asarray(record_index, np.int64)
     return EpisodeTable(record_index, num_steps[record_index], episode_ids, kept_instructions, kept_tasks, statistics,
                         report)

@@ -14,7 +14,7 @@ are concatenated (a batch may straddle two epochs).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -25,7 +25,7 @@ SFT_COLUMNS = ("episode", "end", "partner_end", "role", "aug_id", "valid")
 # time: t (the present); tau: horizon of this example.
 PRETRAIN_COLUMNS = ("episode", "time", "tau", "aug_id", "valid")
 
-_SFT_STREAM, _PRETRAIN_STREAM = 1, 2
+_SFT_STREAM, _PRETRAIN_STREAM, _MIXTURE_STREAM = 1, 2, 3
 
 
 def sft_epoch(num_steps: np.ndarray, *, window: int, seed: int, epoch: int, shuffle: bool, pairs: bool) -> np.ndarray:
@@ -80,6 +80,67 @@ def pretrain_epoch(num_steps: np.ndarray, *, delta: int, tau_min: int, tau_max: 
     order = rng.permutation(len(times)) if shuffle else np.arange(len(times))
     aug_id = epoch * len(times) + np.arange(len(times))
     return np.stack([episodes[order], times[order], tau[order], aug_id, np.ones_like(times)], axis=1)
+
+
+def mixture_counts(sizes: Sequence[int], weights: Sequence[float]) -> np.ndarray:
+    """Units per mixture epoch of each member: ``sum(sizes)`` split in proportion to ``weights``
+    (largest remainder, ties to the earlier member; at least 1 each). int64 ``[M]``."""
+    weights = np.asarray(weights, np.float64)
+    if len(weights) != len(sizes) or not len(sizes) or not np.all(np.isfinite(weights)) or np.any(weights <= 0):
+        raise ValueError(f"mixture weights {weights.tolist()} for {len(sizes)} members: need one finite weight > 0 each")
+    total = int(np.sum(sizes))
+    share = total * weights / weights.sum()
+    counts = np.floor(share).astype(np.int64)
+    remainder = np.argsort(-(share - counts), kind="stable")[: total - int(counts.sum())]
+    counts[remainder] += 1
+    return np.maximum(counts, 1)
+
+
+class MixturePlan:
+    """Weighted epochs over several members' row streams (``DataConfig.mixture``).
+
+    Mixture epoch ``e`` holds ``counts[i]`` units (``unit`` adjacent rows: 2 for window pairs)
+    of member i (``mixture_counts``: the members' units in total, split by weight), taken in
+    order from member i's own epochs ``e * R_i, ..., e * R_i + R_i - 1`` (``R_i`` = enough of
+    them for ``counts[i]``; an over-weighted member repeats, an under-weighted one is cut), its
+    episode column shifted by ``offsets[i]`` and its ``aug_column`` made unique
+    (``aug_id * M + i``). The units are then shuffled together (``(seed, e)``), or without
+    ``shuffle`` interleaved evenly (member i's k-th unit at ``(k + 0.5) / counts[i]``). Each
+    epoch is a pure function of ``e``, so resuming is exact.
+
+    Args:
+      member_epochs: ``epoch -> rows [N_i, K]`` per member (every epoch the same N_i).
+      weights: relative sampling weights (> 0).
+      offsets: each member's first episode in the combined table.
+    """
+
+    def __init__(self, member_epochs: Sequence[Callable[[int], np.ndarray]], weights: Sequence[float],
+                 offsets: Sequence[int], *, seed: int, shuffle: bool, aug_column: int, unit: int = 1):
+        self.member_epochs = list(member_epochs)
+        self.offsets = [int(offset) for offset in offsets]
+        self.seed, self.shuffle, self.aug_column, self.unit = seed, shuffle, aug_column, unit
+        sizes = [len(fn(0)) // unit for fn in self.member_epochs]
+        if min(sizes) == 0:
+            raise ValueError(f"a mixture member has no example (units per epoch: {sizes})")
+        self.counts = mixture_counts(sizes, weights)
+        self.repeats = [-(-int(count) // size) for count, size in zip(self.counts, sizes)]
+
+    def epoch(self, epoch: int) -> np.ndarray:
+        """Rows ``int64 [sum(counts) * unit, K]`` of mixture epoch ``epoch``."""
+        num_members = len(self.member_epochs)
+        units, keys = [], []
+        for index, (fn, count, repeats) in enumerate(zip(self.member_epochs, self.counts, self.repeats)):
+            rows = np.concatenate([fn(epoch * repeats + part) for part in range(repeats)])[: count * self.unit].copy()
+            rows[:, 0] += self.offsets[index]  # column 0 is the episode in every plan
+            rows[:, self.aug_column] = rows[:, self.aug_column] * num_members + index
+            units.append(rows.reshape(int(count), self.unit, rows.shape[1]))
+            keys.append((np.arange(count) + 0.5) / count)
+        units = np.concatenate(units)
+        if self.shuffle:
+            order = np.random.default_rng([self.seed, _MIXTURE_STREAM, epoch]).permutation(len(units))
+        else:
+            order = np.argsort(np.concatenate(keys), kind="stable")
+        return units[order].reshape(-1, units.shape[2])
 
 
 class ExamplePlan:

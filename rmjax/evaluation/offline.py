@@ -34,10 +34,16 @@ TIMELINES_DIR = "timelines"
 CURVE_FILE = "detection_curve.png"
 
 
-def eval_data_config(base: DataConfig, *, dataset_dir: str, split: str, batch_size: int | None = None) -> DataConfig:
+def eval_data_config(base: DataConfig, *, dataset_dir: str, split: str, batch_size: int | None = None,
+                     spec=None) -> DataConfig:
     """The training run's data config pointed at the held-out split: same window, delta,
-    cameras and image size; one ordered pass, no pairs, no augmentation, no label budget."""
-    return base.held_out(split, dataset_dir=dataset_dir, batch_size=batch_size or base.batch_size)
+    cameras and image size; one ordered pass, no pairs, no augmentation, no label budget.
+    ``spec`` (a DatasetSpec, dict or JSON path) maps ``dataset_dir``'s keys; default: the
+    training data's spec (none after a mixture: the rmjax layout)."""
+    if not spec:
+        spec = None if base.mixture else base.spec
+    return base.held_out(split, dataset_dir=dataset_dir, spec=spec, mixture=(),
+                         batch_size=batch_size or base.batch_size)
 
 
 def run_validation_data_config(config, *, batch_size: int | None = None) -> DataConfig:

@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from rmjax import metrics
 from rmjax.data import schema
+from rmjax.data.config import spec_or_none
 from rmjax.data.reader import EpisodeSource, parse_spec, resolve_spec
 from rmjax.evaluation.runner import EpisodeResult, strip_timesteps
 
@@ -48,12 +49,16 @@ def parse_episode_arg(text: str) -> tuple[str, str, int]:
     return match["dir"], match["split"] or "test", int(match["index"] or 0)
 
 
-def read_rlds_episode(dataset_dir: str, split: str, index: int, cameras) -> RecordedEpisode:
-    """Episode ``index`` of ``split`` of an rmjax RLDS dataset (``data_pipelines.rlds_writer`` layout)."""
+def read_rlds_episode(dataset_dir: str, split: str, index: int, cameras, spec=None) -> RecordedEpisode:
+    """Episode ``index`` of ``split`` of an RLDS dataset: the rmjax layout (``data_pipelines.rlds_writer``),
+    or another through ``spec`` (a ``DatasetSpec``, its dict or JSON path, mapping ``cameras``)."""
     source = EpisodeSource(dataset_dir, split)
     if not 0 <= index < len(source):
         raise IndexError(f"{dataset_dir} split {split!r} has {len(source)} episodes; index {index} is out of range")
-    spec = resolve_spec(None, tuple(cameras), source)
+    spec = resolve_spec(spec_or_none(spec, "--spec"), tuple(cameras), source)
+    missing = sorted(set(cameras) - set(spec.image_keys))
+    if missing:
+        raise ValueError(f"the dataset spec maps the cameras {sorted(spec.image_keys)}, not the bundle's {missing}")
     parsed = tf.io.parse_single_example(source.read(index), parse_spec(spec, source.example_spec, tuple(cameras)))
     frames = {camera: np.stack([tf.io.decode_image(image, channels=3, expand_animations=False).numpy()
                                 for image in parsed[spec.image_keys[camera]].numpy()]) for camera in cameras}
