@@ -21,7 +21,9 @@ import json
 import os
 import shutil
 
+import cv2
 import jax
+import numpy as np
 import pytest
 import tensorflow as tf
 from etils import epath
@@ -38,6 +40,7 @@ from launch import pretrain as launch_pretrain
 from rmjax import logs, paths, runs
 from rmjax.data.config import DataConfig
 from rmjax.evaluation import offline
+from rmjax.orchestrator import filmstrip
 from rmjax.serve.bundle import load_bundle
 from rmjax.train import checkpoint, metrics_writer
 
@@ -196,6 +199,18 @@ def test_toy_run_checkpoints_metrics_logs_and_tensorboard_go_through_the_layer(m
     saved = sorted(os.listdir(root / "toy" / "checkpoints"))
     assert saved == ["4", "6"] and (root / "toy" / "checkpoints" / "6" / "checksums.json").is_file()
     assert checkpoint.parse_step_dir(PREFIX + "toy/checkpoints/6") == (PREFIX + "toy", "checkpoints", 6)
+
+
+def test_closed_loop_filmstrips_are_written_through_the_layer(mapped, tmp_path_factory):
+    """``filmstrip.write_image`` (launch.closed_loop's filmstrips) under the scheme: the bytes
+    ``cv2.imwrite`` writes to a local file."""
+    root, _ = mapped
+    image = np.random.default_rng(0).integers(0, 256, (24, 40, 3), np.uint8)
+    local = str(tmp_path_factory.mktemp("filmstrip") / "x.jpg")
+    assert cv2.imwrite(local, image, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    paths.as_path(PREFIX + "films").mkdir()
+    filmstrip.write_image(PREFIX + "films/x.jpg", image)
+    assert (root / "films" / "x.jpg").read_bytes() == open(local, "rb").read()
 
 
 @pytest.mark.parametrize("path", ["foo://bucket/run", "gs:/bucket/run", "gs:"])

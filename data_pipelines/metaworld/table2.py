@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
+from rmjax import paths
 from rmjax.data import schema
 from rmjax.orchestrator import filmstrip, scoring
 from data_pipelines.metaworld import closed_loop, skills
@@ -102,7 +102,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
     unknown = [row for row in rows if row not in ROWS]
     if unknown or (("rmjax" in rows) and monitor is None):
         raise ValueError(f"rows {list(rows)}: known rows {ROWS}; the rmjax row needs a monitor")
-    os.makedirs(os.path.join(out_dir, "filmstrips"), exist_ok=True)
+    out_dir = paths.as_path(out_dir, "--out")
+    (out_dir / "filmstrips").mkdir(parents=True, exist_ok=True)
     results: dict[str, RowResult] = {}
     total = len(setups) * len(rows)
     done = 0
@@ -119,13 +120,10 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
             done += 1
             log(_progress(trial, score, done, total))
             if trial.film:
-                _film(trial, os.path.join(out_dir, "filmstrips",
-                                          f"{row}_{setup.task}_{setup.index:02d}.jpg"))
+                _film(trial, out_dir / "filmstrips" / f"{row}_{setup.task}_{setup.index:02d}.jpg")
         table = _table(results, settings)     # rewritten after every row: a cut run keeps its rows
-        with open(os.path.join(out_dir, "table2.json"), "w") as f:
-            json.dump(table, f, indent=1)
-        with open(os.path.join(out_dir, "table2.md"), "w") as f:
-            f.write(_markdown(table))
+        (out_dir / "table2.json").write_text(json.dumps(table, indent=1))
+        (out_dir / "table2.md").write_text(_markdown(table))
     return table
 
 

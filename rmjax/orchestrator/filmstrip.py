@@ -13,6 +13,8 @@ from collections.abc import Mapping, Sequence
 import cv2
 import numpy as np
 
+from rmjax import paths
+
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _EVENT_COLOURS = {"alarm": (0, 0, 230), "recovery": (0, 120, 255), "resume": (200, 120, 0),
                   "give_up": (0, 0, 140), "edge": (80, 80, 80), "done": (0, 150, 0), "fault": (150, 0, 150)}
@@ -80,7 +82,10 @@ def filmstrip(tiles: Sequence[np.ndarray], columns: int = 6, title: str = "") ->
     return sheet
 
 
-def write_image(path: str, image: np.ndarray) -> None:
-    """Writes a BGR image (the format from the suffix: .jpg / .png)."""
-    if not cv2.imwrite(path, image, [cv2.IMWRITE_JPEG_QUALITY, 85]):
-        raise OSError(f"OpenCV could not write {path}")
+def write_image(path, image: np.ndarray) -> None:
+    """Writes a BGR image (the format from the suffix: .jpg / .png) through ``rmjax.paths``."""
+    target = paths.as_path(path)
+    encoded, data = cv2.imencode(target.suffix, image, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    if not encoded:
+        raise OSError(f"OpenCV could not encode {path}")
+    target.write_bytes(data.tobytes())
