@@ -39,6 +39,7 @@ from launch import monitor as launch_monitor
 from launch import pretrain as launch_pretrain
 from rmjax import logs, paths, runs
 from rmjax.data.config import DataConfig
+from rmjax.data.reader import EpisodeSource
 from rmjax.evaluation import offline
 from rmjax.orchestrator import filmstrip
 from rmjax.serve.bundle import load_bundle
@@ -224,6 +225,8 @@ def test_a_path_no_backend_opens_is_an_error_naming_the_flag(path, tmp_path, mon
         paths.exit_unless_supported(path, "--config.data.dataset_dir")
     with pytest.raises(paths.UnsupportedPathError, match="workdir="):
         checkpoint.Checkpointer(path, save_every=1, handle_sigterm=False)
+    with pytest.raises(paths.UnsupportedPathError, match="dataset_dir="):
+        EpisodeSource(path, "train")
     with pytest.raises(paths.UnsupportedPathError, match="no filesystem backend handles foo://|missing a slash"):
         runs.read_operating_point(path)
     assert not os.listdir(tmp_path)

@@ -21,8 +21,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from etils import epath
-
+from rmjax import paths
 from rmjax.config_dataclass import check_fields
 from rmjax.data import schema
 
@@ -97,7 +96,7 @@ def load_dataset_spec(spec: str | Mapping, where: str = "dataset spec") -> Datas
     """A spec from a JSON file's path or a dict (unknown fields are an error naming them and
     the file)."""
     if isinstance(spec, str):
-        path = epath.Path(spec)
+        path = paths.as_path(spec, where)
         if not path.exists():
             raise FileNotFoundError(f"{where}: {spec} does not exist (a DatasetSpec JSON file, e.g. written by "
                                     "python -m data_pipelines.ingest.dataset_specs --dataset DIR --out SPEC.json)")

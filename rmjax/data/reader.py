@@ -33,6 +33,7 @@ from etils import epath
 from PIL import Image
 from tqdm import tqdm
 
+from rmjax import paths
 from rmjax.data import schema
 from rmjax.data.config import DatasetSpec, rmjax_spec
 from rmjax.data.index import load_index
@@ -55,7 +56,7 @@ class EpisodeSource:
 
     def __init__(self, dataset_dir: str, split: str, *, use_index: bool = True):
         self._reader = RangeReader()
-        if not (epath.Path(dataset_dir) / "dataset_info.json").exists():
+        if not (paths.as_path(dataset_dir, "dataset_dir") / "dataset_info.json").exists():  # a clear unknown-scheme error
             raise FileNotFoundError(f"{dataset_dir} is not a tfds dataset directory (no dataset_info.json)")
         builder = tfds.builder_from_directory(dataset_dir)
         if split not in builder.info.splits:
