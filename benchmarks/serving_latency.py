@@ -6,19 +6,26 @@ cached tokens for the final readout (its last layer computes that one row);
 ``WindowMonitor`` runs the monitor's one-shot forward over all H + delta frames every step
 (``window_step``). Both are fed the same random episode, interleaved step by step after a
 warm-up (compilation excluded), and every step's outputs are compared (max abs difference
-printed). Prints p50 / p95 per step, the ratio, and a per-step cost breakdown: the pieces
-of ``stream_step`` jitted alone (new-frame encoding, C_phi, decoder pass for the final readout
-and for all H readouts), the whole ``stream_step`` on the device, and the host overhead
-(step latency minus device time), with the bound on the ratio this design allows (window
-time over encoding + C_phi + final-readout decoder, i.e. zero host overhead).
+printed). Prints p50 / p95 per step, the ratio, the same for the process CPU time per step
+(all threads: the cost, which other processes' load does not lengthen as it does the latency),
+and a per-step cost breakdown: the ``stream_step`` device call timed inside the very steps
+timed (the bundle's jitted call, blocked until ready), the host overhead of each of those steps
+(its latency minus its device call: frame checks, prompt lookup, dispatch, outputs to the host,
+the answer dict), and the pieces of ``stream_step`` jitted alone (new-frame encoding, C_phi,
+decoder pass for the final readout and for all H readouts), timed round-robin with the whole
+``stream_step`` and ``window_step`` so that one load hits them all (jitted alone they cost more
+than fused in the one step: attribution, not a bound). Then the bound on the ratio this design
+allows with zero host overhead (window time over the device call), the number of XLA
+compilations during the timed steps (must be 0) and the float types in the exported
+``stream_step`` (the bundle's dtype).
 
-  OMP_NUM_THREADS=1 python benchmarks/serving_latency.py [--bundle BUNDLE] [--steps 40]
+  OMP_NUM_THREADS=1 python benchmarks/serving_latency.py [--bundle BUNDLE] [--steps 100]
       [--image_size 128] [--window 8] [--delta 4]
 
 Without ``--bundle`` it exports the ``configs/monitor.py:tiny`` monitor with random params and a random
 stage-1 branch (``rmjax.serve.untrained``; default 128 px, H = 8, delta = 4, 2 cameras) into a
-temporary directory (the breakdown needs the model: only with this default). ~3-5 minutes on
-this 2-core CPU, most of it compiling.
+temporary directory (the pieces need the model: only with this default). ~4-6 minutes on this
+loaded 2-core CPU, a minute of it compiling.
 
 ``--mode concurrency`` (many robots at once): steps/s and per-step p50 / p95 over HTTP at 1, 4
 and 16 concurrent sessions, steps of different sessions batched into one device call vs one call
@@ -41,6 +48,7 @@ import http.client
 import json
 import os
 import pathlib
+import re
 import sys
 import tempfile
 import threading
@@ -61,6 +69,8 @@ from rmjax.serve import StreamingMonitor, WindowMonitor, load_bundle, steps  # n
 from rmjax.serve.http import ServiceLimits, make_server  # noqa: E402
 from rmjax.serve.untrained import export_random_bundle, random_monitor  # noqa: E402
 
+PIECE_ROUNDS = 30   # round-robin calls of each piece of the breakdown
+
 
 def parse_args():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -72,7 +82,8 @@ def parse_args():
     parser.add_argument("--max_wait_ms", type=float, default=2.0, help="concurrency: longest batching wait")
     parser.add_argument("--soak", type=float, default=0.0, help="concurrency: then soak this many seconds")
     parser.add_argument("--bundle", default="", help="bundle to time (default: export the tiny random monitor)")
-    parser.add_argument("--steps", type=int, default=40, help="timed steps per monitor (>= 20)")
+    parser.add_argument("--steps", type=int, default=100, help="timed steps per monitor (>= 20; the p95 of 100 "
+                        "steps lies between the 5th and 6th slowest)")
     parser.add_argument("--warmup_steps", type=int, default=5, help="untimed steps first (both monitors)")
     parser.add_argument("--image_size", type=int, default=128, help="tiny bundle: frame side (multiple of 16)")
     parser.add_argument("--window", type=int, default=8, help="tiny bundle: H")
@@ -95,20 +106,24 @@ def random_tiny_bundle(out_dir: str, image_size: int, window: int, delta: int):
     return export_random_bundle(out_dir, untrained), untrained
 
 
-def p50_p95_ms(function, *args, count: int = 20) -> tuple[float, float]:
-    """p50 / p95 wall time of ``function(*args)`` (blocked until ready) after one untimed call."""
-    jax.block_until_ready(function(*args))
-    times = []
+def interleaved_ms(functions: dict, count: int) -> dict[str, np.ndarray]:
+    """``{name: [count] wall ms}`` of each ``functions[name]()`` (blocked until ready) after one
+    untimed call each, called round-robin so that the machine's load changes hit them all alike."""
+    for function in functions.values():
+        jax.block_until_ready(function())
+    times = {name: [] for name in functions}
     for _ in range(count):
-        start = time.perf_counter()
-        jax.block_until_ready(function(*args))
-        times.append(1000.0 * (time.perf_counter() - start))
-    return float(np.percentile(times, 50)), float(np.percentile(times, 95))
+        for name, function in functions.items():
+            start = time.perf_counter()
+            jax.block_until_ready(function())
+            times[name].append(1000.0 * (time.perf_counter() - start))
+    return {name: np.asarray(values) for name, values in times.items()}
 
 
-def breakdown(bundle, untrained, monitor) -> dict[str, tuple[float, float]]:
-    """Per-step pieces (p50, p95 ms): each ``stream_step`` component jitted alone on the shapes of
-    one step (from the training model), and the whole ``stream_step`` device call of ``monitor``."""
+def breakdown(bundle, untrained, monitor) -> dict[str, np.ndarray]:
+    """The pieces of one ``stream_step`` (ms per round), each jitted alone on the shapes of one
+    step (from the training model), with the bundle's whole ``stream_step`` and ``window_step``,
+    timed round-robin (``interleaved_ms``)."""
     model, params = steps.merged_monitor(untrained.model, untrained.params)
     apply = lambda method, **kw: jax.jit(  # noqa: E731
         lambda p, *x: model.apply({"params": p}, *x, method=method, **kw))
@@ -116,17 +131,50 @@ def breakdown(bundle, untrained, monitor) -> dict[str, tuple[float, float]]:
     frame = np.zeros((1, len(bundle.cameras), *bundle.image_hw, 3), np.uint8)
     prompt = tuple(x[None] for x in monitor._prompts[bundle.window])
     tokens = jax.tree.map(lambda x: x[None], state)
-    pieces = {"new-frame encoding (both towers)": p50_p95_ms(apply("encode_frame"), params, frame)}
+    encode, pair, decode = apply("encode_frame"), apply("encode_pair"), apply("readouts_from_tokens", final_only=True)
+    decode_all = apply("readouts_from_tokens")
+    readouts = [tokens["vlm_tokens"], tokens["vlm_deepstack"], *prompt]
+    pieces = {"new-frame encoding (both towers)": lambda: encode(params, frame)}
     if bundle.use_branch:
         branch = tokens["branch_history"][:, 0]
-        pieces["C_phi pair"] = p50_p95_ms(apply("encode_pair"), params, branch, branch)
-    readouts = [tokens["vlm_tokens"], tokens["vlm_deepstack"], *prompt]
-    pieces["decoder pass (final readout)"] = p50_p95_ms(apply("readouts_from_tokens", final_only=True), params,
-                                                        *readouts)
-    pieces["decoder pass (all H readouts)"] = p50_p95_ms(apply("readouts_from_tokens"), params, *readouts)
-    step = (frame, np.zeros(1, bool), *prompt)
-    pieces["stream_step device call"] = p50_p95_ms(lambda: bundle.step_batch([state], *step[:2], step[2:]))
-    return pieces
+        pieces["C_phi pair"] = lambda: pair(params, branch, branch)
+    pieces["decoder pass (final readout)"] = lambda: decode(params, *readouts)
+    pieces["decoder pass (all H readouts)"] = lambda: decode_all(params, *readouts)
+    pieces["whole stream_step (same loop)"] = lambda: bundle.step_batch([state], frame, np.zeros(1, bool), prompt)
+    window = np.zeros((1, bundle.window + bundle.context_delta, *frame.shape[1:]), np.uint8)
+    pieces["window_step (same loop)"] = lambda: bundle.window_batch(window, prompt)
+    return interleaved_ms(pieces, PIECE_ROUNDS)
+
+
+class DeviceCallTimer:
+    """Stands in for a bundle's jitted ``stream_step`` (``Bundle._stream``) and records the wall
+    time of each call, blocked until its outputs are ready (``step_batch`` reads them at once)."""
+
+    def __init__(self, function):
+        self.function, self.ms = function, []
+
+    def __call__(self, *args):
+        start = time.perf_counter()
+        result = jax.block_until_ready(self.function(*args))
+        self.ms.append(1000.0 * (time.perf_counter() - start))
+        return result
+
+
+class CompileCounter:
+    """Counts XLA backend compilations while ``counting`` (``jax.monitoring`` events)."""
+
+    def __init__(self):
+        self.counting, self.count = False, 0
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+
+    def _listen(self, event, duration, **kwargs):
+        if self.counting and event == "/jax/core/compile/backend_compile_duration":
+            self.count += 1
+
+
+def float_types(exported) -> list[str]:
+    """The float element types of an exported function's StableHLO (e.g. ``['f32']``)."""
+    return sorted(set(re.findall(r"\b(bf16|f16|f32|f64)\b", exported.mlir_module())))
 
 
 def frame_body(bundle, seed: int) -> bytes:
@@ -254,42 +302,64 @@ def main():
                   for _ in range(total)]
         for monitor in monitors.values():
             monitor.reset("pick up the block and place it on the goal")
-        latencies = {name: [] for name in monitors}
+        latencies, cpu_ms = {name: [] for name in monitors}, {name: [] for name in monitors}
+        device, host, compiles = DeviceCallTimer(bundle._stream), [], CompileCounter()
+        bundle._stream = device
         max_diff = 0.0
         for t, frame in enumerate(frames):
-            outputs = {name: monitor.step(frame) for name, monitor in monitors.items()}
+            compiles.counting = t >= args.warmup_steps
+            outputs = {}
+            for name, monitor in monitors.items():
+                start = time.process_time()
+                outputs[name] = monitor.step(frame)
+                if t >= args.warmup_steps:
+                    cpu_ms[name].append(1000.0 * (time.process_time() - start))
+                    latencies[name].append(outputs[name]["latency_ms"])
             if t >= args.warmup_steps:
-                for name, output in outputs.items():
-                    latencies[name].append(output["latency_ms"])
+                host.append(outputs["streaming"]["latency_ms"] - device.ms[-1])
             stream, window = outputs["streaming"], outputs["window"]
             max_diff = max(max_diff, float(np.max(np.abs(np.subtract(stream["phase_probs"], window["phase_probs"])))),
                            abs(stream["p_fail"] - window["p_fail"]), abs(stream["p_comp"] - window["p_comp"]))
+        compiles.counting = False
+        bundle._stream = device.function
+        device_ms = device.ms[-args.steps:]
         pieces = breakdown(bundle, untrained, monitors["streaming"]) if untrained is not None else {}
 
     print(f"bundle: {args.bundle or 'tiny random (configs/monitor.py:tiny)'}  cameras {list(bundle.cameras)}  "
-          f"frames {bundle.image_hw}  H={bundle.window}  delta={bundle.context_delta}  device {jax.devices()[0]}")
+          f"frames {bundle.image_hw}  H={bundle.window}  delta={bundle.context_delta}  device {jax.devices()[0]}  "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"compile (warm-up of both monitors): {compile_s:.1f} s; {args.steps} timed steps after "
-          f"{args.warmup_steps} untimed")
-    stats = {name: (float(np.percentile(values, 50)), float(np.percentile(values, 95)))
-             for name, values in latencies.items()}
+          f"{args.warmup_steps} untimed; XLA compilations during the timed steps: {compiles.count}; float types "
+          f"in the exported stream_step: {float_types(bundle.exported['stream_step'])}")
+    percentiles = lambda values: (float(np.percentile(values, 50)), float(np.percentile(values, 95)))  # noqa: E731
+    stats = {name: percentiles(values) for name, values in latencies.items()}
     for name, (p50, p95) in stats.items():
         print(f"  {name:<10} p50 {p50:8.2f} ms   p95 {p95:8.2f} ms")
     print(f"ratio window / streaming: p50 {stats['window'][0] / stats['streaming'][0]:.2f}x   "
           f"p95 {stats['window'][1] / stats['streaming'][1]:.2f}x")
+    cpu = {name: percentiles(values) for name, values in cpu_ms.items()}
+    print(f"CPU time per step (this process, all threads; what other processes' load does not lengthen): "
+          f"streaming p50 {cpu['streaming'][0]:.2f} / p95 {cpu['streaming'][1]:.2f} ms, window p50 "
+          f"{cpu['window'][0]:.2f} / p95 {cpu['window'][1]:.2f} ms, ratio p50 "
+          f"{cpu['window'][0] / cpu['streaming'][0]:.2f}x   p95 {cpu['window'][1] / cpu['streaming'][1]:.2f}x")
     print(f"max |streaming - window| over all outputs and steps: {max_diff:.2e}")
+    print("per-step cost breakdown of the streaming step (p50 / p95 ms):")
+    call, overhead = percentiles(device_ms), percentiles(host)
+    print(f"  {'stream_step device call, in the timed steps':<50} {call[0]:8.2f}   {call[1]:8.2f}")
+    print(f"  {'host overhead (step - its device call)':<50} {overhead[0]:8.2f}   {overhead[1]:8.2f}")
     if pieces:
-        print("per-step cost breakdown of the streaming step (each piece jitted alone; p50 / p95 ms):")
-        for name, (p50, p95) in pieces.items():
-            print(f"  {name:<34} {p50:8.2f}   {p95:8.2f}")
-        device = pieces["stream_step device call"]
-        print(f"  {'host overhead (step - device call)':<34} {stats['streaming'][0] - device[0]:8.2f}   "
-              f"{stats['streaming'][1] - device[1]:8.2f}")
-        floor = [sum(pieces[name][i] for name in pieces if name.startswith(("new-frame", "C_phi", "decoder pass (final")))
-                 for i in (0, 1)]
-        print(f"bound of this design (window / (encoding + C_phi + final-readout decoder), zero host overhead): "
-              f"p50 {stats['window'][0] / floor[0]:.2f}x   p95 {stats['window'][1] / floor[1]:.2f}x; the decoder "
-              "re-reads the whole window every step (a sliding window shifts every position, so only the "
-              "frames' encodings are cacheable, not the decoder's KV of the image tokens)")
+        print(f"  its pieces, each jitted alone, round-robin with the whole steps ({PIECE_ROUNDS} rounds; "
+              "share of encoding + C_phi + final-readout decoder at p50):")
+        parts = [name for name in pieces if name.startswith(("new-frame", "C_phi", "decoder pass (final"))]
+        total = sum(np.percentile(pieces[name], 50) for name in parts)
+        for name, values in pieces.items():
+            share = f"  {100 * np.percentile(values, 50) / total:3.0f}%" if name in parts else ""
+            print(f"    {name:<48} {np.percentile(values, 50):8.2f}   {np.percentile(values, 95):8.2f}{share}")
+    window = stats["window"]
+    print(f"bound of this design with zero host overhead (window / device call): p50 {window[0] / call[0]:.2f}x   "
+          f"p95 {window[1] / call[1]:.2f}x; the decoder re-reads the whole window every step (a sliding window "
+          "shifts every position and, under causal attention, every retained token attended to the dropped "
+          "frame: only the frames' encodings are cacheable, not the decoder's KV of the image tokens)")
 
 
 if __name__ == "__main__":

@@ -85,12 +85,20 @@ def test_one_device_call_per_step(tiny_and_bundle, monkeypatch):
     frames = _random_frames(bundle, 11, seed=1)
     monitor.reset("stack the cups")
     shapes = jax.tree.map(np.shape, bundle.initial_state)
-    for t, frame in enumerate(frames, start=1):
-        monitor.step(frame)
-        # Both towers on the new frame, C_phi on its pair and the decoder: one device call per step,
-        # and the session's device state keeps its size.
-        assert counts == {"_stream": t}
-        assert jax.tree.map(np.shape, monitor._state) == shapes
+    compiles = []
+    listener = lambda event, duration, **_: compiles.append(event)  # noqa: E731
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        for t, frame in enumerate(frames, start=1):
+            monitor.step(frame)
+            # Both towers on the new frame, C_phi on its pair and the decoder: one device call per step,
+            # and the session's device state keeps its size.
+            assert counts == {"_stream": t}
+            assert jax.tree.map(np.shape, monitor._state) == shapes
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    # ... and nothing compiles after the warm-up (neither the first step nor a running session's).
+    assert "/jax/core/compile/backend_compile_duration" not in compiles, compiles
 
 
 def test_any_frame_size_is_resized_as_the_training_pipeline(tiny_and_bundle, tmp_path):
