@@ -42,10 +42,12 @@ from rmjax.data.config import DataConfig
 from rmjax.data.reader import EpisodeSource
 from rmjax.evaluation import offline
 from rmjax.orchestrator import filmstrip
+from rmjax.serve import bundle as bundle_lib
 from rmjax.serve.bundle import load_bundle
 from rmjax.train import checkpoint, metrics_writer
 
 import toy_run
+from tiny_tokenizer import save_tiny_tokenizer
 
 SCHEME = "rmjaxtest"
 PREFIX = SCHEME + "://"
@@ -179,8 +181,8 @@ def test_the_scheme_maps_and_bypasses_are_caught(mapped):
 @pytest.mark.slow
 def test_toy_run_checkpoints_metrics_logs_and_tensorboard_go_through_the_layer(mapped):
     """The real loop (orbax checkpoints with checksums, metrics.jsonl, TensorBoard, log.txt) on a
-    workdir under the scheme, then resumed from it. ~20 s of CPU; 42 s wall on the loaded 2-core
-    machine."""
+    workdir under the scheme, then resumed from it. ~20 s of CPU; 29-50 s wall on the loaded
+    2-core machine."""
     root, logdirs = mapped
     workdir = PREFIX + "toy"
     config = toy_run.get_config()
@@ -212,6 +214,17 @@ def test_closed_loop_filmstrips_are_written_through_the_layer(mapped, tmp_path_f
     paths.as_path(PREFIX + "films").mkdir()
     filmstrip.write_image(PREFIX + "films/x.jpg", image)
     assert (root / "films" / "x.jpg").read_bytes() == open(local, "rb").read()
+
+
+def test_a_remote_bundles_tokenizer_is_loaded_through_a_local_copy(mapped, tmp_path_factory):
+    """transformers reads local files only: a bundle's ``tokenizer/`` under the scheme is copied
+    to a temporary local directory first (``bundle._load_bundle_tokenizer``)."""
+    root, _ = mapped
+    local = tmp_path_factory.mktemp("tokenizer")
+    expected = save_tiny_tokenizer(local)
+    shutil.copytree(local, root / "bundle" / "tokenizer")
+    loaded = bundle_lib._load_bundle_tokenizer(paths.as_path(PREFIX + "bundle/tokenizer"))
+    assert loaded.encode("push the block") == expected.encode("push the block")
 
 
 @pytest.mark.parametrize("path", ["foo://bucket/run", "gs:/bucket/run", "gs:"])
@@ -278,7 +291,7 @@ def local_dataset(tmp_path_factory):
 def test_pretrain_sft_calibrate_evaluate_export_under_the_scheme(mapped, local_dataset):
     """Data, runs, evaluation and bundle all under the scheme (``rmjaxtest://data/...`` is a copy
     of the local dataset); the fixture fails the test if any of it lands elsewhere. The XLA
-    compiles dominate: 216 s of CPU, 514 s wall on the loaded 2-core machine."""
+    compiles dominate: 3.5-4 min of CPU, 510-530 s wall on the loaded 2-core machine."""
     root, _ = mapped
     shutil.copytree(local_dataset[0], root / "data")
     data = PREFIX + "data/" + local_dataset[1]
