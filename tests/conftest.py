@@ -1,6 +1,9 @@
 """Test-wide environment. Runs before any test module imports JAX, TF or torch."""
 
+import atexit
 import os
+import shutil
+import tempfile
 
 # 8 simulated CPU devices for the mesh tests; single-device tests use jax.devices()[:1].
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
@@ -11,6 +14,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+# One persistent XLA compilation cache per test process (each pytest-xdist worker has its own),
+# inherited by the launcher subprocesses the tests start: the many tests and subprocesses that
+# compile the same tiny programs compile them once. A fresh directory each time, so nothing
+# compiled by another jax version or checkout is ever reused.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _XLA_CACHE = tempfile.mkdtemp(prefix="rmjax-test-xla-cache-")
+    atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import pytest  # noqa: E402
 

@@ -12,6 +12,7 @@ import functools
 import http.client
 import io
 import json
+import os
 import random
 import re
 import socket
@@ -376,40 +377,41 @@ def test_limits_timeouts_cap_and_expiry(bundle):
         _stop(server, thread)
 
 
-def _step_ms(connection_factory, path, body, count):
-    latencies, connection = [], None
-    for _ in range(count):
-        connection = connection or connection_factory()
-        start = time.perf_counter()
-        connection.request("POST", path, body, {"Content-Type": "application/json"})
-        response = connection.getresponse()
-        response.read()
-        latencies.append(1000 * (time.perf_counter() - start))
-        assert response.status == 200
-        if connection_factory.fresh:
-            connection.close()
-            connection = None
-    return latencies
-
-
-def test_keep_alive_costs_no_more_than_a_fresh_connection(service):
+def test_keep_alive_serves_every_step_on_one_connection(service):
+    """HTTP/1.1 keep-alive: six steps go over one TCP connection (the client never reconnects),
+    each answer says HTTP/1.1 without ``Connection: close``, and the server's socket has
+    TCP_NODELAY (with the one-piece answers of rmjax.serve.http, no Nagle / delayed-ACK stall).
+    Whether keep-alive is also faster is a timing, measured by benchmarks/serving_latency.py."""
     server, bundle = service
     sid = request(server, "POST", "/sessions", {"instruction": "wipe the table"})[1]["session_id"]
     body = json.dumps({"frames": {camera: raw(value) for camera, value in episode(bundle, 1, seed=6)[0].items()}})
-    port = server.server_address[1]
+    connection = http.client.HTTPConnection("127.0.0.1", server.server_address[1], timeout=TIMEOUT_S)
+    sockets, ports = set(), set()
+    for _ in range(6):
+        connection.request("POST", f"/sessions/{sid}/frames", body, {"Content-Type": "application/json"})
+        response = connection.getresponse()
+        assert response.status == 200 and response.version == 11, (response.status, response.version)
+        assert (response.getheader("Connection") or "").lower() != "close"
+        assert json.loads(response.read())["timestep"] >= 0
+        sockets.add(id(connection.sock))
+        ports.add(connection.sock.getsockname()[1])
+    nodelay = _server_socket_option(server, connection.sock.getsockname(), socket.TCP_NODELAY)
+    connection.close()
+    assert len(sockets) == 1 and len(ports) == 1, "the client had to reconnect: keep-alive broken"
+    assert nodelay, "the server's socket for this connection has no TCP_NODELAY"
 
-    def factory(fresh):
-        make = lambda: http.client.HTTPConnection("127.0.0.1", port, timeout=TIMEOUT_S)  # noqa: E731
-        make.fresh = fresh
-        return make
 
-    keep_alive, fresh = [], []
-    for _ in range(12):   # interleaved rounds, so machine load hits both alike
-        keep_alive += _step_ms(factory(False), f"/sessions/{sid}/frames", body, 6)
-        fresh += _step_ms(factory(True), f"/sessions/{sid}/frames", body, 6)
-    p50_keep, p50_fresh = np.median(keep_alive), np.median(fresh)
-    print(f"step p50: keep-alive {p50_keep:.2f} ms, fresh connection {p50_fresh:.2f} ms")
-    assert p50_keep <= p50_fresh + 1.0
+def _server_socket_option(server, client_address, option) -> int:
+    """``option`` (IPPROTO_TCP) of the server-side socket accepted from ``client_address``,
+    found among this process's sockets (the service runs in the test process)."""
+    for candidate in psutil.Process().net_connections(kind="tcp"):
+        if candidate.raddr and tuple(candidate.raddr) == tuple(client_address):
+            duplicate = socket.socket(fileno=os.dup(candidate.fd))
+            try:
+                return duplicate.getsockopt(socket.IPPROTO_TCP, option)
+            finally:
+                duplicate.close()
+    raise AssertionError(f"no server-side socket for the client {client_address}")
 
 
 def test_memory_flat_after_2000_sessions(service):
