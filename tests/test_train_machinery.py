@@ -6,6 +6,7 @@ Driven through the same set-up as the launch scripts (``rmjax.train.setup`` via 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import flax.linen as nn
@@ -236,20 +237,23 @@ def test_state_from_given_params_and_eval_step():
     np.testing.assert_allclose(metrics["mse"], float(expected_terms["mse"]), rtol=1e-6)
 
 
-def test_config_flag_sets_every_data_field_and_lists_whole():
+def test_config_flag_sets_every_data_field_and_lists_whole(tmp_path):
     """Through the real absl flag path: ``--config.data.cameras=a,b`` sets the list whole (a
-    Python literal too), None-default fields (spec, label_budget) and the rest are settable, and
-    the section builds its ``DataConfig`` by field name."""
+    Python literal too), ``--config.data.spec=SPEC.json`` names a spec file, None-default fields
+    (label_budget) and the rest are settable, and the section builds its ``DataConfig`` by field
+    name."""
     from absl import flags as absl_flags
 
     from configs import pretrain as pretrain_configs
     from rmjax.data.config import DataConfig
 
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps({"image_keys": {"corner4": "steps/observation/a", "behindGripper": "steps/b"}}))
     argv = [
         "prog", "--config=configs/pretrain.py:tiny", "--config.data.cameras=corner4,behindGripper",
         "--config.data.label_budget=13", "--config.data.prefetch=5", "--config.data.crop_scale=0.5",
         "--config.data.skip_bad_episodes=True", "--config.data.num_parallel_calls=3",
-        "--config.data.spec={'image_keys': {'corner4': 'steps/observation/a', 'behindGripper': 'steps/b'}}",
+        f"--config.data.spec={spec_file}",
         "--config.optim.trainable=['visual/.*/lora_(a|b)', 'predictor/.*']", "--config.batch_size=4",
     ]
     flag_values = absl_flags.FlagValues()
