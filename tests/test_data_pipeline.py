@@ -1,6 +1,10 @@
 """The tf.data pipelines against a NumPy reference built from the in-memory episodes."""
 
 import dataclasses
+import os
+import pathlib
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +19,7 @@ from rmjax.data.pipeline import global_batch, make_eval_iterator, make_pretrain_
 from rmjax.sharding import make_mesh
 
 CAMERAS = ("front", "wrist")
+REPO = str(pathlib.Path(__file__).resolve().parents[1])
 SIZE = 16
 H, DELTA = 4, 2
 
@@ -211,3 +216,24 @@ def test_config_from_a_config_dict():
     assert config.dataset_spec.image_keys == {"front": "steps/observation/image"} and config.spec.state_key is None
     with pytest.raises(ValueError, match="tau_min"):
         DataConfig("/data/x", cameras=("front",), tau_min=5, tau_max=2)
+
+
+_EXIT_SCRIPT = """
+import sys
+from rmjax.data.config import DataConfig
+from rmjax.data.pipeline import make_pretrain_iterator
+iterator = make_pretrain_iterator(DataConfig(sys.argv[1], cameras=("front", "wrist"), image_size=16, window=4,
+                                             context_delta=2, tau_min=1, tau_max=3, batch_size=4, seed=3))
+next(iterator)
+print("read one batch", flush=True)
+"""
+
+
+def test_a_program_that_leaves_an_iterator_open_still_exits(dataset):
+    """A tf.data iterator left open at the program's end (prefetch threads inside
+    from_generator / numpy_function) once hung the interpreter's finalisation forever; the
+    pipeline now closes every open iterator at exit. 120 s is ~6x this subprocess's run."""
+    path, _, _ = dataset
+    result = subprocess.run([sys.executable, "-c", _EXIT_SCRIPT, path], capture_output=True, text=True,
+                            timeout=120, cwd=REPO, env=dict(os.environ, PYTHONPATH=REPO))
+    assert result.returncode == 0 and "read one batch" in result.stdout, result.stderr[-2000:]

@@ -52,8 +52,10 @@ the concatenated state (``check_state_dim`` compares it with a model's).
 
 from __future__ import annotations
 
+import atexit
 import functools
 import logging
+import weakref
 from collections.abc import Callable, Iterator
 
 import jax
@@ -70,8 +72,22 @@ from rmjax.data.sampling import (PRETRAIN_COLUMNS, SFT_COLUMNS, ExamplePlan, Mix
 from rmjax.data.statistics import STD_EPS, load_statistics, statistics_path
 from rmjax.data.validation import image_hw
 
+# Every open DataIterator, closed at exit: a tf.data iterator still alive when the interpreter
+# finalises (its prefetch threads calling back into Python: from_generator, numpy_function)
+# hangs the process after the program's last line.
+_OPEN_ITERATORS: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_iterators() -> None:
+    for iterator in list(_OPEN_ITERATORS):
+        iterator.close()
+
+
 class DataIterator:
-    """Host-local NumPy batches with a resumable position (the number of batches consumed)."""
+    """Host-local NumPy batches with a resumable position (the number of batches consumed).
+
+    ``close()`` stops its tf.data threads (also done for every open iterator at exit)."""
 
     def __init__(self, build: Callable[[int], tf.data.Dataset], postprocess: Callable[[dict], dict], *,
                  context: "_Context", num_batches: int | None, start_batch: int = 0):
@@ -93,11 +109,19 @@ class DataIterator:
         """Continues at batch ``state["batches_consumed"]`` of the uninterrupted stream."""
         self._consumed = int(state["batches_consumed"])
         self._numpy = iter(self._build(self._consumed).as_numpy_iterator())
+        _OPEN_ITERATORS.add(self)
+
+    def close(self) -> None:
+        """Drops the tf.data iterator (cancelling its reads); ``set_state`` opens a new one."""
+        self._numpy = None
+        _OPEN_ITERATORS.discard(self)
 
     def __iter__(self) -> Iterator[dict]:
         return self
 
     def __next__(self) -> dict:
+        if self._numpy is None:
+            raise ValueError("this DataIterator is closed: set_state(...) reopens it")
         batch = next(self._numpy)
         self._consumed += 1
         return self._postprocess(batch)
