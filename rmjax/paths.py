@@ -114,10 +114,15 @@ def copy_file(source: str | os.PathLike, destination: str | os.PathLike, *, chun
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> epath.Path:
-    """Writes ``text`` to ``path`` through ``PATH.tmp`` and a replace (a reader never sees half a file)."""
+    """Writes ``text`` to ``path`` through ``PATH.tmp`` and a replace (a reader never sees half a
+    file); a local file is fsync'd before the replace (it survives a crash right after)."""
     path = as_path(path)
     staging = path.parent / (path.name + ".tmp")
-    staging.write_text(text)
+    with staging.open("w") as f:
+        f.write(text)
+        if is_local(staging):
+            f.flush()
+            os.fsync(f.fileno())
     staging.replace(path)
     return path
 

@@ -54,14 +54,7 @@ def write_manifest(directory: str | os.PathLike, manifest: dict) -> str:
     """Writes ``directory/checksums.json`` atomically (temporary file + rename; fsync'd when
     local); returns its path."""
     path = paths.as_path(directory) / MANIFEST_FILE
-    temporary = path.parent / (path.name + ".tmp")
-    with temporary.open("w") as f:
-        json.dump(manifest, f, indent=1, sort_keys=True)
-        if paths.is_local(path):
-            f.flush()
-            os.fsync(f.fileno())
-    temporary.replace(path)
-    return str(path)
+    return str(paths.write_text_atomic(path, json.dumps(manifest, indent=1, sort_keys=True)))
 
 
 def read_manifest(directory: str | os.PathLike) -> dict | None:
