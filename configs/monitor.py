@@ -134,7 +134,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # tokenizer: "byte" (tiny/small: random decoders, no tokenizer files) or "hf" (the 4B release's
     # tokenizer, from init.tokenizer_dir / hf_dir / orbax_path: rmjax.models.monitor.tokenizer_source;
     # none of them is an error naming the flag to set).
-    config.prompt = ml_collections.ConfigDict({"max_instruction_tokens": pick(64, 48, 48),
+    config.prompt = ml_collections.ConfigDict({"max_instruction_tokens": pick(64, 64, 48),
                                                "tokenizer": pick("byte", "byte", "hf")})
 
     # Data: rmjax.data.config.DataConfig of the training split (every field, under its own name);

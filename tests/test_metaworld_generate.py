@@ -4,6 +4,7 @@ Label checks run roll-outs without images (cheap); rendering and RLDS writing us
 images and a handful of episodes. Budget: ~2 minutes on 2 cores.
 """
 
+import collections
 import json
 import os
 
@@ -211,6 +212,12 @@ def test_plans_are_nested_and_sized_like_the_paper():
     test_types = {s.failure_type for s in plans["test"]["test"]}
     assert test_types == set(schema.FAILURE_TYPES)
     assert {s.action_repeat for s in plans["test"]["test"]} == {1, 2, 3}
+    validation = plans["monitor"]["validation"]  # calibrates the alarm: failures and nominal runs
+    assert len(validation) == 40
+    for task in {s.task for s in train}:
+        kinds = collections.Counter(s.failure_type for s in validation if s.task == task)
+        assert set(kinds) - {"none", "transient"} == set(get_task(task).failures), (task, kinds)
+        assert (kinds["none"], kinds["transient"], sum(kinds.values())) == (4, 1, 10), (task, kinds)
     small = [s for s in train if s.episode_id in budgets["13"]]
     assert {s.failure_type for s in small} - {"none"}, "the small budget holds failures too"
     ids = [s.episode_id for c in plans.values() for v in c.values() for s in v]

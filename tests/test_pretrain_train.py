@@ -1,19 +1,12 @@
 """Stage-1 training through launch/pretrain.py and rmjax.train: over-fitting, frozen params,
-1-device vs 8-device mesh, and kill -9 + resume.
+1-device vs 8-device mesh, streamed evaluation, config arguments (kill -9 + resume:
+test_pretrain_resume.py).
 
-Data: a small synthetic RLDS dataset (data_pipelines/synthetic.py: 2 cameras at 64 px, state 8,
-action 4) with ``train`` and ``val`` splits. Model: the ``tiny`` config with one layer per
-module. Tolerances: mesh comparison 1e-5 (loss and every updated param); resume: exact
-(bit-equal metrics on CPU: same code and XLA, the data stream and RNG restored at the step).
+Data and model: tests/pretrain_tiny.py (the ``tiny`` config with one layer per module).
+Tolerances: mesh comparison 1e-5 (loss and every updated param).
 """
 
 from __future__ import annotations
-
-import os
-import signal
-import subprocess
-import sys
-import time
 
 import flax.linen as nn
 import jax
@@ -22,44 +15,18 @@ import optax
 import pytest
 
 from configs import pretrain as pretrain_configs
-from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
 from launch import pretrain as launch
-from rmjax import runs, sharding
+from pretrain_tiny import tiny_config
+from pretrain_tiny import write_tiny_dataset
+from rmjax import sharding
 from rmjax.data.pipeline import make_pretrain_iterator
 from rmjax.models import pretrain
-from rmjax.train import metrics_writer, step
-
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-COMPARED = ("loss", "loss_future", "loss_inv", "loss_mask", "grad_norm", "learning_rate")
-TEST_OVERRIDES = {  # the tiny config, one layer per module (CPU time is scarce here)
-    "qwen.vision_config.depth": 1,
-    "model.context_layers": 1,
-    "model.predictor_layers": 1,
-    "batch_size": 8,
-    "optim.warmup_steps": 1,
-    "tensorboard": False,
-    "progress": False,
-}
-
-
-def _config(data_path, **overrides):
-    config = pretrain_configs.get_config("tiny")
-    for name, value in {**TEST_OVERRIDES, "data.dataset_dir": data_path, **overrides}.items():
-        *parents, leaf = name.split(".")
-        node = config
-        for parent in parents:
-            node = node[parent]
-        node[leaf] = value
-    return config
+from rmjax.train import step
 
 
 @pytest.fixture(scope="module")
 def data_path(tmp_path_factory):
-    splits = {
-        "train": make_synthetic_episodes(6, T=16, image_size=64, labelled=False, seed=0),
-        "validation": make_synthetic_episodes(2, T=16, image_size=64, labelled=False, seed=1, id_prefix="val"),
-    }
-    return write_synthetic_dataset(tmp_path_factory.mktemp("rlds"), splits=splits, image_size=64, labelled=False)
+    return write_tiny_dataset(tmp_path_factory.mktemp("rlds"))
 
 
 def _build(config, mesh):
@@ -73,7 +40,7 @@ def _build(config, mesh):
 
 @pytest.fixture(scope="module")
 def one_batch(data_path):
-    config = _config(data_path)
+    config = tiny_config(data_path)
     data = make_pretrain_iterator(launch.data_configs(config)[0])
     return launch.model_batch(next(data))
 
@@ -81,7 +48,7 @@ def one_batch(data_path):
 @pytest.fixture(scope="module")
 def single_device(data_path):
     """The 1-device run; ``["state"]`` is the current state (train steps donate the old one)."""
-    config = _config(data_path)
+    config = tiny_config(data_path)
     mesh = sharding.make_mesh({"data": 1}, devices=jax.devices()[:1])
     with jax.set_mesh(mesh), nn.logical_axis_rules(sharding.rules_from_config(config.sharding.rules)):
         run, train_state, train_step = _build(config, mesh)
@@ -154,7 +121,7 @@ def test_evaluation_streams_its_batches_with_the_all_at_once_numbers(data_path, 
     gives exactly (bit-equal: the same sums in the same order) the mean of the former way, all
     ``eval_batches`` sharded up front; a second evaluation sees the same batches."""
     num_batches = 3
-    config, mesh = _config(data_path, eval_batches=num_batches), single_device["mesh"]
+    config, mesh = tiny_config(data_path, eval_batches=num_batches), single_device["mesh"]
     eval_config = launch.data_configs(config)[1]
     eval_data = make_pretrain_iterator(eval_config)
     rng = jax.random.PRNGKey(launch.EVAL_RNG_SEED)
@@ -180,72 +147,6 @@ def test_evaluation_streams_its_batches_with_the_all_at_once_numbers(data_path, 
     assert set(streamed) == set(at_once) >= {"eval_loss", "eval_loss_future", "eval_loss_inv", "eval_loss_mask"}
     for name, value in at_once.items():  # tolerance 0
         assert float(streamed[name]) == float(value) == float(again[name]), (name, streamed[name], value)
-
-
-def _start(workdir, data_path, cache_dir, **overrides):
-    """``python -m launch.pretrain`` in a subprocess; the runs share a persistent XLA cache
-    (the same program compiles once, not three times)."""
-    flags = [f"--config.{name}={value}" for name, value in {
-        **TEST_OVERRIDES, "data.dataset_dir": data_path, **overrides}.items()]
-    env = dict(os.environ, PYTHONPATH=REPO, JAX_COMPILATION_CACHE_DIR=str(cache_dir),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-    with open(os.path.join(workdir, "stderr.txt"), "a") as stderr:
-        return subprocess.Popen(
-            [sys.executable, "-m", "launch.pretrain", "--config=configs/pretrain.py:tiny",
-             f"--workdir={workdir}", *flags],
-            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=stderr,
-        )
-
-
-def _finish(process, workdir, timeout_s=300) -> int:
-    try:
-        return process.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        raise AssertionError((workdir / "stderr.txt").read_text()[-3000:])
-
-
-def _logged(workdir) -> dict[int, dict]:
-    path = os.path.join(workdir, metrics_writer.METRICS_FILE)
-    records = metrics_writer.read_metrics(path) if os.path.exists(path) else []
-    steps = [r["step"] for r in records]
-    assert steps == sorted(set(steps)), f"duplicated or unordered steps: {steps}"
-    return {r["step"]: r for r in records}
-
-
-def test_kill_9_then_resume_gives_the_uninterrupted_losses(data_path, tmp_path):
-    total_steps = 12
-    run_flags = dict(total_steps=total_steps, checkpoint_every=2, log_every=1, eval_every=4,
-                     eval_batches=1, num_devices=1)
-    cache_dir = tmp_path / "xla_cache"
-    killed_dir, reference_dir = tmp_path / "killed", tmp_path / "reference"
-    killed_dir.mkdir()
-    reference_dir.mkdir()
-    assert _finish(_start(reference_dir, data_path, cache_dir, **run_flags), reference_dir) == 0
-
-    process = _start(killed_dir, data_path, cache_dir, **run_flags)
-    deadline = time.monotonic() + 240
-    while not ((killed_dir / "checkpoints" / "2").exists() and max(_logged(killed_dir), default=0) >= 3):
-        assert process.poll() is None, (killed_dir / "stderr.txt").read_text()[-3000:]
-        assert time.monotonic() < deadline, "timed out waiting for checkpoint 2 and step 3"
-        time.sleep(0.02)
-    process.send_signal(signal.SIGKILL)
-    process.wait()
-    killed_at = max(_logged(killed_dir))
-    assert process.returncode == -signal.SIGKILL and killed_at < total_steps, killed_at
-
-    assert _finish(_start(killed_dir, data_path, cache_dir, **run_flags), killed_dir) == 0
-    assert "resumed from step" in (killed_dir / "stderr.txt").read_text()
-    reference, resumed_records = _logged(reference_dir), _logged(killed_dir)
-    assert sorted(resumed_records) == sorted(reference) == list(range(1, total_steps + 1))
-    for step_number, expected in reference.items():
-        for name in COMPARED + ("eval_loss",):
-            if name in expected:
-                assert resumed_records[step_number][name] == expected[name], (step_number, name)
-    assert all("eval_loss" in reference[s] for s in (4, 8, 12))
-    for workdir in (killed_dir, reference_dir):
-        branch, _ = runs.read_branch_export(str(workdir / "export"))
-        assert branch.metadata["step"] == total_steps
 
 
 def test_config_variants_and_arguments():

@@ -15,7 +15,7 @@ with `dataset_statistics.json` beside the data):
 and `generation_report.json` (counts, steps/s, phase agreement with the expert's branches).
 Episodes are a pure function of (preset, --seed): the same seed gives identical arrays with
 any number of workers. Presets: `tiny` (64 px, ~1,000 frames, under 2 minutes on 2 cores) and
-`paper` (128 px, 100 labelled + 16 validation + 66 test episodes, 240 pre-training episodes).
+`paper` (128 px, 100 labelled + 40 validation + 66 test episodes, 240 pre-training episodes).
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ class Preset:
       pretrain_validation_tasks: the first n pre-training tasks contribute one held-out
         episode each to the pre-training corpus's ``validation`` split (the eval loss).
       budgets: nested per-task label budgets of the monitor train split (small to large).
-      validation_per_task: monitor validation episodes per task.
+      validation_per_task: monitor validation episodes per task (``_validation_mix``).
       test_per_task: held-out test episodes per monitor task.
       post_success_steps: recorded steps kept after the first success.
       post_failure_steps: recorded steps kept after a failure onset.
@@ -84,7 +84,7 @@ PRESETS = {
                    post_failure_steps=12, pretrain_action_repeats=(3,),
                    labelled_action_repeats=(2, 3)),
     "paper": Preset(image_size=128, pretrain_tasks=PRETRAIN_TASKS, pretrain_per_task=20,
-                    budgets=(13, 25), validation_per_task=4,
+                    budgets=(13, 25), validation_per_task=10,
                     test_per_task={"pick-place": 17, "peg-insert-side": 17, "push": 16,
                                    "button-press-topdown": 16},
                     post_success_steps=8, post_failure_steps=24,
@@ -116,6 +116,21 @@ def _train_mix(index: int, failures: Sequence[str]) -> str:
     if index % 8 == 3:
         return "transient"
     return failures[sum(map(is_failure, range(index))) % len(failures)]
+
+
+def _validation_mix(index: int, failures: Sequence[str]) -> str:
+    """Failure type of the index-th validation episode of a task: a transient fault first, then
+    failures and nominal runs alternating (failures cycling through the task's types).
+
+    The validation split chooses the alarm's threshold and debounce, so it needs failure
+    episodes to measure recall and nominal ones to bound false alarms; 10 per task give 5
+    failures (every type), 4 nominal runs and 1 transient.
+    """
+    if index == 0:
+        return "transient"
+    if index % 2 == 1:
+        return failures[(index // 2) % len(failures)]
+    return "none"
 
 
 def _test_mix(task_index: int, count: int, failures: Sequence[str]) -> list[str]:
@@ -168,8 +183,7 @@ def plan_corpora(preset: str | Preset,
         for i in range(cfg.budgets[-1]):
             train.append(labelled("monitor", task, i, _train_mix(i, failures)))
         for i in range(cfg.validation_per_task):
-            # Offset 3: the first validation episode is a transient fault.
-            validation.append(labelled("validation", task, i, _train_mix(i + 3, failures)))
+            validation.append(labelled("validation", task, i, _validation_mix(i, failures)))
         for i, failure in enumerate(_test_mix(task_index, cfg.test_per_task[task], failures)):
             test.append(labelled("test", task, i, failure))
     plans["monitor"] = {"train": train, "validation": validation}
