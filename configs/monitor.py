@@ -25,13 +25,12 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
                   tiny config. Needs ``data_path`` (the tiny Meta-World ``monitor/1.0.0`` or a
                   synthetic RLDS set with ``train`` / ``validation`` splits).
   ``small``       the stage-1 small tower (configs/pretrain.py) + a 3-layer decoder of width 192
-                  (3x tiny), byte-level tokenizer, H=8, delta 4, 128 px, the Meta-World cameras
-                  ``corner4``, ``behindGripper``; LoRA rank 16, batch 8, 300 steps, validation
-                  at steps 150 and 300. Cost: ~1 s/step -> ~5 min of steps + ~2 min per
-                  validation pass (~1.7k windows), so ~10 min on 2 idle cores, ESTIMATED: measured
-                  only under load (7 other jobs, load ~18): small 19 s/step (12 steps, batch 8)
-                  against tiny 3.7-5.3 s/step just before (40 steps), a ratio of ~3.6-5, times
-                  tiny's idle 0.24 s/step; the validation pass from its FLOPs.
+                  (3x tiny), byte-level tokenizer (64 tokens: the Meta-World instructions are
+                  52-59 bytes), H=8, delta 4, 128 px, the Meta-World cameras ``corner4``,
+                  ``behindGripper``; LoRA rank 16, batch 8, 800 steps, validation at steps 400
+                  and 800. Cost, measured on 2 idle cores (2026-12-20, random tower, 25 episodes
+                  per task): 0.53 s/step (15 examples/s) -> ~7 min of steps, plus the two
+                  validation passes over the 40 validation episodes.
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B from ``init.hf_dir`` (weights + tokenizer) or
                   ``init.orbax_path`` (``launch.convert_hf`` output: its tokenizer copy is found
                   beside it; else set ``init.tokenizer_dir``: without a tokenizer it stops), visual
@@ -68,8 +67,8 @@ TRAINABLE = (
 # Trained as well when the stage-1 branch is present (RoboMonitor).
 TRAINABLE_WITH_BRANCH = (r"fusion_(prog|fail)/.*",)
 METHODS = ("robomonitor", "qwen_temporal", "qwen_pointwise")
-# ``small``'s SFT steps at batch 8 (see the module docstring for how they were sized).
-SMALL_STEPS = 300
+# ``small``'s SFT steps at batch 8: ~7 min on 2 idle cores (module docstring).
+SMALL_STEPS = 800
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
