@@ -37,3 +37,11 @@ def _single_threaded_torch():
         return
     torch.set_num_threads(1)
     yield
+
+
+def pytest_collection_modifyitems(config, items):
+    """Test files holding a ``slow`` test run first (in collection order otherwise, and each
+    file's own order unchanged): pytest-xdist hands files to its workers in this order, so the
+    long ones start early instead of being the tail of the run (longest-first scheduling)."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)

@@ -58,6 +58,7 @@ def _config(data_path):
     return config
 
 
+@pytest.mark.slow  # 89 s on 2 idle cores (2026-12-16)
 def test_train_resume_and_beat_the_majority_baseline(dataset, tmp_path):
     config = _config(dataset)
     workdir = str(tmp_path / "run")

@@ -58,6 +58,7 @@ def _logged(workdir) -> dict[int, dict]:
     return {r["step"]: r for r in records}
 
 
+@pytest.mark.slow  # 227 s on 2 idle cores (2026-12-16): three launcher processes
 def test_kill_9_then_resume_gives_the_uninterrupted_losses(data_path, tmp_path):
     total_steps = 12
     run_flags = dict(total_steps=total_steps, checkpoint_every=2, log_every=1, eval_every=4,

@@ -67,6 +67,7 @@ def _run_steps(setup, batch, num_steps):
     return history
 
 
+@pytest.mark.slow  # 185 s on 2 idle cores (2026-12-16): the 8-device compile
 def test_one_step_on_1_and_8_device_meshes_agree(data_path, single_device, one_batch):
     config = single_device["config"]
     initial_1 = jax.device_get(single_device["state"].params)
