@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Copies the small files of the study's finished runs (report.json, predictions.csv,
 # operating_point.json, config.json, metrics.jsonl, the detection curve; stage-1 metrics) and
-# ROOT/table1.md + ROOT/commands.md into docs/results/study/, while the study runs or after.
+# ROOT/table1.md + ROOT/commands.md into docs/results/study/, while the study runs or after, and
+# writes DEST/detection_by_failure_type.md (data_pipelines/metaworld/breakdown.py) over them.
 # Commit them yourself afterwards (git add docs/results/study && git commit -m ...).
 #
 # Usage: scripts/collect_study.sh [STUDY_ROOT] [DATA] [DEST]
@@ -14,3 +15,9 @@ DEST=${3:-docs/results/study}
 PY=${PY:-.venv/bin/python}
 OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 "$PY" -m launch.sweep --sweep=configs/study.py --workdir="$ROOT" \
   --var=data="$DATA" --collect="$DEST"
+shopt -s nullglob
+runs=("$DEST"/*/predictions.csv)
+if [ ${#runs[@]} -gt 0 ]; then
+  OMP_NUM_THREADS=1 "$PY" -m data_pipelines.metaworld.breakdown "${runs[@]%/predictions.csv}" --preset paper \
+    --out "$DEST/detection_by_failure_type.md" > /dev/null
+fi

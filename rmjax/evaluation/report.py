@@ -28,11 +28,14 @@ from typing import Any
 import numpy as np
 
 from rmjax import paths
-from rmjax.data.schema import PHASES
+from rmjax.data.schema import PHASE_TO_INDEX, PHASES
 from rmjax.evaluation.runner import EpisodeResult
+from rmjax.metrics import EpisodePredictions
 
 REPORT_FILE = "report.json"
 PREDICTIONS_FILE = "predictions.csv"
+PREDICTION_COLUMNS = ("episode", "t", "true_phase", "pred_phase", "p_fail", "true_fail", "p_comp", "true_comp",
+                      "label_mask")
 TABLE_FILE = "table1.md"
 
 # (report key, Table I column header); the switch rate is the one where lower is better.
@@ -119,8 +122,7 @@ def write_predictions_csv(path: str | os.PathLike, results: Iterable[EpisodeResu
     target.parent.mkdir(parents=True, exist_ok=True)
     with target.open("w") as f:  # csv's "\r\n" rows pass through (no newline translation on POSIX)
         writer = csv.writer(f)
-        writer.writerow(["episode", "t", "true_phase", "pred_phase", "p_fail", "true_fail", "p_comp", "true_comp",
-                         "label_mask"])
+        writer.writerow(PREDICTION_COLUMNS)
         for result in results:
             e = result.predictions
             for t in range(result.num_steps):
@@ -128,6 +130,36 @@ def write_predictions_csv(path: str | os.PathLike, results: Iterable[EpisodeResu
                                  f"{e.p_fail[t]:.6f}", int(e.true_fail[t]), f"{e.p_comp[t]:.6f}",
                                  int(e.true_comp[t]), int(e.label_mask[t])])
     return os.fspath(path)
+
+
+def read_predictions_csv(path: str | os.PathLike) -> list[EpisodePredictions]:
+    """The episodes of a ``write_predictions_csv`` file, in file order (``is_nominal`` as the
+    evaluator sets it: no labelled failure step). An unknown phase name or a missing column is
+    an error naming the file and row."""
+    rows_by_episode: dict[str, list[dict]] = {}
+    with paths.as_path(path).open() as f:
+        reader = csv.DictReader(f)
+        missing = set(PREDICTION_COLUMNS) - set(reader.fieldnames or ())
+        if missing:
+            raise ValueError(f"{path}: lacks the columns {sorted(missing)}")
+        for row in reader:
+            rows_by_episode.setdefault(row["episode"], []).append(row)
+    episodes = []
+    for episode_id, rows in rows_by_episode.items():
+        try:
+            phase = {name: np.asarray([PHASE_TO_INDEX[row[name]] for row in rows]) for name in ("true_phase", "pred_phase")}
+        except KeyError as error:
+            raise ValueError(f"{path}: episode {episode_id!r} has the unknown phase {error.args[0]!r}") from None
+        column = lambda name, dtype: np.asarray([row[name] for row in rows], dtype)  # noqa: E731
+        if not np.array_equal(column("t", np.int64), np.arange(len(rows))):
+            raise ValueError(f"{path}: episode {episode_id!r}: its rows must be t = 0, 1, ... in order")
+        true_fail = column("true_fail", np.int64)
+        label_mask = column("label_mask", np.int64).astype(bool)
+        episodes.append(EpisodePredictions(
+            true_phase=phase["true_phase"], pred_phase=phase["pred_phase"], p_fail=column("p_fail", np.float64),
+            true_fail=true_fail, p_comp=column("p_comp", np.float64), true_comp=column("true_comp", np.int64),
+            label_mask=label_mask, is_nominal=not np.any(true_fail[label_mask] == 1), episode_id=episode_id))
+    return episodes
 
 
 # Every metric of one report with its unit, in the order ``summary_markdown`` prints them.
