@@ -5,8 +5,11 @@ import os
 import shutil
 import tempfile
 
-# 8 simulated CPU devices for the mesh tests; single-device tests use jax.devices()[:1].
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
+# 8 simulated CPU devices for the mesh tests; single-device tests use jax.devices()[:1]. The
+# tests' tiny programs are compile-bound: LLVM at -O0 compiles them faster than it saves in
+# running them (2026-12-20, 2 cores: test_monitor_model.py 69 -> 40 s, test_monitor_train.py
+# 80 -> 54 s). Launcher subprocesses inherit the flags, so a test's runs compile alike.
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0")
 # Torch is 70-700x slower on this machine with more than one thread.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")

@@ -233,7 +233,7 @@ def test_reduced_tiny_corpus_is_readable_rlds(tmp_path):
     plans = {
         "pretrain": {"train": full["pretrain"]["train"][2:4]},
         "monitor": {"train": [s for s in full["monitor"]["train"] if s.task == "push"],
-                    "validation": full["monitor"]["validation"][3:]},
+                    "validation": full["monitor"]["validation"][-1:]},
         "test": {"test": [s for s in full["test"]["test"]
                           if s.task == "button-press-topdown"][:2]},
     }

@@ -79,7 +79,7 @@ class Preset:
 
 PRESETS = {
     "tiny": Preset(image_size=64, pretrain_tasks=PRETRAIN_TASKS[:10], pretrain_per_task=1,
-                   budgets=(1, 2), validation_per_task=1,
+                   budgets=(1, 2), validation_per_task=3,
                    test_per_task={t: 3 for t in MONITOR_TASKS}, post_success_steps=4,
                    post_failure_steps=12, pretrain_action_repeats=(3,),
                    labelled_action_repeats=(2, 3)),
@@ -103,7 +103,7 @@ def episode_seed(base_seed: int, corpus: str, task: str, index: int) -> int:
 
 
 def _train_mix(index: int, failures: Sequence[str]) -> str:
-    """Failure type of the index-th labelled train/validation episode of a task.
+    """Failure type of the index-th labelled train episode of a task.
 
     Every prefix is stratified (so a small budget holds failures too): half nominal, 3/8
     failures cycling through the task's types, 1/8 transient.
