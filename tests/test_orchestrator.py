@@ -51,6 +51,26 @@ def test_skill_done_does_not_advance_a_monitored_graph_and_backward_phases_are_i
     assert [event.kind for event in orchestrator.events] == ["edge"]
 
 
+def test_a_finished_skill_the_monitor_never_confirms_times_out_to_the_next_node():
+    graph = TaskGraph("push", (Node("reach", "reach", "back_off"), Node("push", "push", "back_off")),
+                      confirm_steps=2, skill_timeout_steps=3)
+    orchestrator = _orchestrator(graph)
+    ran = _play(orchestrator, [
+        ("reach", 0, 0, True), ("reach", 0, 0, True), ("reach", 0, 0, False),   # a gap restarts the count
+        ("reach", 0, 0, True), ("reach", 0, 0, True), ("reach", 0, 0, True),    # 3 in a row: time-out
+        ("push", 0, 0, True), ("reach", 0, 0, True), ("reach", 0, 0, True)])     # the last node: DONE
+    assert ran == ["reach"] * 5 + ["push"] * 3 + [graph_lib.DONE]
+    assert [(e.step, e.kind) for e in orchestrator.events] == [(5, "timeout"), (8, "done")]
+    assert "did not confirm completion" in orchestrator.events[-1].detail
+
+    confirmed = _orchestrator(graph)  # the monitor's edge comes first: no time-out
+    assert _play(confirmed, [("reach", 0, 0, True), ("push", 0, 0, True), ("push", 0, 0, True)]) == [
+        "reach", "reach", "push"]
+    assert [e.kind for e in confirmed.events] == ["edge"]
+    with pytest.raises(ValueError, match="skill_timeout_steps -1 must be >= 0"):
+        TaskGraph("push", graph.nodes, skill_timeout_steps=-1)
+
+
 def test_drop_backs_off_then_regrasps_and_resumes_where_the_monitor_says():
     orchestrator = _orchestrator()
     ran = _play(orchestrator, [

@@ -303,16 +303,24 @@ _FACTORIES = {
 }
 _RECOVERIES = {"regrasp": Regrasp, "back_off": BackOff}
 
+# A finished skill waits this many control steps (0.4 s at 40 Hz) for the monitor's edge before
+# the graph moves on without it (TaskGraph.skill_timeout_steps).
+SKILL_TIMEOUT_STEPS = 16
+
 GRAPHS: dict[str, TaskGraph] = {
     "pick-place": TaskGraph("pick-place", (
         Node("reach", "reach", "back_off"), Node("grasp", "pick", "regrasp"),
-        Node("transport", "transport", "back_off", "regrasp"), Node("place", "place", "back_off", "regrasp"))),
+        Node("transport", "transport", "back_off", "regrasp"), Node("place", "place", "back_off", "regrasp")),
+        skill_timeout_steps=SKILL_TIMEOUT_STEPS),
     "peg-insert-side": TaskGraph("peg-insert-side", (
         Node("reach", "reach", "back_off"), Node("grasp", "pick", "regrasp"),
-        Node("transport", "transport", "back_off", "regrasp"), Node("insert", "insert", "back_off", "regrasp"))),
-    "push": TaskGraph("push", (Node("reach", "reach", "back_off"), Node("push", "push", "back_off"))),
+        Node("transport", "transport", "back_off", "regrasp"), Node("insert", "insert", "back_off", "regrasp")),
+        skill_timeout_steps=SKILL_TIMEOUT_STEPS),
+    "push": TaskGraph("push", (Node("reach", "reach", "back_off"), Node("push", "push", "back_off")),
+                      skill_timeout_steps=SKILL_TIMEOUT_STEPS),
     "button-press-topdown": TaskGraph("button-press-topdown", (
-        Node("reach", "reach", "back_off"), Node("press", "push", "back_off"))),
+        Node("reach", "reach", "back_off"), Node("press", "push", "back_off")),
+        skill_timeout_steps=SKILL_TIMEOUT_STEPS),
 }
 
 

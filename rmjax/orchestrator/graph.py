@@ -18,6 +18,13 @@ it decides which skill runs next:
     the resume (a monitor still alarming then says the recovery did not remove the failure);
     after ``max_recoveries`` recoveries a further alarm aborts the trial (the orchestrator
     gives up);
+  * skill time-out (``skill_timeout_steps`` > 0): when the running skill has reported itself
+    finished for that many steps in a row and the monitor has confirmed neither the next
+    phase nor completion, the orchestrator falls back on the skill as open loop would: the
+    next node starts (a ``timeout`` event), or after the last node the trial is DONE (the
+    task's own success flag then says whether it was). Without it, a monitor that never
+    reports the next phase (a reach that stopped beside the object) stalls the graph until
+    the trial's step budget runs out;
   * open loop (``prediction is None``): the next node starts when the running skill finishes,
     DONE after the last one; no alarm, no recovery.
 
@@ -76,6 +83,8 @@ class TaskGraph:
       completion_threshold: p_comp at or above which a step counts as "complete".
       rearm_steps: after a recovery, the alarm re-arms once it has cleared, or after this many
         steps of the resumed graph (the recovery did not remove the failure: try again).
+      skill_timeout_steps: steps a finished skill waits for the monitor's edge before the
+        graph moves on without it (module docstring; 0: wait for the monitor forever).
     """
 
     task: str
@@ -84,6 +93,7 @@ class TaskGraph:
     confirm_steps: int = 2
     completion_threshold: float = 0.5
     rearm_steps: int = 8
+    skill_timeout_steps: int = 0
 
     def __post_init__(self):
         if not self.nodes:
@@ -93,9 +103,10 @@ class TaskGraph:
         if unknown or len(set(phases)) != len(phases):
             raise ValueError(f"task graph {self.task!r}: node phases {phases} must be distinct names "
                              f"from {schema.PHASES}")
-        if self.max_recoveries < 0 or self.confirm_steps < 1:
-            raise ValueError(f"task graph {self.task!r}: max_recoveries {self.max_recoveries} must be >= 0 "
-                             f"and confirm_steps {self.confirm_steps} >= 1")
+        if self.max_recoveries < 0 or self.confirm_steps < 1 or self.skill_timeout_steps < 0:
+            raise ValueError(f"task graph {self.task!r}: max_recoveries {self.max_recoveries} and "
+                             f"skill_timeout_steps {self.skill_timeout_steps} must be >= 0, confirm_steps "
+                             f"{self.confirm_steps} >= 1")
 
     @property
     def phases(self) -> tuple[str, ...]:
@@ -121,7 +132,7 @@ class Alarm(Protocol):
 
 @dataclasses.dataclass(frozen=True)
 class Event:
-    """One orchestrator decision: ``kind`` in edge / done / alarm / recovery / resume / give_up."""
+    """One orchestrator decision: ``kind`` in edge / timeout / done / alarm / recovery / resume / give_up."""
 
     step: int
     kind: str
@@ -144,6 +155,7 @@ class Orchestrator:
         self._candidate: int | None = None
         self._candidate_run = 0
         self._complete_run = 0
+        self._finished_run = 0       # consecutive steps the running skill has reported finished
         self._since_resume = 0
 
     @property
@@ -152,7 +164,7 @@ class Orchestrator:
 
     def _start(self, step: int, kind: str, skill: str, detail: str) -> None:
         self.skill, self.epoch = skill, self.epoch + 1
-        self._candidate, self._candidate_run, self._complete_run = None, 0, 0
+        self._candidate, self._candidate_run, self._complete_run, self._finished_run = None, 0, 0, 0
         self.events.append(Event(step, kind, detail))
 
     def _finish(self, step: int, mode: str, detail: str) -> None:
@@ -187,7 +199,10 @@ class Orchestrator:
             recovery = self.graph.recovery_for(self.node, prediction.phase)
             self._start(step, "recovery", recovery, f"{recovery} (monitor reports {prediction.phase!r})")
             return
+        epoch = self.epoch
         self._follow(step, prediction)
+        if self.epoch == epoch and not self.finished:
+            self._time_out(step, skill_done)
 
     def _after_recovery(self, step: int, prediction: Prediction) -> None:
         """A recovery finished: chain the node's lost-object recovery if the monitor now reports
@@ -222,6 +237,20 @@ class Orchestrator:
             self.node = target
             self._start(step, "edge", graph.nodes[target].skill,
                         f"monitor reports {prediction.phase!r}: {graph.nodes[target].skill}")
+
+    def _time_out(self, step: int, skill_done: bool) -> None:
+        """The skill time-out (module docstring): the next node, or DONE after the last."""
+        timeout = self.graph.skill_timeout_steps
+        self._finished_run = self._finished_run + 1 if skill_done else 0
+        if not timeout or self._finished_run < timeout:
+            return
+        waited = f"{self.skill} finished {timeout} steps ago"
+        if self.node + 1 == len(self.graph.nodes):
+            self._finish(step, DONE, f"{waited}; the monitor did not confirm completion (time-out)")
+            return
+        self.node += 1
+        entry = self.graph.nodes[self.node]
+        self._start(step, "timeout", entry.skill, f"{waited}, the monitor did not report {entry.phase!r}: {entry.skill}")
 
     def _open_loop(self, step: int, skill_done: bool) -> None:
         if not skill_done:
