@@ -28,9 +28,10 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
                   (3x tiny), byte-level tokenizer (64 tokens: the Meta-World instructions are
                   52-59 bytes), H=8, delta 4, 128 px, the Meta-World cameras ``corner4``,
                   ``behindGripper``; LoRA rank 16, batch 8, 800 steps, validation at steps 400
-                  and 800. Cost, measured on 2 idle cores (2026-12-20, random tower, 25 episodes
-                  per task): 0.53 s/step (15 examples/s) -> ~7 min of steps, plus the two
-                  validation passes over the 40 validation episodes.
+                  and 800. Cost, measured on 2 idle cores (2026-12-20, 25 episodes per task):
+                  0.53 s/step without the frozen branch (~7 min of steps), 0.9 s/step with it
+                  (RoboMonitor: the whole run, both validation passes over the 40 validation
+                  episodes included, took 914 s); calibration 153 s.
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B from ``init.hf_dir`` (weights + tokenizer) or
                   ``init.orbax_path`` (``launch.convert_hf`` output: its tokenizer copy is found
                   beside it; else set ``init.tokenizer_dir``: without a tokenizer it stops), visual

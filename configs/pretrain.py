@@ -19,13 +19,10 @@ Variants (``--config=configs/pretrain.py:VARIANT,key=value``):
                   patch 16 at 128 px -> 16 merged tokens per image; LoRA rank 16), its cameras
                   ``corner4``, ``behindGripper`` and 4-D state, delta 4, tau up to 8, heads of
                   width 96, batch 16. Steps: 2000 for the generic pre-training
-                  (``objectives=mask``), 1500 otherwise. Cost (~N min on 2 idle cores,
-                  ESTIMATED, not measured idle: the machine ran 7 other jobs, load 14-20; same-run
-                  ratios to ``tiny`` measured under that load, scaled by tiny's idle ~0.1 s/step):
-                  generic ~0.15 s/step -> ~5 min, full objectives ~0.65 s/step -> ~16 min, so
-                  the study's stage 1 (generic, then full from it) ~21 min. Measured under the
-                  load: tiny 2.0-4.4 s/step, the first small draft (2x this tower's FLOPs per
-                  image) 5.7 s/step generic.
+                  (``objectives=mask``), 1500 otherwise. Cost, measured 2026-12-20 on 2 cores
+                  (AMD EPYC): generic 2000 steps in 6 min (0.14-0.18 s/step, alone on the
+                  machine); full objectives 0.78 s/step alone (~20 min for 1500 steps; the
+                  study's run took 28.5 min with the test suite and the demo beside it).
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B vision tower (415M params) + visual LoRA
                   (rank 16 on qkv/proj/MLP of every block) from ``init.hf_dir`` (a local HF
                   checkpoint directory) or ``init.orbax_path``, 3 cameras at 224 px, bf16
