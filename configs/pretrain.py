@@ -149,7 +149,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     def pick(tiny, small, big):
         return {"tiny": tiny, "small": small, "qwen3vl_4b": big}[arg.variant]
 
-    tiny = arg.variant == "tiny"
     cpu = arg.variant != "qwen3vl_4b"
     config = ml_collections.ConfigDict()
     config.variant = arg.variant

@@ -61,7 +61,7 @@ def test_config_errors_from_the_command_line(tmp_path, override, message):
     workdir = tmp_path / "run"
     result = _launch("launch.pretrain", "--config=configs/pretrain.py:tiny", f"--workdir={workdir}", override)
     assert result.returncode == 2, result.stderr[-2000:]
-    assert f"FATAL config error: " in result.stderr and message in result.stderr, result.stderr[-2000:]
+    assert "FATAL config error: " in result.stderr and message in result.stderr, result.stderr[-2000:]
     assert "Traceback" not in result.stderr
     assert not workdir.exists()  # refused while parsing flags: nothing was started
 
