@@ -30,7 +30,7 @@ import numpy as np
 from rmjax import paths
 from rmjax.data.schema import PHASE_TO_INDEX, PHASES
 from rmjax.evaluation.runner import EpisodeResult
-from rmjax.metrics import EpisodePredictions
+from rmjax.metrics import EpisodePredictions, failure_onset
 
 REPORT_FILE = "report.json"
 PREDICTIONS_FILE = "predictions.csv"
@@ -158,7 +158,7 @@ def read_predictions_csv(path: str | os.PathLike) -> list[EpisodePredictions]:
         episodes.append(EpisodePredictions(
             true_phase=phase["true_phase"], pred_phase=phase["pred_phase"], p_fail=column("p_fail", np.float64),
             true_fail=true_fail, p_comp=column("p_comp", np.float64), true_comp=column("true_comp", np.int64),
-            label_mask=label_mask, is_nominal=not np.any(true_fail[label_mask] == 1), episode_id=episode_id))
+            label_mask=label_mask, is_nominal=failure_onset(true_fail, label_mask) is None, episode_id=episode_id))
     return episodes
 
 

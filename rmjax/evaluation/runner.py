@@ -119,7 +119,7 @@ class _EpisodeAccumulator:
             p_comp=np.clip(np.asarray(self.columns["p_comp"], np.float64), 0.0, 1.0),
             true_comp=labels["completion"],
             label_mask=label_mask,
-            is_nominal=not np.any(labels["failure"][label_mask] == 1),
+            is_nominal=metrics.failure_onset(labels["failure"], label_mask) is None,
             episode_id=self.episode_id,
         )
         return EpisodeResult(self.episode_id, self.instruction, predictions, phase_probs, self.strip)
