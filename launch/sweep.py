@@ -37,8 +37,9 @@ failed step is reported and its dependents skipped; the others go on (exit statu
 ``--only=PATTERN,...`` keeps the jobs whose names match (``fnmatch``) and the stage-1 jobs they
 need, e.g. ``--only='random_*'`` (no stage-1 data needed). ``--collect=DEST`` copies the small files of every finished job (``report.json``,
 ``predictions.csv``, ``operating_point.json``, ``config.json``, ``metrics.jsonl``, the
-detection curve; stage-1: ``metrics.jsonl``) to ``DEST/<job>/``, with ``table1.md`` and
-``commands.md``.
+detection curve; stage-1: ``metrics.jsonl``) to ``DEST/<job>/``, merges ``commands.md`` into
+``DEST``'s and rewrites ``DEST/table1.md`` over every run in ``DEST``: a study spread over
+sessions on machines whose disks do not last collects into one Table I.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ import itertools
 import json
 import os
 import platform
+import re
 import shlex
 import shutil
 import signal
@@ -343,13 +345,15 @@ def select(all_jobs: Sequence[Job], patterns: Sequence[str]) -> list[Job]:
     return [job for job in all_jobs if job.name in chosen]
 
 
-def table_command(runs: Sequence[Job], root: str, python: str = sys.executable) -> list[str]:
-    """``launch.evaluate --table`` over the runs' eval directories, writing ``root/table1.md``
-    (the evaluation launcher of the runs' own commands)."""
+def table_command(runs: Sequence[Job], root: str, python: str = sys.executable,
+                  report_dirs: Sequence[str] | None = None) -> list[str]:
+    """``launch.evaluate --table`` (the evaluation launcher of the runs' own commands), writing
+    ``root/table1.md``, over ``report_dirs`` (default: the monitor runs' eval directories)."""
     monitors = [run for run in runs if run.kind == "monitor"]
     launcher = monitors[0].eval_command[2] if monitors else LAUNCHERS["evaluate"]
-    return [python, "-m", launcher, "--table", f"--out={root}",
-            *(os.path.join(run.workdir, EVAL_SUBDIR) for run in monitors)]
+    if report_dirs is None:
+        report_dirs = [os.path.join(run.workdir, EVAL_SUBDIR) for run in monitors]
+    return [python, "-m", launcher, "--table", f"--out={root}", *report_dirs]
 
 
 def command_lines(all_jobs: Sequence[Job], root: str, python: str = sys.executable) -> list[str]:
@@ -561,8 +565,19 @@ def run_all(all_jobs: Sequence[Job], root: str, python: str = sys.executable, ou
     return 1 if failed else 0
 
 
-def collect(all_jobs: Sequence[Job], root: str, dest: str) -> list[str]:
-    """Copies the small files of the finished jobs (and table1.md, commands.md) into ``dest``."""
+def merge_sessions(kept: str, new: str) -> str:
+    """``commands.md`` text: the sweep sessions of ``kept``, then those of ``new`` it lacks."""
+    def sessions(text: str) -> list[str]:
+        return [part for part in re.split(r"(?m)^(?=## sweep session)", text) if part.strip()]
+    have = sessions(kept)
+    return "".join(have + [part for part in sessions(new) if part not in have])
+
+
+def collect(all_jobs: Sequence[Job], root: str, dest: str, python: str = sys.executable) -> list[str]:
+    """Copies the small files of the finished jobs into ``dest``, merges ``ROOT/commands.md``
+    into ``dest``'s (sessions of earlier machines are kept), and rewrites ``dest/table1.md``
+    over every run folder of ``dest`` holding a ``report.json``, so runs collected in earlier
+    sessions (whose run directories are gone) stay in Table I."""
     copied = []
     for job in all_jobs:
         done = job.finished("pretrain") if job.kind == "stage1" else job.finished("evaluate")
@@ -575,11 +590,18 @@ def collect(all_jobs: Sequence[Job], root: str, dest: str) -> list[str]:
                 os.makedirs(os.path.dirname(target), exist_ok=True)
                 shutil.copyfile(source, target)
                 copied.append(target)
-    for name in (TABLE_FILE, COMMANDS_FILE):
-        if os.path.isfile(os.path.join(root, name)):
-            os.makedirs(dest, exist_ok=True)
-            shutil.copyfile(os.path.join(root, name), os.path.join(dest, name))
-            copied.append(os.path.join(dest, name))
+    os.makedirs(dest, exist_ok=True)
+    commands = os.path.join(root, COMMANDS_FILE)
+    if os.path.isfile(commands):
+        merged = os.path.join(dest, COMMANDS_FILE)
+        kept = open(merged).read() if os.path.isfile(merged) else ""
+        paths.write_text_atomic(merged, merge_sessions(kept, open(commands).read()))
+        copied.append(merged)
+    reports = sorted(os.path.join(dest, name) for name in os.listdir(dest)
+                     if os.path.isfile(os.path.join(dest, name, "report.json")))
+    if reports:
+        subprocess.run(table_command(all_jobs, dest, python, reports), check=True, stdout=subprocess.DEVNULL)
+        copied.append(os.path.join(dest, TABLE_FILE))
     return copied
 
 
@@ -627,7 +649,7 @@ def main(argv):
     all_jobs = select(jobs(module, root, parse_vars(FLAGS.var), python=python), FLAGS.only)
     logging.info("%s: %d jobs under %s", FLAGS.sweep, len(all_jobs), root)
     if FLAGS.collect:
-        copied = collect(all_jobs, root, os.path.abspath(FLAGS.collect))
+        copied = collect(all_jobs, root, os.path.abspath(FLAGS.collect), FLAGS.python or sys.executable)
         print(f"copied {len(copied)} files to {FLAGS.collect}")
     elif execute:
         sys.exit(run_all(all_jobs, root, python, argv=sys.argv))

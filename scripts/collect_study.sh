@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Copies the small files of the study's finished runs (report.json, predictions.csv,
-# operating_point.json, config.json, metrics.jsonl, the detection curve; stage-1 metrics) and
-# ROOT/table1.md + ROOT/commands.md into docs/results/study/, while the study runs or after, and
-# writes DEST/detection_by_failure_type.md (data_pipelines/metaworld/breakdown.py) over them.
+# operating_point.json, config.json, metrics.jsonl, the detection curve; stage-1 metrics) into
+# docs/results/study/, while the study runs or after; merges ROOT/commands.md into DEST's and
+# rewrites DEST/table1.md over every run in DEST (runs collected in earlier sessions included),
+# and writes DEST/detection_by_failure_type.md (data_pipelines/metaworld/breakdown.py) over them.
 # Commit them yourself afterwards (git add docs/results/study && git commit -m ...).
 #
 # Usage: scripts/collect_study.sh [STUDY_ROOT] [DATA] [DEST]

@@ -258,8 +258,29 @@ def test_run_resumes_after_being_stopped_mid_step(tmp_path, kill):
     process = _sweep(tmp_path, root)  # all done: nothing runs again
     out, _ = process.communicate(timeout=120)
     assert process.returncode == 0 and len(_calls(tmp_path)) == 8
+
+
+def test_collect_merges_runs_and_sessions_of_earlier_machines(tmp_path, monkeypatch):
+    """A study spread over sessions whose disks do not last: a run collected before (its run
+    directory gone) stays in Table I, and commands.md keeps the earlier machine's session."""
+    root = tmp_path / "root"
+    process = _sweep(tmp_path, root)
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 0, out + err
     dest = tmp_path / "collected"
+    (dest / "old_b13_s1").mkdir(parents=True)
+    (dest / "old_b13_s1" / "report.json").write_text(json.dumps({"phase_accuracy": 40.0}))
+    earlier = "## sweep session (`earlier`, run from /elsewhere)\n\n- machine: another\n\n"
+    (dest / "commands.md").write_text(earlier)
+    monkeypatch.setenv("PYTHONPATH", f"{tmp_path}{os.pathsep}{REPO}")  # the fake --table launcher
+    monkeypatch.chdir(REPO)
     module = sweep.load_sweep_module(_fake_sweep_module(tmp_path))
-    copied = sweep.collect(sweep.jobs(module, str(root), {}), str(root), str(dest))
+    for _ in range(2):  # collecting twice changes nothing
+        copied = sweep.collect(sweep.jobs(module, str(root), {}), str(root), str(dest))
     assert (dest / "a_b13_s0" / "report.json").exists() and (dest / "a_b13_s0" / "operating_point.json").exists()
-    assert (dest / "table1.md").exists() and all(path.startswith(str(dest)) for path in copied)
+    assert all(path.startswith(str(dest)) for path in copied)
+    table = (dest / "table1.md").read_text().splitlines()
+    assert table == [f"| {dest / name} |" for name in ("a_b13_s0", "b_b13_s0", "old_b13_s1")]
+    commands = (dest / "commands.md").read_text()
+    assert commands.startswith(earlier) and commands.count("## sweep session") == 2
+    assert commands.endswith((root / "commands.md").read_text())
