@@ -12,7 +12,8 @@ success and failure truth as the monitor). Alarms follow the run's calibrated op
 refused before the first trial when its cameras, frame size or phase vocabulary do not match
 the simulator (``--cameras``, ``--image_size``) and the task graphs. Writes DIR/table2.json,
 DIR/table2.md and DIR/filmstrips/ (``data_pipelines/metaworld/table2.py``); one line per trial
-on the console.
+on the console. Resumable: every played trial is appended to DIR/trials.jsonl, and the same
+command after a kill plays only the trials not yet there (other flags on that DIR are refused).
 """
 
 from __future__ import annotations

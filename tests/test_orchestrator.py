@@ -237,3 +237,56 @@ def test_http_client_checks_its_url():
     with pytest.raises(ValueError, match="http://host:port"):
         monitors.HTTPMonitor("ftp://x")
 
+
+
+def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride):
+    """Stands in for closed_loop.run_trial: a faulted trial fails at step 2 of 6, the monitor
+    rows alarm at step 3 and recover; a nominal one completes (the rmjax row raises a false alarm)."""
+    import numpy as np
+
+    from data_pipelines.metaworld import closed_loop
+
+    faulted = setup.failure_type != "none"
+    truth = np.array([0, 0, 1, 1, 0, 0] if faulted and row != "open_loop" else [0, 0, 1, 1, 1, 1] if faulted
+                     else [0] * 6)
+    alarm_step = 3 if faulted else 1
+    events = [graph_lib.Event(alarm_step, "alarm", "")] if row != "open_loop" and (faulted or row == "rmjax") else []
+    predictions = [Prediction("reach", 0.0, 0.0, latency_ms=10.0 + step) if row == "rmjax" else None for step in range(6)]
+    return closed_loop.Trial(setup, row, 6, truth, np.zeros(6, int), predictions, ["reach"] * 6, events,
+                             success=not faulted or row != "open_loop", fault_onset=2 if faulted else None,
+                             outcome="done", seconds=0.0)
+
+
+def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, monkeypatch):
+    import json
+
+    from data_pipelines.metaworld import closed_loop, table2
+
+    monkeypatch.setattr(closed_loop, "run_trial", _scripted_trial)
+    setups = closed_loop.plan_trials(("pick-place", "push"), 2)     # each task: none, then a failure
+    settings = {"control_period_ms": 25.0, "trials_per_task": 2}
+    played = []
+
+    def run(out, stop_after=None, settings=settings):
+        def log(line):
+            played.append(line)
+            if stop_after is not None and len(played) == stop_after:
+                raise KeyboardInterrupt  # the run is cut here
+        return table2.run_table(setups, table2.ROWS, lambda task, cameras: None, monitor=object(),
+                                make_alarm=lambda: None, out_dir=str(out), settings=settings, log=log)
+
+    whole = run(tmp_path / "whole")
+    assert whole["rows"]["open_loop"] == {"failure_events": 2, "failures_detected": 0, "false_recovery_triggers": 0,
+                                          "recovery_success": 0, "task_completion": 2, "trials": 4}
+    assert whole["rows"]["oracle"]["failures_detected"] == 2 and whole["rows"]["oracle"]["recovery_success"] == 2
+    assert whole["rows"]["rmjax"]["false_recovery_triggers"] == 2 and whole["rows"]["rmjax"]["latency_p50_ms"] == 12.5
+    assert [i["trial"] for i in whole["incidents"]["rmjax"]] == ["pick-place/00", "push/00"]
+    played.clear()
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "cut", stop_after=6)                        # open loop done, rmjax half played
+    played.clear()
+    resumed = run(tmp_path / "cut")
+    assert sum("played before" in line for line in played) == 6 and len(played) == 12
+    assert json.loads(json.dumps(resumed)) == json.loads(json.dumps(whole))
+    with pytest.raises(ValueError, match=r"other settings \(trials_per_task\)"):
+        run(tmp_path / "cut", settings=dict(settings, trials_per_task=3))

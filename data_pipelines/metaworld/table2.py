@@ -10,6 +10,9 @@ prints one progress line per trial, scores them (`rmjax.orchestrator.scoring`) a
                     "trials": [one summary per trial and row], "settings": {...}}
   OUT/table2.md     the table, the per-task counts and every incident
   OUT/filmstrips/<row>_<task>_<index>.jpg   the filmed trials (`film_trials`)
+  OUT/trials.jsonl  the settings, then one record per played trial and row, appended as each
+                    ends: a run that is cut resumes there with the same command (the trials
+                    played before are not played again; other settings are refused)
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from data_pipelines.metaworld import closed_loop, skills
 from data_pipelines.metaworld.tasks import get_task
 
 ROWS = ("open_loop", "rmjax", "oracle")
+TRIALS_FILE = "trials.jsonl"
 
 
 @dataclasses.dataclass
@@ -45,15 +49,57 @@ def film_trials(setups: Sequence[closed_loop.TrialSetup], per_task: int) -> set[
     return chosen
 
 
-def _summary(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
-    return {"trial": trial.setup.trial_id, "row": trial.row, "seed": trial.setup.seed,
+def _record(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
+    """What Table II keeps of a played trial (JSON): its summary, the monitor's latencies and
+    its incidents (missed failures, false triggers)."""
+    incidents = [{"trial": trial.setup.trial_id, "failure_type": trial.setup.failure_type, "kind": "missed",
+                  "step": event.start, "sim_phase": schema.PHASES[int(trial.sim_phase[event.start])]}
+                 for event in score.events if event.detected_at is None]
+    incidents += [{"trial": trial.setup.trial_id, "failure_type": trial.setup.failure_type,
+                   "kind": "false_trigger", "step": step,
+                   "sim_phase": schema.PHASES[int(trial.sim_phase[step])]} for step in score.false_alarms]
+    return {"trial": trial.setup.trial_id, "task": trial.setup.task, "row": trial.row, "seed": trial.setup.seed,
             "failure_type": trial.setup.failure_type, "fault_onset": trial.fault_onset, "steps": trial.steps,
             "outcome": trial.outcome, "success": trial.success,
             "events": [dataclasses.asdict(event) for event in score.events],
             "false_alarms": list(score.false_alarms),
             "orchestrator": [[event.step, event.kind, event.detail] for event in trial.events
                              if event.kind != "edge"],
-            "seconds": round(trial.seconds, 2)}
+            "seconds": round(trial.seconds, 2),
+            "latencies_ms": [p.latency_ms for p in trial.predictions if p is not None],
+            "incidents": incidents}
+
+
+def _score(record: Mapping) -> scoring.TrialScore:
+    return scoring.TrialScore(tuple(scoring.FailureEvent(**event) for event in record["events"]),
+                              tuple(record["false_alarms"]), record["success"])
+
+
+def _played_before(path, settings: Mapping) -> dict[tuple[str, str, int], dict]:
+    """(row, trial id, seed) -> record of OUT/trials.jsonl (empty when there is none); refuses a
+    file written with other settings. A last line cut by a kill is dropped (played again)."""
+    if not path.exists():
+        return {}
+    lines = path.read_text().splitlines()
+    try:
+        header = json.loads(lines[0]) if lines else {}
+    except json.JSONDecodeError:
+        header = {}
+    current, before = json.loads(json.dumps(settings)), header.get("settings", {})
+    if before != current:
+        differ = sorted(key for key in set(current) | set(before) if before.get(key) != current.get(key))
+        raise ValueError(f"{path} holds trials played with other settings ({', '.join(differ) or 'no header'}): "
+                         "resume with the same flags, or pass another --out")
+    played = {}
+    for number, line in enumerate(lines[1:], start=2):
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            if number == len(lines):
+                break
+            raise ValueError(f"{path}: line {number} is not JSON") from None
+        played[record["row"], record["trial"], record["seed"]] = record
+    return played
 
 
 def _progress(trial: closed_loop.Trial, score: scoring.TrialScore, done: int, total: int) -> str:
@@ -104,48 +150,52 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
         raise ValueError(f"rows {list(rows)}: known rows {ROWS}; the rmjax row needs a monitor")
     out_dir = paths.as_path(out_dir, "--out")
     (out_dir / "filmstrips").mkdir(parents=True, exist_ok=True)
-    results: dict[str, RowResult] = {}
+    journal = out_dir / TRIALS_FILE
+    played = _played_before(journal, settings)
+    if not played:
+        journal.write_text(json.dumps({"settings": settings}) + "\n")
+    records: dict[str, list[dict]] = {}
     total = len(setups) * len(rows)
     done = 0
     for row in rows:
-        result = results[row] = RowResult([], [])
+        kept = records[row] = []
         for setup in setups:
+            done += 1
+            record = played.get((row, setup.trial_id, setup.seed))
+            if record is not None:
+                kept.append(record)
+                log(f"[{row} {done}/{total}] {setup.trial_id}: played before ({record['outcome']})")
+                continue
             world = make_world(setup.task, row == "rmjax")
             trial = closed_loop.run_trial(world, setup, row, monitor if row == "rmjax" else None,
                                           None if row == "open_loop" else make_alarm(),
                                           film=setup.trial_id in films, truth_stride=truth_stride)
             score = scoring.score_trial(trial.truth, trial.alarms, trial.success)
-            result.trials.append(trial)
-            result.scores.append(score)
-            done += 1
+            kept.append(_record(trial, score))
+            with journal.open("a") as f:
+                f.write(json.dumps(kept[-1]) + "\n")
             log(_progress(trial, score, done, total))
             if trial.film:
                 _film(trial, out_dir / "filmstrips" / f"{row}_{setup.task}_{setup.index:02d}.jpg")
-        table = _table(results, settings)     # rewritten after every row: a cut run keeps its rows
+        table = _table(records, settings)     # rewritten after every row: a cut run keeps its rows
         (out_dir / "table2.json").write_text(json.dumps(table, indent=1))
         (out_dir / "table2.md").write_text(_markdown(table))
     return table
 
 
-def _table(results: Mapping[str, RowResult], settings: Mapping) -> dict:
+def _table(records: Mapping[str, Sequence[Mapping]], settings: Mapping) -> dict:
     rows, per_task, incidents, trials = {}, {}, {}, []
-    for row, result in results.items():
-        rows[row] = scoring.table_row(result.scores)
+    for row, played in records.items():
+        rows[row] = scoring.table_row([_score(record) for record in played])
         if row == "rmjax":
-            latencies = [p.latency_ms for t in result.trials for p in t.predictions if p is not None]
+            latencies = [latency for record in played for latency in record["latencies_ms"]]
             rows[row].update(scoring.latency_summary(latencies, settings["control_period_ms"]))
-        for task in dict.fromkeys(t.setup.task for t in result.trials):
-            picked = [s for t, s in zip(result.trials, result.scores) if t.setup.task == task]
-            per_task.setdefault(task, {})[row] = scoring.table_row(picked)
-        listed = incidents[row] = []
-        for trial, score in zip(result.trials, result.scores):
-            trials.append(_summary(trial, score))
-            listed += [{"trial": trial.setup.trial_id, "failure_type": trial.setup.failure_type, "kind": "missed",
-                        "step": event.start, "sim_phase": schema.PHASES[int(trial.sim_phase[event.start])]}
-                       for event in score.events if event.detected_at is None]
-            listed += [{"trial": trial.setup.trial_id, "failure_type": trial.setup.failure_type,
-                        "kind": "false_trigger", "step": step,
-                        "sim_phase": schema.PHASES[int(trial.sim_phase[step])]} for step in score.false_alarms]
+        for task in dict.fromkeys(record["task"] for record in played):
+            per_task.setdefault(task, {})[row] = scoring.table_row(
+                [_score(record) for record in played if record["task"] == task])
+        incidents[row] = [incident for record in played for incident in record["incidents"]]
+        trials += [{key: value for key, value in record.items() if key not in ("latencies_ms", "incidents")}
+                   for record in played]
     return {"rows": rows, "per_task": per_task, "incidents": incidents, "trials": trials, "settings": dict(settings)}
 
 
