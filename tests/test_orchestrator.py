@@ -283,7 +283,11 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
     assert [i["trial"] for i in whole["incidents"]["rmjax"]] == ["pick-place/00", "push/00"]
     played.clear()
     with pytest.raises(KeyboardInterrupt):
-        run(tmp_path / "cut", stop_after=6)                        # open loop done, rmjax half played
+        run(tmp_path / "cut", stop_after=6)                        # two trials played in every row
+    cut = json.loads((tmp_path / "cut" / "table2.json").read_text())  # written after the first trial
+    assert cut["planned_trials"] == 4 and {row["trials"] for row in cut["rows"].values()} == {1}
+    assert "Partial run: 1 of the 4 planned trials" in (tmp_path / "cut" / "table2.md").read_text()
+    assert "Partial run" not in (tmp_path / "whole" / "table2.md").read_text()
     played.clear()
     resumed = run(tmp_path / "cut")
     assert sum("played before" in line for line in played) == 6 and len(played) == 12

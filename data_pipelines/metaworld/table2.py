@@ -7,7 +7,7 @@ prints one progress line per trial, scores them (`rmjax.orchestrator.scoring`) a
                     recovery_success, task_completion, trials[, latency_p50_ms, latency_p95_ms,
                     control_period_ms]}}, "per_task": {task: {row: counts}},
                     "incidents": {row: [{trial, failure_type, kind: missed | false_trigger, step}]},
-                    "trials": [one summary per trial and row], "settings": {...}}
+                    "trials": [one summary per trial and row], "planned_trials": N, "settings": {...}}
   OUT/table2.md     the table, the per-task counts and every incident
   OUT/filmstrips/<row>_<task>_<index>.jpg   the filmed trials (`film_trials`)
   OUT/trials.jsonl  the settings, then one record per played trial and row, appended as each
@@ -135,7 +135,7 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
               make_world: Callable[[str, bool], closed_loop.World], *, monitor=None,
               make_alarm: Callable[[], object], out_dir: str, films: set[str] = frozenset(),
               settings: Mapping, truth_stride: int = 3, log=print) -> dict:
-    """Plays ``setups`` in every row, writes OUT (module docstring; after each row) and returns
+    """Plays ``setups`` in every row, writes OUT (module docstring; after each trial) and returns
     table2.json's dict.
 
     Args:
@@ -154,16 +154,17 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
     played = _played_before(journal, settings)
     if not played:
         journal.write_text(json.dumps({"settings": settings}) + "\n")
-    records: dict[str, list[dict]] = {}
+    records: dict[str, list[dict]] = {row: [] for row in rows}
     total = len(setups) * len(rows)
     done = 0
-    for row in rows:
-        kept = records[row] = []
-        for setup in setups:
+    tasks = list(dict.fromkeys(setup.task for setup in setups))
+    # Trial by trial, every row, tasks in turn: a cut run holds the same trials in every row.
+    for setup in sorted(setups, key=lambda setup: (setup.index, tasks.index(setup.task))):
+        for row in rows:
             done += 1
             record = played.get((row, setup.trial_id, setup.seed))
             if record is not None:
-                kept.append(record)
+                records[row].append(record)
                 log(f"[{row} {done}/{total}] {setup.trial_id}: played before ({record['outcome']})")
                 continue
             world = make_world(setup.task, row == "rmjax")
@@ -171,19 +172,19 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
                                           None if row == "open_loop" else make_alarm(),
                                           film=setup.trial_id in films, truth_stride=truth_stride)
             score = scoring.score_trial(trial.truth, trial.alarms, trial.success)
-            kept.append(_record(trial, score))
+            records[row].append(_record(trial, score))
             with journal.open("a") as f:
-                f.write(json.dumps(kept[-1]) + "\n")
+                f.write(json.dumps(records[row][-1]) + "\n")
             log(_progress(trial, score, done, total))
             if trial.film:
                 _film(trial, out_dir / "filmstrips" / f"{row}_{setup.task}_{setup.index:02d}.jpg")
-        table = _table(records, settings)     # rewritten after every row: a cut run keeps its rows
+        table = _table(records, settings, planned=len(setups))   # after every trial: a cut run keeps its table
         (out_dir / "table2.json").write_text(json.dumps(table, indent=1))
         (out_dir / "table2.md").write_text(_markdown(table))
     return table
 
 
-def _table(records: Mapping[str, Sequence[Mapping]], settings: Mapping) -> dict:
+def _table(records: Mapping[str, Sequence[Mapping]], settings: Mapping, planned: int) -> dict:
     rows, per_task, incidents, trials = {}, {}, {}, []
     for row, played in records.items():
         rows[row] = scoring.table_row([_score(record) for record in played])
@@ -196,12 +197,16 @@ def _table(records: Mapping[str, Sequence[Mapping]], settings: Mapping) -> dict:
         incidents[row] = [incident for record in played for incident in record["incidents"]]
         trials += [{key: value for key, value in record.items() if key not in ("latencies_ms", "incidents")}
                    for record in played]
-    return {"rows": rows, "per_task": per_task, "incidents": incidents, "trials": trials, "settings": dict(settings)}
+    return {"rows": rows, "per_task": per_task, "incidents": incidents, "trials": trials, "planned_trials": planned,
+            "settings": dict(settings)}
 
 
 def _markdown(table: Mapping) -> str:
     ordered = lambda rows: {name: rows[name] for name in ROWS if name in rows}  # noqa: E731
-    lines = ["# Table II: closed-loop Meta-World trials", "", scoring.table_markdown(ordered(table["rows"])),
+    played = min(row["trials"] for row in table["rows"].values())
+    partial = ([f"**Partial run: {played} of the {table['planned_trials']} planned trials played so far** "
+                "(the same trials in every row).", ""] if played < table["planned_trials"] else [])
+    lines = ["# Table II: closed-loop Meta-World trials", "", *partial, scoring.table_markdown(ordered(table["rows"])),
              "Counts over all trials (every row plays the same seeds); definitions in "
              "`rmjax/orchestrator/scoring.py`.", "", "## Per task", ""]
     for task, rows in table["per_task"].items():
