@@ -39,7 +39,8 @@ need, e.g. ``--only='random_*'`` (no stage-1 data needed). ``--collect=DEST`` co
 ``predictions.csv``, ``operating_point.json``, ``config.json``, ``metrics.jsonl``, the
 detection curve; stage-1: ``metrics.jsonl``) to ``DEST/<job>/``, merges ``commands.md`` into
 ``DEST``'s and rewrites ``DEST/table1.md`` over every run in ``DEST``: a study spread over
-sessions on machines whose disks do not last collects into one Table I.
+sessions on machines whose disks do not last collects into one Table I (a file that would
+replace another run's, e.g. a stage-1 run redone in a later session, goes beside it, dated).
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ import signal
 import string
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
@@ -586,7 +588,7 @@ def collect(all_jobs: Sequence[Job], root: str, dest: str, python: str = sys.exe
         for relative in COLLECT_FILES:
             source = os.path.join(job.workdir, relative)
             if os.path.isfile(source):
-                target = os.path.join(dest, job.name, os.path.basename(relative))
+                target = _collect_target(source, os.path.join(dest, job.name, os.path.basename(relative)))
                 os.makedirs(os.path.dirname(target), exist_ok=True)
                 shutil.copyfile(source, target)
                 copied.append(target)
@@ -600,9 +602,22 @@ def collect(all_jobs: Sequence[Job], root: str, dest: str, python: str = sys.exe
     reports = sorted(os.path.join(dest, name) for name in os.listdir(dest)
                      if os.path.isfile(os.path.join(dest, name, "report.json")))
     if reports:
-        subprocess.run(table_command(all_jobs, dest, python, reports), check=True, stdout=subprocess.DEVNULL)
+        with tempfile.TemporaryDirectory() as scratch:   # the launcher's log.txt stays out of dest
+            subprocess.run(table_command(all_jobs, scratch, python, reports), check=True, stdout=subprocess.DEVNULL)
+            shutil.copyfile(os.path.join(scratch, TABLE_FILE), os.path.join(dest, TABLE_FILE))
         copied.append(os.path.join(dest, TABLE_FILE))
     return copied
+
+
+def _collect_target(source: str, target: str) -> str:
+    """``target``, or beside it ``<stem>.<YYYY-MM-DD>.<ext>`` (the source's date) when ``target``
+    holds another run's file: a stage-1 run redone in a later session, on a disk that did not
+    last, keeps every session's file instead of overwriting the one earlier runs started from."""
+    if not os.path.isfile(target) or open(target, "rb").read() == open(source, "rb").read():
+        return target
+    stem, ext = os.path.splitext(target)
+    day = datetime.datetime.fromtimestamp(os.path.getmtime(source), datetime.timezone.utc).strftime("%Y-%m-%d")
+    return f"{stem}.{day}{ext}"
 
 
 FLAGS = flags.FLAGS

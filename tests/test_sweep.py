@@ -272,6 +272,8 @@ def test_collect_merges_runs_and_sessions_of_earlier_machines(tmp_path, monkeypa
     (dest / "old_b13_s1" / "report.json").write_text(json.dumps({"phase_accuracy": 40.0}))
     earlier = "## sweep session (`earlier`, run from /elsewhere)\n\n- machine: another\n\n"
     (dest / "commands.md").write_text(earlier)
+    (dest / "b_b13_s0").mkdir()
+    (dest / "b_b13_s0" / "metrics.jsonl").write_text('{"step": 7}\n')   # another session's run of b
     monkeypatch.setenv("PYTHONPATH", f"{tmp_path}{os.pathsep}{REPO}")  # the fake --table launcher
     monkeypatch.chdir(REPO)
     module = sweep.load_sweep_module(_fake_sweep_module(tmp_path))
@@ -284,3 +286,7 @@ def test_collect_merges_runs_and_sessions_of_earlier_machines(tmp_path, monkeypa
     commands = (dest / "commands.md").read_text()
     assert commands.startswith(earlier) and commands.count("## sweep session") == 2
     assert commands.endswith((root / "commands.md").read_text())
+    assert (dest / "b_b13_s0" / "metrics.jsonl").read_text() == '{"step": 7}\n'      # kept, and beside it:
+    dated = [path.name for path in (dest / "b_b13_s0").glob("metrics.*.jsonl")]
+    assert len(dated) == 1 and (dest / "b_b13_s0" / dated[0]).read_text() == (root / "b_b13_s0" / "metrics.jsonl").read_text()
+    assert not (dest / "log.txt").exists()
