@@ -49,6 +49,7 @@ import ctypes
 import dataclasses
 import datetime
 import fcntl
+import filecmp
 import fnmatch
 import importlib.util
 import itertools
@@ -613,7 +614,7 @@ def _collect_target(source: str, target: str) -> str:
     """``target``, or beside it ``<stem>.<YYYY-MM-DD>.<ext>`` (the source's date) when ``target``
     holds another run's file: a stage-1 run redone in a later session, on a disk that did not
     last, keeps every session's file instead of overwriting the one earlier runs started from."""
-    if not os.path.isfile(target) or open(target, "rb").read() == open(source, "rb").read():
+    if not os.path.isfile(target) or filecmp.cmp(source, target, shallow=False):
         return target
     stem, ext = os.path.splitext(target)
     day = datetime.datetime.fromtimestamp(os.path.getmtime(source), datetime.timezone.utc).strftime("%Y-%m-%d")
