@@ -33,12 +33,6 @@ ROWS = ("open_loop", "rmjax", "oracle")
 TRIALS_FILE = "trials.jsonl"
 
 
-@dataclasses.dataclass
-class RowResult:
-    trials: list[closed_loop.Trial]
-    scores: list[scoring.TrialScore]
-
-
 def film_trials(setups: Sequence[closed_loop.TrialSetup], per_task: int) -> set[str]:
     """Ids of the first ``per_task`` faulted trials of each task (filmed in every row)."""
     chosen, counts = set(), {}
