@@ -181,13 +181,14 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
 def _table(records: Mapping[str, Sequence[Mapping]], settings: Mapping, planned: int) -> dict:
     rows, per_task, incidents, trials = {}, {}, {}, []
     for row, played in records.items():
-        rows[row] = scoring.table_row([_score(record) for record in played])
+        scores = [_score(record) for record in played]
+        rows[row] = scoring.table_row(scores)
         if row == "rmjax":
             latencies = [latency for record in played for latency in record["latencies_ms"]]
             rows[row].update(scoring.latency_summary(latencies, settings["control_period_ms"]))
         for task in dict.fromkeys(record["task"] for record in played):
             per_task.setdefault(task, {})[row] = scoring.table_row(
-                [_score(record) for record in played if record["task"] == task])
+                [score for record, score in zip(played, scores) if record["task"] == task])
         incidents[row] = [incident for record in played for incident in record["incidents"]]
         trials += [{key: value for key, value in record.items() if key not in ("latencies_ms", "incidents")}
                    for record in played]
