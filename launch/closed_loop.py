@@ -2,7 +2,7 @@ r"""Closed-loop Meta-World trials with the skill-graph orchestrator: Table II an
 
     OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 MUJOCO_GL=egl python -m launch.closed_loop \
         --bundle=BUNDLE --trials=40 --out=DIR [--http] [--tasks=pick-place,push] \
-        [--cameras=corner4,behindGripper] [--image_size=64] [--operating_point=FILE] \
+        [--cameras=corner4,behindGripper] [--image_size=128] [--operating_point=FILE] \
         [--rows=open_loop,rmjax,oracle] [--action_repeat=2] [--films=1] [--seed=0]
 
 Rows on the same seeds: open loop (no monitor), rmjax (the bundle, in process or with
@@ -10,7 +10,9 @@ Rows on the same seeds: open loop (no monitor), rmjax (the bundle, in process or
 success and failure truth as the monitor). Alarms follow the run's calibrated operating point:
 ``--operating_point`` (an ``operating_point.json``), else the bundle's own. The bundle is
 refused before the first trial when its cameras, frame size or phase vocabulary do not match
-the simulator (``--cameras``, ``--image_size``) and the task graphs. Writes DIR/table2.json,
+the simulator and the task graphs. The simulator renders the bundle's cameras at the bundle's
+frame size unless ``--cameras`` / ``--image_size`` say otherwise (then a mismatch is refused);
+without a bundle it renders corner4,behindGripper at 64 px. Writes DIR/table2.json,
 DIR/table2.md and DIR/filmstrips/ (``data_pipelines/metaworld/table2.py``); one line per trial
 on the console. Resumable: every played trial is appended to DIR/trials.jsonl, and the same
 command after a kill plays only the trials not yet there (other flags on that DIR are refused).
@@ -40,6 +42,8 @@ from rmjax.serve.streaming import StreamingMonitor  # noqa: E402
 
 FLAGS = flags.FLAGS
 OPERATING_POINT_FILE = "operating_point.json"
+DEFAULT_CAMERAS = ("corner4", "behindGripper")
+DEFAULT_IMAGE_SIZE = 64
 
 
 def define_flags():
@@ -51,8 +55,10 @@ def define_flags():
                       "in process.")
     flags.DEFINE_list("tasks", ["pick-place", "peg-insert-side", "push", "button-press-topdown"], "Monitor tasks.")
     flags.DEFINE_list("rows", ["open_loop", "rmjax", "oracle"], "Rows of the table.")
-    flags.DEFINE_list("cameras", ["corner4", "behindGripper"], "Simulator cameras shown to the monitor.")
-    flags.DEFINE_integer("image_size", 64, "Simulator frame size (pixels, square).")
+    flags.DEFINE_list("cameras", None, "Simulator cameras shown to the monitor (default: the bundle's, else "
+                      f"{','.join(DEFAULT_CAMERAS)}).")
+    flags.DEFINE_integer("image_size", None, "Simulator frame size (pixels, square; default: the bundle's, else "
+                         f"{DEFAULT_IMAGE_SIZE}).")
     flags.DEFINE_string("operating_point", None, "operating_point.json of the run (default: the bundle's).")
     flags.DEFINE_integer("action_repeat", 2, "Simulator steps (12.5 ms) per control step and monitor call.")
     flags.DEFINE_integer("films", 1, "Filmstrips: the first N faulted trials of each task, in every row.")
@@ -69,6 +75,24 @@ def _operating_point(path: str | None, bundle: str | None) -> dict:
     raise app.UsageError(f"no operating point: pass --operating_point=operating_point.json (looked at {[str(c) for c in candidates]})")
 
 
+def simulator_view(cameras: list[str] | None, image_size: int | None,
+                   spec: monitors.MonitorSpec | None) -> tuple[tuple[str, ...], int]:
+    """The cameras and square frame size the simulator renders: the flags where given, else the
+    monitor's (``spec``; ``None`` without a bundle), else the defaults. A non-square monitor
+    frame needs ``--image_size`` (and is then refused by ``check_compatible``)."""
+    if cameras is None:
+        cameras = spec.cameras if spec is not None else DEFAULT_CAMERAS
+    if image_size is None:
+        if spec is None:
+            image_size = DEFAULT_IMAGE_SIZE
+        elif spec.image_hw[0] == spec.image_hw[1]:
+            image_size = spec.image_hw[0]
+        else:
+            raise app.UsageError(f"the bundle's frames are {list(spec.image_hw)} (not square): "
+                                 "the simulator renders square frames, pass --image_size")
+    return tuple(cameras), int(image_size)
+
+
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
@@ -79,13 +103,12 @@ def main(argv):
     if "rmjax" in rows and not FLAGS.bundle:
         raise app.UsageError("the rmjax row needs --bundle (or leave it out of --rows)")
     logging.getLogger().setLevel(logging.WARNING)
-    render.check_cameras(FLAGS.cameras)
     tasks = tuple(get_task(name).name for name in FLAGS.tasks)
     point = _operating_point(FLAGS.operating_point, FLAGS.bundle) if (FLAGS.bundle or FLAGS.operating_point) \
         else {"threshold": 0.5, "k": 1, "n": 1}
     rule = as_rule(point, FLAGS.operating_point or "the bundle's operating point")
-    cameras, size = tuple(FLAGS.cameras), FLAGS.image_size
     monitor, server = None, None
+    cameras, size = simulator_view(FLAGS.cameras, FLAGS.image_size, None)
     if "rmjax" in rows:
         bundle = load_bundle(FLAGS.bundle)
         if FLAGS.http:
@@ -94,9 +117,11 @@ def main(argv):
             monitor = monitors.HTTPMonitor(server.url)
         else:
             monitor = monitors.InProcessMonitor(StreamingMonitor(bundle))
+        cameras, size = simulator_view(FLAGS.cameras, FLAGS.image_size, monitor.spec)
         # Refused here, before any simulator is built, when the bundle does not fit.
         monitors.check_compatible(monitor.spec, cameras, (size, size), table2.task_phases(tasks),
                                   source=f"bundle {FLAGS.bundle}")
+    render.check_cameras(cameras)
     worlds = {}
 
     def make_world(task, with_cameras):

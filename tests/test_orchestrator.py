@@ -233,6 +233,26 @@ def test_real_trial_on_a_tiny_bundle_in_process_and_over_http(metaworld_bundle):
     assert second.events == first.events and second.skills == first.skills
 
 
+def test_the_simulator_renders_what_the_bundle_expects_unless_told_otherwise(metaworld_bundle):
+    """launch.closed_loop: without --cameras / --image_size the simulator takes the bundle's
+    (32 px here, not the 64 px default of bundle-less rows); explicit flags win and a mismatch is
+    then refused by check_compatible."""
+    from absl import app
+
+    from launch.closed_loop import simulator_view
+    from rmjax.serve.streaming import StreamingMonitor
+
+    spec = monitors.InProcessMonitor(StreamingMonitor(metaworld_bundle)).spec
+    assert simulator_view(None, None, spec) == (SIM_CAMERAS, 32)
+    assert simulator_view(None, None, None) == (SIM_CAMERAS, 64)
+    assert simulator_view(["corner"], 64, spec) == (("corner",), 64)
+    cameras, size = simulator_view(None, 64, spec)
+    with pytest.raises(monitors.IncompatibleMonitor, match=r"image size \[32, 32\] vs the simulator's \[64, 64\]"):
+        monitors.check_compatible(spec, cameras, (size, size), {})
+    with pytest.raises(app.UsageError, match=r"\[32, 48\] \(not square\).*--image_size"):
+        simulator_view(None, None, monitors.MonitorSpec(SIM_CAMERAS, (32, 48), spec.phases))
+
+
 def test_http_client_checks_its_url():
     with pytest.raises(ValueError, match="http://host:port"):
         monitors.HTTPMonitor("ftp://x")
