@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # rmjax end to end on a fresh CPU machine (target: under 20 minutes on 2 cores):
 #   1. set up ./.venv (scripts/setup_env.sh)
-#   2. generate the tiny labelled Meta-World benchmark (pre-training, monitor and test sets)
+#   2. generate the demo-sized labelled Meta-World benchmark (pre-training, monitor and test sets)
 #   3. stage 1: predictive pre-training of the tiny model
 #   4. stage 2: Temporal SFT of the tiny monitor from the stage-1 export
 #   5. evaluate on the held-out test set: metrics table, report.json, one timeline PNG per episode
@@ -46,7 +46,7 @@ DATA=$DEMO_DIR/data
 # Two of the generator's cameras; the tiny configs take two (a list field is set whole).
 CAM0=corner4 CAM1=behindGripper
 CAMERAS=("--config.data.cameras=$CAM0,$CAM1")
-stage data "$PY" -m data_pipelines.metaworld.generate --preset tiny --out "$DATA" --cameras "$CAM0,$CAM1"
+stage data "$PY" -m data_pipelines.metaworld.generate --preset demo --out "$DATA" --cameras "$CAM0,$CAM1"
 
 # Stage 1 on the unlabelled corpus (held-out loss on its validation split).
 # Meta-World's robot state is 4-D (hand xyz + gripper opening).
@@ -58,7 +58,7 @@ stage pretrain "$PY" -m launch.pretrain --config=configs/pretrain.py:tiny,total_
 
 # Stage 2: RoboMonitor = the stage-1 export + Temporal SFT on the labelled monitor set.
 stage monitor "$PY" -m launch.monitor --config=configs/monitor.py:tiny,total_steps=3000 \
-  --workdir="$DEMO_DIR/monitor" --config.data.dataset_dir="$DATA/monitor/1.0.0" "${CAMERAS[@]}" \
+  --config.eval_every=250 --workdir="$DEMO_DIR/monitor" --config.data.dataset_dir="$DATA/monitor/1.0.0" "${CAMERAS[@]}" \
   --config.init.pretrained_branch="$DEMO_DIR/pretrain/export"
 
 # The alarm a robot acts on: threshold + k-of-n debounce chosen on the validation split for a

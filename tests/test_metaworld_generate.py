@@ -227,6 +227,23 @@ def test_plans_are_nested_and_sized_like_the_paper():
     assert reseeded["test"]["test"][0].seed != plans["test"]["test"][0].seed
 
 
+def test_demo_plan_gives_every_task_its_failure_types_to_learn_and_to_be_tested_on():
+    """./demo.sh's preset: 12 labelled episodes per task (half nominal) whose failures cover
+    each task's types except at most one, nominal and failure runs in validation (the alarm's
+    calibration) and a test set of 24 with every failure type (no transient faults)."""
+    plans = generate.plan_corpora("demo", seed=0)
+    train, validation, test = plans["monitor"]["train"], plans["monitor"]["validation"], plans["test"]["test"]
+    assert (len(train), len(validation), len(test)) == (48, 24, 24)
+    assert set(generate.label_budgets("demo", train)["6"]) <= {s.episode_id for s in train}
+    for task in MONITOR_TASKS:
+        kinds = collections.Counter(s.failure_type for s in train if s.task == task)
+        assert kinds["none"] == 6 and len(set(get_task(task).failures) - set(kinds)) <= 1, (task, kinds)
+        checks = collections.Counter(s.failure_type for s in validation if s.task == task)
+        assert checks["none"] == 2 and sum(checks.values()) - checks["none"] - checks["transient"] == 3, (task, checks)
+    assert {s.failure_type for s in test} == set(schema.FAILURE_TYPES) - {"transient"}
+    assert sum(s.failure_type == "none" for s in test) == 12
+
+
 def test_reduced_tiny_corpus_is_readable_rlds(tmp_path):
     tfds = pytest.importorskip("tensorflow_datasets")
     full = generate.plan_corpora("tiny", seed=0)

@@ -83,6 +83,13 @@ PRESETS = {
                    test_per_task={t: 3 for t in MONITOR_TASKS}, post_success_steps=4,
                    post_failure_steps=12, pretrain_action_repeats=(3,),
                    labelled_action_repeats=(2, 3)),
+    # ./demo.sh: the tiny image size and control rates with enough labelled episodes per task
+    # (12; tiny has 2) for the monitor to learn phases and failures within its ~20 min.
+    "demo": Preset(image_size=64, pretrain_tasks=PRETRAIN_TASKS, pretrain_per_task=3,
+                   budgets=(6, 12), validation_per_task=6,
+                   test_per_task={t: 6 for t in MONITOR_TASKS}, post_success_steps=4,
+                   post_failure_steps=12, pretrain_action_repeats=(3,),
+                   labelled_action_repeats=(2, 3)),
     "paper": Preset(image_size=128, pretrain_tasks=PRETRAIN_TASKS, pretrain_per_task=20,
                     budgets=(13, 25), validation_per_task=10,
                     test_per_task={"pick-place": 17, "peg-insert-side": 17, "push": 16,
@@ -285,7 +292,7 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
 
     Args:
       out_dir: parent directory; corpus `c` lands in `out_dir/c/1.0.0`.
-      preset: 'tiny' or 'paper' (see PRESETS).
+      preset: 'tiny', 'demo' or 'paper' (see PRESETS).
       image_size: square image size (default: the preset's).
       cameras: camera names (render.KNOWN_CAMERAS).
       workers: processes (spawn); 1 runs in this process.
