@@ -45,7 +45,7 @@ def export_checkpoint(checkpoint: str, out: str, *, hf: bool = False, platforms=
     config = loaded.config
     _, tokenizer_dir = tokenizer_source(config)  # the files the run's encoder was built from
     return export_bundle(out, model=loaded.model, encoder=loaded.encoder, params=loaded.params, config=config,
-                         branch_document=loaded.branch_document, step=loaded.step,
+                         branch_document=loaded.branch_document, method=loaded.method, step=loaded.step,
                          source=str(paths.as_path(checkpoint, "--checkpoint")), tokenizer_dir=tokenizer_dir, hf=hf,
                          platforms=tuple(platforms or ()) or None, overwrite=overwrite,
                          operating_point=runs.read_operating_point(loaded.workdir))

@@ -162,23 +162,32 @@ def test_loading_needs_no_training_code(tiny_and_path):
     assert done.returncode == 0 and "OK" in done.stdout, done.stderr[-3000:]
 
 
-def test_export_cli_from_monitor_workdir(tiny_and_path, tmp_path):
+def _monitor_workdir(workdir, run, params):
+    """A launch.monitor workdir holding ``run`` (``runs.MonitorRun``), a best checkpoint at step 7
+    and a training checkpoint at step 9, both of ``params``."""
     import optax
 
-    from launch import export
     from rmjax import runs
     from rmjax.train import checkpoint, state
 
-    tiny, shared_path = tiny_and_path
-    workdir = tmp_path / "monitor"
-    runs.write_monitor_run(str(workdir), runs.MonitorRun(tiny.config, tiny.branch_document))
-    ckpt = checkpoint.Checkpointer(str(workdir), save_every=1, best_metric=tiny.config.best_metric, best_mode="max",
+    runs.write_monitor_run(str(workdir), run)
+    metric = run.config.best_metric
+    ckpt = checkpoint.Checkpointer(str(workdir), save_every=1, best_metric=metric, best_mode="max",
                                    handle_sigterm=False)
-    ckpt.save_best(7, tiny.params, {tiny.config.best_metric: 0.5})
-    ckpt.save(9, state.TrainState.create(tiny.params, optax.adam(1e-3), jax.random.PRNGKey(0)),
+    ckpt.save_best(7, params, {metric: 0.5})
+    ckpt.save(9, state.TrainState.create(params, optax.adam(1e-3), jax.random.PRNGKey(0)),
               {"batches_consumed": 3}, force=True)
     ckpt.wait_until_finished()
     ckpt.close()
+
+
+def test_export_cli_from_monitor_workdir(tiny_and_path, tmp_path):
+    from launch import export
+    from rmjax import runs
+
+    tiny, shared_path = tiny_and_path
+    workdir = tmp_path / "monitor"
+    _monitor_workdir(workdir, runs.MonitorRun(tiny.config, tiny.branch_document), tiny.params)
 
     with pytest.raises(FileNotFoundError, match="neither a launch.monitor workdir"):
         export.export_checkpoint(str(tmp_path), str(tmp_path / "nope"))
@@ -193,6 +202,21 @@ def test_export_cli_from_monitor_workdir(tiny_and_path, tmp_path):
     assert all(np.array_equal(value, shared[key]) for key, value in _flat(loaded.params).items())
     with pytest.raises(FileExistsError, match="overwrite"):
         export.export_checkpoint(str(workdir), str(out))
+
+
+def test_export_of_a_baseline_run_names_its_method_from_the_tower_document(tmp_path):
+    """A run whose tower came from ``init.vision_tower`` (the study's baselines and
+    ``robomonitor_nofusion``): the method needs the run's copy of that export's document."""
+    from launch import export
+    from rmjax import runs
+
+    tiny = tiny_monitor(use_branch=False)
+    config = tiny.config.copy_and_resolve_references()
+    config.init.vision_tower = str(tmp_path / "stage1_generic" / "export")   # only its document is read
+    run = runs.MonitorRun(config, tower_document={"pretrain": {"objectives": ["mask"]}})
+    _monitor_workdir(tmp_path / "monitor", run, tiny.params)
+    out = export.export_checkpoint(str(tmp_path / "monitor"), str(tmp_path / "bundle"))
+    assert run.method == load_bundle(out).config["method"] == "qwen_temporal"
 
 
 def test_bundle_with_hf_tokenizer(tmp_path):

@@ -140,7 +140,7 @@ def _write_json(path: epath.Path, value) -> None:
 
 
 def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config, branch_document=None,
-                  step: int | None = None, source: str = "", tokenizer_dir: str | None = None, hf: bool = False,
+                  method: str | None = None, step: int | None = None, source: str = "", tokenizer_dir: str | None = None, hf: bool = False,
                   platforms=None, overwrite: bool = False, operating_point: Mapping[str, Any] | None = None) -> str:
     """Writes the bundle of a monitor (layout in the module docstring); returns its absolute path.
 
@@ -149,6 +149,9 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
       params: the monitor's unboxed params (with stage-2 LoRA leaves; they are merged here).
       config: the training ConfigDict (``configs/monitor.py``).
       branch_document: the stage-1 export's config.json (RoboMonitor), or None.
+      method: the run's study method (``rmjax.runs.LoadedMonitor.method``, which also reads the
+        copy of an ``init.vision_tower`` export's document); None: ``method_name(config,
+        branch_document)``, enough for a run that starts from no stage-1 tower.
       step, source: provenance (the checkpoint's step and path).
       tokenizer_dir: HF tokenizer files to copy (None: the byte-level fallback).
       hf: also write the merged VLM as HF safetensors under ``hf/``.
@@ -185,7 +188,7 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
         _write_json(staging / CONFIG_FILE, {
             "training_config": _plain(config), "branch_document": branch_document,
             "monitor": merged_model.config.to_dict(), "qwen3_vl": qwen.to_hf_dict(), "dtype": qwen.dtype,
-            "method": method_name(config, branch_document),
+            "method": method or method_name(config, branch_document),
             "step": step,
         })
         _write_json(staging / PHASES_FILE, {"phases": list(schema.PHASES)})
