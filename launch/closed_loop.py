@@ -108,7 +108,6 @@ def main(argv):
         else {"threshold": 0.5, "k": 1, "n": 1}
     rule = as_rule(point, FLAGS.operating_point or "the bundle's operating point")
     monitor, server = None, None
-    cameras, size = simulator_view(FLAGS.cameras, FLAGS.image_size, None)
     if "rmjax" in rows:
         bundle = load_bundle(FLAGS.bundle)
         if FLAGS.http:
@@ -117,7 +116,8 @@ def main(argv):
             monitor = monitors.HTTPMonitor(server.url)
         else:
             monitor = monitors.InProcessMonitor(StreamingMonitor(bundle))
-        cameras, size = simulator_view(FLAGS.cameras, FLAGS.image_size, monitor.spec)
+    cameras, size = simulator_view(FLAGS.cameras, FLAGS.image_size, monitor.spec if monitor else None)
+    if monitor is not None:
         # Refused here, before any simulator is built, when the bundle does not fit.
         monitors.check_compatible(monitor.spec, cameras, (size, size), table2.task_phases(tasks),
                                   source=f"bundle {FLAGS.bundle}")

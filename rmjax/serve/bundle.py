@@ -140,7 +140,8 @@ def _write_json(path: epath.Path, value) -> None:
 
 
 def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config, branch_document=None,
-                  method: str | None = None, step: int | None = None, source: str = "", tokenizer_dir: str | None = None, hf: bool = False,
+                  method: str | None = None, step: int | None = None, source: str = "",
+                  tokenizer_dir: str | None = None, hf: bool = False,
                   platforms=None, overwrite: bool = False, operating_point: Mapping[str, Any] | None = None) -> str:
     """Writes the bundle of a monitor (layout in the module docstring); returns its absolute path.
 
