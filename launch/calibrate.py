@@ -37,19 +37,6 @@ def define_flags():
     flags.DEFINE_integer("batch_size", 0, "Evaluation batch size (0: the run's).")
 
 
-def summary(point) -> str:
-    """The operating point in three lines (rule, guarantee, validation metrics)."""
-    validation = point["validation"]
-    return "\n".join([
-        f"alarm: {point['k']} of the last {point['n']} steps with p_fail >= {point['threshold']:.4f}",
-        f"P(false alarm on a new nominal episode) <= {point['conformal_bound']:.3f} (target "
-        f"{point['target_false_alarms_per_episode']:g}, {point['num_nominal_episodes']} nominal validation "
-        f"episodes{'' if point['meets_target'] else ': too few for the target'}; over the grid "
-        f"<= {point['conformal_bound_over_grid']:.3f})",
-        "validation: " + ", ".join(f"{key} {validation[key]}" for key in calibration.DETECTION_KEYS),
-    ])
-
-
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
@@ -62,7 +49,7 @@ def main(argv):
     grid = tuple((k, n) for n in range(1, FLAGS.max_n + 1) for k in range(1, n + 1))
     point = runs.calibrate_run(FLAGS.checkpoint, target_false_alarms_per_episode=FLAGS.target_false_alarms,
                                grid=grid, batch_size=FLAGS.batch_size or None, progress=True)
-    print(summary(point))
+    print(calibration.summary(point))
     print(json.dumps({key: point[key] for key in ("threshold", "k", "n", "conformal_bound")}))
     print(f"operating point: {paths.as_path(runs.resolve(FLAGS.checkpoint).workdir) / runs.OPERATING_POINT_FILE}")
 

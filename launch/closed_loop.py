@@ -5,10 +5,16 @@ r"""Closed-loop Meta-World trials with the skill-graph orchestrator: Table II an
         [--cameras=corner4,behindGripper] [--image_size=128] [--operating_point=FILE] \
         [--rows=open_loop,rmjax,oracle] [--action_repeat=2] [--films=1] [--seed=0]
 
+    # An operating point calibrated on shadow trials of the loop itself (other seeds):
+    python -m launch.closed_loop --bundle=BUNDLE --calibrate --seed=1 --trials=40 --out=CAL \
+        [--target_false_alarms=0.1]
+    python -m launch.closed_loop --bundle=BUNDLE --operating_point=CAL/operating_point.json --out=DIR
+
 Rows on the same seeds: open loop (no monitor), rmjax (the bundle, in process or with
 ``--http`` through the HTTP service on a loopback port) and oracle (the simulator's phase,
 success and failure truth as the monitor). Alarms follow the run's calibrated operating point:
-``--operating_point`` (an ``operating_point.json``), else the bundle's own. The bundle is
+``--operating_point`` (an ``operating_point.json``), else the bundle's own (chosen on the
+offline validation split). The bundle is
 refused before the first trial when its cameras, frame size or phase vocabulary do not match
 the simulator and the task graphs. The simulator renders the bundle's cameras at the bundle's
 frame size unless ``--cameras`` / ``--image_size`` say otherwise (then a mismatch is refused);
@@ -16,6 +22,14 @@ without a bundle it renders corner4,behindGripper at 64 px. Writes DIR/table2.js
 DIR/table2.md and DIR/filmstrips/ (``data_pipelines/metaworld/table2.py``); one line per trial
 on the console. Resumable: every played trial is appended to DIR/trials.jsonl, and the same
 command after a kill plays only the trials not yet there (other flags on that DIR are refused).
+
+``--calibrate`` plays the shadow row instead (the bundle drives the graph, its alarms are
+never acted on: no recovery) on ``--seed``'s trials, cuts every trial into nominal and failure
+episodes at its ground-truth failure events (``rmjax.orchestrator.scoring.shadow_episodes``)
+and chooses the alarm on them as ``launch.calibrate`` does on the validation split (the
+split-conformal threshold per (k, n) for ``--target_false_alarms`` per nominal episode, then the
+best detection): DIR/operating_point.json, which records the seed. A run with that operating
+point on the same ``--seed`` is refused (it would be tested on the trials it was chosen on).
 """
 
 from __future__ import annotations
@@ -34,7 +48,7 @@ from absl import app, flags  # noqa: E402
 from data_pipelines.metaworld import closed_loop, render, table2  # noqa: E402
 from data_pipelines.metaworld.tasks import get_task  # noqa: E402
 from rmjax import paths  # noqa: E402
-from rmjax.evaluation.calibration import AlarmState, as_rule  # noqa: E402
+from rmjax.evaluation import calibration  # noqa: E402
 from rmjax.orchestrator import monitors  # noqa: E402
 from rmjax.serve.bundle import load_bundle  # noqa: E402
 from rmjax.serve.http import make_server  # noqa: E402
@@ -64,6 +78,10 @@ def define_flags():
     flags.DEFINE_integer("films", 1, "Filmstrips: the first N faulted trials of each task, in every row.")
     flags.DEFINE_integer("truth_stride", 3, "Ground truth evaluated every N control steps (changes bisected).")
     flags.DEFINE_integer("seed", 0, "Base seed of the trials.")
+    flags.DEFINE_bool("calibrate", False, "Play the shadow row (alarms not acted on) and choose the operating point on "
+                      "its trials: OUT/operating_point.json (then test it on another --seed).")
+    flags.DEFINE_float("target_false_alarms", calibration.DEFAULT_TARGET_FALSE_ALARMS,
+                       "--calibrate: false-alarm budget per nominal episode (alpha of the conformal bound).")
 
 
 def _operating_point(path: str | None, bundle: str | None) -> dict:
@@ -73,6 +91,14 @@ def _operating_point(path: str | None, bundle: str | None) -> dict:
         if candidate.is_file():
             return json.loads(candidate.read_text())
     raise app.UsageError(f"no operating point: pass --operating_point=operating_point.json (looked at {[str(c) for c in candidates]})")
+
+
+def check_not_calibrated_on(point: dict, seed: int, source: str) -> None:
+    """Refuses an operating point that ``--calibrate`` chose on the trials of ``seed``."""
+    trials = point.get("closed_loop") or {}
+    if point.get("chosen_on") == table2.SHADOW_TRIALS and trials.get("seed") == seed:
+        raise app.UsageError(f"{source} was calibrated on the shadow trials of --seed={seed}: test it on another "
+                             "--seed")
 
 
 def simulator_view(cameras: list[str] | None, image_size: int | None,
@@ -99,16 +125,20 @@ def main(argv):
     if not FLAGS.out:
         raise app.UsageError("--out is required")
     paths.exit_unless_writable(FLAGS.out, "--out")
-    rows = tuple(FLAGS.rows)
-    if "rmjax" in rows and not FLAGS.bundle:
-        raise app.UsageError("the rmjax row needs --bundle (or leave it out of --rows)")
+    rows = ("shadow",) if FLAGS.calibrate else tuple(FLAGS.rows)
+    if set(rows) & set(table2.MONITOR_ROWS) and not FLAGS.bundle:
+        raise app.UsageError(f"rows {list(rows)} need --bundle (or leave them out of --rows)")
     logging.getLogger().setLevel(logging.WARNING)
     tasks = tuple(get_task(name).name for name in FLAGS.tasks)
-    point = _operating_point(FLAGS.operating_point, FLAGS.bundle) if (FLAGS.bundle or FLAGS.operating_point) \
-        else {"threshold": 0.5, "k": 1, "n": 1}
-    rule = as_rule(point, FLAGS.operating_point or "the bundle's operating point")
+    rule = None
+    if not FLAGS.calibrate:
+        point = _operating_point(FLAGS.operating_point, FLAGS.bundle) if (FLAGS.bundle or FLAGS.operating_point) \
+            else {"threshold": 0.5, "k": 1, "n": 1}
+        source = FLAGS.operating_point or "the bundle's operating point"
+        check_not_calibrated_on(point, FLAGS.seed, source)
+        rule = calibration.as_rule(point, source)
     monitor, server = None, None
-    if "rmjax" in rows:
+    if set(rows) & set(table2.MONITOR_ROWS):
         bundle = load_bundle(FLAGS.bundle)
         if FLAGS.http:
             server = make_server(bundle, "127.0.0.1", 0)
@@ -136,9 +166,12 @@ def main(argv):
     settings = {"bundle": FLAGS.bundle, "transport": "http" if FLAGS.http else "in_process", "tasks": list(tasks),
                 "trials_per_task": FLAGS.trials, "seed": FLAGS.seed, "cameras": list(cameras), "image_size": size,
                 "action_repeat": FLAGS.action_repeat, "control_period_ms": period, "truth_stride": FLAGS.truth_stride,
-                "operating_point": {"threshold": rule.threshold, "k": rule.k, "n": rule.n}}
+                "operating_point": None if rule is None else {"threshold": rule.threshold, "k": rule.k, "n": rule.n}}
+    if FLAGS.calibrate:
+        settings["target_false_alarms"] = FLAGS.target_false_alarms
     try:
-        table = table2.run_table(setups, rows, make_world, monitor=monitor, make_alarm=lambda: AlarmState(rule),
+        table = table2.run_table(setups, rows, make_world, monitor=monitor,
+                                 make_alarm=lambda: calibration.AlarmState(rule),
                                  out_dir=FLAGS.out, films=table2.film_trials(setups, FLAGS.films),
                                  settings=settings, truth_stride=FLAGS.truth_stride,
                                  log=lambda line: print(line, flush=True))
@@ -150,8 +183,16 @@ def main(argv):
             server.server_close()
         for world in worlds.values():
             world.close()
-    print((paths.as_path(FLAGS.out, "--out") / "table2.md").read_text().split("## Per task")[0], flush=True)
+    out = paths.as_path(FLAGS.out, "--out")
+    print((out / "table2.md").read_text().split("## Per task")[0], flush=True)
     print(json.dumps(table["rows"], indent=1))
+    if FLAGS.calibrate:
+        shadow = [record for (row, _, _), record in table2.read_journal(out / table2.TRIALS_FILE, settings).items()
+                  if row == "shadow"]
+        point = table2.shadow_operating_point(shadow, FLAGS.target_false_alarms, settings)
+        (out / OPERATING_POINT_FILE).write_text(json.dumps(point, indent=1))
+        print(calibration.summary(point))
+        print(f"operating point: {out / OPERATING_POINT_FILE} (test it on another --seed than {FLAGS.seed})")
 
 
 if __name__ == "__main__":

@@ -272,6 +272,10 @@ def test_threshold_for_budget_and_calibrate_match_plain_loops(seed, target):
     expected = loop_calibrate(episodes, target, GRID)
     assert {key: point[key] for key in expected} == pytest.approx(expected, abs=1e-12)
     assert point["chosen_on"] == "validation" and point["target_false_alarms_per_episode"] == target
+    summary = calibration.summary(point).splitlines()
+    assert summary[0] == f"alarm: {point['k']} of the last {point['n']} steps with p_fail >= {point['threshold']:.4f}"
+    assert f"{point['num_nominal_episodes']} nominal episodes of the validation" in summary[1]
+    assert summary[2].startswith("validation: failure_detection_recall ")
     assert point["meets_target"] == (point["conformal_bound"] <= target)
     assert point["conformal_bound_over_grid"] == pytest.approx(min(1.0, len(GRID) * point["conformal_bound"]))
     assert len(point["candidates"]) == len(GRID)

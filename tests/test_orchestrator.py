@@ -162,6 +162,28 @@ def test_scoring_events_detection_false_triggers_recovery():
     assert "3/3 (100.0%)" in text and "2.5 / 4.7 ms" in text and "| Task completion | 2/3 (66.7%) |" in text
 
 
+def test_shadow_trials_are_cut_into_calibration_episodes_at_their_events():
+    p_fail = [i / 20 for i in range(14)]
+    score = scoring.score_trial([0, 0, 0, 0, 1, 1, 1, 0, 0, 0, 1, 1, 0, 0], alarms=[], success=False)
+    assert [(e.start, e.end) for e in score.events] == [(4, 7), (10, 12)]
+    episodes = scoring.shadow_episodes(p_fail, score, "push/03", early_tolerance=2)
+    pieces = [(e.episode_id, e.p_fail.tolist(), e.true_fail.tolist(), e.is_nominal) for e in episodes]
+    # Before each event's window [start - 2, end): nominal; the event from the previous end, failed
+    # from its window; after the last event: nominal again.
+    assert pieces == [
+        ("push/03/nominal0", p_fail[0:2], [0, 0], True),
+        ("push/03/event0", p_fail[0:7], [0, 0, 1, 1, 1, 1, 1], False),
+        ("push/03/nominal1", p_fail[7:8], [0], True),
+        ("push/03/event1", p_fail[7:12], [0, 1, 1, 1, 1], False),
+        ("push/03/nominal2", p_fail[12:14], [0, 0], True)]
+    early = scoring.score_trial([0, 1, 1], alarms=[], success=False)
+    assert [(e.episode_id, e.true_fail.tolist()) for e in scoring.shadow_episodes([0.1] * 3, early, "a")] == \
+        [("a/event0", [1, 1, 1])]
+    assert [e.is_nominal for e in scoring.shadow_episodes([0.1] * 3, scoring.score_trial([0] * 3, [], True))] == [True]
+    with pytest.raises(ValueError, match=r"event \[4, 7\) is outside its 5 steps"):
+        scoring.shadow_episodes(p_fail[:5], score, "push/03")
+
+
 # ------------------------------------------------------------------ bundle refusal, real trial
 
 
@@ -314,3 +336,56 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
     assert json.loads(json.dumps(resumed)) == json.loads(json.dumps(whole))
     with pytest.raises(ValueError, match=r"other settings \(trials_per_task\)"):
         run(tmp_path / "cut", settings=dict(settings, trials_per_task=3))
+
+
+def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride):
+    """Stands in for closed_loop.run_trial in the shadow row: the alarm never fires; a faulted
+    trial fails from step 4 of 8 (p_fail 0.9 there, 0.1 before), a nominal one has p_fail 0.2
+    with one spike to 0.6."""
+    import numpy as np
+
+    from data_pipelines.metaworld import closed_loop
+
+    assert row == "shadow" and isinstance(alarm, graph_lib.ShadowAlarm) and alarm.update(1.0) is False
+    faulted = setup.failure_type != "none"
+    truth = np.array([0, 0, 0, 0, 1, 1, 1, 1] if faulted else [0] * 8)
+    p_fail = [0.9 if value else 0.1 for value in truth] if faulted else [0.2, 0.2, 0.6, 0.2, 0.2, 0.2, 0.2, 0.2]
+    predictions = [Prediction("reach", p, 0.0, latency_ms=5.0) for p in p_fail]
+    return closed_loop.Trial(setup, row, 8, truth, np.zeros(8, int), predictions, ["reach"] * 8, [],
+                             success=not faulted, fault_onset=4 if faulted else None, outcome="done", seconds=0.0)
+
+
+def test_shadow_row_calibrates_an_operating_point_on_its_own_trials(tmp_path, monkeypatch):
+    import json
+
+    from absl import app
+
+    from data_pipelines.metaworld import closed_loop, table2
+    from launch.closed_loop import check_not_calibrated_on
+
+    monkeypatch.setattr(closed_loop, "run_trial", _shadow_trial)
+    setups = closed_loop.plan_trials(("pick-place", "push"), 12, seed=1)
+    settings = {"control_period_ms": 25.0, "trials_per_task": 12, "seed": 1, "tasks": ["pick-place", "push"]}
+    table = table2.run_table(setups, ("shadow",), lambda task, cameras: None, monitor=object(), make_alarm=None,
+                             out_dir=str(tmp_path), settings=settings, log=lambda line: None)
+    faulted = sum(setup.failure_type != "none" for setup in setups)
+    assert table["rows"]["shadow"]["failure_events"] == faulted
+    assert table["rows"]["shadow"]["failures_detected"] == table["rows"]["shadow"]["false_recovery_triggers"] == 0
+    assert "p_fail" not in table["trials"][0]                          # kept in trials.jsonl only
+    records = list(table2.read_journal(tmp_path / table2.TRIALS_FILE, settings).values())
+    assert len(records) == len(setups) and records[0]["p_fail"] == [0.2, 0.2, 0.6, 0.2, 0.2, 0.2, 0.2, 0.2]
+    point = table2.shadow_operating_point(records, 0.1, settings)
+    # Every nominal piece stays below 0.6 (its spike) or 0.1 (the prefixes of faulted trials);
+    # every failure piece reaches 0.9: the rule sits above 0.6 and detects them all at once.
+    assert point["chosen_on"] == table2.SHADOW_TRIALS and 0.6 < point["threshold"] <= 0.9
+    assert point["validation"]["failure_detection_recall"] == 100.0
+    assert point["validation"]["false_alarms_per_nominal_episode"] == 0.0
+    assert point["num_failure_episodes"] == faulted and point["num_nominal_episodes"] == len(setups)
+    assert point["closed_loop"] == {"trials": len(setups), "bundle": None, "tasks": ["pick-place", "push"],
+                                    "trials_per_task": 12, "seed": 1, "cameras": None, "image_size": None,
+                                    "action_repeat": None}
+    json.dumps(point, allow_nan=False)
+    with pytest.raises(app.UsageError, match="calibrated on the shadow trials of --seed=1"):
+        check_not_calibrated_on(point, 1, "CAL/operating_point.json")
+    check_not_calibrated_on(point, 0, "CAL/operating_point.json")
+    check_not_calibrated_on({"threshold": 0.5, "k": 1, "n": 1, "chosen_on": "validation"}, 1, "bundle")

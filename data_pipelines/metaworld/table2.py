@@ -1,7 +1,9 @@
 """Table II over closed-loop Meta-World trials: rows on the same seeds, JSON / Markdown, filmstrips.
 
-`run_table` plays every `closed_loop.TrialSetup` once per row (open_loop, rmjax, oracle),
-prints one progress line per trial, scores them (`rmjax.orchestrator.scoring`) and writes::
+`run_table` plays every `closed_loop.TrialSetup` once per row (open_loop, rmjax, oracle; or
+shadow: the rmjax monitor drives the graph but its alarms are never acted on, for calibrating
+an operating point on trials), prints one progress line per trial, scores them
+(`rmjax.orchestrator.scoring`) and writes::
 
   OUT/table2.json   {"rows": {row: {failure_events, failures_detected, false_recovery_triggers,
                     recovery_success, task_completion, trials[, latency_p50_ms, latency_p95_ms,
@@ -10,9 +12,10 @@ prints one progress line per trial, scores them (`rmjax.orchestrator.scoring`) a
                     "trials": [one summary per trial and row], "planned_trials": N, "settings": {...}}
   OUT/table2.md     the table, the per-task counts and every incident
   OUT/filmstrips/<row>_<task>_<index>.jpg   the filmed trials (`film_trials`)
-  OUT/trials.jsonl  the settings, then one record per played trial and row, appended as each
-                    ends: a run that is cut resumes there with the same command (the trials
-                    played before are not played again; other settings are refused)
+  OUT/trials.jsonl  the settings, then one record per played trial and row (with the monitor
+                    rows' p_fail per control step), appended as each ends: a run that is cut
+                    resumes there with the same command (the trials played before are not
+                    played again; other settings are refused); `read_journal` reads it
 """
 
 from __future__ import annotations
@@ -25,11 +28,15 @@ import numpy as np
 
 from rmjax import paths
 from rmjax.data import schema
+from rmjax.evaluation import calibration
 from rmjax.orchestrator import filmstrip, scoring
+from rmjax.orchestrator import graph as graph_lib
 from data_pipelines.metaworld import closed_loop, skills
 from data_pipelines.metaworld.tasks import get_task
 
-ROWS = ("open_loop", "rmjax", "oracle")
+ROWS = ("open_loop", "rmjax", "oracle")   # Table II
+KNOWN_ROWS = ROWS + ("shadow",)           # and the calibration row (module docstring)
+MONITOR_ROWS = ("rmjax", "shadow")        # rows that watch the bundle
 TRIALS_FILE = "trials.jsonl"
 
 
@@ -61,15 +68,17 @@ def _record(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
                              if event.kind != "edge"],
             "seconds": round(trial.seconds, 2),
             "latencies_ms": [p.latency_ms for p in trial.predictions if p is not None],
+            "p_fail": [round(p.p_fail, 5) for p in trial.predictions] if trial.row in MONITOR_ROWS else [],
             "incidents": incidents}
 
 
-def _score(record: Mapping) -> scoring.TrialScore:
+def record_score(record: Mapping) -> scoring.TrialScore:
+    """The score of a trials.jsonl record."""
     return scoring.TrialScore(tuple(scoring.FailureEvent(**event) for event in record["events"]),
                               tuple(record["false_alarms"]), record["success"])
 
 
-def _played_before(path, settings: Mapping) -> dict[tuple[str, str, int], dict]:
+def read_journal(path, settings: Mapping) -> dict[tuple[str, str, int], dict]:
     """(row, trial id, seed) -> record of OUT/trials.jsonl (empty when there is none); refuses a
     file written with other settings. A last line cut by a kill is dropped (played again)."""
     if not path.exists():
@@ -139,13 +148,13 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
       films: trial ids to film (`film_trials`).
       settings: recorded in table2.json; must hold ``control_period_ms``.
     """
-    unknown = [row for row in rows if row not in ROWS]
-    if unknown or (("rmjax" in rows) and monitor is None):
-        raise ValueError(f"rows {list(rows)}: known rows {ROWS}; the rmjax row needs a monitor")
+    unknown = [row for row in rows if row not in KNOWN_ROWS]
+    if unknown or (set(rows) & set(MONITOR_ROWS) and monitor is None):
+        raise ValueError(f"rows {list(rows)}: known rows {KNOWN_ROWS}; rows {list(MONITOR_ROWS)} need a monitor")
     out_dir = paths.as_path(out_dir, "--out")
     (out_dir / "filmstrips").mkdir(parents=True, exist_ok=True)
     journal = out_dir / TRIALS_FILE
-    played = _played_before(journal, settings)
+    played = read_journal(journal, settings)
     if not played:
         journal.write_text(json.dumps({"settings": settings}) + "\n")
     records: dict[str, list[dict]] = {row: [] for row in rows}
@@ -161,9 +170,9 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
                 records[row].append(record)
                 log(f"[{row} {done}/{total}] {setup.trial_id}: played before ({record['outcome']})")
                 continue
-            world = make_world(setup.task, row == "rmjax")
-            trial = closed_loop.run_trial(world, setup, row, monitor if row == "rmjax" else None,
-                                          None if row == "open_loop" else make_alarm(),
+            world = make_world(setup.task, row in MONITOR_ROWS)
+            alarm = None if row == "open_loop" else graph_lib.ShadowAlarm() if row == "shadow" else make_alarm()
+            trial = closed_loop.run_trial(world, setup, row, monitor if row in MONITOR_ROWS else None, alarm,
                                           film=setup.trial_id in films, truth_stride=truth_stride)
             score = scoring.score_trial(trial.truth, trial.alarms, trial.success)
             records[row].append(_record(trial, score))
@@ -181,23 +190,23 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
 def _table(records: Mapping[str, Sequence[Mapping]], settings: Mapping, planned: int) -> dict:
     rows, per_task, incidents, trials = {}, {}, {}, []
     for row, played in records.items():
-        scores = [_score(record) for record in played]
+        scores = [record_score(record) for record in played]
         rows[row] = scoring.table_row(scores)
-        if row == "rmjax":
+        if row in MONITOR_ROWS:
             latencies = [latency for record in played for latency in record["latencies_ms"]]
             rows[row].update(scoring.latency_summary(latencies, settings["control_period_ms"]))
         for task in dict.fromkeys(record["task"] for record in played):
             per_task.setdefault(task, {})[row] = scoring.table_row(
                 [score for record, score in zip(played, scores) if record["task"] == task])
         incidents[row] = [incident for record in played for incident in record["incidents"]]
-        trials += [{key: value for key, value in record.items() if key not in ("latencies_ms", "incidents")}
+        trials += [{key: value for key, value in record.items() if key not in ("latencies_ms", "p_fail", "incidents")}
                    for record in played]
     return {"rows": rows, "per_task": per_task, "incidents": incidents, "trials": trials, "planned_trials": planned,
             "settings": dict(settings)}
 
 
 def _markdown(table: Mapping) -> str:
-    ordered = lambda rows: {name: rows[name] for name in ROWS if name in rows}  # noqa: E731
+    ordered = lambda rows: {name: rows[name] for name in KNOWN_ROWS if name in rows}  # noqa: E731
     played = min(row["trials"] for row in table["rows"].values())
     partial = ([f"**Partial run: {played} of the {table['planned_trials']} planned trials played so far** "
                 "(the same trials in every row).", ""] if played < table["planned_trials"] else [])
@@ -213,6 +222,25 @@ def _markdown(table: Mapping) -> str:
         lines.append(f"- {scoring.ROW_TITLES.get(row, row)}: {text}")
     lines += ["", "## Settings", "", "```", json.dumps(table["settings"], indent=1), "```", ""]
     return "\n".join(lines)
+
+
+SHADOW_TRIALS = "closed-loop shadow trials"     # operating_point.json's chosen_on
+SHADOW_SETTINGS = ("bundle", "tasks", "trials_per_task", "seed", "cameras", "image_size", "action_repeat")
+
+
+def shadow_operating_point(records: Sequence[Mapping], target_false_alarms_per_episode: float,
+                           settings: Mapping) -> dict:
+    """The operating point chosen on shadow-row records (trials.jsonl) as on a validation split:
+    each trial cut into nominal and failure episodes (``scoring.shadow_episodes``), then
+    ``calibration.calibrate``. ``closed_loop`` records which trials (``SHADOW_SETTINGS``)."""
+    if not records:
+        raise ValueError("shadow_operating_point: no shadow trials played")
+    episodes = [episode for record in records
+                for episode in scoring.shadow_episodes(record["p_fail"], record_score(record), record["trial"])]
+    point = calibration.calibrate(episodes, target_false_alarms_per_episode=target_false_alarms_per_episode,
+                                  chosen_on=SHADOW_TRIALS)
+    point["closed_loop"] = {"trials": len(records), **{key: settings.get(key) for key in SHADOW_SETTINGS}}
+    return point
 
 
 def task_phases(tasks: Sequence[str]) -> dict[str, tuple[str, ...]]:

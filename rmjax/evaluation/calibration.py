@@ -212,16 +212,18 @@ def _ranking(candidate: Mapping[str, Any]) -> tuple:
 
 def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]], *,
               target_false_alarms_per_episode: float = DEFAULT_TARGET_FALSE_ALARMS,
-              grid: Sequence[tuple[int, int]] = DEFAULT_GRID) -> dict[str, Any]:
+              grid: Sequence[tuple[int, int]] = DEFAULT_GRID, chosen_on: str = "validation") -> dict[str, Any]:
     """The operating point chosen on the validation split's per-episode predictions.
 
     Args:
       episodes: the validation episodes (``EpisodePredictions``: p_fail [T], labels, is_nominal).
       target_false_alarms_per_episode: the budget (alpha of the conformal bound).
       grid: the (k, n) candidates.
+      chosen_on: what ``episodes`` are, recorded in the point (the validation split; for a
+        closed loop, e.g. shadow trials of the orchestrator: ``rmjax.orchestrator.scoring``).
 
     Returns the ``operating_point.json`` dict: threshold, k, n, target_false_alarms_per_episode,
-    conformal_bound, conformal_bound_over_grid, meets_target, chosen_on ("validation"), rule,
+    conformal_bound, conformal_bound_over_grid, meets_target, chosen_on, rule,
     num_nominal_episodes, num_failure_episodes, validation (the chosen point's
     DETECTION_KEYS there) and candidates (every (k, n) with its threshold and metrics). NaN
     metrics are None (JSON null).
@@ -247,7 +249,7 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
         "target_false_alarms_per_episode": float(target_false_alarms_per_episode),
         "conformal_bound": best["conformal_bound"],
         "conformal_bound_over_grid": min(1.0, len(grid) * best["conformal_bound"]),
-        "meets_target": bool(best["meets_target"]), "chosen_on": "validation", "rule": RULE_TEXT,
+        "meets_target": bool(best["meets_target"]), "chosen_on": chosen_on, "rule": RULE_TEXT,
         "num_nominal_episodes": best["num_nominal_episodes"], "num_failure_episodes": best["num_failure_episodes"],
         "validation": {key: _finite_or_none(best[key]) for key in DETECTION_KEYS},
         "candidates": [{"k": c["k"], "n": c["n"], "threshold": c["threshold"],
@@ -258,6 +260,19 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
                  point["validation"]["failure_detection_recall"], point["validation"]["failure_detection_delay"],
                  point["validation"]["false_alarms_per_nominal_episode"], point["conformal_bound"])
     return point
+
+
+def summary(point: Mapping[str, Any]) -> str:
+    """An operating point of ``calibrate`` in three lines (rule, guarantee, calibration metrics)."""
+    chosen_on, measured = point.get("chosen_on", "validation"), point["validation"]
+    return "\n".join([
+        f"alarm: {point['k']} of the last {point['n']} steps with p_fail >= {point['threshold']:.4f}",
+        f"P(false alarm on a new nominal episode) <= {point['conformal_bound']:.3f} (target "
+        f"{point['target_false_alarms_per_episode']:g}, {point['num_nominal_episodes']} nominal episodes of the "
+        f"{chosen_on}{'' if point['meets_target'] else ': too few for the target'}; over the grid "
+        f"<= {point['conformal_bound_over_grid']:.3f})",
+        f"{chosen_on}: " + ", ".join(f"{key} {measured[key]}" for key in DETECTION_KEYS),
+    ])
 
 
 def detection_curve(episodes: Sequence[metrics.EpisodePredictions], k: int, n: int, *,

@@ -130,6 +130,14 @@ class Alarm(Protocol):
     def update(self, p_fail: float) -> bool: ...
 
 
+class ShadowAlarm:
+    """An alarm that never fires: the monitor's phase and completion drive the graph while its
+    p_fail is only recorded (a shadow run, on which an operating point can be calibrated)."""
+
+    def update(self, p_fail: float) -> bool:
+        return False
+
+
 @dataclasses.dataclass(frozen=True)
 class Event:
     """One orchestrator decision: ``kind`` in edge / timeout / done / alarm / recovery / resume / give_up."""
