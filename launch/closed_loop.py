@@ -28,7 +28,8 @@ never acted on: no recovery) on ``--seed``'s trials, cuts every trial into nomin
 episodes at its ground-truth failure events (``rmjax.orchestrator.scoring.shadow_episodes``)
 and chooses the alarm on them as ``launch.calibrate`` does on the validation split (the
 split-conformal threshold per (k, n) for ``--target_false_alarms`` per nominal episode, then the
-best detection): DIR/operating_point.json, which records the seed. A run with that operating
+best detection): DIR/operating_point.json, which records the seed, and DIR/detection_curve.png
+(recall vs false alarms per nominal episode on those trials). A run with that operating
 point on the same ``--seed`` is refused (it would be tested on the trials it was chosen on).
 """
 
@@ -48,7 +49,7 @@ from absl import app, flags  # noqa: E402
 from data_pipelines.metaworld import closed_loop, render, table2  # noqa: E402
 from data_pipelines.metaworld.tasks import get_task  # noqa: E402
 from rmjax import paths  # noqa: E402
-from rmjax.evaluation import calibration  # noqa: E402
+from rmjax.evaluation import calibration, plots  # noqa: E402
 from rmjax.orchestrator import monitors  # noqa: E402
 from rmjax.serve.bundle import load_bundle  # noqa: E402
 from rmjax.serve.http import make_server  # noqa: E402
@@ -56,6 +57,7 @@ from rmjax.serve.streaming import StreamingMonitor  # noqa: E402
 
 FLAGS = flags.FLAGS
 OPERATING_POINT_FILE = "operating_point.json"
+DETECTION_CURVE_FILE = "detection_curve.png"     # --calibrate: recall vs false alarms on the shadow trials
 DEFAULT_CAMERAS = ("corner4", "behindGripper")
 DEFAULT_IMAGE_SIZE = 64
 
@@ -191,6 +193,8 @@ def main(argv):
                   if row == "shadow"]
         point = table2.shadow_operating_point(shadow, FLAGS.target_false_alarms, settings)
         (out / OPERATING_POINT_FILE).write_text(json.dumps(point, indent=1))
+        curve = calibration.detection_curve(table2.shadow_calibration_episodes(shadow), point["k"], point["n"])
+        plots.plot_detection_curve(curve, point["validation"], point, str(out / DETECTION_CURVE_FILE))
         print(calibration.summary(point))
         print(f"operating point: {out / OPERATING_POINT_FILE} (test it on another --seed than {FLAGS.seed})")
 

@@ -362,6 +362,7 @@ def test_shadow_row_calibrates_an_operating_point_on_its_own_trials(tmp_path, mo
 
     from data_pipelines.metaworld import closed_loop, table2
     from launch.closed_loop import check_not_calibrated_on
+    from rmjax.evaluation import calibration, plots
 
     monkeypatch.setattr(closed_loop, "run_trial", _shadow_trial)
     setups = closed_loop.plan_trials(("pick-place", "push"), 12, seed=1)
@@ -385,6 +386,12 @@ def test_shadow_row_calibrates_an_operating_point_on_its_own_trials(tmp_path, mo
                                     "trials_per_task": 12, "seed": 1, "cameras": None, "image_size": None,
                                     "action_repeat": None}
     json.dumps(point, allow_nan=False)
+    curve = calibration.detection_curve(table2.shadow_calibration_episodes(records), point["k"], point["n"])
+    assert curve["failure_detection_recall"][0] == 100.0 and curve["false_alarms_per_nominal_episode"][-1] == 0.0
+    png = plots.plot_detection_curve(curve, point["validation"], point, str(tmp_path / "curve.png"))
+    assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="no shadow trials played"):
+        table2.shadow_operating_point([], 0.1, settings)
     with pytest.raises(app.UsageError, match="calibrated on the shadow trials of --seed=1"):
         check_not_calibrated_on(point, 1, "CAL/operating_point.json")
     check_not_calibrated_on(point, 0, "CAL/operating_point.json")

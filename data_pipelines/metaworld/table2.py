@@ -228,15 +228,21 @@ SHADOW_TRIALS = "closed-loop shadow trials"     # operating_point.json's chosen_
 SHADOW_SETTINGS = ("bundle", "tasks", "trials_per_task", "seed", "cameras", "image_size", "action_repeat")
 
 
+def shadow_calibration_episodes(records: Sequence[Mapping]) -> list:
+    """Shadow-row records (trials.jsonl) -> their nominal and failure episodes
+    (``scoring.shadow_episodes``), in trial order."""
+    if not records:
+        raise ValueError("no shadow trials played")
+    return [episode for record in records
+            for episode in scoring.shadow_episodes(record["p_fail"], record_score(record), record["trial"])]
+
+
 def shadow_operating_point(records: Sequence[Mapping], target_false_alarms_per_episode: float,
                            settings: Mapping) -> dict:
-    """The operating point chosen on shadow-row records (trials.jsonl) as on a validation split:
-    each trial cut into nominal and failure episodes (``scoring.shadow_episodes``), then
-    ``calibration.calibrate``. ``closed_loop`` records which trials (``SHADOW_SETTINGS``)."""
-    if not records:
-        raise ValueError("shadow_operating_point: no shadow trials played")
-    episodes = [episode for record in records
-                for episode in scoring.shadow_episodes(record["p_fail"], record_score(record), record["trial"])]
+    """The operating point chosen on shadow-row records as on a validation split
+    (``calibration.calibrate`` over ``shadow_calibration_episodes``). ``closed_loop`` records
+    which trials (``SHADOW_SETTINGS``)."""
+    episodes = shadow_calibration_episodes(records)
     point = calibration.calibrate(episodes, target_false_alarms_per_episode=target_false_alarms_per_episode,
                                   chosen_on=SHADOW_TRIALS)
     point["closed_loop"] = {"trials": len(records), **{key: settings.get(key) for key in SHADOW_SETTINGS}}
