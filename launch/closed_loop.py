@@ -29,7 +29,9 @@ episodes at its ground-truth failure events (``rmjax.orchestrator.scoring.shadow
 and chooses the alarm on them as ``launch.calibrate`` does on the validation split (the
 split-conformal threshold per (k, n) for ``--target_false_alarms`` per nominal episode, then the
 best detection): DIR/operating_point.json, which records the seed, and DIR/detection_curve.png
-(recall vs false alarms per nominal episode on those trials). A run with that operating
+(recall vs false alarms per nominal episode on those trials). The budget is not a setting of
+the trials: the same command with another ``--target_false_alarms`` re-chooses the point from
+the trials already played (and overwrites both files). A run with that operating
 point on the same ``--seed`` is refused (it would be tested on the trials it was chosen on).
 """
 
@@ -169,8 +171,6 @@ def main(argv):
                 "trials_per_task": FLAGS.trials, "seed": FLAGS.seed, "cameras": list(cameras), "image_size": size,
                 "action_repeat": FLAGS.action_repeat, "control_period_ms": period, "truth_stride": FLAGS.truth_stride,
                 "operating_point": None if rule is None else {"threshold": rule.threshold, "k": rule.k, "n": rule.n}}
-    if FLAGS.calibrate:
-        settings["target_false_alarms"] = FLAGS.target_false_alarms
     try:
         table = table2.run_table(setups, rows, make_world, monitor=monitor,
                                  make_alarm=lambda: calibration.AlarmState(rule),
