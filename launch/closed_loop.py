@@ -3,7 +3,8 @@ r"""Closed-loop Meta-World trials with the skill-graph orchestrator: Table II an
     OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 MUJOCO_GL=egl python -m launch.closed_loop \
         --bundle=BUNDLE --trials=40 --out=DIR [--http] [--tasks=pick-place,push] \
         [--cameras=corner4,behindGripper] [--image_size=128] [--operating_point=FILE] \
-        [--rows=open_loop,rmjax,oracle] [--action_repeat=2] [--films=1] [--seed=0]
+        [--rows=open_loop,rmjax,oracle] [--action_repeat=2] [--films=1] [--seed=0] \
+        [--completion_rule=calibrated|graph]
 
     # An operating point calibrated on shadow trials of the loop itself (other seeds):
     python -m launch.closed_loop --bundle=BUNDLE --calibrate --seed=1 --trials=40 --out=CAL \
@@ -14,7 +15,9 @@ Rows on the same seeds: open loop (no monitor), rmjax (the bundle, in process or
 ``--http`` through the HTTP service on a loopback port) and oracle (the simulator's phase,
 success and failure truth as the monitor). Alarms follow the run's calibrated operating point:
 ``--operating_point`` (an ``operating_point.json``), else the bundle's own (chosen on the
-offline validation split). The bundle is
+offline validation split), and so does the monitor's completion: the operating point's
+completion rule (p_comp >= threshold for ``steps`` steps in a row, chosen on the validation split
+by ``launch.calibrate``) where it has one, else the task graph's. The bundle is
 refused before the first trial when its cameras, frame size or phase vocabulary do not match
 the simulator and the task graphs. The simulator renders the bundle's cameras at the bundle's
 frame size unless ``--cameras`` / ``--image_size`` say otherwise (then a mismatch is refused);
@@ -82,6 +85,10 @@ def define_flags():
     flags.DEFINE_integer("films", 1, "Filmstrips: the first N faulted trials of each task, in every row.")
     flags.DEFINE_integer("truth_stride", 3, "Ground truth evaluated every N control steps (changes bisected).")
     flags.DEFINE_integer("seed", 0, "Base seed of the trials.")
+    flags.DEFINE_enum("completion_rule", "calibrated", ["calibrated", "graph"],
+                      "When the monitor declares the task done: the run's completion rule (chosen on validation, "
+                      "in the operating point; the graph's own where it has none) or the graph's own "
+                      "(p_comp >= 0.5 twice).")
     flags.DEFINE_bool("calibrate", False, "Play the shadow row (alarms not acted on) and choose the operating point on "
                       "its trials: OUT/operating_point.json (then test it on another --seed).")
     flags.DEFINE_float("target_false_alarms", calibration.DEFAULT_TARGET_FALSE_ALARMS,
@@ -95,6 +102,15 @@ def _operating_point(path: str | None, bundle: str | None) -> dict:
         if candidate.is_file():
             return json.loads(candidate.read_text())
     raise app.UsageError(f"no operating point: pass --operating_point=operating_point.json (looked at {[str(c) for c in candidates]})")
+
+
+def completion_rule(points: list[dict]) -> tuple[float, int] | None:
+    """(p_comp threshold, steps in a row) of the first of ``points`` (operating points) with a
+    calibrated completion rule (``calibration.calibrate_completion``); None: the graphs' own."""
+    for point in points:
+        if point.get("completion"):
+            return float(point["completion"]["threshold"]), int(point["completion"]["steps"])
+    return None
 
 
 def check_not_calibrated_on(point: dict, seed: int, source: str) -> None:
@@ -135,12 +151,17 @@ def main(argv):
     logging.getLogger().setLevel(logging.WARNING)
     tasks = tuple(get_task(name).name for name in FLAGS.tasks)
     rule = None
+    bundle_file = paths.as_path(FLAGS.bundle, "--bundle") / OPERATING_POINT_FILE if FLAGS.bundle else None
+    bundle_point = json.loads(bundle_file.read_text()) if bundle_file and bundle_file.is_file() else {}
+    points = [bundle_point]
     if not FLAGS.calibrate:
         point = _operating_point(FLAGS.operating_point, FLAGS.bundle) if (FLAGS.bundle or FLAGS.operating_point) \
             else {"threshold": 0.5, "k": 1, "n": 1}
         source = FLAGS.operating_point or "the bundle's operating point"
         check_not_calibrated_on(point, FLAGS.seed, source)
         rule = calibration.as_rule(point, source)
+        points.insert(0, point)
+    completion = completion_rule(points) if FLAGS.completion_rule == "calibrated" else None
     monitor, server = None, None
     if set(rows) & set(table2.MONITOR_ROWS):
         bundle = load_bundle(FLAGS.bundle)
@@ -170,12 +191,13 @@ def main(argv):
     settings = {"bundle": FLAGS.bundle, "transport": "http" if FLAGS.http else "in_process", "tasks": list(tasks),
                 "trials_per_task": FLAGS.trials, "seed": FLAGS.seed, "cameras": list(cameras), "image_size": size,
                 "action_repeat": FLAGS.action_repeat, "control_period_ms": period, "truth_stride": FLAGS.truth_stride,
-                "operating_point": None if rule is None else {"threshold": rule.threshold, "k": rule.k, "n": rule.n}}
+                "operating_point": None if rule is None else {"threshold": rule.threshold, "k": rule.k, "n": rule.n},
+                "completion": None if completion is None else {"threshold": completion[0], "steps": completion[1]}}
     try:
         table = table2.run_table(setups, rows, make_world, monitor=monitor,
                                  make_alarm=lambda: calibration.AlarmState(rule),
                                  out_dir=FLAGS.out, films=table2.film_trials(setups, FLAGS.films),
-                                 settings=settings, truth_stride=FLAGS.truth_stride,
+                                 settings=settings, truth_stride=FLAGS.truth_stride, completion=completion,
                                  log=lambda line: print(line, flush=True))
     finally:
         if monitor is not None:
@@ -192,6 +214,8 @@ def main(argv):
         shadow = [record for (row, _, _), record in table2.read_journal(out / table2.TRIALS_FILE, settings).items()
                   if row == "shadow"]
         point = table2.shadow_operating_point(shadow, FLAGS.target_false_alarms, settings)
+        if bundle_point.get("completion"):
+            point["completion"] = bundle_point["completion"]    # the rule the shadow trials ran with
         (out / OPERATING_POINT_FILE).write_text(json.dumps(point, indent=1))
         curve = calibration.detection_curve(table2.shadow_calibration_episodes(shadow), point["k"], point["n"])
         plots.plot_detection_curve(curve, point["validation"], point, str(out / DETECTION_CURVE_FILE))

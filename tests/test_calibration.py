@@ -323,10 +323,10 @@ def test_calibrate_monitor_runs_a_predictor_over_the_validation_split(tmp_path):
     config = DataConfig(dataset_dir=path, split="validation", cameras=("front", "wrist"), image_size=16, window=3,
                         context_delta=1, batch_size=4, shuffle=False, pairs=False)
 
-    def labels_as_p_fail(batch):  # a monitor whose p_fail is 0.9 exactly on the failure steps
+    def labels_as_p_fail(batch):  # p_fail is 0.9 exactly on the failure steps, p_comp 0.95 on the completed ones
         p_fail = 0.05 + 0.85 * batch["failure"].astype(np.float32)
         return {"phase_probs": np.ones(batch["phase"].shape + (4,), np.float32) / 4, "p_fail": p_fail,
-                "p_comp": np.zeros_like(p_fail)}
+                "p_comp": 0.05 + 0.9 * batch["completion"].astype(np.float32)}
 
     point = offline.calibrate_monitor(labels_as_p_fail, config, grid=[(1, 1), (2, 2)])
     assert point["num_failure_episodes"] == sum(e.failure_type != "none" for e in generated) > 0
@@ -334,6 +334,11 @@ def test_calibrate_monitor_runs_a_predictor_over_the_validation_split(tmp_path):
     assert point["validation"]["failure_detection_delay"] == 0.0 and (point["k"], point["n"]) == (1, 1)
     assert point["validation"]["false_alarms_per_nominal_episode"] == 0.0
     assert point["provenance"] == {"data": path, "split": "validation"}
+    completion = point["completion"]
+    assert any(e.failure_type == "none" for e in generated)        # so some episodes complete
+    assert completion["steps"] == 1 and 0.05 < completion["threshold"] <= 0.95
+    assert completion["validation"] == {"completion_recall": 100.0, "completion_delay": 0.0,
+                                        "premature_per_episode": 0.0, "premature_episode_rate": 0.0}
     with pytest.raises(ValueError, match="never the test split"):
         offline.calibrate_monitor(labels_as_p_fail, dataclasses.replace(config, split="test"))
 
@@ -368,3 +373,40 @@ def test_bundle_carries_the_operating_point_and_streaming_reports_the_alarm(tmp_
     with pytest.raises(BundleError, match="operating_point.json"):
         (tmp_path / "bundle" / "operating_point.json").write_text(json.dumps(dict(point, k=5)))
         load_bundle(str(tmp_path / "bundle"))
+
+
+def _completion_episode(p_comp, completed_from, episode_id):
+    steps = len(p_comp)
+    true_comp = np.zeros(steps, np.int64) if completed_from is None else (np.arange(steps) >= completed_from).astype(int)
+    zeros = np.zeros(steps, np.int64)
+    return metrics.EpisodePredictions(zeros, zeros, np.zeros(steps), zeros, np.asarray(p_comp, float), true_comp,
+                                      np.ones(steps, bool), completed_from is None, episode_id)
+
+
+def test_completion_rule_is_chosen_against_premature_completions():
+    """Declaring done before the first completed step is the completion rule's false alarm.
+    Here (budget below 1 / (m + 1)) the threshold goes above every pre-completion score: with
+    1 step that is A's spike 0.7, with 2 steps in a row B's 0.6, 0.6; 1 step declares A and C
+    done at once (delay 0), 2 steps one step later, so 1 step wins."""
+    episodes = [_completion_episode([0.1, 0.2, 0.7, 0.2, 0.3, 0.8, 0.9, 0.9, 0.9], 5, "A"),
+                _completion_episode([0.1, 0.6, 0.6, 0.1, 0.3, 0.2], None, "B"),
+                _completion_episode([0.1, 0.1, 0.2, 0.95, 0.95, 0.95], 3, "C")]
+    pieces = calibration.completion_episodes(episodes)
+    assert [(e.episode_id, len(e.p_fail), e.is_nominal) for e in pieces] == [
+        ("A/nominal0", 5, True), ("A/event0", 9, False), ("B/nominal0", 6, True), ("C/nominal0", 3, True),
+        ("C/event0", 6, False)]
+    np.testing.assert_array_equal(pieces[1].p_fail, episodes[0].p_comp)
+    assert metrics.failure_onset(pieces[1].true_fail, pieces[1].label_mask) == 5
+    rule = calibration.calibrate_completion(episodes, target_premature_per_episode=0.01, max_steps=2)
+    assert rule["steps"] == 1 and 0.7 < rule["threshold"] <= 0.8 and not rule["meets_target"]
+    assert rule["validation"] == {"completion_recall": 100.0, "completion_delay": 0.0, "premature_per_episode": 0.0,
+                                  "premature_episode_rate": 0.0}
+    only_two = calibration.calibrate(pieces, target_false_alarms_per_episode=0.01, grid=[(2, 2)])
+    assert 0.6 < only_two["threshold"] <= 0.8 and only_two["validation"]["failure_detection_delay"] == 1.0
+    with pytest.raises(ValueError, match="max_steps must be >= 1"):
+        calibration.calibrate_completion(episodes, max_steps=0)
+    summary = calibration.summary({"threshold": 0.5, "k": 1, "n": 1, "conformal_bound": 0.1,
+                                   "target_false_alarms_per_episode": 0.1, "num_nominal_episodes": 9,
+                                   "meets_target": True, "conformal_bound_over_grid": 0.5, "chosen_on": "validation",
+                                   "validation": {key: 0 for key in calibration.DETECTION_KEYS}, "completion": rule})
+    assert summary.splitlines()[-1].startswith(f"done: p_comp >= {rule['threshold']:.4f} for 1 steps in a row")

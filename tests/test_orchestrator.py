@@ -43,6 +43,18 @@ def test_edges_follow_the_monitor_with_confirmation():
                    graph_lib.DONE]
 
 
+def test_the_calibrated_completion_rule_ends_the_trial_only_after_its_steps_in_a_row():
+    import dataclasses
+
+    graph = dataclasses.replace(GRAPH, completion_threshold=0.8, completion_steps=3)
+    script = [("reach", 0, 0.9, False), ("reach", 0, 0.9, False), ("reach", 0, 0.7, False),   # 0.7 < 0.8
+              ("reach", 0, 0.85, False), ("reach", 0, 0.95, False), ("reach", 0, 0.81, False)]
+    assert _play(_orchestrator(graph), script) == ["reach"] * 5 + [graph_lib.DONE]
+    assert _play(_orchestrator(), script[:2]) == ["reach", graph_lib.DONE]   # the graph's own: 0.5, twice
+    with pytest.raises(ValueError, match="completion_steps 0 >= 1"):
+        dataclasses.replace(GRAPH, completion_steps=0)
+
+
 def test_skill_done_does_not_advance_a_monitored_graph_and_backward_phases_are_ignored():
     orchestrator = _orchestrator()
     ran = _play(orchestrator, [("pick", 0, 0, True), ("pick", 0, 0, True), ("reach", 0, 0, True),
@@ -281,7 +293,7 @@ def test_http_client_checks_its_url():
 
 
 
-def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride):
+def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None):
     """Stands in for closed_loop.run_trial: a faulted trial fails at step 2 of 6, the monitor
     rows alarm at step 3 and recover; a nominal one completes (the rmjax row raises a false alarm)."""
     import numpy as np
@@ -338,7 +350,7 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
         run(tmp_path / "cut", settings=dict(settings, trials_per_task=3))
 
 
-def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride):
+def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None):
     """Stands in for closed_loop.run_trial in the shadow row: the alarm never fires; a faulted
     trial fails from step 4 of 8 (p_fail 0.9 there, 0.1 before), a nominal one has p_fail 0.2
     with one spike to 0.6."""
@@ -396,3 +408,12 @@ def test_shadow_row_calibrates_an_operating_point_on_its_own_trials(tmp_path, mo
         check_not_calibrated_on(point, 1, "CAL/operating_point.json")
     check_not_calibrated_on(point, 0, "CAL/operating_point.json")
     check_not_calibrated_on({"threshold": 0.5, "k": 1, "n": 1, "chosen_on": "validation"}, 1, "bundle")
+
+
+def test_closed_loop_takes_the_first_calibrated_completion_rule():
+    from launch.closed_loop import completion_rule
+
+    calibrated = {"threshold": 0.5, "k": 1, "n": 1, "completion": {"threshold": 0.93, "steps": 3}}
+    assert completion_rule([{"threshold": 0.6, "k": 2, "n": 2}, calibrated]) == (0.93, 3)
+    assert completion_rule([{"completion": {"threshold": 0.7, "steps": 1}}, calibrated]) == (0.7, 1)
+    assert completion_rule([{}, {"threshold": 0.5, "k": 1, "n": 1}]) is None

@@ -425,7 +425,7 @@ def nominal_layout(world: World, setup: TrialSetup) -> int:
 
 def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None = None,
               alarm: graph_lib.Alarm | None = None, *, film: bool = False, truth_stride: int = 3,
-              max_steps: int | None = None) -> Trial:
+              max_steps: int | None = None, completion: tuple[float, int] | None = None) -> Trial:
     """Plays one trial (module docstring).
 
     Args:
@@ -440,9 +440,14 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
         skill start (the oracle sees it so), changes are bisected afterwards (`_Truth`).
       max_steps: stop after this many control steps (default: ``BUDGET_FACTOR`` x the task's
         step budget).
+      completion: (p_comp threshold, steps in a row) that declare the task done in the monitor
+        rows (the run's calibrated completion rule); None: the task graph's own.
     """
     start_time = time.perf_counter()
     task, graph = world.task, skills.GRAPHS[setup.task]
+    if completion is not None and row not in ("open_loop", "oracle"):
+        graph = dataclasses.replace(graph, completion_threshold=float(completion[0]),
+                                    completion_steps=int(completion[1]))
     if world.task.name != setup.task:
         raise ValueError(f"trial {setup.trial_id} needs a world of {setup.task!r}, got {world.task.name!r}")
     layout = nominal_layout(world, setup)

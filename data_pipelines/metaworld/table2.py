@@ -137,7 +137,8 @@ def _film(trial: closed_loop.Trial, path: str) -> None:
 def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
               make_world: Callable[[str, bool], closed_loop.World], *, monitor=None,
               make_alarm: Callable[[], object], out_dir: str, films: set[str] = frozenset(),
-              settings: Mapping, truth_stride: int = 3, log=print) -> dict:
+              settings: Mapping, truth_stride: int = 3, completion: tuple[float, int] | None = None,
+              log=print) -> dict:
     """Plays ``setups`` in every row, writes OUT (module docstring; after each trial) and returns
     table2.json's dict.
 
@@ -147,6 +148,7 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
       make_alarm: a fresh alarm rule per trial (the run's operating point).
       films: trial ids to film (`film_trials`).
       settings: recorded in table2.json; must hold ``control_period_ms``.
+      completion: the monitor rows' completion rule (``closed_loop.run_trial``).
     """
     unknown = [row for row in rows if row not in KNOWN_ROWS]
     if unknown or (set(rows) & set(MONITOR_ROWS) and monitor is None):
@@ -173,7 +175,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
             world = make_world(setup.task, row in MONITOR_ROWS)
             alarm = None if row == "open_loop" else graph_lib.ShadowAlarm() if row == "shadow" else make_alarm()
             trial = closed_loop.run_trial(world, setup, row, monitor if row in MONITOR_ROWS else None, alarm,
-                                          film=setup.trial_id in films, truth_stride=truth_stride)
+                                          film=setup.trial_id in films, truth_stride=truth_stride,
+                                          completion=completion)
             score = scoring.score_trial(trial.truth, trial.alarms, trial.success)
             records[row].append(_record(trial, score))
             with journal.open("a") as f:

@@ -262,6 +262,92 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
     return point
 
 
+def episodes_cut_at_events(scores, events: Sequence[tuple[int, int]], episode_id: str = "", *,
+                           early_tolerance: int = 0) -> list[metrics.EpisodePredictions]:
+    """One run's per-step score [T] (p_fail, or p_comp for the completion rule) cut into
+    calibration episodes at its events ``[(start, end)]`` (ascending, disjoint).
+
+    Before each event, the steps since the previous event ended and up to the event's window
+    (``start - early_tolerance``) are a nominal episode: a rule firing there fires falsely. Each
+    event is a failure episode from the previous event's end (so a k-of-n rule sees the steps
+    before the window) to the event's end, labelled from the window's start: firing after the
+    event ended does not catch it. The steps after the last event are a nominal episode. Empty
+    pieces are left out. Ids: ``episode_id`` + ``/nominal<i>`` or ``/event<i>``.
+    """
+    scores = _p_fail(scores)
+    pieces, begin = [], 0
+    for index, (start, end) in enumerate(events):
+        if not begin <= start < end <= len(scores):
+            raise ValueError(f"{episode_id or 'episode'}: event [{start}, {end}) is outside its {len(scores)} steps "
+                             f"or before the previous event's end {begin}")
+        window = max(begin, start - early_tolerance)
+        if window > begin:
+            pieces.append(_scored_episode(scores[begin:window], None, f"{episode_id}/nominal{index}"))
+        pieces.append(_scored_episode(scores[begin:end], window - begin, f"{episode_id}/event{index}"))
+        begin = end
+    if begin < len(scores):
+        pieces.append(_scored_episode(scores[begin:], None, f"{episode_id}/nominal{len(events)}"))
+    return pieces
+
+
+def _scored_episode(scores: np.ndarray, onset: int | None, episode_id: str) -> metrics.EpisodePredictions:
+    """A calibration episode: ``scores`` [T] as its p_fail, labelled failed from ``onset`` (None: nominal)."""
+    steps = len(scores)
+    true_fail = np.zeros(steps, np.int64)
+    if onset is not None:
+        true_fail[onset:] = 1
+    zeros = np.zeros(steps, np.int64)
+    return metrics.EpisodePredictions(zeros, zeros, np.clip(scores, 0.0, 1.0), true_fail, np.zeros(steps), zeros,
+                                      np.ones(steps, bool), onset is None, episode_id)
+
+
+# The completion rule: the orchestrator declares the task done once p_comp >= threshold for
+# ``steps`` steps in a row, i.e. the k-of-n rule with k = n = steps over p_comp. Calibrated as
+# the alarm is: declaring done before the first completed step is the false alarm (it ends a
+# trial that is not finished), declaring it after is the detection.
+DEFAULT_TARGET_PREMATURE = 0.05
+COMPLETION_RULE_TEXT = ("done at step t when p_comp >= threshold at each of the last `steps` steps; chosen on the "
+                        "validation split so that P(done before the task is complete) <= the target")
+
+
+def completion_episodes(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
+                        ) -> list[metrics.EpisodePredictions]:
+    """Validation episodes -> the completion rule's calibration episodes: p_comp before the
+    first completed (labelled) step is a nominal piece, the episode from there its event."""
+    pieces = []
+    for episode in (metrics.as_episode(e) for e in episodes):
+        onset = metrics.failure_onset(episode.true_comp, episode.label_mask)
+        events = [] if onset is None else [(onset, len(episode.p_comp))]
+        pieces += episodes_cut_at_events(episode.p_comp, events, episode.episode_id)
+    return pieces
+
+
+def calibrate_completion(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]], *,
+                         target_premature_per_episode: float = DEFAULT_TARGET_PREMATURE,
+                         max_steps: int = 4) -> dict[str, Any]:
+    """The completion rule (threshold, steps) chosen on the validation episodes: for every
+    ``steps`` in 1..max_steps the split-conformal p_comp threshold for the premature budget,
+    then the one that declares the most completed episodes done, soonest (``calibrate``).
+
+    Returns threshold, steps, target_premature_per_episode, conformal_bound, meets_target,
+    chosen_on, rule and validation: completion_recall (% of completed episodes declared done
+    after completing), completion_delay (steps), premature_per_episode, premature_episode_rate
+    (% of episodes declared done before they were)."""
+    if max_steps < 1:
+        raise ValueError(f"calibrate_completion: max_steps must be >= 1, got {max_steps}")
+    point = calibrate(completion_episodes(episodes), target_false_alarms_per_episode=target_premature_per_episode,
+                      grid=[(steps, steps) for steps in range(1, max_steps + 1)])
+    measured = point["validation"]
+    return {"threshold": point["threshold"], "steps": point["k"],
+            "target_premature_per_episode": float(target_premature_per_episode),
+            "conformal_bound": point["conformal_bound"], "meets_target": point["meets_target"],
+            "chosen_on": point["chosen_on"], "rule": COMPLETION_RULE_TEXT,
+            "validation": {"completion_recall": measured["failure_detection_recall"],
+                           "completion_delay": measured["failure_detection_delay"],
+                           "premature_per_episode": measured["false_alarms_per_nominal_episode"],
+                           "premature_episode_rate": measured["false_alarm_episode_rate"]}}
+
+
 def summary(point: Mapping[str, Any]) -> str:
     """An operating point of ``calibrate`` in three lines (rule, guarantee, calibration metrics)."""
     chosen_on, measured = point.get("chosen_on", "validation"), point["validation"]
@@ -272,7 +358,9 @@ def summary(point: Mapping[str, Any]) -> str:
         f"{chosen_on}{'' if point['meets_target'] else ': too few for the target'}; over the grid "
         f"<= {point['conformal_bound_over_grid']:.3f})",
         f"{chosen_on}: " + ", ".join(f"{key} {measured[key]}" for key in DETECTION_KEYS),
-    ])
+    ] + ([f"done: p_comp >= {completion['threshold']:.4f} for {completion['steps']} steps in a row ("
+          f"{completion['chosen_on']}: " + ", ".join(f"{key} {value}" for key, value in completion["validation"].items())
+          + ")"] if (completion := point.get("completion")) else []))
 
 
 def detection_curve(episodes: Sequence[metrics.EpisodePredictions], k: int, n: int, *,

@@ -70,14 +70,18 @@ def collect_split(predict_fn: runner.PredictFn, data_config: DataConfig, *, stri
 
 def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *,
                       target_false_alarms_per_episode: float = calibration.DEFAULT_TARGET_FALSE_ALARMS,
-                      grid=calibration.DEFAULT_GRID, progress: bool = False) -> dict[str, Any]:
+                      grid=calibration.DEFAULT_GRID, progress: bool = False,
+                      target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE) -> dict[str, Any]:
     """The operating point (``calibration.calibrate``) of a monitor on the validation split
-    ``data_config`` (never ``test``); its ``provenance`` names the data and split."""
+    ``data_config`` (never ``test``), with its completion rule under ``completion``
+    (``calibration.calibrate_completion``); its ``provenance`` names the data and split."""
     if data_config.split == "test":
         raise ValueError("calibration reads the validation split, never the test split (got split 'test')")
     results, _ = collect_split(predict_fn, data_config, strip_frames=0, progress=progress)
-    point = calibration.calibrate([result.predictions for result in results], grid=grid,
-                                  target_false_alarms_per_episode=target_false_alarms_per_episode)
+    episodes = [result.predictions for result in results]
+    point = calibration.calibrate(episodes, grid=grid, target_false_alarms_per_episode=target_false_alarms_per_episode)
+    point["completion"] = calibration.calibrate_completion(episodes,
+                                                           target_premature_per_episode=target_premature_per_episode)
     point["provenance"] = {"data": data_config.dataset_dir, "split": data_config.split}
     return point
 

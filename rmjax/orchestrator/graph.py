@@ -7,7 +7,8 @@ monitor's ``Prediction`` (or None: open loop) and whether the running skill says
 it decides which skill runs next:
 
   * edges: node i -> node j > i once the predicted phase is node j's for ``confirm_steps``
-    consecutive steps; DONE once ``p_comp >= completion_threshold`` for ``confirm_steps`` steps.
+    consecutive steps; DONE once ``p_comp >= completion_threshold`` for ``completion_steps``
+    steps (the run's calibrated completion rule, ``calibration.calibrate_completion``, where given).
     Only the monitor's answer is read, never the simulator's state;
   * recovery: on a raised alarm (``alarm.update(p_fail)``, the run's calibrated rule) the node's
     recovery runs (``recovery_if_lost`` when the monitor reports a phase before the node's:
@@ -79,8 +80,9 @@ class TaskGraph:
       task: task name.
       nodes: skills in nominal order; their phases are distinct.
       max_recoveries: recoveries per trial before the orchestrator gives up.
-      confirm_steps: consecutive steps a phase / completion must be predicted to take an edge.
+      confirm_steps: consecutive steps a phase must be predicted to take an edge.
       completion_threshold: p_comp at or above which a step counts as "complete".
+      completion_steps: consecutive "complete" steps that end the trial as DONE.
       rearm_steps: after a recovery, the alarm re-arms once it has cleared, or after this many
         steps of the resumed graph (the recovery did not remove the failure: try again).
       skill_timeout_steps: steps a finished skill waits for the monitor's edge before the
@@ -92,6 +94,7 @@ class TaskGraph:
     max_recoveries: int = 3
     confirm_steps: int = 2
     completion_threshold: float = 0.5
+    completion_steps: int = 2
     rearm_steps: int = 8
     skill_timeout_steps: int = 0
 
@@ -103,10 +106,11 @@ class TaskGraph:
         if unknown or len(set(phases)) != len(phases):
             raise ValueError(f"task graph {self.task!r}: node phases {phases} must be distinct names "
                              f"from {schema.PHASES}")
-        if self.max_recoveries < 0 or self.confirm_steps < 1 or self.skill_timeout_steps < 0:
+        if self.max_recoveries < 0 or min(self.confirm_steps, self.completion_steps) < 1 \
+                or self.skill_timeout_steps < 0:
             raise ValueError(f"task graph {self.task!r}: max_recoveries {self.max_recoveries} and "
                              f"skill_timeout_steps {self.skill_timeout_steps} must be >= 0, confirm_steps "
-                             f"{self.confirm_steps} >= 1")
+                             f"{self.confirm_steps} and completion_steps {self.completion_steps} >= 1")
 
     @property
     def phases(self) -> tuple[str, ...]:
@@ -232,7 +236,7 @@ class Orchestrator:
         """Completion and forward phase edges while a node runs."""
         graph = self.graph
         self._complete_run = self._complete_run + 1 if prediction.p_comp >= graph.completion_threshold else 0
-        if self._complete_run >= graph.confirm_steps:
+        if self._complete_run >= graph.completion_steps:
             self._finish(step, DONE, f"p_comp {prediction.p_comp:.2f}")
             return
         target = graph.node_of_phase(prediction.phase)

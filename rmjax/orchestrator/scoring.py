@@ -27,6 +27,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 
 from rmjax import metrics
+from rmjax.evaluation import calibration
 
 ROW_COUNTS = ("failure_events", "failures_detected", "false_recovery_triggers", "recovery_success",
               "task_completion", "trials")
@@ -81,45 +82,14 @@ def score_trial(truth: Sequence[int], alarms: Iterable[int], success: bool, *, m
     return TrialScore(tuple(events), tuple(a for a in alarms if a not in matched), bool(success))
 
 
-def _episode(p_fail: np.ndarray, onset: int | None, episode_id: str) -> metrics.EpisodePredictions:
-    """Calibration episode: p_fail [T] and its failure label (1 from ``onset``; None: nominal)."""
-    steps = len(p_fail)
-    true_fail = np.zeros(steps, np.int64)
-    if onset is not None:
-        true_fail[onset:] = 1
-    zeros = np.zeros(steps, np.int64)
-    return metrics.EpisodePredictions(zeros, zeros, p_fail, true_fail, np.zeros(steps), zeros,
-                                      np.ones(steps, bool), onset is None, episode_id)
-
-
 def shadow_episodes(p_fail: Sequence[float], score: TrialScore, trial_id: str = "", *,
                     early_tolerance: int = 2) -> list[metrics.EpisodePredictions]:
-    """A shadow trial's p_fail [T] and its score -> the calibration episodes it holds.
-
-    The trial is cut where its failure events are. Before each event, the steps since the
-    previous event ended and up to the event's detection window (``start - early_tolerance``)
-    are a nominal episode: an alarm there would be a false recovery trigger. Each event is a
-    failure episode from the previous event's end (so the k-of-n rule sees the steps before
-    the window) to the event's end, labelled failed from the window's start: an alarm after
-    the event ended would not detect it. The steps after the last event are a nominal episode.
-    Empty pieces are left out. Ids: ``trial_id`` + ``/nominal<i>`` or ``/event<i>``.
-    """
-    p_fail = np.asarray(p_fail, np.float64)
-    if p_fail.ndim != 1:
-        raise ValueError(f"shadow trial {trial_id!r}: p_fail must be [T], got shape {p_fail.shape}")
-    episodes, begin = [], 0
-    for index, event in enumerate(score.events):
-        if not 0 <= event.start < event.end <= len(p_fail):
-            raise ValueError(f"shadow trial {trial_id!r}: event [{event.start}, {event.end}) is outside its "
-                             f"{len(p_fail)} steps")
-        window = max(begin, event.start - early_tolerance)
-        if window > begin:
-            episodes.append(_episode(p_fail[begin:window], None, f"{trial_id}/nominal{index}"))
-        episodes.append(_episode(p_fail[begin:event.end], window - begin, f"{trial_id}/event{index}"))
-        begin = event.end
-    if begin < len(p_fail):
-        episodes.append(_episode(p_fail[begin:], None, f"{trial_id}/nominal{len(score.events)}"))
-    return episodes
+    """A shadow trial's p_fail [T] and its score -> its calibration episodes: cut at its failure
+    events (``calibration.episodes_cut_at_events``), each detectable from ``early_tolerance``
+    steps before its start as in ``score_trial``; an alarm before a window would have been a
+    false recovery trigger."""
+    return calibration.episodes_cut_at_events(p_fail, [(event.start, event.end) for event in score.events],
+                                              trial_id, early_tolerance=early_tolerance)
 
 
 def table_row(scores: Sequence[TrialScore]) -> dict[str, int]:
