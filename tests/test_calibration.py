@@ -401,6 +401,12 @@ def test_completion_rule_is_chosen_against_premature_completions():
     assert rule["steps"] == 1 and 0.7 < rule["threshold"] <= 0.8 and not rule["meets_target"]
     assert rule["validation"] == {"completion_recall": 100.0, "completion_delay": 0.0, "premature_per_episode": 0.0,
                                   "premature_episode_rate": 0.0}
+    assert calibration.completion_metrics(episodes, rule) == rule["validation"]
+    # At 0.65 for 1 step B's 0.6 stays below, but A's spike declares it done 3 steps early: one
+    # premature completion over the 3 nominal pieces; A and C are still declared done at once.
+    assert calibration.completion_metrics(episodes, {"threshold": 0.65, "steps": 1}) == pytest.approx({
+        "completion_recall": 100.0, "completion_delay": 0.0, "premature_per_episode": 1 / 3,
+        "premature_episode_rate": 100 / 3})
     only_two = calibration.calibrate(pieces, target_false_alarms_per_episode=0.01, grid=[(2, 2)])
     assert 0.6 < only_two["threshold"] <= 0.8 and only_two["validation"]["failure_detection_delay"] == 1.0
     with pytest.raises(ValueError, match="max_steps must be >= 1"):

@@ -270,7 +270,7 @@ def test_evaluate_split_reports_failure_detection_at_the_operating_point(dataset
     """The k-of-n rule of operating_point.json gives the detection metrics; the curve PNG is written."""
     _, config = dataset
     point = {"threshold": 0.05, "k": 2, "n": 3, "target_false_alarms_per_episode": 0.1, "chosen_on": "validation",
-             "candidates": [{"k": 1, "n": 1}]}
+             "candidates": [{"k": 1, "n": 1}], "completion": {"threshold": 0.5, "steps": 2}}
     out = offline.evaluate_split(final_readout_probe, config, str(tmp_path / "eval"), operating_point=point,
                                  provenance={"method": "robomonitor", "budget": "13", "seed": 0}, progress=False)
     episodes = [r.predictions for r in collect(config, final_readout_probe)]
@@ -281,6 +281,8 @@ def test_evaluate_split_reports_failure_detection_at_the_operating_point(dataset
     for key in ("failure_detection_recall", "failure_detection_delay", "false_alarms_per_nominal_episode",
                 "false_alarm_episode_rate"):
         assert saved[key] == pytest.approx(expected[key], nan_ok=True), key
+    completion = calibration.completion_metrics(episodes, point["completion"])
+    assert {key: saved[key] for key in calibration.COMPLETION_KEYS} == pytest.approx(completion, nan_ok=True)
     # p_fail = t / 100 >= 0.05 from t = 5; 2 of 3 steps delays the first alarm to t = 6.
     assert saved["failure_detection_delay"] != plain["failure_detection_delay"]
     assert saved["operating_point"] == {key: value for key, value in point.items() if key != "candidates"}
@@ -288,4 +290,6 @@ def test_evaluate_split_reports_failure_detection_at_the_operating_point(dataset
     with Image.open(out.curve_path) as image:
         pixels = np.asarray(image.convert("RGB"))
     assert out.curve_path.endswith(offline.CURVE_FILE) and (pixels < 128).mean() > 0.01
-    assert "2 of the last 3 steps with p_fail >= 0.0500" in report.summary_markdown(saved)
+    summary = report.summary_markdown(saved)
+    assert "2 of the last 3 steps with p_fail >= 0.0500" in summary
+    assert "p_comp >= 0.5000 for 2 steps in a row" in summary and "| premature_per_episode |" in summary

@@ -337,15 +337,31 @@ def calibrate_completion(episodes: Iterable[metrics.EpisodePredictions | Mapping
         raise ValueError(f"calibrate_completion: max_steps must be >= 1, got {max_steps}")
     point = calibrate(completion_episodes(episodes), target_false_alarms_per_episode=target_premature_per_episode,
                       grid=[(steps, steps) for steps in range(1, max_steps + 1)])
-    measured = point["validation"]
     return {"threshold": point["threshold"], "steps": point["k"],
             "target_premature_per_episode": float(target_premature_per_episode),
             "conformal_bound": point["conformal_bound"], "meets_target": point["meets_target"],
             "chosen_on": point["chosen_on"], "rule": COMPLETION_RULE_TEXT,
-            "validation": {"completion_recall": measured["failure_detection_recall"],
-                           "completion_delay": measured["failure_detection_delay"],
-                           "premature_per_episode": measured["false_alarms_per_nominal_episode"],
-                           "premature_episode_rate": measured["false_alarm_episode_rate"]}}
+            "validation": _as_completion_metrics(point["validation"])}
+
+
+# The completion rule's metrics and the failure-detection metrics they are computed as.
+COMPLETION_KEYS = {"completion_recall": "failure_detection_recall", "completion_delay": "failure_detection_delay",
+                   "premature_per_episode": "false_alarms_per_nominal_episode",
+                   "premature_episode_rate": "false_alarm_episode_rate"}
+
+
+def _as_completion_metrics(measured: Mapping[str, Any]) -> dict[str, Any]:
+    return {key: _finite_or_none(measured[source]) for key, source in COMPLETION_KEYS.items()}
+
+
+def completion_metrics(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]],
+                       completion: Mapping[str, Any]) -> dict[str, Any]:
+    """``COMPLETION_KEYS`` of the completion rule ``completion`` (threshold, steps) on ``episodes``
+    (e.g. the test split at the run's calibrated rule); NaN metrics are None."""
+    pieces = completion_episodes(episodes)
+    rule = AlarmRule(completion["threshold"], completion["steps"], completion["steps"])
+    return _as_completion_metrics(metrics.failure_detection(pieces, [alarm_sequence(p.p_fail, rule) for p in pieces],
+                                                            warn=False))
 
 
 def summary(point: Mapping[str, Any]) -> str:

@@ -116,7 +116,8 @@ def evaluate_split(
       out_dir: created if missing; existing files of the same names are replaced.
       threshold: the plain alarm's p_fail threshold (k = n = 1) when there is no operating point.
       operating_point: the run's ``operating_point.json`` dict (``calibration.calibrate``): its
-        k-of-n rule gives the alarms of the failure-detection metrics and the plots.
+        k-of-n rule gives the alarms of the failure-detection metrics and the plots; its
+        completion rule, where it has one, the ``calibration.COMPLETION_KEYS`` metrics.
       provenance: checkpoint, step, config, method, budget, seed (stored in report.json).
       plot: write the detection curve and one timeline PNG per episode.
     """
@@ -126,6 +127,8 @@ def evaluate_split(
     results, num_skipped = collect_split(predict_fn, data_config, progress=progress)
     episodes = [result.predictions for result in results]
     values = metrics.compute_report(episodes, alarms=[calibration.alarm_sequence(e.p_fail, rule) for e in episodes])
+    if operating_point.get("completion"):
+        values.update(calibration.completion_metrics(episodes, operating_point["completion"]))
     values["num_windows"] = sum(result.num_steps for result in results)
     values["num_skipped_episodes"] = num_skipped
     full_provenance = {"data": data_config.dataset_dir, "split": data_config.split, "window": data_config.window,

@@ -169,12 +169,16 @@ SUMMARY_METRICS = (
     ("failure_detection_recall", "%"), ("failure_detection_delay", "steps"),
     ("false_alarms_per_nominal_episode", "per episode"), ("false_alarm_episode_rate", "%"),
 )
+# The completion rule's metrics (``calibration.COMPLETION_KEYS``), printed when a report has them.
+COMPLETION_SUMMARY = (("completion_recall", "%"), ("completion_delay", "steps"),
+                      ("premature_per_episode", "per episode"), ("premature_episode_rate", "%"))
 
 
 def summary_markdown(report_values: Mapping[str, Any]) -> str:
     """One run's metrics as a two-column Markdown table (NaN / missing as "--")."""
     lines = ["| metric | value |", "| --- | ---: |"]
-    for key, unit in SUMMARY_METRICS:
+    shown_completion = tuple(item for item in COMPLETION_SUMMARY if item[0] in report_values)
+    for key, unit in SUMMARY_METRICS + shown_completion:
         value = report_values.get(key)
         shown = MISSING if value is None or not np.isfinite(value) else f"{value:.2f} {unit}"
         lines.append(f"| {key} | {shown} |")
@@ -183,6 +187,10 @@ def summary_markdown(report_values: Mapping[str, Any]) -> str:
     if point:
         lines += ["", f"alarm (operating point, chosen on {point.get('chosen_on', '?')}): {point['k']} of the last "
                   f"{point['n']} steps with p_fail >= {point['threshold']:.4f}"]
+        if point.get("completion"):
+            completion = point["completion"]
+            lines.append(f"done (completion rule, chosen on {completion.get('chosen_on', '?')}): p_comp >= "
+                         f"{completion['threshold']:.4f} for {completion['steps']} steps in a row")
     return "\n".join(lines) + (f"\n\n{counts}\n" if counts else "\n")
 
 
