@@ -4,7 +4,7 @@ r"""Closed-loop Meta-World trials with the skill-graph orchestrator: Table II an
         --bundle=BUNDLE --trials=40 --out=DIR [--http] [--tasks=pick-place,push] \
         [--cameras=corner4,behindGripper] [--image_size=128] [--operating_point=FILE] \
         [--rows=open_loop,rmjax,oracle] [--action_repeat=2] [--films=1] [--seed=0] \
-        [--completion_rule=calibrated|graph]
+        [--completion_rule=calibrated|graph] [--fresh_window_on_resume]
 
     # An operating point calibrated on shadow trials of the loop itself (other seeds):
     python -m launch.closed_loop --bundle=BUNDLE --calibrate --seed=1 --trials=40 --out=CAL \
@@ -89,6 +89,8 @@ def define_flags():
                       "When the monitor declares the task done: the run's completion rule (chosen on validation, "
                       "in the operating point; the graph's own where it has none) or the graph's own "
                       "(p_comp >= 0.5 twice).")
+    flags.DEFINE_bool("fresh_window_on_resume", False, "When the graph resumes after a recovery, the monitor starts a "
+                      "new window (it does not see the recovery's frames).")
     flags.DEFINE_bool("calibrate", False, "Play the shadow row (alarms not acted on) and choose the operating point on "
                       "its trials: OUT/operating_point.json (then test it on another --seed).")
     flags.DEFINE_float("target_false_alarms", calibration.DEFAULT_TARGET_FALSE_ALARMS,
@@ -192,12 +194,14 @@ def main(argv):
                 "trials_per_task": FLAGS.trials, "seed": FLAGS.seed, "cameras": list(cameras), "image_size": size,
                 "action_repeat": FLAGS.action_repeat, "control_period_ms": period, "truth_stride": FLAGS.truth_stride,
                 "operating_point": None if rule is None else {"threshold": rule.threshold, "k": rule.k, "n": rule.n},
-                "completion": None if completion is None else {"threshold": completion[0], "steps": completion[1]}}
+                "completion": None if completion is None else {"threshold": completion[0], "steps": completion[1]},
+                "fresh_window_on_resume": FLAGS.fresh_window_on_resume}
     try:
         table = table2.run_table(setups, rows, make_world, monitor=monitor,
                                  make_alarm=lambda: calibration.AlarmState(rule),
                                  out_dir=FLAGS.out, films=table2.film_trials(setups, FLAGS.films),
                                  settings=settings, truth_stride=FLAGS.truth_stride, completion=completion,
+                                 fresh_window_on_resume=FLAGS.fresh_window_on_resume,
                                  log=lambda line: print(line, flush=True))
     finally:
         if monitor is not None:

@@ -267,6 +267,38 @@ def test_real_trial_on_a_tiny_bundle_in_process_and_over_http(metaworld_bundle):
     assert second.events == first.events and second.skills == first.skills
 
 
+class _CountingMonitor:
+    """A scripted monitor: p_fail 1 at its third step (an alarm), 0 otherwise; counts resets."""
+
+    def __init__(self):
+        self.resets, self.steps = 0, 0
+
+    def reset(self, instruction):
+        self.resets += 1
+
+    def step(self, frames):
+        self.steps += 1
+        return Prediction("reach", 1.0 if self.steps == 3 else 0.0, 0.0, latency_ms=1.0)
+
+
+@pytest.mark.parametrize("fresh", [False, True])
+def test_the_monitor_starts_a_fresh_window_after_a_recovery_only_when_asked(fresh):
+    from data_pipelines.metaworld import closed_loop
+    from data_pipelines.metaworld.tasks import get_task
+
+    world = closed_loop.World(get_task("pick-place"), SIM_CAMERAS, 32, action_repeat=2)
+    monitor = _CountingMonitor()
+    try:
+        trial = closed_loop.run_trial(world, closed_loop.TrialSetup("pick-place", 0, 7, "none"), "rmjax", monitor,
+                                      AlarmState({"threshold": 0.5, "k": 1, "n": 1}), max_steps=40, truth_stride=40,
+                                      fresh_window_on_resume=fresh)
+    finally:
+        world.close()
+    kinds = [event.kind for event in trial.events]
+    assert kinds[:2] == ["alarm", "recovery"] and "resume" in kinds      # the back-off ran and ended
+    assert monitor.resets == (2 if fresh else 1)
+
+
 def test_the_simulator_renders_what_the_bundle_expects_unless_told_otherwise(metaworld_bundle):
     """launch.closed_loop: without --cameras / --image_size the simulator takes the bundle's
     (32 px here, not the 64 px default of bundle-less rows); explicit flags win and a mismatch is
@@ -293,7 +325,8 @@ def test_http_client_checks_its_url():
 
 
 
-def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None):
+def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
+                    fresh_window_on_resume=False):
     """Stands in for closed_loop.run_trial: a faulted trial fails at step 2 of 6, the monitor
     rows alarm at step 3 and recover; a nominal one completes (the rmjax row raises a false alarm)."""
     import numpy as np
@@ -350,7 +383,8 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
         run(tmp_path / "cut", settings=dict(settings, trials_per_task=3))
 
 
-def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None):
+def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
+                  fresh_window_on_resume=False):
     """Stands in for closed_loop.run_trial in the shadow row: the alarm never fires; a faulted
     trial fails from step 4 of 8 (p_fail 0.9 there, 0.1 before), a nominal one has p_fail 0.2
     with one spike to 0.6."""

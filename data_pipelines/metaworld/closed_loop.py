@@ -425,7 +425,8 @@ def nominal_layout(world: World, setup: TrialSetup) -> int:
 
 def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None = None,
               alarm: graph_lib.Alarm | None = None, *, film: bool = False, truth_stride: int = 3,
-              max_steps: int | None = None, completion: tuple[float, int] | None = None) -> Trial:
+              max_steps: int | None = None, completion: tuple[float, int] | None = None,
+              fresh_window_on_resume: bool = False) -> Trial:
     """Plays one trial (module docstring).
 
     Args:
@@ -442,6 +443,9 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
         step budget).
       completion: (p_comp threshold, steps in a row) that declare the task done in the monitor
         rows (the run's calibrated completion rule); None: the task graph's own.
+      fresh_window_on_resume: when the graph resumes after a recovery, the monitor starts a new
+        window (``monitor.reset``): it no longer sees the recovery's frames, which no episode it
+        was trained on holds.
     """
     start_time = time.perf_counter()
     task, graph = world.task, skills.GRAPHS[setup.task]
@@ -487,6 +491,8 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
             break
         if orchestrator.epoch != epoch:
             epoch, restarted = orchestrator.epoch, True
+            if fresh_window_on_resume and monitor is not None and orchestrator.events[-1].kind == "resume":
+                monitor.reset(task.instruction)
             if orchestrator.mode == graph_lib.RECOVER:
                 world.faults.recovered()
             skill = _start(skills.make_skill(task.name, orchestrator.skill), world)

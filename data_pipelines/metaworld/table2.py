@@ -138,7 +138,7 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
               make_world: Callable[[str, bool], closed_loop.World], *, monitor=None,
               make_alarm: Callable[[], object], out_dir: str, films: set[str] = frozenset(),
               settings: Mapping, truth_stride: int = 3, completion: tuple[float, int] | None = None,
-              log=print) -> dict:
+              fresh_window_on_resume: bool = False, log=print) -> dict:
     """Plays ``setups`` in every row, writes OUT (module docstring; after each trial) and returns
     table2.json's dict.
 
@@ -148,7 +148,7 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
       make_alarm: a fresh alarm rule per trial (the run's operating point).
       films: trial ids to film (`film_trials`).
       settings: recorded in table2.json; must hold ``control_period_ms``.
-      completion: the monitor rows' completion rule (``closed_loop.run_trial``).
+      completion, fresh_window_on_resume: how the monitor rows run (``closed_loop.run_trial``).
     """
     unknown = [row for row in rows if row not in KNOWN_ROWS]
     if unknown or (set(rows) & set(MONITOR_ROWS) and monitor is None):
@@ -176,7 +176,7 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
             alarm = None if row == "open_loop" else graph_lib.ShadowAlarm() if row == "shadow" else make_alarm()
             trial = closed_loop.run_trial(world, setup, row, monitor if row in MONITOR_ROWS else None, alarm,
                                           film=setup.trial_id in films, truth_stride=truth_stride,
-                                          completion=completion)
+                                          completion=completion, fresh_window_on_resume=fresh_window_on_resume)
             score = scoring.score_trial(trial.truth, trial.alarms, trial.success)
             records[row].append(_record(trial, score))
             with journal.open("a") as f:
