@@ -31,6 +31,11 @@ fewer false alarms, then the smaller n and k). The bound holds for each candidat
 the choice looks at the same validation set, the bound for the chosen one is (union bound)
 ``conformal_bound_over_grid`` = min(1, grid size x bound).
 
+The same machinery chooses two more rules. ``calibrate_completion``: when a task is declared
+done (p_comp >= threshold for ``steps`` steps in a row, the k = n rule over p_comp), with
+"done before the first completed step" as the false alarm; and, over ``episodes_cut_at_events``,
+an alarm calibrated on closed-loop shadow trials (``rmjax.orchestrator.scoring``).
+
 Pure NumPy over per-episode predictions. A monitor over its validation split:
 ``rmjax.evaluation.offline.calibrate_monitor``; a stage-2 run, written to its
 ``operating_point.json``: ``rmjax.runs.calibrate_run`` (``python -m launch.calibrate``).
