@@ -152,9 +152,9 @@ def read_monitor_run(workdir: str | os.PathLike) -> MonitorRun:
 
 def write_operating_point(workdir: str | os.PathLike, point: Mapping[str, Any]) -> str:
     """Writes ``WORKDIR/operating_point.json`` (the calibrated alarm rule, a JSON dict; its
-    threshold, k, n checked by ``calibration.as_rule``); returns the path."""
+    alarm and completion rules checked by ``calibration.check_operating_point``); returns the path."""
     path = paths.as_path(workdir, "workdir") / OPERATING_POINT_FILE
-    calibration.as_rule(point, where=str(path))
+    calibration.check_operating_point(point, where=str(path))
     return _write_json(path, dict(point))
 
 
@@ -164,7 +164,7 @@ def read_operating_point(workdir: str | os.PathLike) -> dict[str, Any] | None:
     if not path.exists():
         return None
     point = _read_json(path)
-    calibration.as_rule(point, where=str(path))
+    calibration.check_operating_point(point, where=str(path))
     return point
 
 

@@ -353,13 +353,20 @@ def test_operating_point_file_round_trip_through_the_run_directory(tmp_path):
         runs.read_operating_point(str(tmp_path))
     with pytest.raises(ValueError, match="1 <= k <= n"):
         runs.write_operating_point(str(tmp_path), {"threshold": 0.5, "k": 0, "n": 1})
+    with pytest.raises(ValueError, match=r"operating_point.json: completion: .*1 <= k <= n"):
+        runs.write_operating_point(str(tmp_path), {"threshold": 0.5, "k": 1, "n": 1,
+                                                   "completion": {"threshold": 0.9, "steps": 0}})
+    with pytest.raises(ValueError, match="completion must hold threshold and steps"):
+        runs.write_operating_point(str(tmp_path), {"threshold": 0.5, "k": 1, "n": 1, "completion": {"steps": 2}})
 
 
 def test_bundle_carries_the_operating_point_and_streaming_reports_the_alarm(tmp_path):
     """export_bundle copies operating_point.json (checksummed); the streaming monitor's ``alarm``
-    is ``alarm_sequence`` over the p_fail it returned so far, and restarts with each episode."""
+    is ``alarm_sequence`` over the p_fail it returned so far, its ``done`` the completion rule
+    over p_comp, and both restart with each episode."""
     tiny = tiny_monitor()
-    point = {"threshold": 0.0, "k": 2, "n": 3, "chosen_on": "validation"}   # any p_fail counts: alarms from t = 1
+    point = {"threshold": 0.0, "k": 2, "n": 3, "chosen_on": "validation",   # any p_fail counts: alarms from t = 1
+             "completion": {"threshold": 0.0, "steps": 3}}                   # any p_comp counts: done from t = 2
     bundle = load_bundle(export_tiny_bundle(str(tmp_path / "bundle"), tiny, operating_point=point))
     assert bundle.operating_point == point and "operating_point.json" in bundle.metadata["files"]
     monitor = StreamingMonitor(bundle, warm_up=False)
@@ -370,6 +377,8 @@ def test_bundle_carries_the_operating_point_and_streaming_reports_the_alarm(tmp_
                                  for camera in bundle.cameras}) for _ in range(steps)]
         expected = calibration.alarm_sequence([out["p_fail"] for out in outputs], point)
         assert [out["alarm"] for out in outputs] == expected.tolist() == [False] + [True] * (steps - 1)
+        done = calibration.alarm_sequence([out["p_comp"] for out in outputs], {"threshold": 0.0, "k": 3, "n": 3})
+        assert [out["done"] for out in outputs] == done.tolist() == [False, False, True, True][:steps]
     with pytest.raises(BundleError, match="operating_point.json"):
         (tmp_path / "bundle" / "operating_point.json").write_text(json.dumps(dict(point, k=5)))
         load_bundle(str(tmp_path / "bundle"))

@@ -99,6 +99,21 @@ def as_rule(point: AlarmRule | Mapping[str, Any], where: str = "operating point"
         raise ValueError(f"{where}: {error}") from None
 
 
+def check_operating_point(point: Mapping[str, Any], where: str = "operating point") -> AlarmRule:
+    """``as_rule(point)``, and its completion rule (``completion``: threshold, steps) where it has
+    one; a ValueError naming ``where`` and the field otherwise."""
+    rule = as_rule(point, where)
+    completion = point.get("completion")
+    if completion is not None:
+        if not isinstance(completion, Mapping) or any(key not in completion for key in ("threshold", "steps")):
+            raise ValueError(f"{where}: completion must hold threshold and steps, got {completion!r}")
+        try:
+            AlarmRule(completion["threshold"], completion["steps"], completion["steps"])
+        except ValueError as error:
+            raise ValueError(f"{where}: completion: {error}") from None
+    return rule
+
+
 def _p_fail(p_fail) -> np.ndarray:
     values = np.asarray(p_fail, np.float64)
     if values.ndim != 1:

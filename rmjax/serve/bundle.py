@@ -213,7 +213,7 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
                 paths.copy_file(path, staging / TOKENIZER_DIR / path.name)
         _write_json(staging / PROMPT_FILE, {"layout": layout, "tokenizer": tokenizer_kind})
         if operating_point is not None:
-            calibration.as_rule(operating_point)
+            calibration.check_operating_point(operating_point)
             _write_json(staging / OPERATING_POINT_FILE, dict(operating_point))
         if hf:
             save_hf_qwen3_vl(qwen, merged_params["vlm"], staging / HF_DIR)
@@ -507,7 +507,7 @@ def load_bundle(path: str | os.PathLike, *, device: jax.Device | None = None, ba
     if (root / OPERATING_POINT_FILE).is_file():
         operating_point = _read_json(root, OPERATING_POINT_FILE)
         try:
-            calibration.as_rule(operating_point, where=str(root / OPERATING_POINT_FILE))
+            calibration.check_operating_point(operating_point, where=str(root / OPERATING_POINT_FILE))
         except ValueError as error:
             raise BundleError(str(error)) from None
     return Bundle(str(root), metadata, config, _read_json(root, PREPROCESS_FILE), phases, encoder, params, exported,

@@ -43,7 +43,9 @@ def schemas(cameras, phases) -> dict[str, Any]:
         "alarm": {"type": "boolean", "description": "the bundle's operating point (k-of-n rule over p_fail); "
                                                     "only with an operating_point.json"},
     }
-    required = [name for name in prediction if name != "alarm"]
+    prediction["done"] = {"type": "boolean", "description": "the operating point's completion rule (p_comp >= "
+                                                "threshold for `steps` steps in a row); only where it has one"}
+    required = [name for name in prediction if name not in ("alarm", "done")]
     frame = {"oneOf": [
         _object({"image": {"type": "string", "format": "byte", "description": "base64 PNG or JPEG"}}),
         _object({"data": {"type": "string", "format": "byte", "description": "base64 raw C-order uint8"},

@@ -12,6 +12,8 @@ cached tokens for the final readout, in one device call::
           "p_fail": 0.03, "p_comp": 0.01, "latency_ms": 4.2}
   # + "alarm": bool when the bundle carries an operating point: the run's calibrated k-of-n rule
   #   over this episode's p_fail so far (rmjax.evaluation.calibration.AlarmState)
+  # + "done": bool when that operating point has a completion rule: p_comp >= its threshold at
+  #   each of the last `steps` steps (calibration.calibrate_completion)
 
 The answer at timestep t is the final readout of the window ending at t, the offline
 evaluator's prediction at t: before the episode has H frames the window is left-padded with
@@ -249,6 +251,9 @@ class _Session(abc.ABC):
         self._prompts: dict[int, tuple] = {}
         self._lock = threading.Lock()
         self._alarm = AlarmState(bundle.operating_point) if bundle.operating_point else None
+        completion = (bundle.operating_point or {}).get("completion")
+        self._done = AlarmState({"threshold": completion["threshold"], "k": completion["steps"],
+                                 "n": completion["steps"]}) if completion else None
 
     @classmethod
     def load(cls, path: str, **kwargs):
@@ -263,8 +268,9 @@ class _Session(abc.ABC):
             self.instruction, self._prompts = instruction, prompts
             self.num_steps, self.last_prediction = 0, None
             self._reset_cache()
-            if self._alarm is not None:
-                self._alarm.reset()
+            for rule in (self._alarm, self._done):
+                if rule is not None:
+                    rule.reset()
 
     def step(self, frames: Mapping[str, np.ndarray]) -> dict:
         """One frame per camera at the next timestep -> the monitor's prediction (module docstring)."""
@@ -289,6 +295,8 @@ class _Session(abc.ABC):
             }
             if self._alarm is not None:
                 self.last_prediction["alarm"] = self._alarm.update(self.last_prediction["p_fail"])
+            if self._done is not None:
+                self.last_prediction["done"] = self._done.update(self.last_prediction["p_comp"])
             return dict(self.last_prediction)
 
     def state(self) -> dict:
