@@ -97,13 +97,23 @@ def define_flags():
                        "--calibrate: false-alarm budget per nominal episode (alpha of the conformal bound).")
 
 
-def _operating_point(path: str | None, bundle: str | None) -> dict:
-    candidates = ([paths.as_path(path, "--operating_point")] if path else
-                  [paths.as_path(bundle, "--bundle") / OPERATING_POINT_FILE] if bundle else [])
-    for candidate in candidates:
-        if candidate.is_file():
-            return json.loads(candidate.read_text())
-    raise app.UsageError(f"no operating point: pass --operating_point=operating_point.json (looked at {[str(c) for c in candidates]})")
+def _bundle_point(bundle: str | None) -> dict:
+    """The bundle's operating_point.json ({} without a bundle, or for a bundle without one)."""
+    file = paths.as_path(bundle, "--bundle") / OPERATING_POINT_FILE if bundle else None
+    return json.loads(file.read_text()) if file is not None and file.is_file() else {}
+
+
+def _operating_point(path: str | None, bundle_point: dict, bundle: str | None) -> dict:
+    """``--operating_point``'s file, else the bundle's point (``_bundle_point``)."""
+    if path:
+        file = paths.as_path(path, "--operating_point")
+        if not file.is_file():
+            raise app.UsageError(f"no operating point at --operating_point={file}")
+        return json.loads(file.read_text())
+    if not bundle_point:
+        raise app.UsageError(f"no operating point: bundle {bundle} has no {OPERATING_POINT_FILE}; pass "
+                             "--operating_point=operating_point.json")
+    return bundle_point
 
 
 def completion_rule(points: list[dict]) -> tuple[float, int] | None:
@@ -153,12 +163,11 @@ def main(argv):
     logging.getLogger().setLevel(logging.WARNING)
     tasks = tuple(get_task(name).name for name in FLAGS.tasks)
     rule = None
-    bundle_file = paths.as_path(FLAGS.bundle, "--bundle") / OPERATING_POINT_FILE if FLAGS.bundle else None
-    bundle_point = json.loads(bundle_file.read_text()) if bundle_file and bundle_file.is_file() else {}
+    bundle_point = _bundle_point(FLAGS.bundle)
     points = [bundle_point]
     if not FLAGS.calibrate:
-        point = _operating_point(FLAGS.operating_point, FLAGS.bundle) if (FLAGS.bundle or FLAGS.operating_point) \
-            else {"threshold": 0.5, "k": 1, "n": 1}
+        point = _operating_point(FLAGS.operating_point, bundle_point, FLAGS.bundle) \
+            if (FLAGS.bundle or FLAGS.operating_point) else {"threshold": 0.5, "k": 1, "n": 1}
         source = FLAGS.operating_point or "the bundle's operating point"
         check_not_calibrated_on(point, FLAGS.seed, source)
         rule = calibration.as_rule(point, source)

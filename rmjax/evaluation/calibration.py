@@ -103,15 +103,20 @@ def check_operating_point(point: Mapping[str, Any], where: str = "operating poin
     """``as_rule(point)``, and its completion rule (``completion``: threshold, steps) where it has
     one; a ValueError naming ``where`` and the field otherwise."""
     rule = as_rule(point, where)
-    completion = point.get("completion")
-    if completion is not None:
-        if not isinstance(completion, Mapping) or any(key not in completion for key in ("threshold", "steps")):
-            raise ValueError(f"{where}: completion must hold threshold and steps, got {completion!r}")
-        try:
-            AlarmRule(completion["threshold"], completion["steps"], completion["steps"])
-        except ValueError as error:
-            raise ValueError(f"{where}: completion: {error}") from None
+    if point.get("completion") is not None:
+        completion_rule(point["completion"], f"{where}: completion")
     return rule
+
+
+def completion_rule(completion: Mapping[str, Any], where: str = "completion rule") -> AlarmRule:
+    """The completion rule (``threshold``, ``steps``) as the k = n = steps ``AlarmRule`` over
+    p_comp; a ValueError naming ``where`` when it is malformed."""
+    if not isinstance(completion, Mapping) or any(key not in completion for key in ("threshold", "steps")):
+        raise ValueError(f"{where} must hold threshold and steps, got {completion!r}")
+    try:
+        return AlarmRule(completion["threshold"], completion["steps"], completion["steps"])
+    except ValueError as error:
+        raise ValueError(f"{where}: {error}") from None
 
 
 def _p_fail(p_fail) -> np.ndarray:
@@ -317,7 +322,7 @@ def _scored_episode(scores: np.ndarray, onset: int | None, episode_id: str) -> m
     if onset is not None:
         true_fail[onset:] = 1
     zeros = np.zeros(steps, np.int64)
-    return metrics.EpisodePredictions(zeros, zeros, np.clip(scores, 0.0, 1.0), true_fail, np.zeros(steps), zeros,
+    return metrics.EpisodePredictions(zeros, zeros, scores, true_fail, np.zeros(steps), zeros,
                                       np.ones(steps, bool), onset is None, episode_id)
 
 
@@ -379,7 +384,7 @@ def completion_metrics(episodes: Iterable[metrics.EpisodePredictions | Mapping[s
     """``COMPLETION_KEYS`` of the completion rule ``completion`` (threshold, steps) on ``episodes``
     (e.g. the test split at the run's calibrated rule); NaN metrics are None."""
     pieces = completion_episodes(episodes)
-    rule = AlarmRule(completion["threshold"], completion["steps"], completion["steps"])
+    rule = completion_rule(completion)
     return _as_completion_metrics(metrics.failure_detection(pieces, [alarm_sequence(p.p_fail, rule) for p in pieces],
                                                             warn=False))
 

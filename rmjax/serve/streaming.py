@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from rmjax.evaluation.calibration import AlarmState
+from rmjax.evaluation.calibration import AlarmState, completion_rule
 from rmjax.models.prompt import user_turn
 from rmjax.serve.bundle import Bundle, load_bundle
 from rmjax.serve.frames import resize_frame
@@ -252,8 +252,7 @@ class _Session(abc.ABC):
         self._lock = threading.Lock()
         self._alarm = AlarmState(bundle.operating_point) if bundle.operating_point else None
         completion = (bundle.operating_point or {}).get("completion")
-        self._done = AlarmState({"threshold": completion["threshold"], "k": completion["steps"],
-                                 "n": completion["steps"]}) if completion else None
+        self._done = AlarmState(completion_rule(completion)) if completion else None
 
     @classmethod
     def load(cls, path: str, **kwargs):
