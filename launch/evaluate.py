@@ -9,7 +9,8 @@ readout of the window ending at t is the prediction at t)::
 
 ``--checkpoint`` is a ``launch.monitor`` workdir (its best-by-validation params are used), its
 ``best/``, or one of its step directories (``best/<step>``, ``checkpoints/<step>``; ``rmjax.runs.resolve``). Writes ``DIR/report.json`` (metrics in percent, counts,
-provenance), ``DIR/predictions.csv``, ``DIR/detection_curve.png`` and
+the phase confusion counts, provenance), ``DIR/predictions.csv``, ``DIR/detection_curve.png``,
+``DIR/confusion_matrix.png``, ``DIR/learning_curves.png`` (the run's ``metrics.jsonl``) and
 ``DIR/timelines/<episode>.png``, and prints the metrics. The failure-detection metrics use the
 run's ``operating_point.json`` (``python -m launch.calibrate``); ``--threshold`` only without one. ``--method/--budget/--seed`` label the run for Table I (default: read from the
 training config).
@@ -19,6 +20,13 @@ Table I over runs (rows: budget x method, mean +- std over seeds, best mean in b
   python -m launch.evaluate --table --out=DIR RUN_EVAL_DIR [RUN_EVAL_DIR ...]
 
 reads each ``RUN_EVAL_DIR/report.json`` and writes ``DIR/table1.md`` (also printed).
+
+The figures of evaluated runs again, from their files alone (``predictions.csv``, and
+``metrics.jsonl`` where present; e.g. the runs collected under ``docs/results/study``)::
+
+  python -m launch.evaluate --figures --out=DIR RUN_DIR [RUN_DIR ...]
+
+writes ``DIR/<RUN_DIR name>/confusion_matrix.png`` and ``learning_curves.png``.
 """
 
 from __future__ import annotations
@@ -31,6 +39,7 @@ from absl import app, flags, logging
 from rmjax import logs, paths, runs
 from rmjax.data.config import DataConfig
 from rmjax.evaluation import offline, report
+from rmjax.train import metrics_writer
 
 FLAGS = flags.FLAGS
 
@@ -50,6 +59,8 @@ def define_flags():
     flags.DEFINE_string("seed", None, "Table I seed label (default: the training config's seed).")
     flags.DEFINE_bool("plots", True, "Write one timeline PNG per episode.")
     flags.DEFINE_bool("table", False, "Build Table I from the report.json of the run directories given as arguments.")
+    flags.DEFINE_bool("figures", False, "Draw the confusion matrix and learning curves of the run directories given "
+                      "as arguments (predictions.csv, metrics.jsonl) into --out/<run name>/.")
 
 
 def write_table(run_dirs, out_dir: str) -> str:
@@ -63,6 +74,18 @@ def write_table(run_dirs, out_dir: str) -> str:
     print(table)
     print(f"Table I: {path}")
     return str(path)
+
+
+def write_figures(run_dirs, out_dir: str) -> list[str]:
+    """``offline.write_figures`` of every run directory into ``out_dir/<its name>``; returns the paths."""
+    if not run_dirs:
+        raise app.UsageError("--figures needs at least one run directory (holding predictions.csv)")
+    written = []
+    for run_dir in run_dirs:
+        name = paths.as_path(run_dir).name
+        written += offline.write_figures(run_dir, paths.as_path(out_dir, "--out") / name)
+    print("\n".join(written))
+    return written
 
 
 def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):
@@ -85,10 +108,17 @@ def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):
     output = offline.evaluate_split(loaded.predict_fn, data_config, out_dir, threshold=FLAGS.threshold,
                                     operating_point=runs.read_operating_point(workdir), provenance=provenance,
                                     plot=FLAGS.plots)
+    metrics_path = paths.as_path(workdir) / metrics_writer.METRICS_FILE
+    if FLAGS.plots and metrics_path.exists():
+        curves = offline.write_learning_curves(metrics_path, paths.as_path(out_dir) / offline.LEARNING_CURVES_FILE,
+                                               title=f"{loaded.method} ({workdir})")
+        print(f"learning curves: {curves}")
     print(report.summary_markdown(output.report))
     print(f"report: {output.report_path}\npredictions: {output.predictions_path}")
     if output.curve_path:
         print(f"detection curve: {output.curve_path}")
+    if output.confusion_path:
+        print(f"confusion matrix: {output.confusion_path}")
     if output.timeline_paths:
         print(f"timelines ({len(output.timeline_paths)}): {paths.as_path(output.timeline_paths[0]).parent}/")
         for path in output.timeline_paths:
@@ -102,11 +132,16 @@ def main(argv):
         raise app.UsageError("--out is required")
     paths.exit_unless_writable(FLAGS.out, "--out")
     logs.setup(FLAGS.out)
+    if FLAGS.table and FLAGS.figures:
+        raise app.UsageError("--table and --figures are two modes: give one")
     if FLAGS.table:
         write_table(argv[1:], FLAGS.out)
         return
+    if FLAGS.figures:
+        write_figures(argv[1:], FLAGS.out)
+        return
     if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments {argv[1:]} (run directories go with --table)")
+        raise app.UsageError(f"unexpected arguments {argv[1:]} (run directories go with --table or --figures)")
     if not FLAGS.checkpoint or not FLAGS.data:
         raise app.UsageError("--checkpoint and --data are required (or --table RUN_DIRS...)")
     if not paths.as_path(paths.exit_unless_supported(FLAGS.checkpoint, "--checkpoint")).exists():

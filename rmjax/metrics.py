@@ -17,6 +17,9 @@ returns the paper's metrics plus the segmental MS-TCN metrics and failure-detect
                                      (a count, not a percent)
   false_alarm_episode_rate  % of nominal episodes with at least one false alarm
 
+``phase_confusion`` gives the counts behind the phase metrics: labelled steps per (true,
+predicted) phase, pooled over episodes.
+
 Rates are percent (0-100); delays are steps. A metric with nothing to average (no positive
 label for an AP, no failure episode, ...) is NaN and logged as a warning.
 
@@ -204,6 +207,19 @@ def f1_from_counts(true_positives: int, false_positives: int, false_negatives: i
     precision = true_positives / max(true_positives + false_positives, 1)
     recall = true_positives / max(true_positives + false_negatives, 1)
     return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+
+
+def phase_confusion(episodes: Sequence[EpisodePredictions | Mapping[str, Any]], num_phases: int) -> np.ndarray:
+    """int64 [K, K] counts of labelled steps, row = true phase, column = predicted phase (pooled
+    over ``episodes``; K = ``num_phases``). Its diagonal over its sum is ``phase_accuracy``."""
+    episodes = [as_episode(episode) for episode in episodes]
+    counts = np.zeros((num_phases, num_phases), np.int64)
+    for e in episodes:
+        true, pred = e.true_phase[e.label_mask], e.pred_phase[e.label_mask]
+        if true.size and (min(true.min(), pred.min()) < 0 or max(true.max(), pred.max()) >= num_phases):
+            raise ValueError(f"episode {e.episode_id!r}: phase indices outside [0, {num_phases})")
+        np.add.at(counts, (true, pred), 1)
+    return counts
 
 
 # ----------------------------------------------------------------------------- temporal

@@ -151,6 +151,15 @@ def test_evaluate_split_writes_report_csv_and_timelines(dataset, tmp_path):
     assert [int(r["t"]) for r in rows[:first.num_steps]] == list(range(first.num_steps))
     assert rows[3]["true_phase"] == schema.PHASES[first.phase[3]] == rows[3]["pred_phase"]
     assert float(rows[3]["p_fail"]) == pytest.approx(0.03)
+    # The confusion counts: rows true, columns predicted; the probe is right at every final readout.
+    confusion = np.array(saved["phase_confusion"]["counts"])
+    assert saved["phase_confusion"]["phases"] == list(schema.PHASES)
+    expected = np.zeros((schema.NUM_PHASES,) * 2, int)
+    for e in episodes.values():
+        np.add.at(expected, (e.phase, e.phase), 1)
+    np.testing.assert_array_equal(confusion, expected)
+    with Image.open(out.confusion_path) as image:
+        assert image.size[0] > 300 and len(np.unique(np.asarray(image.convert("RGB")).reshape(-1, 3), axis=0)) > 20
     assert len(out.timeline_paths) == len(episodes)
     for path in out.timeline_paths:
         with Image.open(path) as image:
@@ -249,6 +258,51 @@ def test_table_cli_writes_table1_from_run_dirs(tmp_path):
     rows, _ = table_rows((tmp_path / report.TABLE_FILE).read_text())
     assert rows == [["13", "RoboMonitor (Ours)", f"**81.00 ± {np.std([80, 82], ddof=1):.2f}**", "**80.00 ± 0.00**",
                      "**70.00 ± 0.00**", "**60.00 ± 0.00**", "**5.00 ± 0.00**", "2"]]
+
+
+def test_figures_cli_draws_confusion_and_learning_curves_from_run_files(dataset, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    episodes, config = dataset
+    run_dir = tmp_path / "robomonitor_b13_s0"
+    offline.evaluate_split(final_readout_probe, config, str(run_dir), threshold=0.05, plot=False, progress=False)
+    records = [{"step": step, "loss": 2.0 / step, "loss_phase": 1.0 / step, "loss_fail": 0.5,
+                "phase_correct": step % 8, "phase_count": 8} for step in range(25, 425, 25)]
+    records.append({"step": 400, "val_loss_phase": 0.01, "val_loss_fail": 0.9, "val_phase_accuracy": 0.75})
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    stage1 = tmp_path / "stage1_full"
+    stage1.mkdir()
+    stage1_records = [{"step": 25, "loss": 1.0, "loss_future": 0.5},
+                      {"step": 50, "loss_future": 0.4, "eval_loss_future": 0.3}]
+    (stage1 / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in stage1_records))
+    (tmp_path / "empty").mkdir()
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def figures(*run_dirs):
+        return subprocess.run([sys.executable, "-m", "launch.evaluate", "--figures", f"--out={tmp_path / 'figs'}",
+                               *map(str, run_dirs)], cwd=repo, capture_output=True, text=True,
+                              env=dict(os.environ, OMP_NUM_THREADS="1"))
+
+    done = figures(run_dir, stage1)
+    assert done.returncode == 0, done.stderr
+    written = sorted(p.relative_to(tmp_path / "figs").as_posix() for p in (tmp_path / "figs").rglob("*.png"))
+    assert written == ["robomonitor_b13_s0/confusion_matrix.png", "robomonitor_b13_s0/learning_curves.png",
+                       "stage1_full/learning_curves.png"]
+    with Image.open(tmp_path / "figs" / "robomonitor_b13_s0" / "learning_curves.png") as image:
+        assert image.size == (800, 640)  # two panels: losses, accuracies
+    with Image.open(tmp_path / "figs" / "stage1_full" / "learning_curves.png") as image:
+        assert image.size == (800, 320)  # stage 1: losses only
+    failed = figures(tmp_path / "empty")
+    assert failed.returncode != 0 and "holds neither predictions.csv nor metrics.jsonl" in failed.stderr
+
+
+def test_plot_confusion_rejects_a_mismatched_matrix(tmp_path):
+    with pytest.raises(ValueError, match=r"counts must be \[K, K\] with K = 3 labels, got \(2, 2\)"):
+        plots.plot_confusion(np.ones((2, 2), int), ["a", "b", "c"], str(tmp_path / "c.png"))
+    with pytest.raises(ValueError, match="no loss_\\* term or accuracy"):
+        plots.plot_learning_curves([{"step": 1, "grad_norm": 2.0}], str(tmp_path / "l.png"))
 
 
 def test_checkpoint_argument_resolves_to_the_monitor_workdir(tmp_path):

@@ -191,6 +191,27 @@ def test_compute_report_keys_and_undefined_metrics():
     assert np.isnan(report["spurious_switch_rate"])   # no pair with unchanged truth
 
 
+def test_phase_confusion_matches_a_loop_over_labelled_steps():
+    rng = np.random.default_rng(4)
+    episodes = []
+    for _ in range(6):
+        steps = int(rng.integers(1, 30))
+        episodes.append(episode(rng.integers(0, 5, steps), rng.integers(0, 5, steps),
+                                label_mask=rng.random(steps) < 0.7))
+    counts = metrics.phase_confusion(episodes, 5)
+    expected = np.zeros((5, 5), int)
+    for e in episodes:
+        for true, pred, labelled in zip(e["true_phase"], e["pred_phase"], e["label_mask"]):
+            if labelled:
+                expected[true, pred] += 1
+    np.testing.assert_array_equal(counts, expected)
+    assert counts.dtype == np.int64
+    # Its diagonal is what phase_accuracy counts.
+    assert 100 * np.trace(counts) / counts.sum() == pytest.approx(metrics.compute_report(episodes)["phase_accuracy"])
+    with pytest.raises(ValueError, match=r"phase indices outside \[0, 3\)"):
+        metrics.phase_confusion(episodes, 3)
+
+
 def test_bad_episodes_raise_clear_errors():
     good = episode([0, 1, 1], [0, 1, 1])
     with pytest.raises(ValueError, match="different lengths"):

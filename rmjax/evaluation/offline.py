@@ -6,11 +6,19 @@ validation split (what ``python -m launch.calibrate`` stores in the run).
 runs once it has built the monitor's ``predict_fn`` from a checkpoint; tests call it with a
 fake predictor. It writes into ``out_dir``::
 
-  report.json       the paper's metrics (percent), counts, the operating point, provenance
+  report.json       the paper's metrics (percent), counts, the operating point, provenance and
+                    the phase confusion counts (``phase_confusion``: ``phases``, ``counts``
+                    [true][predicted] over labelled steps)
   predictions.csv   one row per (episode, t)
+  confusion_matrix.png  the phase confusion matrix
   detection_curve.png   failure-detection recall vs false alarms per nominal episode as the
                     threshold of the operating point's k-of-n rule sweeps, the point marked
   timelines/<episode>.png   one timeline per episode
+
+``write_figures(run_dir, out_dir)`` draws the confusion matrix and the learning curves
+(``learning_curves.png``, from the run's ``metrics.jsonl``) again from files alone: an
+evaluated run's ``predictions.csv`` and its training metrics (``python -m launch.evaluate
+--figures``, for runs collected under ``docs/results``).
 
 The failure-detection metrics are those of the alarm at the run's operating point
 (``operating_point.json``, ``rmjax.evaluation.calibration``; chosen on the validation split);
@@ -28,10 +36,14 @@ from typing import Any
 from rmjax import metrics, paths
 from rmjax.data.config import DataConfig
 from rmjax.data.pipeline import make_eval_iterator
+from rmjax.data.schema import PHASES
 from rmjax.evaluation import calibration, plots, report, runner
+from rmjax.train import metrics_writer
 
 TIMELINES_DIR = "timelines"
 CURVE_FILE = "detection_curve.png"
+CONFUSION_FILE = "confusion_matrix.png"
+LEARNING_CURVES_FILE = "learning_curves.png"
 
 
 def eval_data_config(base: DataConfig, *, dataset_dir: str, split: str, batch_size: int | None = None,
@@ -95,6 +107,7 @@ class EvaluationOutput:
     predictions_path: str
     timeline_paths: list[str]
     curve_path: str | None = None
+    confusion_path: str | None = None
 
 
 def evaluate_split(
@@ -135,13 +148,40 @@ def evaluate_split(
                        **(provenance or {})}
     built = report.build_report(values, threshold=rule.threshold, provenance=full_provenance,
                                 operating_point=operating_point)
+    confusion = metrics.phase_confusion(episodes, len(PHASES))
+    built["phase_confusion"] = {"phases": list(PHASES), "counts": confusion.tolist()}
     out_dir = paths.as_path(out_dir, "out_dir")
     out_dir.mkdir(parents=True, exist_ok=True)
     report_path = report.write_report(str(out_dir / report.REPORT_FILE), built)
     predictions_path = report.write_predictions_csv(str(out_dir / report.PREDICTIONS_FILE), results)
     curve_path = (plots.plot_detection_curve(calibration.detection_curve(episodes, rule.k, rule.n), values,
                                              operating_point, str(out_dir / CURVE_FILE)) if plot else None)
+    confusion_path = (plots.plot_confusion(confusion, PHASES, str(out_dir / CONFUSION_FILE),
+                                           title=str(full_provenance.get("method", ""))) if plot else None)
     timeline_paths = (plots.plot_timelines(results, out_dir / TIMELINES_DIR, threshold=rule.threshold,
                                            cameras=data_config.camera_names) if plot else [])
     logging.info("wrote %s, %s and %d timelines", report_path, predictions_path, len(timeline_paths))
-    return EvaluationOutput(built, report_path, predictions_path, timeline_paths, curve_path)
+    return EvaluationOutput(built, report_path, predictions_path, timeline_paths, curve_path, confusion_path)
+
+
+def write_learning_curves(metrics_path: str | os.PathLike, out_path: str | os.PathLike, *, title: str = "") -> str:
+    """``plots.plot_learning_curves`` of the ``metrics.jsonl`` at ``metrics_path``; returns the PNG's path."""
+    return plots.plot_learning_curves(metrics_writer.read_metrics(metrics_path), str(out_path), title=title)
+
+
+def write_figures(run_dir: str | os.PathLike, out_dir: str | os.PathLike) -> list[str]:
+    """The confusion matrix (from ``run_dir/predictions.csv``) and the learning curves (from
+    ``run_dir/metrics.jsonl``), whichever ``run_dir`` holds, written into ``out_dir``; returns
+    their paths (a stage-1 run has learning curves only)."""
+    run_dir, out_dir = paths.as_path(run_dir, "run_dir"), paths.as_path(out_dir, "out_dir")
+    predictions, metrics_path = run_dir / report.PREDICTIONS_FILE, run_dir / metrics_writer.METRICS_FILE
+    if not predictions.exists() and not metrics_path.exists():
+        raise FileNotFoundError(f"{run_dir} holds neither {report.PREDICTIONS_FILE} nor {metrics_writer.METRICS_FILE}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    if predictions.exists():
+        confusion = metrics.phase_confusion(report.read_predictions_csv(predictions), len(PHASES))
+        written.append(plots.plot_confusion(confusion, PHASES, str(out_dir / CONFUSION_FILE), title=run_dir.name))
+    if metrics_path.exists():
+        written.append(write_learning_curves(metrics_path, out_dir / LEARNING_CURVES_FILE, title=run_dir.name))
+    return written

@@ -1,5 +1,6 @@
-"""Timeline PNG of one evaluated episode (what the monitor said at every timestep), and the
-detection curve of a split (failure-detection recall vs false alarms per nominal episode).
+"""Timeline PNG of one evaluated episode (what the monitor said at every timestep), the
+detection curve of a split (failure-detection recall vs false alarms per nominal episode), the
+phase confusion matrix of a split and the learning curves of a run (its ``metrics.jsonl``).
 
 Three panels sharing the time axis: true vs predicted phase (step plots over the PHASES
 labels), p_fail and p_comp with the alarm threshold and the true failure onset, and a strip of
@@ -132,5 +133,93 @@ def plot_detection_curve(curve, at_point, operating_point, path: str) -> str:
     axis.set_xlim(left=-0.02 * max(1.0, float(np.nanmax(curve["false_alarms_per_nominal_episode"]))))
     axis.grid(alpha=0.3)
     axis.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_confusion(counts, labels, path: str, *, title: str = "") -> str:
+    """Writes the phase confusion matrix ``counts [K, K]`` (row = true, column = predicted;
+    ``metrics.phase_confusion``) to ``path``: colour = share of the true phase's steps, text = the
+    count; phases that never occur in either role are left out."""
+    counts = np.asarray(counts, np.int64)
+    if counts.ndim != 2 or counts.shape[0] != counts.shape[1] or counts.shape[0] != len(labels):
+        raise ValueError(f"plot_confusion: counts must be [K, K] with K = {len(labels)} labels, got {counts.shape}")
+    keep = np.flatnonzero((counts.sum(0) + counts.sum(1)) > 0)
+    counts = counts[np.ix_(keep, keep)]
+    shares = counts / np.maximum(counts.sum(1, keepdims=True), 1)
+    names = [labels[i] for i in keep]
+    fig, axis = plt.subplots(figsize=(1.0 + 0.9 * len(names), 0.8 + 0.8 * len(names)))
+    axis.imshow(shares, cmap="Blues", vmin=0.0, vmax=1.0)
+    for (row, column), count in np.ndenumerate(counts):
+        axis.text(column, row, str(count), ha="center", va="center", fontsize=8,
+                  color="white" if shares[row, column] > 0.5 else "black")
+    axis.set_xticks(range(len(names)), names, rotation=45, ha="right")
+    axis.set_yticks(range(len(names)), [f"{name} ({counts[i].sum()})" for i, name in enumerate(names)])
+    axis.set_xlabel("predicted phase")
+    axis.set_ylabel("true phase (labelled steps)")
+    accuracy = 100.0 * np.trace(counts) / max(counts.sum(), 1)
+    axis.set_title(f"{title}  phase accuracy {accuracy:.2f}%".strip(), fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+LOSS_SUMS = ("loss", "loss_sup")  # weighted sums of the terms plotted beside them
+HELD_OUT_PREFIXES = ("val_", "eval_")  # held-out metrics of stage 2 / stage 1 in metrics.jsonl
+
+
+def _moving_average(values: np.ndarray, width: int) -> np.ndarray:
+    width = max(1, min(width, len(values)))
+    return np.convolve(values, np.ones(width) / width, mode="valid")
+
+
+def plot_learning_curves(records, path: str, *, title: str = "", smooth: int = 4) -> str:
+    """Writes the learning curves of a run's ``metrics.jsonl`` records (dicts with ``step``) to
+    ``path``: every ``loss_*`` term of training but the sums (``LOSS_SUMS``; moving average over
+    ``smooth`` records, raw in light), its held-out twin (``val_`` in stage 2, ``eval_`` in stage 1)
+    as markers; below, the held-out ``*accuracy`` and the training phase accuracy
+    (``phase_correct / phase_count``) where the records have them."""
+    records = [r for r in records if "step" in r]
+    loss_keys = sorted({key for r in records for key in r if key.startswith("loss_") and key not in LOSS_SUMS})
+    accuracy_keys = sorted({key for r in records for key in r
+                            if key.startswith(HELD_OUT_PREFIXES) and key.endswith("accuracy")})
+    train_accuracy = [(r["step"], r["phase_correct"] / r["phase_count"]) for r in records
+                      if "phase_correct" in r and r.get("phase_count")]
+    if not loss_keys and not accuracy_keys:
+        raise ValueError("plot_learning_curves: the records hold no loss_* term or accuracy (not a metrics.jsonl?)")
+    panels = 2 if accuracy_keys or train_accuracy else 1
+    fig, axes = plt.subplots(panels, 1, figsize=(8, 3.2 * panels), sharex=True, squeeze=False)
+    loss_axis = axes[0, 0]
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for index, key in enumerate(loss_keys):
+        colour = colours[index % len(colours)]
+        points = [(r["step"], r[key]) for r in records if r.get(key) is not None]
+        if points:
+            steps, values = map(np.asarray, zip(*points))
+            loss_axis.plot(steps, values, color=colour, alpha=0.2, linewidth=0.8)
+            smoothed = _moving_average(values, smooth)
+            loss_axis.plot(steps[len(steps) - len(smoothed):], smoothed, color=colour, label=key)
+        for prefix in HELD_OUT_PREFIXES:
+            held_out = [(r["step"], r[prefix + key]) for r in records if r.get(prefix + key) is not None]
+            if held_out:
+                loss_axis.plot(*zip(*held_out), color=colour, marker="o", linestyle="--", label=prefix + key)
+    loss_axis.set_yscale("log")
+    loss_axis.set_ylabel("loss")
+    loss_axis.grid(alpha=0.3)
+    loss_axis.legend(loc="best", fontsize=7, ncol=2)
+    loss_axis.set_title(title, fontsize=9)
+    if panels == 2:
+        accuracy_axis = axes[1, 0]
+        if train_accuracy:
+            steps, values = map(np.asarray, zip(*train_accuracy))
+            smoothed = _moving_average(values, smooth)
+            accuracy_axis.plot(steps[len(steps) - len(smoothed):], 100.0 * smoothed, color="grey",
+                               label="training phase accuracy (moving average)")
+        for index, key in enumerate(accuracy_keys):
+            held_out = [(r["step"], 100.0 * r[key]) for r in records if r.get(key) is not None]
+            accuracy_axis.plot(*zip(*held_out), marker="o", color=colours[index % len(colours)], label=key)
+        accuracy_axis.set_ylabel("accuracy (%)")
+        accuracy_axis.grid(alpha=0.3)
+        accuracy_axis.legend(loc="best", fontsize=7)
+    axes[-1, 0].set_xlabel("step")
     fig.tight_layout()
     return _save(fig, path)
