@@ -21,12 +21,15 @@ Table I over runs (rows: budget x method, mean +- std over seeds, best mean in b
 
 reads each ``RUN_EVAL_DIR/report.json`` and writes ``DIR/table1.md`` (also printed).
 
-The figures of evaluated runs again, from their files alone (``predictions.csv``, and
-``metrics.jsonl`` where present; e.g. the runs collected under ``docs/results/study``)::
+Where the errors are, from evaluated runs' files alone (``predictions.csv``, ``metrics.jsonl``;
+e.g. the runs collected under ``docs/results/study``)::
 
-  python -m launch.evaluate --figures --out=DIR RUN_DIR [RUN_DIR ...]
+  python -m launch.evaluate --diagnose --out=DIR RUN_DIR [RUN_DIR ...]
 
-writes ``DIR/<RUN_DIR name>/confusion_matrix.png`` and ``learning_curves.png``.
+writes ``DIR/<RUN_DIR name>/confusion_matrix.png`` and ``learning_curves.png`` (whichever the
+run's files allow) and ``DIR/phase_accuracy_by_part.md``: per run, the phase accuracy on nominal
+episodes, on failure episodes before and from the onset, and near / away from a true phase
+change (``rmjax.metrics.phase_accuracy_by_part``), also printed.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from rmjax.evaluation import offline, report
 from rmjax.train import metrics_writer
 
 FLAGS = flags.FLAGS
+ACCURACY_BY_PART_FILE = "phase_accuracy_by_part.md"
 
 
 def define_flags():
@@ -59,8 +63,8 @@ def define_flags():
     flags.DEFINE_string("seed", None, "Table I seed label (default: the training config's seed).")
     flags.DEFINE_bool("plots", True, "Write one timeline PNG per episode.")
     flags.DEFINE_bool("table", False, "Build Table I from the report.json of the run directories given as arguments.")
-    flags.DEFINE_bool("figures", False, "Draw the confusion matrix and learning curves of the run directories given "
-                      "as arguments (predictions.csv, metrics.jsonl) into --out/<run name>/.")
+    flags.DEFINE_bool("diagnose", False, "Confusion matrix, learning curves and phase accuracy by part of the run "
+                      "directories given as arguments (predictions.csv, metrics.jsonl), into --out.")
 
 
 def write_table(run_dirs, out_dir: str) -> str:
@@ -76,16 +80,24 @@ def write_table(run_dirs, out_dir: str) -> str:
     return str(path)
 
 
-def write_figures(run_dirs, out_dir: str) -> list[str]:
-    """``offline.write_figures`` of every run directory into ``out_dir/<its name>``; returns the paths."""
+def diagnose(run_dirs, out_dir: str) -> str:
+    """``offline.diagnose_run`` of every run directory into ``out_dir/<its name>``, and the phase
+    accuracy by part of those with predictions in ``out_dir/ACCURACY_BY_PART_FILE``; returns its path."""
     if not run_dirs:
-        raise app.UsageError("--figures needs at least one run directory (holding predictions.csv)")
-    written = []
+        raise app.UsageError("--diagnose needs at least one run directory (holding predictions.csv or metrics.jsonl)")
+    by_part = {}
     for run_dir in run_dirs:
         name = paths.as_path(run_dir).name
-        written += offline.write_figures(run_dir, paths.as_path(out_dir, "--out") / name)
-    print("\n".join(written))
-    return written
+        found = offline.diagnose_run(run_dir, paths.as_path(out_dir, "--out") / name)
+        print("\n".join(found.paths))
+        if found.accuracy_by_part is not None:
+            by_part[name] = found.accuracy_by_part
+    table = report.accuracy_by_part_markdown(by_part)
+    path = paths.as_path(out_dir) / ACCURACY_BY_PART_FILE
+    path.write_text(table)
+    print(table)
+    print(f"phase accuracy by part: {path}")
+    return str(path)
 
 
 def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):
@@ -132,16 +144,16 @@ def main(argv):
         raise app.UsageError("--out is required")
     paths.exit_unless_writable(FLAGS.out, "--out")
     logs.setup(FLAGS.out)
-    if FLAGS.table and FLAGS.figures:
-        raise app.UsageError("--table and --figures are two modes: give one")
+    if FLAGS.table and FLAGS.diagnose:
+        raise app.UsageError("--table and --diagnose are two modes: give one")
     if FLAGS.table:
         write_table(argv[1:], FLAGS.out)
         return
-    if FLAGS.figures:
-        write_figures(argv[1:], FLAGS.out)
+    if FLAGS.diagnose:
+        diagnose(argv[1:], FLAGS.out)
         return
     if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments {argv[1:]} (run directories go with --table or --figures)")
+        raise app.UsageError(f"unexpected arguments {argv[1:]} (run directories go with --table or --diagnose)")
     if not FLAGS.checkpoint or not FLAGS.data:
         raise app.UsageError("--checkpoint and --data are required (or --table RUN_DIRS...)")
     if not paths.as_path(paths.exit_unless_supported(FLAGS.checkpoint, "--checkpoint")).exists():

@@ -18,7 +18,9 @@ returns the paper's metrics plus the segmental MS-TCN metrics and failure-detect
   false_alarm_episode_rate  % of nominal episodes with at least one false alarm
 
 ``phase_confusion`` gives the counts behind the phase metrics: labelled steps per (true,
-predicted) phase, pooled over episodes.
+predicted) phase, pooled over episodes; ``phase_accuracy_by_part`` the phase accuracy on parts
+of the labelled steps (nominal episodes, failure episodes before / from the onset, steps near /
+away from a true phase change), to tell where the errors are.
 
 Rates are percent (0-100); delays are steps. A metric with nothing to average (no positive
 label for an AP, no failure episode, ...) is NaN and logged as a warning.
@@ -220,6 +222,44 @@ def phase_confusion(episodes: Sequence[EpisodePredictions | Mapping[str, Any]], 
             raise ValueError(f"episode {e.episode_id!r}: phase indices outside [0, {num_phases})")
         np.add.at(counts, (true, pred), 1)
     return counts
+
+
+# Steps at most this far from a true phase change (the change between steps i and i + 1 is at
+# i + 0.5) count as "near a boundary" in ``phase_accuracy_by_part``: the 3 steps on either side.
+BOUNDARY_STEPS = 2.5
+ACCURACY_PARTS = ("nominal", "failure_before_onset", "failure_from_onset", "near_boundary", "away_from_boundary")
+
+
+def phase_accuracy_by_part(episodes: Sequence[EpisodePredictions | Mapping[str, Any]],
+                           boundary_steps: float = BOUNDARY_STEPS) -> dict[str, dict[str, float]]:
+    """Phase accuracy (percent) and labelled-step count of each part in ``ACCURACY_PARTS``.
+
+    A failure episode's onset is ``failure_onset``. A labelled step is near a boundary when it
+    is within ``boundary_steps`` of a change of the true phase between adjacent labelled steps
+    (the change between the i-th and (i + 1)-th labelled step sits at i + 0.5); an episode with
+    one phase throughout has no boundary. A part without steps has accuracy NaN (no warning).
+    Returns ``{part: {"phase_accuracy": %, "num_steps": n}}``.
+    """
+    correct = dict.fromkeys(ACCURACY_PARTS, 0)
+    count = dict.fromkeys(ACCURACY_PARTS, 0)
+    for e in (as_episode(episode) for episode in episodes):
+        labelled = np.flatnonzero(e.label_mask)
+        true, right = e.true_phase[labelled], e.true_phase[labelled] == e.pred_phase[labelled]
+        onset = failure_onset(e.true_fail, e.label_mask)
+        changes = np.flatnonzero(np.diff(true) != 0) + 0.5
+        near = (np.min(np.abs(np.arange(true.size)[:, None] - changes[None, :]), axis=1) <= boundary_steps
+                if changes.size else np.zeros(true.size, bool))
+        parts = {"near_boundary": near, "away_from_boundary": ~near}
+        if onset is None:
+            parts["nominal"] = np.ones(true.size, bool)
+        else:
+            parts["failure_before_onset"] = labelled < onset
+            parts["failure_from_onset"] = labelled >= onset
+        for part, selected in parts.items():
+            correct[part] += int(right[selected].sum())
+            count[part] += int(selected.sum())
+    return {part: {"phase_accuracy": 100.0 * correct[part] / count[part] if count[part] else float("nan"),
+                   "num_steps": count[part]} for part in ACCURACY_PARTS}
 
 
 # ----------------------------------------------------------------------------- temporal

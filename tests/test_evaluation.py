@@ -260,7 +260,7 @@ def test_table_cli_writes_table1_from_run_dirs(tmp_path):
                      "**70.00 ± 0.00**", "**60.00 ± 0.00**", "**5.00 ± 0.00**", "2"]]
 
 
-def test_figures_cli_draws_confusion_and_learning_curves_from_run_files(dataset, tmp_path):
+def test_diagnose_cli_draws_confusion_curves_and_accuracy_by_part_from_run_files(dataset, tmp_path):
     import os
     import subprocess
     import sys
@@ -280,12 +280,12 @@ def test_figures_cli_draws_confusion_and_learning_curves_from_run_files(dataset,
     (tmp_path / "empty").mkdir()
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-    def figures(*run_dirs):
-        return subprocess.run([sys.executable, "-m", "launch.evaluate", "--figures", f"--out={tmp_path / 'figs'}",
+    def diagnose(*run_dirs):
+        return subprocess.run([sys.executable, "-m", "launch.evaluate", "--diagnose", f"--out={tmp_path / 'figs'}",
                                *map(str, run_dirs)], cwd=repo, capture_output=True, text=True,
                               env=dict(os.environ, OMP_NUM_THREADS="1"))
 
-    done = figures(run_dir, stage1)
+    done = diagnose(run_dir, stage1)
     assert done.returncode == 0, done.stderr
     written = sorted(p.relative_to(tmp_path / "figs").as_posix() for p in (tmp_path / "figs").rglob("*.png"))
     assert written == ["robomonitor_b13_s0/confusion_matrix.png", "robomonitor_b13_s0/learning_curves.png",
@@ -294,7 +294,12 @@ def test_figures_cli_draws_confusion_and_learning_curves_from_run_files(dataset,
         assert image.size == (800, 640)  # two panels: losses, accuracies
     with Image.open(tmp_path / "figs" / "stage1_full" / "learning_curves.png") as image:
         assert image.size == (800, 320)  # stage 1: losses only
-    failed = figures(tmp_path / "empty")
+    # The probe is right at every final readout: 100 % on every part that has steps.
+    table = (tmp_path / "figs" / "phase_accuracy_by_part.md").read_text().splitlines()
+    assert table[0] == ("| run | nominal | failure before onset | failure from onset | near boundary | "
+                        "away from boundary |")
+    assert len(table) == 3 and table[2].startswith("| robomonitor_b13_s0 | 100.0 (")
+    failed = diagnose(tmp_path / "empty")
     assert failed.returncode != 0 and "holds neither predictions.csv nor metrics.jsonl" in failed.stderr
 
 

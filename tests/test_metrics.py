@@ -212,6 +212,46 @@ def test_phase_confusion_matches_a_loop_over_labelled_steps():
         metrics.phase_confusion(episodes, 3)
 
 
+def test_phase_accuracy_by_part_by_hand_and_against_a_loop():
+    # Nominal: true 0 0 0 1 1 1, pred 0 1 0 1 1 0; the change sits at 2.5, so steps 0-5 are all
+    # within 2.5 of it (near); with boundary_steps 0.5 only steps 2 and 3 are near.
+    nominal = episode([0, 0, 0, 1, 1, 1], [0, 1, 0, 1, 1, 0])
+    # Failure from step 3 (step 5 unlabelled): true 2 2 2 2 2 | 2, pred 2 2 3 3 3 | 0, no change.
+    failed = episode([2] * 6, [2, 2, 3, 3, 3, 0], true_fail=[0, 0, 0, 1, 1, 1],
+                     label_mask=[1, 1, 1, 1, 1, 0], is_nominal=False)
+    parts = metrics.phase_accuracy_by_part([nominal, failed], boundary_steps=0.5)
+    assert parts["nominal"] == {"phase_accuracy": pytest.approx(100 * 4 / 6), "num_steps": 6}
+    assert parts["failure_before_onset"] == {"phase_accuracy": pytest.approx(100 * 2 / 3), "num_steps": 3}
+    assert parts["failure_from_onset"] == {"phase_accuracy": 0.0, "num_steps": 2}
+    assert parts["near_boundary"] == {"phase_accuracy": pytest.approx(100 * 2 / 2), "num_steps": 2}
+    assert parts["away_from_boundary"] == {"phase_accuracy": pytest.approx(100 * 4 / 9), "num_steps": 9}
+    assert np.isnan(metrics.phase_accuracy_by_part([nominal])["failure_from_onset"]["phase_accuracy"])
+    # Against a loop on random episodes (default: 3 steps either side of a change are near).
+    rng = np.random.default_rng(5)
+    episodes = []
+    for index in range(8):
+        steps = int(rng.integers(2, 25))
+        onset = int(rng.integers(0, steps))
+        episodes.append(episode(np.repeat(rng.integers(0, 4, 4), 7)[:steps], rng.integers(0, 4, steps),
+                                true_fail=(np.arange(steps) >= onset).astype(int) * (index % 2),
+                                label_mask=rng.random(steps) < 0.8, is_nominal=index % 2 == 0))
+    parts = metrics.phase_accuracy_by_part(episodes)
+    near = [0, 0]
+    for e in episodes:
+        true = [int(t) for t, m in zip(e["true_phase"], e["label_mask"]) if m]
+        pred = [int(p) for p, m in zip(e["pred_phase"], e["label_mask"]) if m]
+        changes = [i + 0.5 for i in range(len(true) - 1) if true[i] != true[i + 1]]
+        for i in range(len(true)):
+            if any(abs(i - c) <= 2.5 for c in changes):
+                near[0] += true[i] == pred[i]
+                near[1] += 1
+    assert parts["near_boundary"]["num_steps"] == near[1]
+    assert parts["near_boundary"]["phase_accuracy"] == pytest.approx(100 * near[0] / near[1])
+    total = sum(int(e["label_mask"].sum()) for e in episodes)
+    assert parts["near_boundary"]["num_steps"] + parts["away_from_boundary"]["num_steps"] == total
+    assert sum(parts[k]["num_steps"] for k in ("nominal", "failure_before_onset", "failure_from_onset")) == total
+
+
 def test_bad_episodes_raise_clear_errors():
     good = episode([0, 1, 1], [0, 1, 1])
     with pytest.raises(ValueError, match="different lengths"):

@@ -15,10 +15,10 @@ fake predictor. It writes into ``out_dir``::
                     threshold of the operating point's k-of-n rule sweeps, the point marked
   timelines/<episode>.png   one timeline per episode
 
-``write_figures(run_dir, out_dir)`` draws the confusion matrix and the learning curves
-(``learning_curves.png``, from the run's ``metrics.jsonl``) again from files alone: an
-evaluated run's ``predictions.csv`` and its training metrics (``python -m launch.evaluate
---figures``, for runs collected under ``docs/results``).
+``diagnose_run(run_dir, out_dir)`` draws the confusion matrix and the learning curves
+(``learning_curves.png``, from the run's ``metrics.jsonl``) again from files alone, an
+evaluated run's ``predictions.csv`` and its training metrics, and returns the phase accuracy by
+part (``python -m launch.evaluate --diagnose``, for runs collected under ``docs/results``).
 
 The failure-detection metrics are those of the alarm at the run's operating point
 (``operating_point.json``, ``rmjax.evaluation.calibration``; chosen on the validation split);
@@ -150,6 +150,7 @@ def evaluate_split(
                                 operating_point=operating_point)
     confusion = metrics.phase_confusion(episodes, len(PHASES))
     built["phase_confusion"] = {"phases": list(PHASES), "counts": confusion.tolist()}
+    built["phase_accuracy_by_part"] = metrics.phase_accuracy_by_part(episodes)
     out_dir = paths.as_path(out_dir, "out_dir")
     out_dir.mkdir(parents=True, exist_ok=True)
     report_path = report.write_report(str(out_dir / report.REPORT_FILE), built)
@@ -169,19 +170,29 @@ def write_learning_curves(metrics_path: str | os.PathLike, out_path: str | os.Pa
     return plots.plot_learning_curves(metrics_writer.read_metrics(metrics_path), str(out_path), title=title)
 
 
-def write_figures(run_dir: str | os.PathLike, out_dir: str | os.PathLike) -> list[str]:
-    """The confusion matrix (from ``run_dir/predictions.csv``) and the learning curves (from
-    ``run_dir/metrics.jsonl``), whichever ``run_dir`` holds, written into ``out_dir``; returns
-    their paths (a stage-1 run has learning curves only)."""
+@dataclasses.dataclass
+class Diagnosis:
+    """What ``diagnose_run`` wrote (PNG paths) and found (None without ``predictions.csv``)."""
+
+    paths: list[str]
+    accuracy_by_part: dict[str, dict[str, float]] | None
+
+
+def diagnose_run(run_dir: str | os.PathLike, out_dir: str | os.PathLike) -> Diagnosis:
+    """The confusion matrix and phase accuracy by part (from ``run_dir/predictions.csv``) and the
+    learning curves (from ``run_dir/metrics.jsonl``), whichever ``run_dir`` holds, the figures
+    written into ``out_dir`` (a stage-1 run has learning curves only)."""
     run_dir, out_dir = paths.as_path(run_dir, "run_dir"), paths.as_path(out_dir, "out_dir")
     predictions, metrics_path = run_dir / report.PREDICTIONS_FILE, run_dir / metrics_writer.METRICS_FILE
     if not predictions.exists() and not metrics_path.exists():
         raise FileNotFoundError(f"{run_dir} holds neither {report.PREDICTIONS_FILE} nor {metrics_writer.METRICS_FILE}")
     out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
+    written, by_part = [], None
     if predictions.exists():
-        confusion = metrics.phase_confusion(report.read_predictions_csv(predictions), len(PHASES))
+        episodes = report.read_predictions_csv(predictions)
+        confusion = metrics.phase_confusion(episodes, len(PHASES))
         written.append(plots.plot_confusion(confusion, PHASES, str(out_dir / CONFUSION_FILE), title=run_dir.name))
+        by_part = metrics.phase_accuracy_by_part(episodes)
     if metrics_path.exists():
         written.append(write_learning_curves(metrics_path, out_dir / LEARNING_CURVES_FILE, title=run_dir.name))
-    return written
+    return Diagnosis(written, by_part)

@@ -4,8 +4,10 @@
 in percent, the delay in steps, false alarms per nominal episode as a count), the episode
 and step counts, ``threshold``, ``operating_point`` (the alarm rule of the failure-detection
 metrics: threshold, k, n and how it was chosen, without the calibration's candidate list) and
-``provenance`` (checkpoint, step, config, method, budget, seed). NaN (a metric with nothing to average) is written as JSON ``null`` and read back as
-NaN.
+``provenance`` (checkpoint, step, config, method, budget, seed), and two breakdowns of the
+phase errors: ``phase_confusion`` (``phases``, ``counts`` [true][predicted]) and
+``phase_accuracy_by_part`` (``rmjax.metrics.phase_accuracy_by_part``). NaN (a metric with
+nothing to average) is written as JSON ``null`` and read back as NaN.
 
 ``table_markdown(reports)`` lays runs out as the paper's Table I: one row per (label budget,
 method), columns Phase Accuracy, Phase Macro Recall, Completion AP, Failure AP, Spurious
@@ -30,7 +32,7 @@ import numpy as np
 from rmjax import paths
 from rmjax.data.schema import PHASE_TO_INDEX, PHASES
 from rmjax.evaluation.runner import EpisodeResult
-from rmjax.metrics import EpisodePredictions, failure_onset
+from rmjax.metrics import ACCURACY_PARTS, EpisodePredictions, failure_onset
 
 REPORT_FILE = "report.json"
 PREDICTIONS_FILE = "predictions.csv"
@@ -192,6 +194,22 @@ def summary_markdown(report_values: Mapping[str, Any]) -> str:
             lines.append(f"done (completion rule, chosen on {completion.get('chosen_on', '?')}): p_comp >= "
                          f"{completion['threshold']:.4f} for {completion['steps']} steps in a row")
     return "\n".join(lines) + (f"\n\n{counts}\n" if counts else "\n")
+
+
+def accuracy_by_part_markdown(runs: Mapping[str, Mapping[str, Mapping[str, float]]]) -> str:
+    """One row per run (name -> ``metrics.phase_accuracy_by_part``): the phase accuracy of every
+    part, with the part's share of the run's labelled steps."""
+    header = "| run | " + " | ".join(part.replace("_", " ") for part in ACCURACY_PARTS) + " |"
+    lines = [header, "| --- |" + " ---: |" * len(ACCURACY_PARTS)]
+    for name, parts in runs.items():
+        total = parts["nominal"]["num_steps"] + parts["failure_before_onset"]["num_steps"] + \
+            parts["failure_from_onset"]["num_steps"]
+        cells = []
+        for part in ACCURACY_PARTS:
+            accuracy, steps = parts[part]["phase_accuracy"], parts[part]["num_steps"]
+            cells.append(MISSING if not steps else f"{accuracy:.1f} ({100.0 * steps / max(total, 1):.0f} %)")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 # ----------------------------------------------------------------------------- Table I
