@@ -27,7 +27,7 @@ e.g. the runs collected under ``docs/results/study``)::
   python -m launch.evaluate --diagnose --out=DIR RUN_DIR [RUN_DIR ...]
 
 writes ``DIR/<RUN_DIR name>/confusion_matrix.png`` and ``learning_curves.png`` (whichever the
-run's files allow) and ``DIR/phase_accuracy_by_part.md``: per run, the phase accuracy on nominal
+run's files allow; none with ``--noplots``) and ``DIR/phase_accuracy_by_part.md``: per run, the phase accuracy on nominal
 episodes, on failure episodes before and from the onset, and near / away from a true phase
 change (``rmjax.metrics.phase_accuracy_by_part``), also printed.
 """
@@ -61,7 +61,7 @@ def define_flags():
     flags.DEFINE_string("method", None, "Table I method label (default: from the training config).")
     flags.DEFINE_string("budget", None, "Table I label budget (default: the training config's data.label_budget).")
     flags.DEFINE_string("seed", None, "Table I seed label (default: the training config's seed).")
-    flags.DEFINE_bool("plots", True, "Write one timeline PNG per episode.")
+    flags.DEFINE_bool("plots", True, "Write one timeline PNG per episode (with --diagnose: the figures).")
     flags.DEFINE_bool("table", False, "Build Table I from the report.json of the run directories given as arguments.")
     flags.DEFINE_bool("diagnose", False, "Confusion matrix, learning curves and phase accuracy by part of the run "
                       "directories given as arguments (predictions.csv, metrics.jsonl), into --out.")
@@ -88,7 +88,7 @@ def diagnose(run_dirs, out_dir: str) -> str:
     by_part = {}
     for run_dir in run_dirs:
         name = paths.as_path(run_dir).name
-        found = offline.diagnose_run(run_dir, paths.as_path(out_dir, "--out") / name)
+        found = offline.diagnose_run(run_dir, paths.as_path(out_dir, "--out") / name, plot=FLAGS.plots)
         print("\n".join(found.paths))
         if found.accuracy_by_part is not None:
             by_part[name] = found.accuracy_by_part
@@ -143,9 +143,11 @@ def main(argv):
     if not FLAGS.out:
         raise app.UsageError("--out is required")
     paths.exit_unless_writable(FLAGS.out, "--out")
-    logs.setup(FLAGS.out)
     if FLAGS.table and FLAGS.diagnose:
         raise app.UsageError("--table and --diagnose are two modes: give one")
+    # A summary over runs writes no log.txt into --out (often a results folder under docs/).
+    logs.setup(None if FLAGS.table or FLAGS.diagnose else FLAGS.out)
+    paths.as_path(FLAGS.out).mkdir(parents=True, exist_ok=True)
     if FLAGS.table:
         write_table(argv[1:], FLAGS.out)
         return

@@ -3,7 +3,8 @@
 # operating_point.json, config.json, metrics.jsonl, the detection curve; stage-1 metrics) into
 # docs/results/study/, while the study runs or after; merges ROOT/commands.md into DEST's and
 # rewrites DEST/table1.md over every run in DEST (runs collected in earlier sessions included),
-# and writes DEST/detection_by_failure_type.md (data_pipelines/metaworld/breakdown.py) over them.
+# and writes DEST/detection_by_failure_type.md (data_pipelines/metaworld/breakdown.py) and
+# DEST/phase_accuracy_by_part.md (launch.evaluate --diagnose --noplots) over them.
 # Commit them yourself afterwards (git add docs/results/study && git commit -m ...).
 #
 # Usage: scripts/collect_study.sh [STUDY_ROOT] [DATA] [DEST]
@@ -21,4 +22,6 @@ runs=("$DEST"/*/predictions.csv)
 if [ ${#runs[@]} -gt 0 ]; then
   OMP_NUM_THREADS=1 "$PY" -m data_pipelines.metaworld.breakdown "${runs[@]%/predictions.csv}" --preset paper \
     --out "$DEST/detection_by_failure_type.md" > /dev/null
+  OMP_NUM_THREADS=1 "$PY" -m launch.evaluate --diagnose --noplots --out="$DEST" "${runs[@]%/predictions.csv}" \
+    > /dev/null
 fi

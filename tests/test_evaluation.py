@@ -299,6 +299,7 @@ def test_diagnose_cli_draws_confusion_curves_and_accuracy_by_part_from_run_files
     assert table[0] == ("| run | nominal | failure before onset | failure from onset | near boundary | "
                         "away from boundary |")
     assert len(table) == 3 and table[2].startswith("| robomonitor_b13_s0 | 100.0 (")
+    assert not (tmp_path / "figs" / "log.txt").exists()  # a summary over runs leaves no log in --out
     failed = diagnose(tmp_path / "empty")
     assert failed.returncode != 0 and "holds neither predictions.csv nor metrics.jsonl" in failed.stderr
 

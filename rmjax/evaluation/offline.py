@@ -178,21 +178,21 @@ class Diagnosis:
     accuracy_by_part: dict[str, dict[str, float]] | None
 
 
-def diagnose_run(run_dir: str | os.PathLike, out_dir: str | os.PathLike) -> Diagnosis:
+def diagnose_run(run_dir: str | os.PathLike, out_dir: str | os.PathLike, *, plot: bool = True) -> Diagnosis:
     """The confusion matrix and phase accuracy by part (from ``run_dir/predictions.csv``) and the
     learning curves (from ``run_dir/metrics.jsonl``), whichever ``run_dir`` holds, the figures
-    written into ``out_dir`` (a stage-1 run has learning curves only)."""
+    written into ``out_dir`` unless not ``plot`` (a stage-1 run has learning curves only)."""
     run_dir, out_dir = paths.as_path(run_dir, "run_dir"), paths.as_path(out_dir, "out_dir")
     predictions, metrics_path = run_dir / report.PREDICTIONS_FILE, run_dir / metrics_writer.METRICS_FILE
     if not predictions.exists() and not metrics_path.exists():
         raise FileNotFoundError(f"{run_dir} holds neither {report.PREDICTIONS_FILE} nor {metrics_writer.METRICS_FILE}")
-    out_dir.mkdir(parents=True, exist_ok=True)
     written, by_part = [], None
     if predictions.exists():
         episodes = report.read_predictions_csv(predictions)
-        confusion = metrics.phase_confusion(episodes, len(PHASES))
-        written.append(plots.plot_confusion(confusion, PHASES, str(out_dir / CONFUSION_FILE), title=run_dir.name))
         by_part = metrics.phase_accuracy_by_part(episodes)
-    if metrics_path.exists():
+        if plot:
+            written.append(plots.plot_confusion(metrics.phase_confusion(episodes, len(PHASES)), PHASES,
+                                                str(out_dir / CONFUSION_FILE), title=run_dir.name))
+    if plot and metrics_path.exists():
         written.append(write_learning_curves(metrics_path, out_dir / LEARNING_CURVES_FILE, title=run_dir.name))
     return Diagnosis(written, by_part)
