@@ -162,7 +162,7 @@ def main(argv):
         raise app.UsageError(f"rows {list(rows)} need --bundle (or leave them out of --rows)")
     logging.getLogger().setLevel(logging.WARNING)
     tasks = tuple(get_task(name).name for name in FLAGS.tasks)
-    rule = None
+    rule, point = None, None    # the alarm: none for the shadow row
     bundle_point = _bundle_point(FLAGS.bundle)
     points = [bundle_point]
     if not FLAGS.calibrate:
@@ -170,7 +170,7 @@ def main(argv):
             if (FLAGS.bundle or FLAGS.operating_point) else {"threshold": 0.5, "k": 1, "n": 1}
         source = FLAGS.operating_point or "the bundle's operating point"
         check_not_calibrated_on(point, FLAGS.seed, source)
-        rule = calibration.as_rule(point, source)
+        rule = calibration.check_operating_point(point, source)
         points.insert(0, point)
     completion = completion_rule(points) if FLAGS.completion_rule == "calibrated" else None
     monitor, server = None, None
@@ -202,12 +202,15 @@ def main(argv):
     settings = {"bundle": FLAGS.bundle, "transport": "http" if FLAGS.http else "in_process", "tasks": list(tasks),
                 "trials_per_task": FLAGS.trials, "seed": FLAGS.seed, "cameras": list(cameras), "image_size": size,
                 "action_repeat": FLAGS.action_repeat, "control_period_ms": period, "truth_stride": FLAGS.truth_stride,
-                "operating_point": None if rule is None else {"threshold": rule.threshold, "k": rule.k, "n": rule.n},
+                "operating_point": None if rule is None else {
+                    "threshold": rule.threshold, "k": rule.k, "n": rule.n,
+                    "regress_steps": (calibration.progress_rule(point) or {}).get("regress_steps")},
                 "completion": None if completion is None else {"threshold": completion[0], "steps": completion[1]},
                 "fresh_window_on_resume": FLAGS.fresh_window_on_resume}
     try:
         table = table2.run_table(setups, rows, make_world, monitor=monitor,
-                                 make_alarm=lambda: calibration.AlarmState(rule),
+                                 make_alarm=lambda task, row: calibration.AlarmState(
+                                     point if row == "rmjax" else rule, instruction=get_task(task).instruction),
                                  out_dir=FLAGS.out, films=table2.film_trials(setups, FLAGS.films),
                                  settings=settings, truth_stride=FLAGS.truth_stride, completion=completion,
                                  fresh_window_on_resume=FLAGS.fresh_window_on_resume,

@@ -65,6 +65,7 @@ class EpisodePredictions:
     label_mask: np.ndarray   # bool [T]
     is_nominal: bool         # a nominal run (no failure); its alarms are false alarms
     episode_id: str = ""
+    instruction: str = ""    # the task instruction the monitor was given (the progress alarm's key)
 
     def __post_init__(self):
         where = f"episode {self.episode_id!r}" if self.episode_id else "episode"

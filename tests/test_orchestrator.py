@@ -360,7 +360,7 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
             if stop_after is not None and len(played) == stop_after:
                 raise KeyboardInterrupt  # the run is cut here
         return table2.run_table(setups, table2.ROWS, lambda task, cameras: None, monitor=object(),
-                                make_alarm=lambda: None, out_dir=str(out), settings=settings, log=log)
+                                make_alarm=lambda task, row: None, out_dir=str(out), settings=settings, log=log)
 
     whole = run(tmp_path / "whole")
     assert whole["rows"]["open_loop"] == {"failure_events": 2, "failures_detected": 0, "false_recovery_triggers": 0,

@@ -6,7 +6,8 @@
 Each EVAL_DIR is a ``launch.evaluate --out`` directory: ``report.json`` (its operating point)
 and ``predictions.csv``. The benchmark's episodes are a pure function of (preset, seed), so the
 injected failure type of every episode id comes from ``generate.plan_corpora``; the alarms
-are the report's k-of-n rule (``rmjax.evaluation.calibration.alarm_sequence``) and the counts
+are the report's rule (``rmjax.evaluation.calibration.episode_alarms``: k of n, and the phase-progress
+alarm where the point has one) and the counts
 those of ``rmjax.metrics.failure_detection``, per type. An injected fault that the labels never
 call a failure (a transient, action noise the task survives) counts as a nominal episode:
 its alarms are false alarms.
@@ -45,8 +46,8 @@ def detection_by_type(episodes: Sequence[metrics.EpisodePredictions], operating_
     grouped = collections.defaultdict(list)
     for episode in episodes:
         grouped[types[episode.episode_id]].append(episode)
-    return {kind: metrics.failure_detection(group, [calibration.alarm_sequence(e.p_fail, operating_point)
-                                                    for e in group], warn=False)
+    return {kind: metrics.failure_detection(group, [calibration.episode_alarms(e, operating_point) for e in group],
+                                            warn=False)
             for kind, group in sorted(grouped.items())}
 
 

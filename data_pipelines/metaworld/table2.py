@@ -136,7 +136,7 @@ def _film(trial: closed_loop.Trial, path: str) -> None:
 
 def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
               make_world: Callable[[str, bool], closed_loop.World], *, monitor=None,
-              make_alarm: Callable[[], object], out_dir: str, films: set[str] = frozenset(),
+              make_alarm: Callable[[str, str], object], out_dir: str, films: set[str] = frozenset(),
               settings: Mapping, truth_stride: int = 3, completion: tuple[float, int] | None = None,
               fresh_window_on_resume: bool = False, log=print) -> dict:
     """Plays ``setups`` in every row, writes OUT (module docstring; after each trial) and returns
@@ -145,7 +145,7 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
     Args:
       make_world: (task, with_monitor_cameras) -> a `closed_loop.World` (cached by the caller).
       monitor: the rmjax row's client (`rmjax.orchestrator.monitors`); required for that row.
-      make_alarm: a fresh alarm rule per trial (the run's operating point).
+      make_alarm: ``(task name, row) ->`` a fresh alarm rule per trial (the run's operating point).
       films: trial ids to film (`film_trials`).
       settings: recorded in table2.json; must hold ``control_period_ms``.
       completion, fresh_window_on_resume: how the monitor rows run (``closed_loop.run_trial``).
@@ -173,7 +173,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
                 log(f"[{row} {done}/{total}] {setup.trial_id}: played before ({record['outcome']})")
                 continue
             world = make_world(setup.task, row in MONITOR_ROWS)
-            alarm = None if row == "open_loop" else graph_lib.ShadowAlarm() if row == "shadow" else make_alarm()
+            alarm = None if row == "open_loop" else graph_lib.ShadowAlarm() if row == "shadow" \
+                else make_alarm(setup.task, row)
             trial = closed_loop.run_trial(world, setup, row, monitor if row in MONITOR_ROWS else None, alarm,
                                           film=setup.trial_id in films, truth_stride=truth_stride,
                                           completion=completion, fresh_window_on_resume=fresh_window_on_resume)

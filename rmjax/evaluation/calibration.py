@@ -31,6 +31,17 @@ fewer false alarms, then the smaller n and k). The bound holds for each candidat
 the choice looks at the same validation set, the bound for the chosen one is (union bound)
 ``conformal_bound_over_grid`` = min(1, grid size x bound).
 
+The phase-progress alarm (``rmjax.evaluation.progress``). With ``phase_ranks`` (instruction ->
+phase order, from the same validation split's nominal labels), every candidate of the grid is
+tried alone and OR'ed with "the predicted phase ranked below the highest phase reached for
+``regress_steps`` steps in a row" for each ``regress_steps`` of ``DEFAULT_REGRESS_GRID``: the
+progress alarm enters the conformal scores as +inf at the steps where it fires (an episode it
+fires in cannot be kept quiet by any threshold), so the bound above holds for the OR'ed rule
+as long as the threshold is finite; a candidate whose progress alarm alone exceeds the budget
+on the validation split is infeasible and never chosen. The chosen point then holds
+``progress`` = {regress_steps, hold_steps, phase_ranks} (absent: the p_fail rule alone), and
+``episode_alarms`` / ``AlarmState`` apply both parts.
+
 The same machinery chooses two more rules. ``calibrate_completion``: when a task is declared
 done (p_comp >= threshold for ``steps`` steps in a row, the k = n rule over p_comp), with
 "done before the first completed step" as the false alarm; and, over ``episodes_cut_at_events``,
@@ -53,12 +64,16 @@ from typing import Any
 import numpy as np
 
 from rmjax import metrics
+from rmjax.evaluation import progress as progress_lib
 
 DEFAULT_TARGET_FALSE_ALARMS = 0.1
 # Every (k, n) with 1 <= k <= n <= 4: 10 candidates; a k-of-n alarm lags a jump by k - 1 steps.
 DEFAULT_GRID = tuple((k, n) for n in range(1, 5) for k in range(1, n + 1))
+# regress_steps candidates of the phase-progress alarm (with phase_ranks), besides none.
+DEFAULT_REGRESS_GRID = (2, 3, 4, 6, 8)
 RULE_TEXT = ("alarm at step t when at least k of the last n steps have p_fail >= threshold; before step n - 1 "
              "the window is the steps seen so far")
+PROGRESS_KEYS = ("regress_steps", "hold_steps", "phase_ranks")
 DETECTION_KEYS = ("failure_detection_recall", "failure_detection_delay", "false_alarms_per_nominal_episode",
                   "false_alarm_episode_rate")
 
@@ -105,7 +120,24 @@ def check_operating_point(point: Mapping[str, Any], where: str = "operating poin
     rule = as_rule(point, where)
     if point.get("completion") is not None:
         completion_rule(point["completion"], f"{where}: completion")
+    progress_rule(point, where)
     return rule
+
+
+def progress_rule(point: Mapping[str, Any], where: str = "operating point") -> dict[str, Any] | None:
+    """The point's phase-progress alarm (``progress``: regress_steps, hold_steps, phase_ranks), or
+    None without one; a ValueError naming ``where`` and the field when it is malformed."""
+    section = point.get("progress") if isinstance(point, Mapping) else None
+    if section is None:
+        return None
+    if not isinstance(section, Mapping) or any(key not in section for key in PROGRESS_KEYS):
+        raise ValueError(f"{where}: progress must hold {list(PROGRESS_KEYS)}, got {section!r}")
+    for key in ("regress_steps", "hold_steps"):
+        value = section[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{where}: progress.{key} must be an integer >= 1, got {value!r}")
+    progress_lib.check_ranks(section["phase_ranks"], f"{where}: progress.phase_ranks")
+    return dict(section)
 
 
 def completion_rule(completion: Mapping[str, Any], where: str = "completion rule") -> AlarmRule:
@@ -147,26 +179,79 @@ def alarm_sequence(p_fail, point: AlarmRule | Mapping[str, Any]) -> np.ndarray:
     return debounced_scores(p_fail, rule.k, rule.n) >= rule.threshold
 
 
-class AlarmState:
-    """``alarm_sequence`` one step at a time: ``update(p_fail_t) -> bool`` (the alarm at t).
+def _task_ranks(section: Mapping[str, Any] | None, instruction: str | None) -> Mapping[str, float] | None:
+    """The phase ranks of ``instruction`` under a progress section; None (logged) for an
+    instruction the point was not calibrated on: only the p_fail rule applies then."""
+    if section is None:
+        return None
+    if not instruction:
+        raise ValueError("the operating point has a phase-progress alarm: it needs the episode's instruction")
+    ranks = section["phase_ranks"].get(instruction)
+    if ranks is None:
+        logging.warning("progress alarm: no phase order for the instruction %r (calibrated on %s); only the p_fail "
+                        "rule applies", instruction, sorted(section["phase_ranks"]))
+    return ranks
 
-    ``reset()`` starts a new episode. After updates with p_0..p_t the answer equals
-    ``alarm_sequence([p_0..p_t], point)[t]``.
+
+def progress_alarms(pred_phase, instruction: str | None, point: Mapping[str, Any]) -> np.ndarray | None:
+    """bool [T]: the point's phase-progress alarm over ``pred_phase`` [T] (indices into PHASES), or
+    None where the point has none (or none for ``instruction``)."""
+    section = progress_rule(point) if isinstance(point, Mapping) else None
+    ranks = _task_ranks(section, instruction)
+    if ranks is None:
+        return None
+    return progress_lib.regression_runs(pred_phase, ranks, section["hold_steps"]) >= section["regress_steps"]
+
+
+def episode_alarms(episode: metrics.EpisodePredictions, point: AlarmRule | Mapping[str, Any]) -> np.ndarray:
+    """bool [T]: the alarm of ``episode`` under ``point``: its p_fail rule (``alarm_sequence``),
+    OR'ed with its phase-progress alarm over the predicted phases where it has one."""
+    alarms = alarm_sequence(episode.p_fail, point)
+    progress = progress_alarms(episode.pred_phase, episode.instruction, point)
+    return alarms if progress is None else alarms | progress
+
+
+class AlarmState:
+    """``episode_alarms`` one step at a time: ``update(p_fail_t, phase_t) -> bool`` (the alarm at t).
+
+    ``reset(instruction)`` starts a new episode (the instruction picks the task's phase order of
+    a point with a progress alarm; ``phase`` is then required at every update). ``rebase()``
+    forgets the phase reached (an orchestrator resuming a task after a recovery). After
+    updates with p_0..p_t and phases 0..t the answer equals ``episode_alarms(...)[t]``.
     """
 
-    def __init__(self, point: AlarmRule | Mapping[str, Any]):
+    def __init__(self, point: AlarmRule | Mapping[str, Any], instruction: str | None = None):
         self.rule = as_rule(point)
+        self._progress_section = progress_rule(point) if isinstance(point, Mapping) else None
         self._above: collections.deque[bool] = collections.deque(maxlen=self.rule.n)
+        self._progress: progress_lib.ProgressState | None = None
+        self.reset(instruction)
 
-    def reset(self) -> None:
+    def reset(self, instruction: str | None = None) -> None:
         self._above.clear()
+        self._progress, self._instruction = None, instruction
+        if self._progress_section is not None and instruction is not None:
+            ranks = _task_ranks(self._progress_section, instruction)
+            if ranks is not None:
+                self._progress = progress_lib.ProgressState(ranks, self._progress_section["hold_steps"])
 
-    def update(self, p_fail: float) -> bool:
+    def rebase(self) -> None:
+        if self._progress is not None:
+            self._progress.rebase()
+
+    def update(self, p_fail: float, phase: str | None = None) -> bool:
         value = float(p_fail)
         if not math.isfinite(value):
             raise ValueError(f"AlarmState.update: p_fail must be finite, got {p_fail!r}")
+        if self._progress_section is not None and self._instruction is None:
+            raise ValueError("AlarmState.update: this point has a phase-progress alarm; call reset(instruction) first")
         self._above.append(value >= self.rule.threshold)
-        return sum(self._above) >= self.rule.k
+        alarm = sum(self._above) >= self.rule.k
+        if self._progress is not None:
+            if phase is None:
+                raise ValueError("AlarmState.update: this point's phase-progress alarm needs the predicted phase")
+            alarm = (self._progress.update(phase) >= self._progress_section["regress_steps"]) or alarm
+        return alarm
 
 
 # ----------------------------------------------------------------------------- calibration
@@ -202,26 +287,42 @@ def _detection(episodes, scores, threshold: float) -> dict[str, float]:
     return metrics.failure_detection(episodes, [s >= threshold for s in scores], warn=False)
 
 
-def threshold_for_budget(episodes: Sequence[metrics.EpisodePredictions], k: int, n: int,
-                         target_false_alarms_per_episode: float = DEFAULT_TARGET_FALSE_ALARMS) -> dict[str, Any]:
-    """The lowest threshold of the (k, n) rule within the budget (module docstring).
-
-    Returns ``threshold``, ``conformal_bound``, ``meets_target`` (the bound <= the target) and
-    the validation metrics of ``metrics.failure_detection`` at that threshold.
-    """
+def _scores(episodes: Sequence[metrics.EpisodePredictions], k: int, n: int, forced=None) -> list[np.ndarray]:
+    """The debounced scores of every episode, +inf where ``forced`` (one bool [T] per episode:
+    another alarm OR'ed with this rule, the progress alarm) fires."""
     scores = [debounced_scores(e.p_fail, k, n) for e in episodes]
+    if forced is None:
+        return scores
+    return [np.where(np.asarray(f, bool), np.inf, s) for s, f in zip(scores, forced, strict=True)]
+
+
+def threshold_for_budget(episodes: Sequence[metrics.EpisodePredictions], k: int, n: int,
+                         target_false_alarms_per_episode: float = DEFAULT_TARGET_FALSE_ALARMS,
+                         forced: Sequence[np.ndarray] | None = None) -> dict[str, Any]:
+    """The lowest threshold of the (k, n) rule within the budget (module docstring), OR'ed with
+    the ``forced`` alarms (one bool [T] per episode) where given.
+
+    Returns ``threshold``, ``conformal_bound``, ``meets_target`` (the bound <= the target),
+    ``feasible`` (the budget is met on ``episodes``: always without ``forced``; with it, False
+    when the forced alarms alone exceed it or fire in too many nominal episodes for a finite
+    conformal threshold) and the validation metrics of ``metrics.failure_detection`` there.
+    """
+    scores = _scores(episodes, k, n, forced)
     nominal_max = np.sort([s.max() for s, e in zip(scores, episodes) if e.is_nominal])
     if nominal_max.size == 0:
         raise ValueError("calibration: the validation split holds no nominal episode; the false-alarm budget "
                          "cannot be calibrated")
     conformal, bound = conformal_threshold(nominal_max, target_false_alarms_per_episode)
-    higher = [_above(value) for value in nominal_max if _above(value) > conformal]  # ascending
-    for threshold in [conformal, *higher]:  # the last one is above every nominal score: no false alarm
+    higher = [_above(value) for value in nominal_max if _above(value) > conformal and np.isfinite(value)]
+    never = _above(1.0)  # no p_fail reaches it: only the forced alarms remain
+    for threshold in [min(conformal, never), *(min(value, never) for value in higher), never]:
         detection = _detection(episodes, scores, threshold)
         if detection["false_alarms_per_nominal_episode"] <= target_false_alarms_per_episode:
             break
+    feasible = (np.isfinite(conformal)
+                and detection["false_alarms_per_nominal_episode"] <= target_false_alarms_per_episode)
     return {"threshold": threshold, "conformal_bound": bound, "meets_target": bound <= target_false_alarms_per_episode,
-            **detection}
+            "feasible": bool(feasible), **detection}
 
 
 def _finite_or_none(value):
@@ -229,29 +330,41 @@ def _finite_or_none(value):
 
 
 def _ranking(candidate: Mapping[str, Any]) -> tuple:
+    """Sort key of the candidates, best first: feasible, then the highest recall, the smallest
+    delay, the fewest false alarms, no progress alarm (else the largest regress_steps), n, k."""
     recall = candidate["failure_detection_recall"]
     delay = candidate["failure_detection_delay"]
-    return (-(0.0 if math.isnan(recall) else recall), math.inf if math.isnan(delay) else delay,
-            candidate["false_alarms_per_nominal_episode"], candidate["n"], candidate["k"])
+    regress = candidate.get("regress_steps")
+    return (not candidate["feasible"], -(0.0 if math.isnan(recall) else recall),
+            math.inf if math.isnan(delay) else delay, candidate["false_alarms_per_nominal_episode"],
+            regress is not None, -(regress or 0), candidate["n"], candidate["k"])
 
 
 def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]], *,
               target_false_alarms_per_episode: float = DEFAULT_TARGET_FALSE_ALARMS,
-              grid: Sequence[tuple[int, int]] = DEFAULT_GRID, chosen_on: str = "validation") -> dict[str, Any]:
+              grid: Sequence[tuple[int, int]] = DEFAULT_GRID, chosen_on: str = "validation",
+              phase_ranks: Mapping[str, Mapping[str, float]] | None = None,
+              regress_grid: Sequence[int] = DEFAULT_REGRESS_GRID,
+              hold_steps: int = progress_lib.HOLD_STEPS) -> dict[str, Any]:
     """The operating point chosen on the validation split's per-episode predictions.
 
     Args:
-      episodes: the validation episodes (``EpisodePredictions``: p_fail [T], labels, is_nominal).
+      episodes: the validation episodes (``EpisodePredictions``: p_fail [T], labels, is_nominal;
+        with ``phase_ranks`` also pred_phase and instruction).
       target_false_alarms_per_episode: the budget (alpha of the conformal bound).
       grid: the (k, n) candidates.
       chosen_on: what ``episodes`` are, recorded in the point (the validation split; for a
         closed loop, e.g. shadow trials of the orchestrator: ``rmjax.orchestrator.scoring``).
+      phase_ranks: instruction -> phase order (``progress.phase_ranks``): every (k, n) is also
+        tried with the phase-progress alarm at each ``regress_grid`` value (module docstring).
+      hold_steps: the progress alarm's steps for a phase to count as reached.
 
     Returns the ``operating_point.json`` dict: threshold, k, n, target_false_alarms_per_episode,
     conformal_bound, conformal_bound_over_grid, meets_target, chosen_on, rule,
     num_nominal_episodes, num_failure_episodes, validation (the chosen point's
-    DETECTION_KEYS there) and candidates (every (k, n) with its threshold and metrics). NaN
-    metrics are None (JSON null).
+    DETECTION_KEYS there), candidates (every (k, n) [and regress_steps] with its threshold and
+    metrics) and, where the chosen one has a phase-progress alarm, progress (regress_steps,
+    hold_steps, phase_ranks). NaN metrics are None (JSON null).
     """
     episodes = [metrics.as_episode(e) for e in episodes]
     if not episodes:
@@ -259,8 +372,20 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
     grid = [tuple(int(v) for v in pair) for pair in grid]
     if not grid:
         raise ValueError("calibrate: empty (k, n) grid")
-    candidates = [{"k": k, "n": n, **threshold_for_budget(episodes, k, n, target_false_alarms_per_episode)}
-                  for k, n in grid]
+    regress_options: list[int | None] = [None]
+    if phase_ranks is not None:
+        progress_lib.check_ranks(phase_ranks, "calibrate: phase_ranks")
+        missing = sorted({e.instruction for e in episodes} - set(phase_ranks))
+        if missing:
+            raise ValueError(f"calibrate: phase_ranks lack the instructions {missing[:3]} of the episodes")
+        runs = [progress_lib.regression_runs(e.pred_phase, phase_ranks[e.instruction], hold_steps) for e in episodes]
+        regress_options += [int(m) for m in regress_grid]
+    candidates = []
+    for regress in regress_options:
+        forced = None if regress is None else [run >= regress for run in runs]
+        candidates += [{"k": k, "n": n, "regress_steps": regress,
+                        **threshold_for_budget(episodes, k, n, target_false_alarms_per_episode, forced)}
+                       for k, n in grid]
     best = min(candidates, key=_ranking)
     if not best["num_failure_episodes"]:
         logging.warning("calibration: the validation split holds no failure episode; (k, n) is chosen by false "
@@ -273,15 +398,21 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
         "threshold": best["threshold"], "k": best["k"], "n": best["n"],
         "target_false_alarms_per_episode": float(target_false_alarms_per_episode),
         "conformal_bound": best["conformal_bound"],
-        "conformal_bound_over_grid": min(1.0, len(grid) * best["conformal_bound"]),
+        "conformal_bound_over_grid": min(1.0, len(candidates) * best["conformal_bound"]),
         "meets_target": bool(best["meets_target"]), "chosen_on": chosen_on, "rule": RULE_TEXT,
         "num_nominal_episodes": best["num_nominal_episodes"], "num_failure_episodes": best["num_failure_episodes"],
         "validation": {key: _finite_or_none(best[key]) for key in DETECTION_KEYS},
-        "candidates": [{"k": c["k"], "n": c["n"], "threshold": c["threshold"],
-                        **{key: _finite_or_none(c[key]) for key in DETECTION_KEYS}} for c in candidates],
+        "candidates": [{"k": c["k"], "n": c["n"], **({"regress_steps": c["regress_steps"], "feasible": c["feasible"]}
+                                                       if phase_ranks is not None else {}),
+                        "threshold": c["threshold"], **{key: _finite_or_none(c[key]) for key in DETECTION_KEYS}}
+                       for c in candidates],
     }
-    logging.info("operating point: threshold %.4f, %d of %d; validation recall %s%%, delay %s, %s false alarms per "
+    if best["regress_steps"] is not None:
+        point["progress"] = {"regress_steps": best["regress_steps"], "hold_steps": int(hold_steps),
+                             "phase_ranks": {key: dict(value) for key, value in phase_ranks.items()}}
+    logging.info("operating point: threshold %.4f, %d of %d%s; validation recall %s%%, delay %s, %s false alarms per "
                  "nominal episode; conformal bound %.3f", point["threshold"], point["k"], point["n"],
+                 f", or the phase back for {best['regress_steps']} steps" if best["regress_steps"] else "",
                  point["validation"]["failure_detection_recall"], point["validation"]["failure_detection_delay"],
                  point["validation"]["false_alarms_per_nominal_episode"], point["conformal_bound"])
     return point
@@ -392,8 +523,11 @@ def completion_metrics(episodes: Iterable[metrics.EpisodePredictions | Mapping[s
 def summary(point: Mapping[str, Any]) -> str:
     """An operating point of ``calibrate`` in three lines (rule, guarantee, calibration metrics)."""
     chosen_on, measured = point.get("chosen_on", "validation"), point["validation"]
+    progress = point.get("progress")
     return "\n".join([
-        f"alarm: {point['k']} of the last {point['n']} steps with p_fail >= {point['threshold']:.4f}",
+        f"alarm: {point['k']} of the last {point['n']} steps with p_fail >= {point['threshold']:.4f}"
+        + (f", or the predicted phase back below the one reached for {progress['regress_steps']} steps in a row"
+           if progress else ""),
         f"P(false alarm on a new nominal episode) <= {point['conformal_bound']:.3f} (target "
         f"{point['target_false_alarms_per_episode']:g}, {point['num_nominal_episodes']} nominal episodes of the "
         f"{chosen_on}{'' if point['meets_target'] else ': too few for the target'}; over the grid "
@@ -405,14 +539,15 @@ def summary(point: Mapping[str, Any]) -> str:
 
 
 def detection_curve(episodes: Sequence[metrics.EpisodePredictions], k: int, n: int, *,
-                    max_points: int = 200) -> dict[str, np.ndarray]:
-    """Recall vs false alarms of the (k, n) rule as its threshold sweeps the episodes' scores.
+                    max_points: int = 200, forced: Sequence[np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """Recall vs false alarms of the (k, n) rule as its threshold sweeps the episodes' scores
+    (OR'ed with the ``forced`` alarms, one bool [T] per episode, where given: the progress alarm).
 
     Returns ``threshold``, ``failure_detection_recall`` (%), ``false_alarms_per_nominal_episode``,
     all float64 [P] with P <= max_points + 1, thresholds ascending; the last threshold is above
-    every score (no alarm at all).
+    every score (no p_fail alarm at all).
     """
-    scores = [debounced_scores(e.p_fail, k, n) for e in episodes]
+    scores = _scores(episodes, k, n, forced)
     finite = np.unique(np.concatenate([s[np.isfinite(s)] for s in scores] + [np.zeros(0)]))
     if finite.size > max_points:
         finite = finite[np.unique(np.round(np.linspace(0, finite.size - 1, max_points)).astype(np.int64))]

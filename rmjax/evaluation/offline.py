@@ -33,11 +33,14 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 from rmjax import metrics, paths
 from rmjax.data.config import DataConfig
 from rmjax.data.pipeline import make_eval_iterator
 from rmjax.data.schema import PHASES
 from rmjax.evaluation import calibration, plots, report, runner
+from rmjax.evaluation import progress as progress_lib
 from rmjax.train import metrics_writer
 
 TIMELINES_DIR = "timelines"
@@ -83,15 +86,19 @@ def collect_split(predict_fn: runner.PredictFn, data_config: DataConfig, *, stri
 def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *,
                       target_false_alarms_per_episode: float = calibration.DEFAULT_TARGET_FALSE_ALARMS,
                       grid=calibration.DEFAULT_GRID, progress: bool = False,
-                      target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE) -> dict[str, Any]:
+                      target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE,
+                      phase_progress: bool = True) -> dict[str, Any]:
     """The operating point (``calibration.calibrate``) of a monitor on the validation split
     ``data_config`` (never ``test``), with its completion rule under ``completion``
-    (``calibration.calibrate_completion``); its ``provenance`` names the data and split."""
+    (``calibration.calibrate_completion``); its ``provenance`` names the data and split.
+    ``phase_progress``: the phase-progress alarm is a candidate too, over the phase order of the
+    split's own nominal labels (``rmjax.evaluation.progress``); ``progress``: a progress bar."""
     if data_config.split == "test":
         raise ValueError("calibration reads the validation split, never the test split (got split 'test')")
     results, _ = collect_split(predict_fn, data_config, strip_frames=0, progress=progress)
     episodes = [result.predictions for result in results]
-    point = calibration.calibrate(episodes, grid=grid, target_false_alarms_per_episode=target_false_alarms_per_episode)
+    point = calibration.calibrate(episodes, grid=grid, target_false_alarms_per_episode=target_false_alarms_per_episode,
+                                  phase_ranks=progress_lib.phase_ranks(episodes) if phase_progress else None)
     point["completion"] = calibration.calibrate_completion(episodes,
                                                            target_premature_per_episode=target_premature_per_episode)
     point["provenance"] = {"data": data_config.dataset_dir, "split": data_config.split}
@@ -108,6 +115,15 @@ class EvaluationOutput:
     timeline_paths: list[str]
     curve_path: str | None = None
     confusion_path: str | None = None
+
+
+def _progress_alarms(episodes, operating_point: Mapping[str, Any]) -> list[np.ndarray] | None:
+    """The point's phase-progress alarm of every episode (none for an instruction it lacks), or
+    None when the point has no progress alarm."""
+    if calibration.progress_rule(operating_point) is None:
+        return None
+    alarms = [calibration.progress_alarms(e.pred_phase, e.instruction, operating_point) for e in episodes]
+    return [np.zeros(len(e.p_fail), bool) if a is None else a for a, e in zip(alarms, episodes)]
 
 
 def evaluate_split(
@@ -139,7 +155,7 @@ def evaluate_split(
     rule = calibration.as_rule(operating_point)
     results, num_skipped = collect_split(predict_fn, data_config, progress=progress)
     episodes = [result.predictions for result in results]
-    values = metrics.compute_report(episodes, alarms=[calibration.alarm_sequence(e.p_fail, rule) for e in episodes])
+    values = metrics.compute_report(episodes, alarms=[calibration.episode_alarms(e, operating_point) for e in episodes])
     if operating_point.get("completion"):
         values.update(calibration.completion_metrics(episodes, operating_point["completion"]))
     values["num_windows"] = sum(result.num_steps for result in results)
@@ -155,7 +171,8 @@ def evaluate_split(
     out_dir.mkdir(parents=True, exist_ok=True)
     report_path = report.write_report(str(out_dir / report.REPORT_FILE), built)
     predictions_path = report.write_predictions_csv(str(out_dir / report.PREDICTIONS_FILE), results)
-    curve_path = (plots.plot_detection_curve(calibration.detection_curve(episodes, rule.k, rule.n), values,
+    curve = calibration.detection_curve(episodes, rule.k, rule.n, forced=_progress_alarms(episodes, operating_point))
+    curve_path = (plots.plot_detection_curve(curve, values,
                                              operating_point, str(out_dir / CURVE_FILE)) if plot else None)
     confusion_path = (plots.plot_confusion(confusion, PHASES, str(out_dir / CONFUSION_FILE),
                                            title=str(full_provenance.get("method", ""))) if plot else None)

@@ -37,7 +37,8 @@ from rmjax.metrics import ACCURACY_PARTS, EpisodePredictions, failure_onset
 REPORT_FILE = "report.json"
 PREDICTIONS_FILE = "predictions.csv"
 PREDICTION_COLUMNS = ("episode", "t", "true_phase", "pred_phase", "p_fail", "true_fail", "p_comp", "true_comp",
-                      "label_mask")
+                      "label_mask", "instruction")
+OPTIONAL_COLUMNS = ("instruction",)  # absent from files written before it existed (read as "")
 TABLE_FILE = "table1.md"
 
 # (report key, Table I column header); the switch rate is the one where lower is better.
@@ -130,7 +131,7 @@ def write_predictions_csv(path: str | os.PathLike, results: Iterable[EpisodeResu
             for t in range(result.num_steps):
                 writer.writerow([result.episode_id, t, PHASES[e.true_phase[t]], PHASES[e.pred_phase[t]],
                                  f"{e.p_fail[t]:.6f}", int(e.true_fail[t]), f"{e.p_comp[t]:.6f}",
-                                 int(e.true_comp[t]), int(e.label_mask[t])])
+                                 int(e.true_comp[t]), int(e.label_mask[t]), result.instruction])
     return os.fspath(path)
 
 
@@ -141,7 +142,7 @@ def read_predictions_csv(path: str | os.PathLike) -> list[EpisodePredictions]:
     rows_by_episode: dict[str, list[dict]] = {}
     with paths.as_path(path).open() as f:
         reader = csv.DictReader(f)
-        missing = set(PREDICTION_COLUMNS) - set(reader.fieldnames or ())
+        missing = set(PREDICTION_COLUMNS) - set(OPTIONAL_COLUMNS) - set(reader.fieldnames or ())
         if missing:
             raise ValueError(f"{path}: lacks the columns {sorted(missing)}")
         for row in reader:
@@ -160,7 +161,8 @@ def read_predictions_csv(path: str | os.PathLike) -> list[EpisodePredictions]:
         episodes.append(EpisodePredictions(
             true_phase=phase["true_phase"], pred_phase=phase["pred_phase"], p_fail=column("p_fail", np.float64),
             true_fail=true_fail, p_comp=column("p_comp", np.float64), true_comp=column("true_comp", np.int64),
-            label_mask=label_mask, is_nominal=failure_onset(true_fail, label_mask) is None, episode_id=episode_id))
+            label_mask=label_mask, is_nominal=failure_onset(true_fail, label_mask) is None, episode_id=episode_id,
+            instruction=rows[0].get("instruction") or ""))
     return episodes
 
 
@@ -187,8 +189,11 @@ def summary_markdown(report_values: Mapping[str, Any]) -> str:
     counts = ", ".join(f"{key[4:]}={report_values[key]}" for key in report_values if key.startswith("num_"))
     point = report_values.get("operating_point")
     if point:
+        progress = point.get("progress")
         lines += ["", f"alarm (operating point, chosen on {point.get('chosen_on', '?')}): {point['k']} of the last "
-                  f"{point['n']} steps with p_fail >= {point['threshold']:.4f}"]
+                  f"{point['n']} steps with p_fail >= {point['threshold']:.4f}"
+                  + (f", or the predicted phase back for {progress['regress_steps']} steps in a row"
+                     if progress else "")]
         if point.get("completion"):
             completion = point["completion"]
             lines.append(f"done (completion rule, chosen on {completion.get('chosen_on', '?')}): p_comp >= "

@@ -121,6 +121,7 @@ class _EpisodeAccumulator:
             label_mask=label_mask,
             is_nominal=metrics.failure_onset(labels["failure"], label_mask) is None,
             episode_id=self.episode_id,
+            instruction=self.instruction,
         )
         return EpisodeResult(self.episode_id, self.instruction, predictions, phase_probs, self.strip)
 

@@ -10,7 +10,7 @@ it decides which skill runs next:
     consecutive steps; DONE once ``p_comp >= completion_threshold`` for ``completion_steps``
     steps (the run's calibrated completion rule, ``calibration.calibrate_completion``, where given).
     Only the monitor's answer is read, never the simulator's state;
-  * recovery: on a raised alarm (``alarm.update(p_fail)``, the run's calibrated rule) the node's
+  * recovery: on a raised alarm (``alarm.update(p_fail, phase)``, the run's calibrated rule) the node's
     recovery runs (``recovery_if_lost`` when the monitor reports a phase before the node's:
     the object was lost). When the recovery skill finishes and the monitor now reports the
     object lost, the node's ``recovery_if_lost`` follows (once; e.g. back off, then see that a
@@ -129,17 +129,24 @@ class TaskGraph:
 
 
 class Alarm(Protocol):
-    """The run's alarm rule, fed one p_fail per step (``rmjax.evaluation.calibration``)."""
+    """The run's alarm rule, fed one p_fail and predicted phase per step
+    (``rmjax.evaluation.calibration.AlarmState``); ``rebase()`` when the graph resumes after a
+    recovery (a phase-progress alarm forgets the phase reached before it)."""
 
-    def update(self, p_fail: float) -> bool: ...
+    def update(self, p_fail: float, phase: str | None = None) -> bool: ...
+
+    def rebase(self) -> None: ...
 
 
 class ShadowAlarm:
     """An alarm that never fires: the monitor's phase and completion drive the graph while its
     p_fail is only recorded (a shadow run, on which an operating point can be calibrated)."""
 
-    def update(self, p_fail: float) -> bool:
+    def update(self, p_fail: float, phase: str | None = None) -> bool:
         return False
+
+    def rebase(self) -> None:
+        return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,7 +199,7 @@ class Orchestrator:
             return
         if self._alarm is None:
             raise ValueError("an orchestrator without an alarm rule runs open loop: pass prediction=None")
-        alarm = self._alarm.update(float(prediction.p_fail))
+        alarm = self._alarm.update(float(prediction.p_fail), prediction.phase)
         if self.mode == RECOVER:
             if skill_done:
                 self._after_recovery(step, prediction)
@@ -229,6 +236,7 @@ class Orchestrator:
         self.node = self.node if reported is None else reported
         self.mode = RUN
         self._since_resume = 0
+        self._alarm.rebase()
         self._start(step, "resume", graph.nodes[self.node].skill,
                     f"monitor reports {prediction.phase!r}: resume at {graph.nodes[self.node].skill}")
 

@@ -134,7 +134,8 @@ def replay_episode(monitor, episode: RecordedEpisode, *, progress: bool = True):
         true_phase=label("phase"), pred_phase=np.argmax(phase_probs, axis=-1).astype(np.int64),
         p_fail=np.asarray([out["p_fail"] for out in outputs], np.float64), true_fail=failure,
         p_comp=np.asarray([out["p_comp"] for out in outputs], np.float64), true_comp=label("completion"),
-        label_mask=label_mask, is_nominal=not np.any(failure[label_mask] == 1), episode_id=episode.episode_id)
+        label_mask=label_mask, is_nominal=not np.any(failure[label_mask] == 1), episode_id=episode.episode_id,
+        instruction=episode.instruction)
     strip = {int(t): np.stack([frames[camera][t] for camera in bundle.cameras]) for t in strip_timesteps(num_steps)}
     result = EpisodeResult(episode.episode_id, episode.instruction, predictions, phase_probs, strip)
     return result, np.asarray([out["latency_ms"] for out in outputs])

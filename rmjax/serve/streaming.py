@@ -11,7 +11,9 @@ cached tokens for the final readout, in one device call::
   out == {"timestep": 0, "phase": "reach", "phase_probs": [K floats, bundle.phases order],
           "p_fail": 0.03, "p_comp": 0.01, "latency_ms": 4.2}
   # + "alarm": bool when the bundle carries an operating point: the run's calibrated k-of-n rule
-  #   over this episode's p_fail so far (rmjax.evaluation.calibration.AlarmState)
+  #   over this episode's p_fail so far, OR'ed with its phase-progress alarm (the predicted phase
+  #   back below the one reached, for the instruction's phase order) where the point has one
+  #   (rmjax.evaluation.calibration.AlarmState)
   # + "done": bool when that operating point has a completion rule: p_comp >= its threshold at
   #   each of the last `steps` steps (calibration.calibrate_completion)
 
@@ -267,9 +269,10 @@ class _Session(abc.ABC):
             self.instruction, self._prompts = instruction, prompts
             self.num_steps, self.last_prediction = 0, None
             self._reset_cache()
-            for rule in (self._alarm, self._done):
-                if rule is not None:
-                    rule.reset()
+            if self._alarm is not None:
+                self._alarm.reset(instruction)
+            if self._done is not None:
+                self._done.reset()
 
     def step(self, frames: Mapping[str, np.ndarray]) -> dict:
         """One frame per camera at the next timestep -> the monitor's prediction (module docstring)."""
@@ -293,7 +296,8 @@ class _Session(abc.ABC):
                 "latency_ms": 1000.0 * (time.perf_counter() - start),
             }
             if self._alarm is not None:
-                self.last_prediction["alarm"] = self._alarm.update(self.last_prediction["p_fail"])
+                self.last_prediction["alarm"] = self._alarm.update(self.last_prediction["p_fail"],
+                                                                   self.last_prediction["phase"])
             if self._done is not None:
                 self.last_prediction["done"] = self._done.update(self.last_prediction["p_comp"])
             return dict(self.last_prediction)
