@@ -99,6 +99,31 @@ def test_drop_backs_off_then_regrasps_and_resumes_where_the_monitor_says():
     assert orchestrator.recoveries == 1
 
 
+def test_a_phase_progress_alarm_regrasps_after_a_drop_and_is_rebased_on_resume():
+    """p_fail never alarms here: the drop is seen as the phase going back (transport -> reach for
+    2 steps). After the regrasp the graph resumes at reach; the rebased alarm stays quiet while
+    the task goes through reach and pick again. Without the rebase the old bar (transport) would
+    raise a second, false alarm as soon as the graph re-arms (``rearm_steps`` after the resume)."""
+    ranks = {"reach": 0.0, "pick": 0.3, "transport": 0.6, "place": 0.9}
+    point = {"threshold": 0.99, "k": 1, "n": 1,
+             "progress": {"regress_steps": 2, "hold_steps": 2, "phase_ranks": {"pick place": ranks}}}
+    script = [("pick", 0, 0, False), ("pick", 0, 0, False), ("transport", 0, 0, False), ("transport", 0, 0, False),
+              ("reach", 0, 0, False), ("reach", 0, 0, False),     # back for 2 steps: the alarm, object lost
+              ("reach", 0, 0, False), ("reach", 0, 0, True)]      # regrasp done: resume at reach (step 7)
+    script += [("reach", 0, 0, False)] * 14 + [("pick", 0, 0, False), ("pick", 0, 0, False)]
+    orchestrator = graph_lib.Orchestrator(GRAPH, AlarmState(point, instruction="pick place"))
+    ran = _play(orchestrator, script)
+    assert ran[:8] == ["reach", "grasp", "grasp", "transport", "transport", "regrasp", "regrasp", "reach"]
+    assert ran[-1] == "grasp" and set(ran[8:-1]) == {"reach"}
+    assert [(e.step, e.kind) for e in orchestrator.events] == [(1, "edge"), (3, "edge"), (5, "alarm"), (5, "recovery"),
+                                                               (7, "resume"), (23, "edge")]
+    not_rebased = AlarmState(point, instruction="pick place")
+    not_rebased.rebase = lambda: None
+    orchestrator = graph_lib.Orchestrator(GRAPH, not_rebased)
+    _play(orchestrator, script)
+    assert (7 + GRAPH.rearm_steps + 1, "alarm") in [(e.step, e.kind) for e in orchestrator.events]
+
+
 def test_alarm_with_the_object_already_lost_regrasps_directly_and_stall_resumes_in_place():
     orchestrator = _orchestrator()
     _play(orchestrator, [("transport", 0, 0, False), ("transport", 0, 0, False)])
