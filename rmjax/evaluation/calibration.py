@@ -329,7 +329,7 @@ def _finite_or_none(value):
     return None if isinstance(value, float) and math.isnan(value) else value
 
 
-def _ranking(candidate: Mapping[str, Any]) -> tuple:
+def candidate_ranking(candidate: Mapping[str, Any]) -> tuple:
     """Sort key of the candidates, best first: feasible, then the highest recall, the smallest
     delay, the fewest false alarms, no progress alarm (else the largest regress_steps), n, k."""
     recall = candidate["failure_detection_recall"]
@@ -386,7 +386,7 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
         candidates += [{"k": k, "n": n, "regress_steps": regress,
                         **threshold_for_budget(episodes, k, n, target_false_alarms_per_episode, forced)}
                        for k, n in grid]
-    best = min(candidates, key=_ranking)
+    best = min(candidates, key=candidate_ranking)
     if not best["num_failure_episodes"]:
         logging.warning("calibration: the validation split holds no failure episode; (k, n) is chosen by false "
                         "alarms alone")

@@ -1,0 +1,52 @@
+"""Held-out failure detection of a run's calibrated alarm against the p_fail rule alone.
+
+    python scripts/compare_alarms.py RUN [RUN ...]
+
+Each RUN is a stage-2 run directory calibrated by ``launch.calibrate`` (``operating_point.json``
+with its candidate list) and evaluated by ``launch.evaluate --out=RUN/eval``
+(``eval/predictions.csv``, with the instruction column). For each run it prints, as a Markdown
+table row, the test-split detection of (a) the chosen point, and (b) the point that
+``launch.calibrate --nophase_progress`` chooses: the best candidate without the phase-progress
+alarm under the calibration's own ranking. Both were chosen on the validation split only.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+
+from rmjax import metrics
+from rmjax.evaluation import calibration, report
+
+
+def detection(episodes, point) -> str:
+    found = metrics.failure_detection(episodes, [calibration.episode_alarms(e, point) for e in episodes], warn=False)
+    return (f"{found['failure_detection_recall']:.1f} % at {found['false_alarms_per_nominal_episode']:.2f} FA, "
+            f"delay {found['failure_detection_delay']:.1f}")
+
+
+def rule(point) -> str:
+    progress = point.get("progress")
+    return (f"p_fail >= {point['threshold']:.3f}, {point['k']} of {point['n']}"
+            + (f", or back {progress['regress_steps']} steps" if progress else ""))
+
+
+def main(run_dirs: list[str]) -> None:
+    print("| run | chosen on validation | its test detection | p_fail rule alone | its test detection |")
+    print("| --- | --- | --- | --- | --- |")
+    for run_dir in map(pathlib.Path, run_dirs):
+        point = json.loads((run_dir / "operating_point.json").read_text())
+        alone = [c for c in point["candidates"] if c.get("regress_steps") is None]
+        for candidate in alone:   # as calibrate ranked them: JSON null back to NaN; no flag = feasible
+            candidate.update({key: float("nan") if candidate[key] is None else candidate[key]
+                              for key in calibration.DETECTION_KEYS}, feasible=candidate.get("feasible", True))
+        best = min(alone, key=calibration.candidate_ranking)
+        p_fail_only = {"threshold": best["threshold"], "k": best["k"], "n": best["n"]}
+        episodes = report.read_predictions_csv(run_dir / "eval" / report.PREDICTIONS_FILE)
+        print(f"| `{run_dir.name}` | {rule(point)} | {detection(episodes, point)} | {rule(p_fail_only)} | "
+              f"{detection(episodes, p_fail_only)} |")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
