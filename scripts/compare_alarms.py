@@ -8,6 +8,9 @@ with its candidate list) and evaluated by ``launch.evaluate --out=RUN/eval``
 table row, the test-split detection of (a) the chosen point, and (b) the point that
 ``launch.calibrate --nophase_progress`` chooses: the best candidate without the phase-progress
 alarm under the calibration's own ranking. Both were chosen on the validation split only.
+Last column, a diagnostic that looks at the test split: the best recall any p_fail rule (every
+k of n of the grid, every threshold) reaches on the test episodes within the false alarms per
+nominal episode that (a) raises there, an upper bound for p_fail rules at that rate.
 """
 
 from __future__ import annotations
@@ -26,6 +29,16 @@ def detection(episodes, point) -> str:
             f"delay {found['failure_detection_delay']:.1f}")
 
 
+def best_p_fail_recall(episodes, false_alarms: float) -> float:
+    """The highest recall of any k-of-n p_fail rule over ``episodes`` within ``false_alarms``."""
+    best = 0.0
+    for k, n in calibration.DEFAULT_GRID:
+        curve = calibration.detection_curve(episodes, k, n)
+        within = curve["false_alarms_per_nominal_episode"] <= false_alarms + 1e-9
+        best = max(best, float(curve["failure_detection_recall"][within].max()))
+    return best
+
+
 def rule(point) -> str:
     progress = point.get("progress")
     return (f"p_fail >= {point['threshold']:.3f}, {point['k']} of {point['n']}"
@@ -33,8 +46,9 @@ def rule(point) -> str:
 
 
 def main(run_dirs: list[str]) -> None:
-    print("| run | chosen on validation | its test detection | p_fail rule alone | its test detection |")
-    print("| --- | --- | --- | --- | --- |")
+    print("| run | chosen on validation | its test detection | p_fail rule alone | its test detection | "
+          "best p_fail rule on test at (a)'s false alarms |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for run_dir in map(pathlib.Path, run_dirs):
         point = json.loads((run_dir / "operating_point.json").read_text())
         alone = [c for c in point["candidates"] if c.get("regress_steps") is None]
@@ -44,8 +58,11 @@ def main(run_dirs: list[str]) -> None:
         best = min(alone, key=calibration.candidate_ranking)
         p_fail_only = {"threshold": best["threshold"], "k": best["k"], "n": best["n"]}
         episodes = report.read_predictions_csv(run_dir / "eval" / report.PREDICTIONS_FILE)
+        chosen = metrics.failure_detection(episodes, [calibration.episode_alarms(e, point) for e in episodes],
+                                           warn=False)
         print(f"| `{run_dir.name}` | {rule(point)} | {detection(episodes, point)} | {rule(p_fail_only)} | "
-              f"{detection(episodes, p_fail_only)} |")
+              f"{detection(episodes, p_fail_only)} | "
+              f"{best_p_fail_recall(episodes, chosen['false_alarms_per_nominal_episode']):.1f} % |")
 
 
 if __name__ == "__main__":
