@@ -62,11 +62,17 @@ stage monitor "$PY" -m launch.monitor --config=configs/monitor.py:tiny,total_ste
   --config.eval_every=250 --workdir="$DEMO_DIR/monitor" --config.data.dataset_dir="$DATA/monitor/1.0.0" "${CAMERAS[@]}" \
   --config.init.pretrained_branch="$DEMO_DIR/pretrain/export"
 
-# The alarm a robot acts on: threshold + k-of-n debounce chosen on the validation split for a
-# false-alarm budget (RUN/operating_point.json; the evaluation reports failure detection there).
+# The alarm a robot acts on: threshold + k-of-n debounce (+ the phase-progress alarm where it
+# helps) chosen on the validation split for a false-alarm budget (RUN/operating_point.json; the
+# evaluation reports failure detection there).
 stage calibrate "$PY" -m launch.calibrate --checkpoint="$DEMO_DIR/monitor"
 echo "[demo] operating point ($DEMO_DIR/monitor/operating_point.json):"
-cat "$DEMO_DIR/monitor/operating_point.json"
+"$PY" - "$DEMO_DIR/monitor" <<'PY'
+import sys
+from rmjax import runs
+from rmjax.evaluation import calibration
+print(calibration.summary(runs.read_operating_point(sys.argv[1])))
+PY
 echo
 
 stage evaluate "$PY" -m launch.evaluate --checkpoint="$DEMO_DIR/monitor" --data="$DATA/test/1.0.0" \
