@@ -209,7 +209,8 @@ class Orchestrator:
             self._armed = True
         if alarm and self._armed:
             self._armed = False
-            self.events.append(Event(step, "alarm", f"p_fail {prediction.p_fail:.2f} at {self.skill}"))
+            self.events.append(Event(step, "alarm",
+                                     f"p_fail {prediction.p_fail:.2f}, phase {prediction.phase!r} at {self.skill}"))
             if self.recoveries >= self.graph.max_recoveries:
                 self._finish(step, ABORTED, f"alarm after {self.recoveries} recoveries")
                 return
