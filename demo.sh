@@ -52,8 +52,8 @@ stage data "$PY" -m data_pipelines.metaworld.generate --preset demo --out "$DATA
 # Meta-World's robot state is 4-D (hand xyz + gripper opening).
 # Step counts: the tiny configs' defaults are sized for tests; the demo trains 1500 + 3000 steps
 # (measured on 2 idle cores: 233 + 562 s, 951 s for the whole demo; 489 + 932 s with the study
-# training beside them; SFT validates every
-# 250 steps, as every 50 it took 2264 s; its test figures are in README.md).
+# training beside them; SFT validates every 250 steps, as every 50 it took 2264 s; its test
+# figures are in README.md).
 stage pretrain "$PY" -m launch.pretrain --config=configs/pretrain.py:tiny,total_steps=1500 \
   --workdir="$DEMO_DIR/pretrain" --config.data.dataset_dir="$DATA/pretrain/1.0.0" "${CAMERAS[@]}" \
   --config.model.state_dim=4
