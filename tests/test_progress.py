@@ -207,3 +207,34 @@ def test_streaming_alarm_is_episode_alarms_over_its_own_outputs(tmp_path):
     alarms = [out["alarm"] for out in outputs]
     assert alarms == calibration.episode_alarms(e, point).tolist()
     assert 0 < sum(alarms) < len(alarms)   # the phases these seeds give do go back, and forward again
+
+
+def test_compare_alarms_script_reads_a_calibrated_and_evaluated_run(tmp_path):
+    """scripts/compare_alarms.py: the chosen point (with progress) and the p_fail rule alone,
+    each scored on the run's eval/predictions.csv (the instruction column round-trips)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from rmjax.evaluation import report, runner
+
+    episodes = drop_validation_set(np.random.default_rng(5))
+    point = calibration.calibrate(episodes, phase_ranks=progress.phase_ranks(episodes))
+    run = tmp_path / "qwen_temporal_b13_s0"
+    (run / "eval").mkdir(parents=True)
+    (run / "operating_point.json").write_text(json.dumps(point))
+    results = [runner.EpisodeResult(e.episode_id, e.instruction, e, np.eye(len(PHASES))[e.pred_phase], {})
+               for e in episodes]
+    report.write_predictions_csv(str(run / "eval" / report.PREDICTIONS_FILE), results)
+    assert [e.instruction for e in report.read_predictions_csv(run / "eval" / report.PREDICTIONS_FILE)] == [TASK] * 18
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    done = subprocess.run([sys.executable, "scripts/compare_alarms.py", str(run)], cwd=repo, capture_output=True,
+                          text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert done.returncode == 0, done.stderr
+    row = done.stdout.splitlines()[2]
+    assert row.startswith("| `qwen_temporal_b13_s0` | p_fail >= ") and ", or back 2 steps | 100.0 % at 0.00 FA" in row
+    alone = calibration.calibrate(episodes)["validation"]    # what --nophase_progress chooses, scored here
+    assert row.split(" | ")[4].startswith(f"{alone['failure_detection_recall']:.1f} % at "
+                                          f"{alone['false_alarms_per_nominal_episode']:.2f} FA")
+    assert alone["failure_detection_recall"] < 100.0

@@ -29,7 +29,8 @@ the bound is 1 / (m + 1) and ``meets_target`` is False. Among the grid, the (k, 
 highest validation failure-detection recall wins (ties: the smaller mean delay, then the
 fewer false alarms, then the smaller n and k). The bound holds for each candidate; since
 the choice looks at the same validation set, the bound for the chosen one is (union bound)
-``conformal_bound_over_grid`` = min(1, grid size x bound).
+``conformal_bound_over_grid`` = min(1, number of candidates x bound) (the (k, n) grid, times the
+regress_steps options with the phase-progress alarm below).
 
 The phase-progress alarm (``rmjax.evaluation.progress``). With ``phase_ranks`` (instruction ->
 phase order, from the same validation split's nominal labels), every candidate of the grid is
