@@ -171,13 +171,16 @@ def evaluate_split(
     out_dir.mkdir(parents=True, exist_ok=True)
     report_path = report.write_report(str(out_dir / report.REPORT_FILE), built)
     predictions_path = report.write_predictions_csv(str(out_dir / report.PREDICTIONS_FILE), results)
-    curve = calibration.detection_curve(episodes, rule.k, rule.n, forced=_progress_alarms(episodes, operating_point))
-    curve_path = (plots.plot_detection_curve(curve, values,
-                                             operating_point, str(out_dir / CURVE_FILE)) if plot else None)
-    confusion_path = (plots.plot_confusion(confusion, PHASES, str(out_dir / CONFUSION_FILE),
-                                           title=str(full_provenance.get("method", ""))) if plot else None)
-    timeline_paths = (plots.plot_timelines(results, out_dir / TIMELINES_DIR, threshold=rule.threshold,
-                                           cameras=data_config.camera_names) if plot else [])
+    curve_path = confusion_path = None
+    timeline_paths = []
+    if plot:
+        curve = calibration.detection_curve(episodes, rule.k, rule.n,
+                                            forced=_progress_alarms(episodes, operating_point))
+        curve_path = plots.plot_detection_curve(curve, values, operating_point, str(out_dir / CURVE_FILE))
+        confusion_path = plots.plot_confusion(confusion, PHASES, str(out_dir / CONFUSION_FILE),
+                                              title=str(full_provenance.get("method", "")))
+        timeline_paths = plots.plot_timelines(results, out_dir / TIMELINES_DIR, threshold=rule.threshold,
+                                              cameras=data_config.camera_names)
     logging.info("wrote %s, %s and %d timelines", report_path, predictions_path, len(timeline_paths))
     return EvaluationOutput(built, report_path, predictions_path, timeline_paths, curve_path, confusion_path)
 
