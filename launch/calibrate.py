@@ -2,7 +2,7 @@ r"""Chooses a stage-2 run's operating point (alarm and completion rules) on the 
 
     OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python -m launch.calibrate --checkpoint=RUN \
         [--target_false_alarms=0.1] [--target_premature=0.05] [--max_n=4] [--batch_size=N] \
-        [--nophase_progress]
+        [--nophase_progress] [--nostillness]
 
 Runs RUN's best-by-validation monitor over every step of the validation split its
 ``config.json`` names (``config.data.dataset_dir`` + ``config.eval_split``; never the test
@@ -12,8 +12,9 @@ nominal validation episodes per (k, n), then the (k, n) with the best validation
 failure-detection recall), optionally OR'ed with the phase-progress alarm "the predicted phase
 has been back below the task's phase reached for m steps" (``rmjax.evaluation.progress``; the
 phase order of each instruction from the validation split's nominal labels; chosen only where it
-raises the validation recall within the budget; ``--nophase_progress``: the p_fail rule only),
-and the completion rule "done once p_comp >= threshold for `steps`
+raises the validation recall within the budget; ``--nophase_progress``: without it), and the
+stillness alarm "the input frames have not changed for m steps" (``rmjax.evaluation.motion``:
+a jammed arm; ``--nostillness``: without it), and the completion rule "done once p_comp >= threshold for `steps`
 steps in a row" for the budget of premature completions (``calibrate_completion``: what the
 closed-loop orchestrator ends a task on), and writes ``RUN/operating_point.json``, which
 ``launch.evaluate``, ``launch.export`` (the serving bundle) and the streaming monitor use.
@@ -46,6 +47,7 @@ def define_flags():
     flags.DEFINE_integer("max_n", 4, "Debounce windows tried: every (k, n) with 1 <= k <= n <= max_n.")
     flags.DEFINE_integer("batch_size", 0, "Evaluation batch size (0: the run's).")
     flags.DEFINE_bool("phase_progress", True, "Try the phase-progress alarm (OR'ed with the p_fail rule) too.")
+    flags.DEFINE_bool("stillness", True, "Try the stillness alarm (frames unchanged for m steps, OR'ed) too.")
 
 
 def main(argv):
@@ -61,7 +63,7 @@ def main(argv):
     point = runs.calibrate_run(FLAGS.checkpoint, target_false_alarms_per_episode=FLAGS.target_false_alarms,
                                grid=grid, batch_size=FLAGS.batch_size or None, progress=True,
                                target_premature_per_episode=FLAGS.target_premature,
-                               phase_progress=FLAGS.phase_progress)
+                               phase_progress=FLAGS.phase_progress, stillness=FLAGS.stillness)
     print(calibration.summary(point))
     print(json.dumps({key: point[key] for key in ("threshold", "k", "n", "conformal_bound")}))
     print(f"operating point: {paths.as_path(runs.resolve(FLAGS.checkpoint).workdir) / runs.OPERATING_POINT_FILE}")

@@ -31,7 +31,8 @@ never acted on: no recovery) on ``--seed``'s trials, cuts every trial into nomin
 episodes at its ground-truth failure events (``rmjax.orchestrator.scoring.shadow_episodes``)
 and chooses the alarm on them as ``launch.calibrate`` does on the validation split (the
 split-conformal threshold per (k, n) for ``--target_false_alarms`` per nominal episode, then the
-best detection): DIR/operating_point.json, which records the seed, and DIR/detection_curve.png
+best detection; with the phase-progress alarm over the task graphs' phase order and the stillness
+alarm over the monitor's frame changes as candidates): DIR/operating_point.json, which records the seed, and DIR/detection_curve.png
 (recall vs false alarms per nominal episode on those trials). The budget is not a setting of
 the trials: the same command with another ``--target_false_alarms`` re-chooses the point from
 the trials already played (and overwrites both files). A run with that operating
@@ -204,7 +205,8 @@ def main(argv):
                 "action_repeat": FLAGS.action_repeat, "control_period_ms": period, "truth_stride": FLAGS.truth_stride,
                 "operating_point": None if rule is None else {
                     "threshold": rule.threshold, "k": rule.k, "n": rule.n,
-                    "regress_steps": (calibration.progress_rule(point) or {}).get("regress_steps")},
+                    "regress_steps": (calibration.progress_rule(point) or {}).get("regress_steps"),
+                    "stillness": calibration.stillness_rule(point)},
                 "completion": None if completion is None else {"threshold": completion[0], "steps": completion[1]},
                 "fresh_window_on_resume": FLAGS.fresh_window_on_resume}
     try:
@@ -233,7 +235,9 @@ def main(argv):
         if bundle_point.get("completion"):
             point["completion"] = bundle_point["completion"]    # the rule the shadow trials ran with
         (out / OPERATING_POINT_FILE).write_text(json.dumps(point, indent=1))
-        curve = calibration.detection_curve(table2.shadow_calibration_episodes(shadow), point["k"], point["n"])
+        episodes = table2.shadow_calibration_episodes(shadow)
+        curve = calibration.detection_curve(episodes, point["k"], point["n"],
+                                            forced=calibration.forced_alarms(episodes, point))
         plots.plot_detection_curve(curve, point["validation"], point, str(out / DETECTION_CURVE_FILE))
         print(calibration.summary(point))
         print(f"operating point: {out / OPERATING_POINT_FILE} (test it on another --seed than {FLAGS.seed})")

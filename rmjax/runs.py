@@ -271,17 +271,17 @@ def calibrate_run(path: str, *, target_false_alarms_per_episode: float = calibra
                   grid=calibration.DEFAULT_GRID, data_config=None, batch_size: int | None = None,
                   progress: bool = False,
                   target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE,
-                  phase_progress: bool = True) -> dict[str, Any]:
+                  phase_progress: bool = True, stillness: bool = True) -> dict[str, Any]:
     """Chooses the operating point (alarm and completion rules) of the stage-2 run at ``path`` on its validation
-    split (``offline.calibrate_monitor``; ``data_config`` default: the run's ``eval_split``; ``phase_progress``:
-    the phase-progress alarm is a candidate) with its best-by-validation params, writes
+    split (``offline.calibrate_monitor``; ``data_config`` default: the run's ``eval_split``; ``phase_progress``,
+    ``stillness``: those alarms are candidates) with its best-by-validation params, writes
     ``WORKDIR/operating_point.json``; returns it."""
     loaded = load_monitor(path)
     data_config = data_config or offline.run_validation_data_config(loaded.config, batch_size=batch_size)
     point = offline.calibrate_monitor(loaded.predict_fn, data_config, grid=grid, progress=progress,
                                       target_false_alarms_per_episode=target_false_alarms_per_episode,
                                       target_premature_per_episode=target_premature_per_episode,
-                                      phase_progress=phase_progress)
+                                      phase_progress=phase_progress, stillness=stillness)
     point["provenance"].update(checkpoint=loaded.workdir, step=loaded.step)
     write_operating_point(loaded.workdir, point)
     return point

@@ -39,10 +39,6 @@ def best_p_fail_recall(episodes, false_alarms: float) -> float:
     return best
 
 
-def rule(point) -> str:
-    progress = point.get("progress")
-    return (f"p_fail >= {point['threshold']:.3f}, {point['k']} of {point['n']}"
-            + (f", or back {progress['regress_steps']} steps" if progress else ""))
 
 
 def main(run_dirs: list[str]) -> None:
@@ -51,7 +47,7 @@ def main(run_dirs: list[str]) -> None:
     print("| --- | --- | --- | --- | --- | --- |")
     for run_dir in map(pathlib.Path, run_dirs):
         point = json.loads((run_dir / "operating_point.json").read_text())
-        alone = [c for c in point["candidates"] if c.get("regress_steps") is None]
+        alone = [c for c in point["candidates"] if c.get("regress_steps") is None and c.get("still_steps") is None]
         for candidate in alone:   # as calibrate ranked them: JSON null back to NaN; no flag = feasible
             candidate.update({key: float("nan") if candidate[key] is None else candidate[key]
                               for key in calibration.DETECTION_KEYS}, feasible=candidate.get("feasible", True))
@@ -60,7 +56,7 @@ def main(run_dirs: list[str]) -> None:
         episodes = report.read_predictions_csv(run_dir / "eval" / report.PREDICTIONS_FILE)
         chosen = metrics.failure_detection(episodes, [calibration.episode_alarms(e, point) for e in episodes],
                                            warn=False)
-        print(f"| `{run_dir.name}` | {rule(point)} | {detection(episodes, point)} | {rule(p_fail_only)} | "
+        print(f"| `{run_dir.name}` | {calibration.describe_alarm(point)} | {detection(episodes, point)} | {calibration.describe_alarm(p_fail_only)} | "
               f"{detection(episodes, p_fail_only)} | "
               f"{best_p_fail_recall(episodes, chosen['false_alarms_per_nominal_episode']):.1f} % |")
 

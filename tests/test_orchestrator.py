@@ -221,6 +221,44 @@ def test_shadow_trials_are_cut_into_calibration_episodes_at_their_events():
         scoring.shadow_episodes(p_fail[:5], score, "push/03")
 
 
+def test_shadow_calibration_cuts_phases_and_frame_changes_and_can_choose_the_stillness_alarm():
+    """Shadow records with the monitor's phases and frame changes: the pieces carry them (and the
+    task's instruction), and stalls that p_fail does not see (frames unchanged from the event's
+    start) are caught by the stillness alarm chosen on those trials."""
+    import math
+
+    from data_pipelines.metaworld import table2
+    from data_pipelines.metaworld.tasks import get_task
+    from rmjax.data.schema import PHASE_TO_INDEX
+
+    records = []
+    for i in range(12):   # nominal: moving frames, p_fail 0.2 with a spike
+        records.append({"trial": f"push/n{i}", "task": "push", "p_fail": [0.2, 0.6] + [0.2] * 10, "events": [],
+                        "false_alarms": [], "success": True, "phase": ["reach"] * 6 + ["push"] * 6,
+                        "frame_change": [None] + [3.0] * 11})
+    for i in range(6):    # a jam from step 6 to the end: frames still, p_fail low
+        records.append({"trial": f"push/s{i}", "task": "push", "p_fail": [0.1] * 12,
+                        "events": [{"start": 6, "end": 12, "detected_at": None, "recovered": False}],
+                        "false_alarms": [], "success": False, "phase": ["reach"] * 6 + ["push"] * 6,
+                        "frame_change": [None] + [3.0] * 5 + [0.0] * 6})
+    episodes = table2.shadow_calibration_episodes(records)
+    stall = [e for e in episodes if e.episode_id == "push/s0/event0"][0]
+    assert stall.instruction == get_task("push").instruction
+    assert stall.pred_phase.tolist() == [PHASE_TO_INDEX["reach"]] * 6 + [PHASE_TO_INDEX["push"]] * 6
+    assert stall.frame_change[0] == math.inf and stall.frame_change[6:].tolist() == [0.0] * 6
+    nominal_piece = [e for e in episodes if e.episode_id == "push/s0/nominal0"][0]
+    assert len(nominal_piece.p_fail) == 4 and nominal_piece.is_nominal          # before the window (start - 2)
+    assert table2.graph_phase_ranks(["push"])[get_task("push").instruction]["reach"] == 0.0
+    point = table2.shadow_operating_point(records, 0.1, {})
+    assert point["stillness"] == {"still_steps": 3, "tolerance": 0.5}
+    assert point["validation"]["failure_detection_recall"] == 100.0
+    assert point["validation"]["false_alarms_per_nominal_episode"] == 0.0
+    # Records of before the phase / frame-change fields: the p_fail rule alone.
+    bare = [{key: value for key, value in record.items() if key not in ("phase", "frame_change")} for record in records]
+    old = table2.shadow_operating_point(bare, 0.1, {})
+    assert "stillness" not in old and "progress" not in old and old["validation"]["failure_detection_recall"] == 0.0
+
+
 # ------------------------------------------------------------------ bundle refusal, real trial
 
 

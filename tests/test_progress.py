@@ -233,7 +233,8 @@ def test_compare_alarms_script_reads_a_calibrated_and_evaluated_run(tmp_path):
                           text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert done.returncode == 0, done.stderr
     row = done.stdout.splitlines()[2]
-    assert row.startswith("| `qwen_temporal_b13_s0` | p_fail >= ") and ", or back 2 steps | 100.0 % at 0.00 FA" in row
+    assert row.startswith(f"| `qwen_temporal_b13_s0` | {calibration.describe_alarm(point)} | 100.0 % at 0.00 FA")
+    assert "or the predicted phase back below the one reached for 2 steps in a row" in row
     alone = calibration.calibrate(episodes)["validation"]    # what --nophase_progress chooses, scored here
     assert row.split(" | ")[4].startswith(f"{alone['failure_detection_recall']:.1f} % at "
                                           f"{alone['false_alarms_per_nominal_episode']:.2f} FA")

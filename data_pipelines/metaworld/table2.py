@@ -13,7 +13,8 @@ an operating point on trials), prints one progress line per trial, scores them
   OUT/table2.md     the table, the per-task counts and every incident
   OUT/filmstrips/<row>_<task>_<index>.jpg   the filmed trials (`film_trials`)
   OUT/trials.jsonl  the settings, then one record per played trial and row (with the monitor
-                    rows' p_fail per control step), appended as each ends: a run that is cut
+                    rows' p_fail, predicted phase and frame change per control step), appended
+                    as each ends: a run that is cut
                     resumes there with the same command (the trials played before are not
                     played again; other settings are refused); `read_journal` reads it
 """
@@ -69,6 +70,9 @@ def _record(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
             "seconds": round(trial.seconds, 2),
             "latencies_ms": [p.latency_ms for p in trial.predictions if p is not None],
             "p_fail": [round(p.p_fail, 5) for p in trial.predictions] if trial.row in MONITOR_ROWS else [],
+            **({"phase": [p.phase for p in trial.predictions],
+                "frame_change": [None if p.frame_change is None else round(p.frame_change, 5)
+                                 for p in trial.predictions]} if trial.row in MONITOR_ROWS else {}),
             "incidents": incidents}
 
 
@@ -234,21 +238,41 @@ SHADOW_SETTINGS = ("bundle", "tasks", "trials_per_task", "seed", "cameras", "ima
 
 def shadow_calibration_episodes(records: Sequence[Mapping]) -> list:
     """Shadow-row records (trials.jsonl) -> their nominal and failure episodes
-    (``scoring.shadow_episodes``), in trial order."""
+    (``scoring.shadow_episodes``), in trial order, with their predicted phases, frame changes
+    and instruction where the records hold them (records of before those fields: p_fail only)."""
     if not records:
         raise ValueError("no shadow trials played")
-    return [episode for record in records
-            for episode in scoring.shadow_episodes(record["p_fail"], record_score(record), record["trial"])]
+    episodes = []
+    for record in records:
+        extra = {}
+        if "phase" in record and "frame_change" in record:
+            extra = {"pred_phase": [schema.PHASE_TO_INDEX[name] for name in record["phase"]],
+                     "frame_change": record["frame_change"], "instruction": get_task(record["task"]).instruction}
+        episodes += scoring.shadow_episodes(record["p_fail"], record_score(record), record["trial"], **extra)
+    return episodes
+
+
+def graph_phase_ranks(tasks: Sequence[str]) -> dict[str, dict[str, float]]:
+    """instruction -> {phase: rank}: each task graph's nominal phase order (node i of m ranks
+    i / m), the phase-progress alarm's order for trials of the loop (no phase labels there)."""
+    ranks = {}
+    for task in tasks:
+        phases = skills.GRAPHS[get_task(task).name].phases
+        ranks[get_task(task).instruction] = {phase: index / len(phases) for index, phase in enumerate(phases)}
+    return ranks
 
 
 def shadow_operating_point(records: Sequence[Mapping], target_false_alarms_per_episode: float,
                            settings: Mapping) -> dict:
     """The operating point chosen on shadow-row records as on a validation split
-    (``calibration.calibrate`` over ``shadow_calibration_episodes``). ``closed_loop`` records
-    which trials (``SHADOW_SETTINGS``)."""
+    (``calibration.calibrate`` over ``shadow_calibration_episodes``; with the records' phases the
+    phase-progress alarm over ``graph_phase_ranks`` and the stillness alarm are candidates too).
+    ``closed_loop`` records which trials (``SHADOW_SETTINGS``)."""
     episodes = shadow_calibration_episodes(records)
-    point = calibration.calibrate(episodes, target_false_alarms_per_episode=target_false_alarms_per_episode,
-                                  chosen_on=SHADOW_TRIALS)
+    with_phases = all("phase" in record for record in records)
+    point = calibration.calibrate(
+        episodes, target_false_alarms_per_episode=target_false_alarms_per_episode, chosen_on=SHADOW_TRIALS,
+        phase_ranks=graph_phase_ranks(sorted({record["task"] for record in records})) if with_phases else None)
     point["closed_loop"] = {"trials": len(records), **{key: settings.get(key) for key in SHADOW_SETTINGS}}
     return point
 

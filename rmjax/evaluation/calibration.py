@@ -43,6 +43,11 @@ on the validation split is infeasible and never chosen. The chosen point then ho
 ``progress`` = {regress_steps, hold_steps, phase_ranks} (absent: the p_fail rule alone), and
 ``episode_alarms`` / ``AlarmState`` apply both parts.
 
+The stillness alarm (``rmjax.evaluation.motion``) enters the same way where the episodes carry
+their frame changes: "the input frames changed by <= tolerance for ``still_steps`` steps in a
+row", for each (tolerance, still_steps) of ``DEFAULT_STILL_GRID`` and none, crossed with the
+progress options; the chosen point then holds ``stillness`` = {still_steps, tolerance}.
+
 The same machinery chooses two more rules. ``calibrate_completion``: when a task is declared
 done (p_comp >= threshold for ``steps`` steps in a row, the k = n rule over p_comp), with
 "done before the first completed step" as the false alarm; and, over ``episodes_cut_at_events``,
@@ -65,6 +70,7 @@ from typing import Any
 import numpy as np
 
 from rmjax import metrics
+from rmjax.evaluation import motion
 from rmjax.evaluation import progress as progress_lib
 
 DEFAULT_TARGET_FALSE_ALARMS = 0.1
@@ -72,9 +78,12 @@ DEFAULT_TARGET_FALSE_ALARMS = 0.1
 DEFAULT_GRID = tuple((k, n) for n in range(1, 5) for k in range(1, n + 1))
 # regress_steps candidates of the phase-progress alarm (with phase_ranks), besides none.
 DEFAULT_REGRESS_GRID = (2, 3, 4, 6, 8)
+# (tolerance, still_steps) candidates of the stillness alarm (episodes with frame changes), besides none.
+DEFAULT_STILL_GRID = tuple((tolerance, steps) for tolerance in (0.5, 1.0) for steps in (3, 4, 6, 8))
 RULE_TEXT = ("alarm at step t when at least k of the last n steps have p_fail >= threshold; before step n - 1 "
              "the window is the steps seen so far")
 PROGRESS_KEYS = ("regress_steps", "hold_steps", "phase_ranks")
+STILLNESS_KEYS = ("still_steps", "tolerance")
 DETECTION_KEYS = ("failure_detection_recall", "failure_detection_delay", "false_alarms_per_nominal_episode",
                   "false_alarm_episode_rate")
 
@@ -122,6 +131,7 @@ def check_operating_point(point: Mapping[str, Any], where: str = "operating poin
     if point.get("completion") is not None:
         completion_rule(point["completion"], f"{where}: completion")
     progress_rule(point, where)
+    stillness_rule(point, where)
     return rule
 
 
@@ -139,6 +149,23 @@ def progress_rule(point: Mapping[str, Any], where: str = "operating point") -> d
             raise ValueError(f"{where}: progress.{key} must be an integer >= 1, got {value!r}")
     progress_lib.check_ranks(section["phase_ranks"], f"{where}: progress.phase_ranks")
     return dict(section)
+
+
+def stillness_rule(point: Mapping[str, Any], where: str = "operating point") -> dict[str, Any] | None:
+    """The point's stillness alarm (``stillness``: still_steps, tolerance), or None without one;
+    a ValueError naming ``where`` and the field when it is malformed."""
+    section = point.get("stillness") if isinstance(point, Mapping) else None
+    if section is None:
+        return None
+    if not isinstance(section, Mapping) or any(key not in section for key in STILLNESS_KEYS):
+        raise ValueError(f"{where}: stillness must hold {list(STILLNESS_KEYS)}, got {section!r}")
+    steps, tolerance = section["still_steps"], section["tolerance"]
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"{where}: stillness.still_steps must be an integer >= 1, got {steps!r}")
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not (
+            math.isfinite(tolerance) and tolerance >= 0):
+        raise ValueError(f"{where}: stillness.tolerance must be a finite number >= 0, got {tolerance!r}")
+    return {"still_steps": steps, "tolerance": float(tolerance)}
 
 
 def completion_rule(completion: Mapping[str, Any], where: str = "completion rule") -> AlarmRule:
@@ -194,7 +221,7 @@ def _task_ranks(section: Mapping[str, Any] | None, instruction: str | None) -> M
     return ranks
 
 
-def progress_alarms(pred_phase, instruction: str | None, point: Mapping[str, Any]) -> np.ndarray | None:
+def progress_alarms(pred_phase, instruction: str | None, point: AlarmRule | Mapping[str, Any]) -> np.ndarray | None:
     """bool [T]: the point's phase-progress alarm over ``pred_phase`` [T] (indices into PHASES), or
     None where the point has none (or none for ``instruction``)."""
     section = progress_rule(point) if isinstance(point, Mapping) else None
@@ -204,26 +231,60 @@ def progress_alarms(pred_phase, instruction: str | None, point: Mapping[str, Any
     return progress_lib.regression_runs(pred_phase, ranks, section["hold_steps"]) >= section["regress_steps"]
 
 
+def stillness_alarms(frame_change, point: AlarmRule | Mapping[str, Any]) -> np.ndarray | None:
+    """bool [T]: the point's stillness alarm over ``frame_change`` [T], or None where the point has
+    none; a ValueError when it has one and ``frame_change`` is None."""
+    section = stillness_rule(point) if isinstance(point, Mapping) else None
+    if section is None:
+        return None
+    if frame_change is None:
+        raise ValueError("the operating point has a stillness alarm: it needs the episode's frame changes")
+    return motion.still_runs(frame_change, section["tolerance"]) >= section["still_steps"]
+
+
+def rule_alarms(episode: metrics.EpisodePredictions, point: AlarmRule | Mapping[str, Any]) -> np.ndarray | None:
+    """bool [T]: the point's alarms besides its p_fail rule (phase progress, stillness) OR'ed, or
+    None where it has neither."""
+    parts = [part for part in (progress_alarms(episode.pred_phase, episode.instruction, point),
+                               stillness_alarms(episode.frame_change, point)) if part is not None]
+    return np.logical_or.reduce(parts) if parts else None
+
+
+def forced_alarms(episodes: Sequence[metrics.EpisodePredictions],
+                  point: AlarmRule | Mapping[str, Any]) -> list[np.ndarray] | None:
+    """``rule_alarms`` of every episode (all False where one has none), or None when the point
+    has no part besides its p_fail rule: the ``forced`` argument of ``detection_curve``."""
+    alarms = [rule_alarms(e, point) for e in episodes]
+    if all(a is None for a in alarms):
+        return None
+    return [np.zeros(len(e.p_fail), bool) if a is None else a for a, e in zip(alarms, episodes)]
+
+
 def episode_alarms(episode: metrics.EpisodePredictions, point: AlarmRule | Mapping[str, Any]) -> np.ndarray:
     """bool [T]: the alarm of ``episode`` under ``point``: its p_fail rule (``alarm_sequence``),
-    OR'ed with its phase-progress alarm over the predicted phases where it has one."""
+    OR'ed with its phase-progress and stillness alarms where it has them (``rule_alarms``)."""
     alarms = alarm_sequence(episode.p_fail, point)
-    progress = progress_alarms(episode.pred_phase, episode.instruction, point)
-    return alarms if progress is None else alarms | progress
+    others = rule_alarms(episode, point)
+    return alarms if others is None else alarms | others
 
 
 class AlarmState:
-    """``episode_alarms`` one step at a time: ``update(p_fail_t, phase_t) -> bool`` (the alarm at t).
+    """``episode_alarms`` one step at a time: ``update(p_fail_t, phase_t, frame_change_t) -> bool``
+    (the alarm at t).
 
     ``reset(instruction)`` starts a new episode (the instruction picks the task's phase order of
-    a point with a progress alarm; ``phase`` is then required at every update). ``rebase()``
-    forgets the phase reached (an orchestrator resuming a task after a recovery). After
-    updates with p_0..p_t and phases 0..t the answer equals ``episode_alarms(...)[t]``.
+    a point with a progress alarm; ``phase`` is then required at every update). A point with a
+    stillness alarm counts the steps whose ``frame_change`` (``rmjax.evaluation.motion``) is
+    within its tolerance; None is a frame without a previous one (the count restarts).
+    ``rebase()`` forgets the phase reached (an orchestrator resuming a task after a recovery).
+    After updates with p_0..p_t, phases 0..t and frame changes 0..t the answer equals
+    ``episode_alarms(...)[t]``.
     """
 
     def __init__(self, point: AlarmRule | Mapping[str, Any], instruction: str | None = None):
         self.rule = as_rule(point)
         self._progress_section = progress_rule(point) if isinstance(point, Mapping) else None
+        self._stillness = stillness_rule(point) if isinstance(point, Mapping) else None
         self._above: collections.deque[bool] = collections.deque(maxlen=self.rule.n)
         self._progress: progress_lib.ProgressState | None = None
         self.reset(instruction)
@@ -231,6 +292,7 @@ class AlarmState:
     def reset(self, instruction: str | None = None) -> None:
         self._above.clear()
         self._progress, self._instruction = None, instruction
+        self._still = None if self._stillness is None else motion.StillCount(self._stillness["tolerance"])
         if self._progress_section is not None and instruction is not None:
             ranks = _task_ranks(self._progress_section, instruction)
             if ranks is not None:
@@ -240,7 +302,7 @@ class AlarmState:
         if self._progress is not None:
             self._progress.rebase()
 
-    def update(self, p_fail: float, phase: str | None = None) -> bool:
+    def update(self, p_fail: float, phase: str | None = None, frame_change: float | None = None) -> bool:
         value = float(p_fail)
         if not math.isfinite(value):
             raise ValueError(f"AlarmState.update: p_fail must be finite, got {p_fail!r}")
@@ -252,6 +314,8 @@ class AlarmState:
             if phase is None:
                 raise ValueError("AlarmState.update: this point's phase-progress alarm needs the predicted phase")
             alarm = (self._progress.update(phase) >= self._progress_section["regress_steps"]) or alarm
+        if self._still is not None:
+            alarm = (self._still.update(frame_change) >= self._stillness["still_steps"]) or alarm
         return alarm
 
 
@@ -332,13 +396,45 @@ def _finite_or_none(value):
 
 def candidate_ranking(candidate: Mapping[str, Any]) -> tuple:
     """Sort key of the candidates, best first: feasible, then the highest recall, the smallest
-    delay, the fewest false alarms, no progress alarm (else the largest regress_steps), n, k."""
+    delay, the fewest false alarms, no progress alarm (else the largest regress_steps), no
+    stillness alarm (else the largest still_steps, the smallest tolerance), n, k."""
     recall = candidate["failure_detection_recall"]
     delay = candidate["failure_detection_delay"]
-    regress = candidate.get("regress_steps")
+    regress, still = candidate.get("regress_steps"), candidate.get("still_steps")
     return (not candidate["feasible"], -(0.0 if math.isnan(recall) else recall),
             math.inf if math.isnan(delay) else delay, candidate["false_alarms_per_nominal_episode"],
-            regress is not None, -(regress or 0), candidate["n"], candidate["k"])
+            regress is not None, -(regress or 0), still is not None, -(still or 0),
+            candidate.get("still_tolerance") or 0.0, candidate["n"], candidate["k"])
+
+
+def _rule_options(episodes: Sequence[metrics.EpisodePredictions], phase_ranks, regress_grid, hold_steps,
+                  still_grid) -> list[dict[str, Any]]:
+    """Every combination of the progress options (none, each regress_steps) and the stillness
+    options (none, each (tolerance, still_steps)): ``{regress_steps, still_tolerance,
+    still_steps, forced}`` with ``forced`` one bool [T] per episode (None: neither)."""
+    progress_options: list[tuple[int | None, list | None]] = [(None, None)]
+    if phase_ranks is not None:
+        progress_lib.check_ranks(phase_ranks, "calibrate: phase_ranks")
+        missing = sorted({e.instruction for e in episodes} - set(phase_ranks))
+        if missing:
+            raise ValueError(f"calibrate: phase_ranks lack the instructions {missing[:3]} of the episodes")
+        runs = [progress_lib.regression_runs(e.pred_phase, phase_ranks[e.instruction], hold_steps) for e in episodes]
+        progress_options += [(int(m), [run >= m for run in runs]) for m in regress_grid]
+    still_options: list[tuple[float | None, int | None, list | None]] = [(None, None, None)]
+    if still_grid and all(e.frame_change is not None for e in episodes):
+        for tolerance, steps in still_grid:
+            runs = [motion.still_runs(e.frame_change, tolerance) for e in episodes]
+            still_options.append((float(tolerance), int(steps), [run >= steps for run in runs]))
+    elif still_grid:
+        logging.info("calibration: the episodes carry no frame changes; no stillness alarm")
+    options = []
+    for regress, progress in progress_options:
+        for tolerance, steps, still in still_options:
+            parts = [part for part in (progress, still) if part is not None]
+            forced = [np.logical_or.reduce(pair) for pair in zip(*parts)] if parts else None
+            options.append({"regress_steps": regress, "still_tolerance": tolerance, "still_steps": steps,
+                            "forced": forced})
+    return options
 
 
 def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]], *,
@@ -346,7 +442,8 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
               grid: Sequence[tuple[int, int]] = DEFAULT_GRID, chosen_on: str = "validation",
               phase_ranks: Mapping[str, Mapping[str, float]] | None = None,
               regress_grid: Sequence[int] = DEFAULT_REGRESS_GRID,
-              hold_steps: int = progress_lib.HOLD_STEPS) -> dict[str, Any]:
+              hold_steps: int = progress_lib.HOLD_STEPS,
+              still_grid: Sequence[tuple[float, int]] = DEFAULT_STILL_GRID) -> dict[str, Any]:
     """The operating point chosen on the validation split's per-episode predictions.
 
     Args:
@@ -359,13 +456,16 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
       phase_ranks: instruction -> phase order (``progress.phase_ranks``): every (k, n) is also
         tried with the phase-progress alarm at each ``regress_grid`` value (module docstring).
       hold_steps: the progress alarm's steps for a phase to count as reached.
+      still_grid: (tolerance, still_steps) of the stillness alarm, each tried with every other
+        option where every episode carries ``frame_change`` (empty: no stillness alarm).
 
     Returns the ``operating_point.json`` dict: threshold, k, n, target_false_alarms_per_episode,
     conformal_bound, conformal_bound_over_grid, meets_target, chosen_on, rule,
     num_nominal_episodes, num_failure_episodes, validation (the chosen point's
-    DETECTION_KEYS there), candidates (every (k, n) [and regress_steps] with its threshold and
-    metrics) and, where the chosen one has a phase-progress alarm, progress (regress_steps,
-    hold_steps, phase_ranks). NaN metrics are None (JSON null).
+    DETECTION_KEYS there), candidates (every (k, n) [and regress_steps, still_tolerance,
+    still_steps] with its threshold and metrics) and, where the chosen one has them, progress
+    (regress_steps, hold_steps, phase_ranks) and stillness (still_steps, tolerance). NaN metrics
+    are None (JSON null).
     """
     episodes = [metrics.as_episode(e) for e in episodes]
     if not episodes:
@@ -373,19 +473,12 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
     grid = [tuple(int(v) for v in pair) for pair in grid]
     if not grid:
         raise ValueError("calibrate: empty (k, n) grid")
-    regress_options: list[int | None] = [None]
-    if phase_ranks is not None:
-        progress_lib.check_ranks(phase_ranks, "calibrate: phase_ranks")
-        missing = sorted({e.instruction for e in episodes} - set(phase_ranks))
-        if missing:
-            raise ValueError(f"calibrate: phase_ranks lack the instructions {missing[:3]} of the episodes")
-        runs = [progress_lib.regression_runs(e.pred_phase, phase_ranks[e.instruction], hold_steps) for e in episodes]
-        regress_options += [int(m) for m in regress_grid]
+    options = _rule_options(episodes, phase_ranks, regress_grid, hold_steps, still_grid)
     candidates = []
-    for regress in regress_options:
-        forced = None if regress is None else [run >= regress for run in runs]
-        candidates += [{"k": k, "n": n, "regress_steps": regress,
-                        **threshold_for_budget(episodes, k, n, target_false_alarms_per_episode, forced)}
+    for option in options:
+        parts = {key: value for key, value in option.items() if key != "forced"}
+        candidates += [{"k": k, "n": n, **parts,
+                        **threshold_for_budget(episodes, k, n, target_false_alarms_per_episode, option["forced"])}
                        for k, n in grid]
     best = min(candidates, key=candidate_ranking)
     if not best["num_failure_episodes"]:
@@ -395,6 +488,8 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
         logging.warning("calibration: %d nominal validation episodes cannot bound P(false alarm) by %g; the bound "
                         "is %.3f (no validation false alarm)", best["num_nominal_episodes"],
                         target_false_alarms_per_episode, best["conformal_bound"])
+    option_keys = [key for key in ("regress_steps", "still_tolerance", "still_steps")
+                   if any(option[key] is not None for option in options)]
     point = {
         "threshold": best["threshold"], "k": best["k"], "n": best["n"],
         "target_false_alarms_per_episode": float(target_false_alarms_per_episode),
@@ -403,24 +498,28 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
         "meets_target": bool(best["meets_target"]), "chosen_on": chosen_on, "rule": RULE_TEXT,
         "num_nominal_episodes": best["num_nominal_episodes"], "num_failure_episodes": best["num_failure_episodes"],
         "validation": {key: _finite_or_none(best[key]) for key in DETECTION_KEYS},
-        "candidates": [{"k": c["k"], "n": c["n"], **({"regress_steps": c["regress_steps"], "feasible": c["feasible"]}
-                                                       if phase_ranks is not None else {}),
+        "candidates": [{"k": c["k"], "n": c["n"], **{key: c[key] for key in option_keys},
+                        **({"feasible": c["feasible"]} if option_keys else {}),
                         "threshold": c["threshold"], **{key: _finite_or_none(c[key]) for key in DETECTION_KEYS}}
                        for c in candidates],
     }
     if best["regress_steps"] is not None:
         point["progress"] = {"regress_steps": best["regress_steps"], "hold_steps": int(hold_steps),
                              "phase_ranks": {key: dict(value) for key, value in phase_ranks.items()}}
-    logging.info("operating point: threshold %.4f, %d of %d%s; validation recall %s%%, delay %s, %s false alarms per "
-                 "nominal episode; conformal bound %.3f", point["threshold"], point["k"], point["n"],
+    if best["still_steps"] is not None:
+        point["stillness"] = {"still_steps": best["still_steps"], "tolerance": best["still_tolerance"]}
+    logging.info("operating point: threshold %.4f, %d of %d%s%s; validation recall %s%%, delay %s, %s false alarms "
+                 "per nominal episode; conformal bound %.3f", point["threshold"], point["k"], point["n"],
                  f", or the phase back for {best['regress_steps']} steps" if best["regress_steps"] else "",
+                 f", or the frames still for {best['still_steps']} steps" if best["still_steps"] else "",
                  point["validation"]["failure_detection_recall"], point["validation"]["failure_detection_delay"],
                  point["validation"]["false_alarms_per_nominal_episode"], point["conformal_bound"])
     return point
 
 
 def episodes_cut_at_events(scores, events: Sequence[tuple[int, int]], episode_id: str = "", *,
-                           early_tolerance: int = 0) -> list[metrics.EpisodePredictions]:
+                           early_tolerance: int = 0, pred_phase=None, frame_change=None,
+                           instruction: str = "") -> list[metrics.EpisodePredictions]:
     """One run's per-step score [T] (p_fail, or p_comp for the completion rule) cut into
     calibration episodes at its events ``[(start, end)]`` (ascending, disjoint).
 
@@ -429,33 +528,40 @@ def episodes_cut_at_events(scores, events: Sequence[tuple[int, int]], episode_id
     event is a failure episode from the previous event's end (so a k-of-n rule sees the steps
     before the window) to the event's end, labelled from the window's start: firing after the
     event ended does not catch it. The steps after the last event are a nominal episode. Empty
-    pieces are left out. Ids: ``episode_id`` + ``/nominal<i>`` or ``/event<i>``.
+    pieces are left out. Ids: ``episode_id`` + ``/nominal<i>`` or ``/event<i>``. ``pred_phase``
+    (int [T], indices into PHASES) and ``frame_change`` ([T]) are cut alike where given, and every
+    piece carries ``instruction`` (the other alarm parts can then be calibrated on the pieces).
     """
     scores = _p_fail(scores)
+    steps = len(scores)
+    phase = np.zeros(steps, np.int64) if pred_phase is None else np.asarray(pred_phase, np.int64)
+    change = None if frame_change is None else motion.check_change(frame_change, f"{episode_id}: frame_change")
+    if phase.shape != (steps,) or (change is not None and change.shape != (steps,)):
+        raise ValueError(f"{episode_id or 'episode'}: pred_phase {phase.shape} / frame_change "
+                         f"{None if change is None else change.shape} must be [T={steps}] as the scores")
+
+    def piece(begin: int, end: int, onset: int | None, name: str) -> metrics.EpisodePredictions:
+        true_fail = np.zeros(end - begin, np.int64)
+        if onset is not None:
+            true_fail[onset:] = 1
+        zeros = np.zeros(end - begin, np.int64)
+        return metrics.EpisodePredictions(zeros, phase[begin:end], scores[begin:end], true_fail, np.zeros(end - begin),
+                                          zeros, np.ones(end - begin, bool), onset is None, f"{episode_id}/{name}",
+                                          instruction, None if change is None else change[begin:end])
+
     pieces, begin = [], 0
     for index, (start, end) in enumerate(events):
-        if not begin <= start < end <= len(scores):
-            raise ValueError(f"{episode_id or 'episode'}: event [{start}, {end}) is outside its {len(scores)} steps "
+        if not begin <= start < end <= steps:
+            raise ValueError(f"{episode_id or 'episode'}: event [{start}, {end}) is outside its {steps} steps "
                              f"or before the previous event's end {begin}")
         window = max(begin, start - early_tolerance)
         if window > begin:
-            pieces.append(_scored_episode(scores[begin:window], None, f"{episode_id}/nominal{index}"))
-        pieces.append(_scored_episode(scores[begin:end], window - begin, f"{episode_id}/event{index}"))
+            pieces.append(piece(begin, window, None, f"nominal{index}"))
+        pieces.append(piece(begin, end, window - begin, f"event{index}"))
         begin = end
-    if begin < len(scores):
-        pieces.append(_scored_episode(scores[begin:], None, f"{episode_id}/nominal{len(events)}"))
+    if begin < steps:
+        pieces.append(piece(begin, steps, None, f"nominal{len(events)}"))
     return pieces
-
-
-def _scored_episode(scores: np.ndarray, onset: int | None, episode_id: str) -> metrics.EpisodePredictions:
-    """A calibration episode: ``scores`` [T] as its p_fail, labelled failed from ``onset`` (None: nominal)."""
-    steps = len(scores)
-    true_fail = np.zeros(steps, np.int64)
-    if onset is not None:
-        true_fail[onset:] = 1
-    zeros = np.zeros(steps, np.int64)
-    return metrics.EpisodePredictions(zeros, zeros, scores, true_fail, np.zeros(steps), zeros,
-                                      np.ones(steps, bool), onset is None, episode_id)
 
 
 # The completion rule: the orchestrator declares the task done once p_comp >= threshold for
@@ -521,14 +627,21 @@ def completion_metrics(episodes: Iterable[metrics.EpisodePredictions | Mapping[s
                                                             warn=False))
 
 
+def describe_alarm(point: Mapping[str, Any]) -> str:
+    """The alarm of an operating point in words: its k-of-n p_fail rule and the other parts it has."""
+    progress, stillness = point.get("progress"), point.get("stillness")
+    return (f"{point['k']} of the last {point['n']} steps with p_fail >= {point['threshold']:.4f}"
+            + (f", or the predicted phase back below the one reached for {progress['regress_steps']} steps in a row"
+               if progress else "")
+            + (f", or the frames changing by <= {stillness['tolerance']:g} levels for {stillness['still_steps']} "
+               "steps in a row" if stillness else ""))
+
+
 def summary(point: Mapping[str, Any]) -> str:
     """An operating point of ``calibrate`` in three lines (rule, guarantee, calibration metrics)."""
     chosen_on, measured = point.get("chosen_on", "validation"), point["validation"]
-    progress = point.get("progress")
     return "\n".join([
-        f"alarm: {point['k']} of the last {point['n']} steps with p_fail >= {point['threshold']:.4f}"
-        + (f", or the predicted phase back below the one reached for {progress['regress_steps']} steps in a row"
-           if progress else ""),
+        f"alarm: {describe_alarm(point)}",
         f"P(false alarm on a new nominal episode) <= {point['conformal_bound']:.3f} (target "
         f"{point['target_false_alarms_per_episode']:g}, {point['num_nominal_episodes']} nominal episodes of the "
         f"{chosen_on}{'' if point['meets_target'] else ': too few for the target'}; over the grid "
@@ -542,7 +655,7 @@ def summary(point: Mapping[str, Any]) -> str:
 def detection_curve(episodes: Sequence[metrics.EpisodePredictions], k: int, n: int, *,
                     max_points: int = 200, forced: Sequence[np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Recall vs false alarms of the (k, n) rule as its threshold sweeps the episodes' scores
-    (OR'ed with the ``forced`` alarms, one bool [T] per episode, where given: the progress alarm).
+    (OR'ed with the ``forced`` alarms, one bool [T] per episode, where given: ``rule_alarms``).
 
     Returns ``threshold``, ``failure_detection_recall`` (%), ``false_alarms_per_nominal_episode``,
     all float64 [P] with P <= max_points + 1, thresholds ascending; the last threshold is above

@@ -33,8 +33,6 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
-import numpy as np
-
 from rmjax import metrics, paths
 from rmjax.data.config import DataConfig
 from rmjax.data.pipeline import make_eval_iterator
@@ -87,18 +85,20 @@ def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *,
                       target_false_alarms_per_episode: float = calibration.DEFAULT_TARGET_FALSE_ALARMS,
                       grid=calibration.DEFAULT_GRID, progress: bool = False,
                       target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE,
-                      phase_progress: bool = True) -> dict[str, Any]:
+                      phase_progress: bool = True, stillness: bool = True) -> dict[str, Any]:
     """The operating point (``calibration.calibrate``) of a monitor on the validation split
     ``data_config`` (never ``test``), with its completion rule under ``completion``
     (``calibration.calibrate_completion``); its ``provenance`` names the data and split.
     ``phase_progress``: the phase-progress alarm is a candidate too, over the phase order of the
-    split's own nominal labels (``rmjax.evaluation.progress``); ``progress``: a progress bar."""
+    split's own nominal labels (``rmjax.evaluation.progress``); ``stillness``: the stillness
+    alarm over the frames' changes (``rmjax.evaluation.motion``); ``progress``: a progress bar."""
     if data_config.split == "test":
         raise ValueError("calibration reads the validation split, never the test split (got split 'test')")
     results, _ = collect_split(predict_fn, data_config, strip_frames=0, progress=progress)
     episodes = [result.predictions for result in results]
     point = calibration.calibrate(episodes, grid=grid, target_false_alarms_per_episode=target_false_alarms_per_episode,
-                                  phase_ranks=progress_lib.phase_ranks(episodes) if phase_progress else None)
+                                  phase_ranks=progress_lib.phase_ranks(episodes) if phase_progress else None,
+                                  still_grid=calibration.DEFAULT_STILL_GRID if stillness else ())
     point["completion"] = calibration.calibrate_completion(episodes,
                                                            target_premature_per_episode=target_premature_per_episode)
     point["provenance"] = {"data": data_config.dataset_dir, "split": data_config.split}
@@ -115,15 +115,6 @@ class EvaluationOutput:
     timeline_paths: list[str]
     curve_path: str | None = None
     confusion_path: str | None = None
-
-
-def _progress_alarms(episodes, operating_point: Mapping[str, Any]) -> list[np.ndarray] | None:
-    """The point's phase-progress alarm of every episode (none for an instruction it lacks), or
-    None when the point has no progress alarm."""
-    if calibration.progress_rule(operating_point) is None:
-        return None
-    alarms = [calibration.progress_alarms(e.pred_phase, e.instruction, operating_point) for e in episodes]
-    return [np.zeros(len(e.p_fail), bool) if a is None else a for a, e in zip(alarms, episodes)]
 
 
 def evaluate_split(
@@ -175,7 +166,7 @@ def evaluate_split(
     timeline_paths = []
     if plot:
         curve = calibration.detection_curve(episodes, rule.k, rule.n,
-                                            forced=_progress_alarms(episodes, operating_point))
+                                            forced=calibration.forced_alarms(episodes, operating_point))
         curve_path = plots.plot_detection_curve(curve, values, operating_point, str(out_dir / CURVE_FILE))
         confusion_path = plots.plot_confusion(confusion, PHASES, str(out_dir / CONFUSION_FILE),
                                               title=str(full_provenance.get("method", "")))

@@ -31,14 +31,16 @@ import numpy as np
 
 from rmjax import paths
 from rmjax.data.schema import PHASE_TO_INDEX, PHASES
+from rmjax.evaluation import calibration
 from rmjax.evaluation.runner import EpisodeResult
 from rmjax.metrics import ACCURACY_PARTS, EpisodePredictions, failure_onset
 
 REPORT_FILE = "report.json"
 PREDICTIONS_FILE = "predictions.csv"
 PREDICTION_COLUMNS = ("episode", "t", "true_phase", "pred_phase", "p_fail", "true_fail", "p_comp", "true_comp",
-                      "label_mask", "instruction")
-OPTIONAL_COLUMNS = ("instruction",)  # absent from files written before it existed (read as "")
+                      "label_mask", "instruction", "frame_change")
+# Absent from files written before they existed: instruction read as "", frame_change as None.
+OPTIONAL_COLUMNS = ("instruction", "frame_change")
 TABLE_FILE = "table1.md"
 
 # (report key, Table I column header); the switch rate is the one where lower is better.
@@ -120,7 +122,8 @@ def load_report(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def write_predictions_csv(path: str | os.PathLike, results: Iterable[EpisodeResult]) -> str:
-    """One row per (episode, t): true/predicted phase (names), labels, p_fail, p_comp."""
+    """One row per (episode, t): true/predicted phase (names), labels, p_fail, p_comp, the
+    instruction and the frame change (exact, ``inf`` at t = 0; empty where the episode has none)."""
     target = paths.as_path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     with target.open("w") as f:  # csv's "\r\n" rows pass through (no newline translation on POSIX)
@@ -129,9 +132,10 @@ def write_predictions_csv(path: str | os.PathLike, results: Iterable[EpisodeResu
         for result in results:
             e = result.predictions
             for t in range(result.num_steps):
+                change = "" if e.frame_change is None else repr(float(e.frame_change[t]))   # exact
                 writer.writerow([result.episode_id, t, PHASES[e.true_phase[t]], PHASES[e.pred_phase[t]],
                                  f"{e.p_fail[t]:.6f}", int(e.true_fail[t]), f"{e.p_comp[t]:.6f}",
-                                 int(e.true_comp[t]), int(e.label_mask[t]), result.instruction])
+                                 int(e.true_comp[t]), int(e.label_mask[t]), result.instruction, change])
     return os.fspath(path)
 
 
@@ -162,7 +166,8 @@ def read_predictions_csv(path: str | os.PathLike) -> list[EpisodePredictions]:
             true_phase=phase["true_phase"], pred_phase=phase["pred_phase"], p_fail=column("p_fail", np.float64),
             true_fail=true_fail, p_comp=column("p_comp", np.float64), true_comp=column("true_comp", np.int64),
             label_mask=label_mask, is_nominal=failure_onset(true_fail, label_mask) is None, episode_id=episode_id,
-            instruction=rows[0].get("instruction") or ""))
+            instruction=rows[0].get("instruction") or "",
+            frame_change=column("frame_change", np.float64) if all(row.get("frame_change") for row in rows) else None))
     return episodes
 
 
@@ -189,11 +194,8 @@ def summary_markdown(report_values: Mapping[str, Any]) -> str:
     counts = ", ".join(f"{key[4:]}={report_values[key]}" for key in report_values if key.startswith("num_"))
     point = report_values.get("operating_point")
     if point:
-        progress = point.get("progress")
-        lines += ["", f"alarm (operating point, chosen on {point.get('chosen_on', '?')}): {point['k']} of the last "
-                  f"{point['n']} steps with p_fail >= {point['threshold']:.4f}"
-                  + (f", or the predicted phase back for {progress['regress_steps']} steps in a row"
-                     if progress else "")]
+        lines += ["", f"alarm (operating point, chosen on {point.get('chosen_on', '?')}): "
+                  f"{calibration.describe_alarm(point)}"]
         if point.get("completion"):
             completion = point["completion"]
             lines.append(f"done (completion rule, chosen on {completion.get('chosen_on', '?')}): p_comp >= "

@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rmjax import metrics
+from rmjax.evaluation import motion
 
 PredictFn = Callable[[dict], Mapping[str, Any]]
 PREDICTION_KEYS = ("phase_probs", "p_fail", "p_comp")
@@ -39,7 +40,8 @@ class EpisodeResult:
 
     Attributes:
       episode_id, instruction: from the dataset.
-      predictions: per-timestep truth and predictions (``rmjax.metrics.EpisodePredictions``).
+      predictions: per-timestep truth and predictions (``rmjax.metrics.EpisodePredictions``, with
+        the frame change of its input frames at every t: ``rmjax.evaluation.motion``).
       phase_probs: float32 [T, K], the final readout's phase distribution at every t.
       strip: timestep -> uint8 [C, h, w, 3], the frame at t (every camera) for the timesteps of
         ``strip_timesteps(T)``; empty when the episode's length was not known in advance.
@@ -93,7 +95,7 @@ class _EpisodeAccumulator:
         self.strip_at = set() if strip_at is None else {int(t) for t in strip_at}
         self.columns: dict[str, list] = {name: [] for name in
                                          ("phase_probs", "p_fail", "p_comp", "phase", "failure", "completion",
-                                          "label_mask")}
+                                          "label_mask", "frame_change")}
         self.strip: dict[int, np.ndarray] = {}
 
     def add(self, timestep: int, row: dict, frame: np.ndarray) -> None:
@@ -122,6 +124,7 @@ class _EpisodeAccumulator:
             is_nominal=metrics.failure_onset(labels["failure"], label_mask) is None,
             episode_id=self.episode_id,
             instruction=self.instruction,
+            frame_change=np.asarray(self.columns["frame_change"], np.float64),
         )
         return EpisodeResult(self.episode_id, self.instruction, predictions, phase_probs, self.strip)
 
@@ -182,7 +185,9 @@ def collect_episodes(
             row.update({key: np.asarray(batch[key])[row_index, -1]
                         for key in ("phase", "failure", "completion", "label_mask")})
             timestep = int(np.asarray(batch["timestep"])[row_index, -1])
-            current.add(timestep, row, np.asarray(batch["frames"][row_index, -1]))  # frame t: [C, h, w, 3]
+            frames = np.asarray(batch["frames"][row_index])                 # [H + D, C, h, w, 3], t last
+            row["frame_change"] = motion.frame_change(frames[-2] if timestep else None, frames[-1])
+            current.add(timestep, row, frames[-1])
             num_windows += 1
         bar.update(int(valid.sum()))
     bar.close()

@@ -10,7 +10,7 @@ it decides which skill runs next:
     consecutive steps; DONE once ``p_comp >= completion_threshold`` for ``completion_steps``
     steps (the run's calibrated completion rule, ``calibration.calibrate_completion``, where given).
     Only the monitor's answer is read, never the simulator's state;
-  * recovery: on a raised alarm (``alarm.update(p_fail, phase)``, the run's calibrated rule) the node's
+  * recovery: on a raised alarm (``alarm.update(p_fail, phase, frame_change)``, the run's calibrated rule) the node's
     recovery runs (``recovery_if_lost`` when the monitor reports a phase before the node's:
     the object was lost). When the recovery skill finishes and the monitor now reports the
     object lost, the node's ``recovery_if_lost`` follows (once; e.g. back off, then see that a
@@ -46,12 +46,15 @@ RUN, RECOVER, DONE, ABORTED = "run", "recover", "done", "aborted"
 @dataclasses.dataclass(frozen=True)
 class Prediction:
     """The monitor's answer at one step: ``phase`` (a name of the monitor's vocabulary),
-    ``p_fail``, ``p_comp`` in [0, 1], and the latency the caller waited for it."""
+    ``p_fail``, ``p_comp`` in [0, 1], the latency the caller waited for it and the change of the
+    monitor's input frames since the last step (``rmjax.evaluation.motion``; None at its first
+    step, and from a monitor that reports none)."""
 
     phase: str
     p_fail: float
     p_comp: float
     latency_ms: float = 0.0
+    frame_change: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,11 +132,11 @@ class TaskGraph:
 
 
 class Alarm(Protocol):
-    """The run's alarm rule, fed one p_fail and predicted phase per step
+    """The run's alarm rule, fed one p_fail, predicted phase and frame change per step
     (``rmjax.evaluation.calibration.AlarmState``); ``rebase()`` when the graph resumes after a
     recovery (a phase-progress alarm forgets the phase reached before it)."""
 
-    def update(self, p_fail: float, phase: str | None = None) -> bool: ...
+    def update(self, p_fail: float, phase: str | None = None, frame_change: float | None = None) -> bool: ...
 
     def rebase(self) -> None: ...
 
@@ -142,7 +145,7 @@ class ShadowAlarm:
     """An alarm that never fires: the monitor's phase and completion drive the graph while its
     p_fail is only recorded (a shadow run, on which an operating point can be calibrated)."""
 
-    def update(self, p_fail: float, phase: str | None = None) -> bool:
+    def update(self, p_fail: float, phase: str | None = None, frame_change: float | None = None) -> bool:
         return False
 
     def rebase(self) -> None:
@@ -199,7 +202,7 @@ class Orchestrator:
             return
         if self._alarm is None:
             raise ValueError("an orchestrator without an alarm rule runs open loop: pass prediction=None")
-        alarm = self._alarm.update(float(prediction.p_fail), prediction.phase)
+        alarm = self._alarm.update(float(prediction.p_fail), prediction.phase, prediction.frame_change)
         if self.mode == RECOVER:
             if skill_done:
                 self._after_recovery(step, prediction)

@@ -82,7 +82,8 @@ class InProcessMonitor:
     def step(self, frames: Mapping[str, np.ndarray]) -> Prediction:
         start = time.perf_counter()
         out = self._monitor.step(frames)
-        return Prediction(out["phase"], out["p_fail"], out["p_comp"], 1000.0 * (time.perf_counter() - start))
+        return Prediction(out["phase"], out["p_fail"], out["p_comp"], 1000.0 * (time.perf_counter() - start),
+                          out["frame_change"])
 
     def close(self) -> None:
         pass
@@ -127,7 +128,8 @@ class HTTPMonitor:
                                     "shape": list(frame.shape), "dtype": str(frame.dtype)}
                            for camera, frame in frames.items()}}
         out = self._request("POST", f"/sessions/{self._session}/frames", body)
-        return Prediction(out["phase"], out["p_fail"], out["p_comp"], 1000.0 * (time.perf_counter() - start))
+        return Prediction(out["phase"], out["p_fail"], out["p_comp"], 1000.0 * (time.perf_counter() - start),
+                          out.get("frame_change"))
 
     def _drop_session(self) -> None:
         if self._session is not None:

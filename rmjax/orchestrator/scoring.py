@@ -22,6 +22,7 @@ than on the offline validation split.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
@@ -83,13 +84,19 @@ def score_trial(truth: Sequence[int], alarms: Iterable[int], success: bool, *, m
 
 
 def shadow_episodes(p_fail: Sequence[float], score: TrialScore, trial_id: str = "", *,
-                    early_tolerance: int = 2) -> list[metrics.EpisodePredictions]:
+                    early_tolerance: int = 2, pred_phase: Sequence[int] | None = None,
+                    frame_change: Sequence[float | None] | None = None,
+                    instruction: str = "") -> list[metrics.EpisodePredictions]:
     """A shadow trial's p_fail [T] and its score -> its calibration episodes: cut at its failure
     events (``calibration.episodes_cut_at_events``), each detectable from ``early_tolerance``
     steps before its start as in ``score_trial``; an alarm before a window would have been a
-    false recovery trigger."""
+    false recovery trigger. ``pred_phase`` (indices into PHASES), ``frame_change`` (None: a
+    first frame) and ``instruction`` go with the pieces where given (the phase-progress and
+    stillness alarms are then calibrated on the trials too)."""
+    change = None if frame_change is None else [math.inf if value is None else value for value in frame_change]
     return calibration.episodes_cut_at_events(p_fail, [(event.start, event.end) for event in score.events],
-                                              trial_id, early_tolerance=early_tolerance)
+                                              trial_id, early_tolerance=early_tolerance, pred_phase=pred_phase,
+                                              frame_change=change, instruction=instruction)
 
 
 def table_row(scores: Sequence[TrialScore]) -> dict[str, int]:

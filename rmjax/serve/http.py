@@ -8,7 +8,7 @@ Endpoints (answers JSON; the schema is served at ``GET /openapi.json``, ``rmjax.
   POST   /sessions                  {"instruction": "..."}  -> 201 {"session_id": "..."}
   POST   /sessions/<id>/frames      one frame per camera -> the prediction
                                     {"session_id", "timestep", "phase", "phase_probs" {name: p},
-                                     "p_fail", "p_comp", "latency_ms"}
+                                     "p_fail", "p_comp", "frame_change", "latency_ms"}
   GET    /sessions/<id>             {"session_id", "instruction", "num_steps", "last_prediction"}
   DELETE /sessions/<id>             {"deleted": "<id>"}
 

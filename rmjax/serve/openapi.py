@@ -39,9 +39,14 @@ def schemas(cameras, phases) -> dict[str, Any]:
         "timestep": {"type": "integer", "minimum": 0},
         "phase": {"type": "string", "enum": list(phases)},
         "phase_probs": _object({name: probability for name in phases}),
-        "p_fail": probability, "p_comp": probability, "latency_ms": {"type": "number", "minimum": 0.0},
-        "alarm": {"type": "boolean", "description": "the bundle's operating point (k-of-n rule over p_fail); "
-                                                    "only with an operating_point.json"},
+        "p_fail": probability, "p_comp": probability,
+        "frame_change": {"oneOf": [{"type": "null"}, {"type": "number", "minimum": 0.0}], "nullable": True,
+                         "description": "mean |frame t - frame t-1| of the resized input frames in intensity levels; "
+                                        "null at timestep 0"},
+        "latency_ms": {"type": "number", "minimum": 0.0},
+        "alarm": {"type": "boolean", "description": "the bundle's operating point (k-of-n rule over p_fail, with its "
+                                                    "phase-progress and stillness alarms where it has them); only "
+                                                    "with an operating_point.json"},
     }
     prediction["done"] = {"type": "boolean", "description": "the operating point's completion rule (p_comp >= "
                                                 "threshold for `steps` steps in a row); only where it has one"}

@@ -9,10 +9,13 @@ cached tokens for the final readout, in one device call::
   monitor.reset("pick up the red block")
   out = monitor.step({"front": frame_uint8_hw3, "wrist": ...})   # any frame size: resized
   out == {"timestep": 0, "phase": "reach", "phase_probs": [K floats, bundle.phases order],
-          "p_fail": 0.03, "p_comp": 0.01, "latency_ms": 4.2}
+          "p_fail": 0.03, "p_comp": 0.01, "frame_change": None, "latency_ms": 4.2}
+  # frame_change: mean |frame t - frame t-1| of the (resized) input frames in intensity levels,
+  #   None at timestep 0 (rmjax.evaluation.motion)
   # + "alarm": bool when the bundle carries an operating point: the run's calibrated k-of-n rule
   #   over this episode's p_fail so far, OR'ed with its phase-progress alarm (the predicted phase
-  #   back below the one reached, for the instruction's phase order) where the point has one
+  #   back below the one reached, for the instruction's phase order) and its stillness alarm
+  #   (the frames unchanged for a number of steps) where the point has them
   #   (rmjax.evaluation.calibration.AlarmState)
   # + "done": bool when that operating point has a completion rule: p_comp >= its threshold at
   #   each of the last `steps` steps (calibration.calibrate_completion)
@@ -49,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from rmjax.evaluation import motion
 from rmjax.evaluation.calibration import AlarmState, completion_rule
 from rmjax.models.prompt import user_turn
 from rmjax.serve.bundle import Bundle, load_bundle
@@ -250,6 +254,7 @@ class _Session(abc.ABC):
         self.instruction: str | None = None
         self.num_steps = 0
         self.last_prediction: dict | None = None
+        self._last_frames: np.ndarray | None = None      # uint8 [C, h, w, 3] of the last step
         self._prompts: dict[int, tuple] = {}
         self._lock = threading.Lock()
         self._alarm = AlarmState(bundle.operating_point) if bundle.operating_point else None
@@ -267,7 +272,7 @@ class _Session(abc.ABC):
         prompts = self.prompts.get(self.prompts.check(instruction))
         with self._lock:
             self.instruction, self._prompts = instruction, prompts
-            self.num_steps, self.last_prediction = 0, None
+            self.num_steps, self.last_prediction, self._last_frames = 0, None, None
             self._reset_cache()
             if self._alarm is not None:
                 self._alarm.reset(instruction)
@@ -286,6 +291,8 @@ class _Session(abc.ABC):
             outputs, commit = self._predict(stacked, timestep, prompt)
             commit()
             self.num_steps = timestep + 1
+            change = None if self._last_frames is None else motion.frame_change(self._last_frames, stacked)
+            self._last_frames = stacked
             probs = np.asarray(outputs["phase_probs"])
             self.last_prediction = {
                 "timestep": timestep,
@@ -293,11 +300,12 @@ class _Session(abc.ABC):
                 "phase_probs": [float(p) for p in probs],
                 "p_fail": float(outputs["p_fail"]),
                 "p_comp": float(outputs["p_comp"]),
+                "frame_change": change,
                 "latency_ms": 1000.0 * (time.perf_counter() - start),
             }
             if self._alarm is not None:
-                self.last_prediction["alarm"] = self._alarm.update(self.last_prediction["p_fail"],
-                                                                   self.last_prediction["phase"])
+                self.last_prediction["alarm"] = self._alarm.update(
+                    self.last_prediction["p_fail"], self.last_prediction["phase"], change)
             if self._done is not None:
                 self.last_prediction["done"] = self._done.update(self.last_prediction["p_comp"])
             return dict(self.last_prediction)

@@ -1,0 +1,196 @@
+"""The stillness alarm (``rmjax.evaluation.motion``) and its place in the calibrated rule.
+
+The frame change is checked by hand on tiny frames (exact: a mean of integers), the still count
+against a loop written from the module docstring; the calibration on synthetic validation sets
+where the answer is known: stalls whose p_fail looks nominal are caught only with the stillness
+alarm, and one that fires on a nominal pause is never chosen. The frame changes travel from the
+evaluation pass (``runner.collect_episodes``) into predictions.csv and back, and the streaming
+monitor's ``alarm`` is the offline ``episode_alarms`` over its own outputs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from rmjax import metrics
+from rmjax.evaluation import calibration, motion, report, runner
+from rmjax.serve import StreamingMonitor
+from rmjax.serve.bundle import load_bundle
+from tiny_monitor import export_tiny_bundle, tiny_monitor
+
+
+def loop_runs(change, tolerance):
+    """At t: the steps s <= t, counted back from t, with change[s] <= tolerance until one is not."""
+    out = []
+    for t in range(len(change)):
+        count = 0
+        while count <= t and change[t - count] <= tolerance:
+            count += 1
+        out.append(count)
+    return out
+
+
+def episode(change, p_fail, onset=None, episode_id=""):
+    steps = len(change)
+    zeros = np.zeros(steps, np.int64)
+    true_fail = zeros if onset is None else (np.arange(steps) >= onset).astype(np.int64)
+    return metrics.EpisodePredictions(zeros, zeros, np.asarray(p_fail, float), true_fail, np.zeros(steps), zeros,
+                                      np.ones(steps, bool), onset is None, episode_id,
+                                      frame_change=np.asarray(change, float))
+
+
+def test_frame_change_by_hand():
+    a = np.zeros((2, 2, 2, 3), np.uint8)
+    b = a.copy()
+    b[0, 0, 0] = (255, 0, 3)       # 258 levels over 24 values (uint8 must not wrap: 0 - 255 is 255)
+    assert motion.frame_change(None, a) == math.inf
+    assert motion.frame_change(a, b) == motion.frame_change(b, a) == 258 / 24
+    assert motion.frame_change(a, a) == 0.0
+    with pytest.raises(ValueError, match=r"frames of shapes \(2, 2, 2, 3\) and \(1, 2, 2, 3\)"):
+        motion.frame_change(a, a[:1])
+
+
+def test_still_runs_match_a_plain_loop_and_the_step_count():
+    rng = np.random.default_rng(0)
+    for trial in range(40):
+        change = rng.choice([0.0, 0.3, 0.5, 0.9, 3.0], size=int(rng.integers(1, 30)))
+        change[0] = math.inf
+        for tolerance in (0.0, 0.5, 1.0):
+            runs = motion.still_runs(change, tolerance)
+            assert runs.tolist() == loop_runs(change, tolerance)
+            count = motion.StillCount(tolerance)
+            assert [count.update(None if t == 0 else value) for t, value in enumerate(change)] == runs.tolist()
+    with pytest.raises(ValueError, match="no NaN"):
+        motion.still_runs([math.inf, float("nan")])
+    with pytest.raises(ValueError, match=r"must be 1-D \[T\]"):
+        motion.still_runs(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="a change must be >= 0"):
+        motion.StillCount().update(-1.0)
+    with pytest.raises(ValueError, match="tolerance must be a finite number"):
+        motion.StillCount(math.inf)
+
+
+def stall_validation_set(rng):
+    """12 nominal episodes (moving frames, one 2-step pause each; p_fail noise up to 0.3) and 6
+    stalls whose frames stop changing from step 10 while p_fail stays lower than the nominal
+    runs' (the p_fail rule cannot see them without false alarms)."""
+    episodes = []
+    for i in range(12):
+        change = np.r_[math.inf, rng.uniform(2.0, 6.0, 19)]
+        change[5 + i % 6:7 + i % 6] = 0.1
+        p_fail = rng.uniform(0.0, 0.2, 20)
+        p_fail[10:14] = 0.3
+        episodes.append(episode(change, p_fail, episode_id=f"nominal{i}"))
+    for i in range(6):
+        change = np.r_[math.inf, rng.uniform(2.0, 6.0, 9), rng.uniform(0.0, 0.4, 10)]
+        episodes.append(episode(change, rng.uniform(0.0, 0.2, 20), onset=10, episode_id=f"stall{i}"))
+    return episodes
+
+
+def test_calibrate_adds_the_stillness_alarm_where_it_catches_what_p_fail_misses():
+    episodes = stall_validation_set(np.random.default_rng(1))
+    alone = calibration.calibrate(episodes, still_grid=())
+    assert alone["validation"]["failure_detection_recall"] == 0.0 and "stillness" not in alone
+    point = calibration.calibrate(episodes)
+    # Nominal pauses last 2 steps, so still_steps 3 is the soonest feasible: every stall caught at
+    # its third still step (delay 2); both tolerances catch them, the smaller one is preferred.
+    assert point["stillness"] == {"still_steps": 3, "tolerance": 0.5}
+    assert point["validation"]["failure_detection_recall"] == 100.0
+    assert point["validation"]["failure_detection_delay"] == 2.0
+    assert point["validation"]["false_alarms_per_nominal_episode"] == 0.0
+    assert len(point["candidates"]) == len(calibration.DEFAULT_GRID) * (1 + len(calibration.DEFAULT_STILL_GRID))
+    alarms = [calibration.episode_alarms(e, point) for e in episodes]
+    assert metrics.failure_detection(episodes, alarms)["failure_detection_recall"] == 100.0
+    assert "or the frames changing by <= 0.5 levels for 3 steps in a row" in calibration.summary(point)
+    # Episodes without frame changes: no stillness option at all (and no error).
+    bare = [metrics.EpisodePredictions(**{**vars(e), "frame_change": None}) for e in episodes]
+    assert "stillness" not in calibration.calibrate(bare)
+    with pytest.raises(ValueError, match="needs the episode's frame changes"):
+        calibration.episode_alarms(bare[0], point)
+
+
+def test_a_stillness_alarm_that_fires_on_nominal_pauses_is_never_chosen():
+    episodes = stall_validation_set(np.random.default_rng(2))
+    for i in range(12):  # every nominal run now pauses for 9 steps (longer than any still_steps)
+        change = episodes[i].frame_change.copy()
+        change[5:14] = 0.0
+        episodes[i] = episode(change, episodes[i].p_fail, episode_id=f"nominal{i}")
+    point = calibration.calibrate(episodes)
+    assert "stillness" not in point
+    still = [c for c in point["candidates"] if c["still_steps"] is not None]
+    assert still and not any(c["feasible"] for c in still)
+
+
+def test_alarm_state_streams_episode_alarms_with_stillness():
+    rng = np.random.default_rng(3)
+    point = {"threshold": 0.8, "k": 2, "n": 3, "stillness": {"still_steps": 3, "tolerance": 0.5}}
+    for trial in range(20):
+        steps = int(rng.integers(1, 30))
+        change = np.r_[math.inf, rng.choice([0.0, 0.4, 2.0], size=steps - 1)]
+        e = episode(change, rng.uniform(0, 1, steps))
+        expected = calibration.episode_alarms(e, point)
+        state = calibration.AlarmState(point)
+        assert [state.update(p, None, None if t == 0 else c)
+                for t, (p, c) in enumerate(zip(e.p_fail, change))] == expected.tolist()
+    for section, message in [({"still_steps": 3}, r"stillness must hold \['still_steps', 'tolerance'\]"),
+                             ({"still_steps": 0, "tolerance": 0.5}, "still_steps must be an integer >= 1"),
+                             ({"still_steps": 3, "tolerance": -1}, "tolerance must be a finite number >= 0")]:
+        with pytest.raises(ValueError, match="bundle point: .*" + message):
+            calibration.check_operating_point({"threshold": 0.5, "k": 1, "n": 1, "stillness": section},
+                                              "bundle point")
+
+
+def test_frame_changes_come_from_the_eval_windows_and_round_trip_through_the_csv(tmp_path):
+    """collect_episodes: the change at t is that of frames t - 1 and t of the window ending at t
+    (inf at t = 0, where the window holds copies of frame 0); predictions.csv keeps it."""
+    rng = np.random.default_rng(4)
+    steps, window, span = 5, 3, 4                              # H = 3, H + D = 4
+    frames = rng.integers(0, 256, (steps, 2, 4, 4, 3), dtype=np.uint8)
+    frames[3] = frames[2]                                      # a still step
+    times = [[max(t - span + 1 + i, 0) for i in range(span)] for t in range(steps)]
+    batch = {"frames": frames[np.asarray(times)], "timestep": np.asarray([[max(t - window + 1 + i, 0)
+                                                                          for i in range(window)] for t in range(steps)]),
+             "episode_id": np.asarray([b"e0"] * steps), "valid": np.ones(steps, bool),
+             "instruction": np.asarray([b"task"] * steps)}
+    batch.update({key: np.zeros((steps, window), np.int64) for key in ("phase", "failure", "completion")})
+    batch["label_mask"] = np.ones((steps, window), bool)
+    outputs = {"phase_probs": np.full((steps, window, 7), 1 / 7), "p_fail": np.zeros((steps, window)),
+               "p_comp": np.zeros((steps, window))}
+    (result,) = runner.collect_episodes([batch], lambda b: outputs, progress=False)
+    expected = [math.inf] + [motion.frame_change(frames[t - 1], frames[t]) for t in range(1, steps)]
+    np.testing.assert_allclose(result.predictions.frame_change, expected, rtol=0, atol=0)
+    assert result.predictions.frame_change[3] == 0.0
+    path = report.write_predictions_csv(tmp_path / "predictions.csv", [result])
+    (back,) = report.read_predictions_csv(path)
+    np.testing.assert_array_equal(back.frame_change, expected)   # written exactly (repr)
+    # A file of before the column: no frame changes.
+    lines = open(path).read().splitlines()
+    (tmp_path / "old.csv").write_text("\n".join(line.rsplit(",", 1)[0] for line in lines) + "\n")
+    assert report.read_predictions_csv(tmp_path / "old.csv")[0].frame_change is None
+
+
+def test_streaming_alarm_with_stillness_fires_on_repeated_frames(tmp_path):
+    """A bundle whose point has a stillness alarm (p_fail never reaches its threshold): the
+    streaming ``alarm`` is the offline rule over the monitor's own frame changes, and fires from
+    the third repeat of a frame."""
+    tiny = tiny_monitor()
+    rng = np.random.default_rng(5)
+    point = {"threshold": 1.0000001, "k": 1, "n": 1, "chosen_on": "validation",
+             "stillness": {"still_steps": 3, "tolerance": 0.5}}
+    bundle = load_bundle(export_tiny_bundle(str(tmp_path / "bundle"), tiny, operating_point=point))
+    monitor = StreamingMonitor(bundle, warm_up=False)
+    monitor.reset("pick up the block")
+    frames = rng.integers(0, 256, (10, *bundle.image_hw, 3), dtype=np.uint8)
+    frames[4:8] = frames[3]                                    # frames 3..7 the same: still at 4, 5, 6, 7
+    outputs = [monitor.step({camera: frames[t] for camera in bundle.cameras}) for t in range(10)]
+    changes = [out["frame_change"] for out in outputs]
+    assert changes[0] is None and changes[4:8] == [0.0] * 4 and min(changes[1:4] + changes[8:]) > 10
+    e = episode([math.inf] + changes[1:], [out["p_fail"] for out in outputs])
+    alarms = [out["alarm"] for out in outputs]
+    assert alarms == calibration.episode_alarms(e, point).tolist()
+    assert alarms == [False] * 6 + [True, True, False, False]
+    monitor.reset("pick up the block")                          # a new episode forgets the last frame
+    assert monitor.step({camera: frames[7] for camera in bundle.cameras})["frame_change"] is None
