@@ -5,9 +5,11 @@
 Each RUN is a stage-2 run directory calibrated by ``launch.calibrate`` (``operating_point.json``
 with its candidate list) and evaluated by ``launch.evaluate --out=RUN/eval``
 (``eval/predictions.csv``, with the instruction column). For each run it prints, as a Markdown
-table row, the test-split detection of (a) the chosen point, and (b) the point that
-``launch.calibrate --nophase_progress`` chooses: the best candidate without the phase-progress
-alarm under the calibration's own ranking. Both were chosen on the validation split only.
+table row, the test-split detection of (a) the chosen point, (b) the point that
+``launch.calibrate --nostillness`` chooses (the best candidate without the stillness alarm under
+the calibration's own ranking; "--" where it needs phase ranks the point does not hold) and (c)
+the one of ``--nophase_progress --nostillness`` (the p_fail rule alone). All were chosen on the
+validation split only.
 Last column, a diagnostic that looks at the test split: the best recall any p_fail rule (every
 k of n of the grid, every threshold) reaches on the test episodes within the false alarms per
 nominal episode that (a) raises there, an upper bound for p_fail rules at that rate.
@@ -39,26 +41,42 @@ def best_p_fail_recall(episodes, false_alarms: float) -> float:
     return best
 
 
+def best_point(point, keep) -> dict | None:
+    """The point ``launch.calibrate`` chooses among the candidates that ``keep`` admits (its own
+    ranking; JSON null back to NaN, no flag = feasible), or None when it needs phase ranks that
+    ``point`` does not carry (only a point with a progress section holds them)."""
+    admitted = [dict(c) for c in point["candidates"] if keep(c)]
+    for candidate in admitted:
+        candidate.update({key: float("nan") if candidate[key] is None else candidate[key]
+                          for key in calibration.DETECTION_KEYS}, feasible=candidate.get("feasible", True))
+    best = min(admitted, key=calibration.candidate_ranking)
+    chosen = {"threshold": best["threshold"], "k": best["k"], "n": best["n"]}
+    if best.get("regress_steps") is not None:
+        if "progress" not in point:
+            return None
+        chosen["progress"] = dict(point["progress"], regress_steps=best["regress_steps"])
+    if best.get("still_steps") is not None:
+        chosen["stillness"] = {"still_steps": best["still_steps"], "tolerance": best["still_tolerance"]}
+    return chosen
 
 
 def main(run_dirs: list[str]) -> None:
-    print("| run | chosen on validation | its test detection | p_fail rule alone | its test detection | "
-          "best p_fail rule on test at (a)'s false alarms |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("| run | (a) chosen on validation | its test detection | (b) without stillness | its test detection | "
+          "(c) p_fail rule alone | its test detection | best p_fail rule on test at (a)'s false alarms |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for run_dir in map(pathlib.Path, run_dirs):
         point = json.loads((run_dir / "operating_point.json").read_text())
-        alone = [c for c in point["candidates"] if c.get("regress_steps") is None and c.get("still_steps") is None]
-        for candidate in alone:   # as calibrate ranked them: JSON null back to NaN; no flag = feasible
-            candidate.update({key: float("nan") if candidate[key] is None else candidate[key]
-                              for key in calibration.DETECTION_KEYS}, feasible=candidate.get("feasible", True))
-        best = min(alone, key=calibration.candidate_ranking)
-        p_fail_only = {"threshold": best["threshold"], "k": best["k"], "n": best["n"]}
         episodes = report.read_predictions_csv(run_dir / "eval" / report.PREDICTIONS_FILE)
+        cells = [f"`{run_dir.name}`", calibration.describe_alarm(point), detection(episodes, point)]
+        for keep in (lambda c: c.get("still_steps") is None,
+                     lambda c: c.get("regress_steps") is None and c.get("still_steps") is None):
+            variant = best_point(point, keep)
+            cells += ["--", "--"] if variant is None else [calibration.describe_alarm(variant),
+                                                          detection(episodes, variant)]
         chosen = metrics.failure_detection(episodes, [calibration.episode_alarms(e, point) for e in episodes],
                                            warn=False)
-        print(f"| `{run_dir.name}` | {calibration.describe_alarm(point)} | {detection(episodes, point)} | {calibration.describe_alarm(p_fail_only)} | "
-              f"{detection(episodes, p_fail_only)} | "
-              f"{best_p_fail_recall(episodes, chosen['false_alarms_per_nominal_episode']):.1f} % |")
+        cells.append(f"{best_p_fail_recall(episodes, chosen['false_alarms_per_nominal_episode']):.1f} %")
+        print("| " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

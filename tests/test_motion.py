@@ -194,3 +194,28 @@ def test_streaming_alarm_with_stillness_fires_on_repeated_frames(tmp_path):
     assert alarms == [False] * 6 + [True, True, False, False]
     monitor.reset("pick up the block")                          # a new episode forgets the last frame
     assert monitor.step({camera: frames[7] for camera in bundle.cameras})["frame_change"] is None
+
+
+def test_compare_alarms_script_scores_the_point_with_and_without_stillness(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    episodes = stall_validation_set(np.random.default_rng(6))
+    point = calibration.calibrate(episodes)
+    assert "stillness" in point
+    run = tmp_path / "qwen_temporal_b25_s1"
+    (run / "eval").mkdir(parents=True)
+    (run / "operating_point.json").write_text(json.dumps(point))
+    results = [runner.EpisodeResult(e.episode_id, "", e, np.eye(7)[e.pred_phase], {}) for e in episodes]
+    report.write_predictions_csv(str(run / "eval" / report.PREDICTIONS_FILE), results)
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    done = subprocess.run([sys.executable, "scripts/compare_alarms.py", str(run)], cwd=repo, capture_output=True,
+                          text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert done.returncode == 0, done.stderr
+    cells = done.stdout.splitlines()[2].split(" | ")
+    assert cells[1] == calibration.describe_alarm(point) and cells[2].startswith("100.0 % at 0.00 FA, delay 2.0")
+    without = calibration.calibrate(episodes, still_grid=())      # what --nostillness chooses
+    assert cells[3] == calibration.describe_alarm(without) == cells[5]
+    assert cells[4].startswith(f"{without['validation']['failure_detection_recall']:.1f} % at ")

@@ -210,8 +210,9 @@ def test_streaming_alarm_is_episode_alarms_over_its_own_outputs(tmp_path):
 
 
 def test_compare_alarms_script_reads_a_calibrated_and_evaluated_run(tmp_path):
-    """scripts/compare_alarms.py: the chosen point (with progress) and the p_fail rule alone,
-    each scored on the run's eval/predictions.csv (the instruction column round-trips)."""
+    """scripts/compare_alarms.py: the chosen point (with progress), the one without stillness and
+    the p_fail rule alone, each scored on the run's eval/predictions.csv (the instruction column
+    round-trips)."""
     import json
     import os
     import subprocess
@@ -235,7 +236,9 @@ def test_compare_alarms_script_reads_a_calibrated_and_evaluated_run(tmp_path):
     row = done.stdout.splitlines()[2]
     assert row.startswith(f"| `qwen_temporal_b13_s0` | {calibration.describe_alarm(point)} | 100.0 % at 0.00 FA")
     assert "or the predicted phase back below the one reached for 2 steps in a row" in row
+    cells = row.split(" | ")
+    assert cells[3:5] == cells[1:3]             # no stillness candidate (no frame changes): (b) is (a)
     alone = calibration.calibrate(episodes)["validation"]    # what --nophase_progress chooses, scored here
-    assert row.split(" | ")[4].startswith(f"{alone['failure_detection_recall']:.1f} % at "
-                                          f"{alone['false_alarms_per_nominal_episode']:.2f} FA")
+    assert cells[6].startswith(f"{alone['failure_detection_recall']:.1f} % at "
+                               f"{alone['false_alarms_per_nominal_episode']:.2f} FA")
     assert alone["failure_detection_recall"] < 100.0
