@@ -219,3 +219,21 @@ def test_compare_alarms_script_scores_the_point_with_and_without_stillness(tmp_p
     without = calibration.calibrate(episodes, still_grid=())      # what --nostillness chooses
     assert cells[3] == calibration.describe_alarm(without) == cells[5]
     assert cells[4].startswith(f"{without['validation']['failure_detection_recall']:.1f} % at ")
+
+
+def test_alarm_state_names_the_parts_and_the_orchestrator_records_them():
+    from rmjax.orchestrator import graph as graph_lib
+    from rmjax.orchestrator.graph import Node, Prediction, TaskGraph
+
+    point = {"threshold": 0.5, "k": 1, "n": 1, "stillness": {"still_steps": 2, "tolerance": 0.5}}
+    state = calibration.AlarmState(point)
+    answers = [(state.update(p, None, c), state.parts) for p, c in [(0.1, None), (0.9, 0.0), (0.9, 0.0), (0.1, 0.0),
+                                                                    (0.1, 3.0)]]
+    assert answers == [(False, ()), (True, ("p_fail",)), (True, ("p_fail", "stillness")), (True, ("stillness",)),
+                       (False, ())]
+    graph = TaskGraph("push", (Node("reach", "reach", "back_off"), Node("push", "push", "back_off")))
+    orchestrator = graph_lib.Orchestrator(graph, calibration.AlarmState(point))
+    for step, change in enumerate([None, 3.0, 0.2, 0.1]):      # still from step 2: the alarm at step 3
+        orchestrator.update(step, Prediction("reach", 0.1, 0.0, frame_change=change), False)
+    (alarm,) = [event for event in orchestrator.events if event.kind == "alarm"]
+    assert alarm.step == 3 and alarm.detail == "stillness: p_fail 0.10, phase 'reach', frame change 0.10 at reach"

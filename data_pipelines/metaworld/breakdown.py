@@ -7,7 +7,7 @@ Each EVAL_DIR is a ``launch.evaluate --out`` directory: ``report.json`` (its ope
 and ``predictions.csv``. The benchmark's episodes are a pure function of (preset, seed), so the
 injected failure type of every episode id comes from ``generate.plan_corpora``; the alarms
 are the report's rule (``rmjax.evaluation.calibration.episode_alarms``: k of n, and the phase-progress
-alarm where the point has one) and the counts
+and stillness alarms where the point has them) and the counts
 those of ``rmjax.metrics.failure_detection``, per type. An injected fault that the labels never
 call a failure (a transient, action noise the task survives) counts as a nominal episode:
 its alarms are false alarms.

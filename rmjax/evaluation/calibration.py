@@ -30,7 +30,7 @@ highest validation failure-detection recall wins (ties: the smaller mean delay, 
 fewer false alarms, then the smaller n and k). The bound holds for each candidate; since
 the choice looks at the same validation set, the bound for the chosen one is (union bound)
 ``conformal_bound_over_grid`` = min(1, number of candidates x bound) (the (k, n) grid, times the
-regress_steps options with the phase-progress alarm below).
+regress_steps options of the phase-progress alarm and the options of the stillness alarm below).
 
 The phase-progress alarm (``rmjax.evaluation.progress``). With ``phase_ranks`` (instruction ->
 phase order, from the same validation split's nominal labels), every candidate of the grid is
@@ -278,7 +278,8 @@ class AlarmState:
     within its tolerance; None is a frame without a previous one (the count restarts).
     ``rebase()`` forgets the phase reached (an orchestrator resuming a task after a recovery).
     After updates with p_0..p_t, phases 0..t and frame changes 0..t the answer equals
-    ``episode_alarms(...)[t]``.
+    ``episode_alarms(...)[t]``; ``parts`` names the parts raising it at t ("p_fail",
+    "progress", "stillness"; empty: no alarm).
     """
 
     def __init__(self, point: AlarmRule | Mapping[str, Any], instruction: str | None = None):
@@ -291,6 +292,7 @@ class AlarmState:
 
     def reset(self, instruction: str | None = None) -> None:
         self._above.clear()
+        self.parts: tuple[str, ...] = ()
         self._progress, self._instruction = None, instruction
         self._still = None if self._stillness is None else motion.StillCount(self._stillness["tolerance"])
         if self._progress_section is not None and instruction is not None:
@@ -309,14 +311,16 @@ class AlarmState:
         if self._progress_section is not None and self._instruction is None:
             raise ValueError("AlarmState.update: this point has a phase-progress alarm; call reset(instruction) first")
         self._above.append(value >= self.rule.threshold)
-        alarm = sum(self._above) >= self.rule.k
+        parts = ["p_fail"] if sum(self._above) >= self.rule.k else []
         if self._progress is not None:
             if phase is None:
                 raise ValueError("AlarmState.update: this point's phase-progress alarm needs the predicted phase")
-            alarm = (self._progress.update(phase) >= self._progress_section["regress_steps"]) or alarm
-        if self._still is not None:
-            alarm = (self._still.update(frame_change) >= self._stillness["still_steps"]) or alarm
-        return alarm
+            if self._progress.update(phase) >= self._progress_section["regress_steps"]:
+                parts.append("progress")
+        if self._still is not None and self._still.update(frame_change) >= self._stillness["still_steps"]:
+            parts.append("stillness")
+        self.parts = tuple(parts)
+        return bool(parts)
 
 
 # ----------------------------------------------------------------------------- calibration

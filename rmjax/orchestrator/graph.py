@@ -136,6 +136,8 @@ class Alarm(Protocol):
     (``rmjax.evaluation.calibration.AlarmState``); ``rebase()`` when the graph resumes after a
     recovery (a phase-progress alarm forgets the phase reached before it)."""
 
+    parts: tuple[str, ...]   # what raised the alarm at the last update (e.g. "p_fail", "stillness")
+
     def update(self, p_fail: float, phase: str | None = None, frame_change: float | None = None) -> bool: ...
 
     def rebase(self) -> None: ...
@@ -144,6 +146,8 @@ class Alarm(Protocol):
 class ShadowAlarm:
     """An alarm that never fires: the monitor's phase and completion drive the graph while its
     p_fail is only recorded (a shadow run, on which an operating point can be calibrated)."""
+
+    parts: tuple[str, ...] = ()
 
     def update(self, p_fail: float, phase: str | None = None, frame_change: float | None = None) -> bool:
         return False
@@ -212,8 +216,10 @@ class Orchestrator:
             self._armed = True
         if alarm and self._armed:
             self._armed = False
-            self.events.append(Event(step, "alarm",
-                                     f"p_fail {prediction.p_fail:.2f}, phase {prediction.phase!r} at {self.skill}"))
+            change = "" if prediction.frame_change is None else f", frame change {prediction.frame_change:.2f}"
+            raised = "+".join(getattr(self._alarm, "parts", ())) or "alarm"
+            self.events.append(Event(step, "alarm", f"{raised}: p_fail {prediction.p_fail:.2f}, phase "
+                                                    f"{prediction.phase!r}{change} at {self.skill}"))
             if self.recoveries >= self.graph.max_recoveries:
                 self._finish(step, ABORTED, f"alarm after {self.recoveries} recoveries")
                 return
