@@ -259,6 +259,21 @@ def test_shadow_calibration_cuts_phases_and_frame_changes_and_can_choose_the_sti
     assert "stillness" not in old and "progress" not in old and old["validation"]["failure_detection_recall"] == 0.0
 
 
+def test_the_alarm_gets_no_frame_change_while_the_skill_holds_the_arm():
+    """A finished skill holds the arm while the graph waits for the monitor: still frames then do
+    not count towards a stillness alarm (the count restarts), while the skill runs they do."""
+    point = {"threshold": 0.99, "k": 1, "n": 1, "stillness": {"still_steps": 3, "tolerance": 0.5}}
+    held = graph_lib.Orchestrator(GRAPH, AlarmState(point))
+    for step in range(8):                                   # still frames, the reach skill finished
+        held.update(step, Prediction("reach", 0.0, 0.0, frame_change=None if step == 0 else 0.0), True)
+    assert held.frame_changes_seen == [None] * 8 and not [e for e in held.events if e.kind == "alarm"]
+    running = graph_lib.Orchestrator(GRAPH, AlarmState(point))
+    for step in range(4):                                   # the same frames, the skill still running
+        running.update(step, Prediction("reach", 0.0, 0.0, frame_change=None if step == 0 else 0.0), False)
+    assert running.frame_changes_seen == [None, 0.0, 0.0, 0.0]
+    assert [(e.step, e.kind) for e in running.events][:2] == [(3, "alarm"), (3, "recovery")]
+
+
 # ------------------------------------------------------------------ bundle refusal, real trial
 
 
@@ -404,7 +419,7 @@ def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, co
     predictions = [Prediction("reach", 0.0, 0.0, latency_ms=10.0 + step) if row == "rmjax" else None for step in range(6)]
     return closed_loop.Trial(setup, row, 6, truth, np.zeros(6, int), predictions, ["reach"] * 6, events,
                              success=not faulted or row != "open_loop", fault_onset=2 if faulted else None,
-                             outcome="done", seconds=0.0)
+                             outcome="done", seconds=0.0, frame_changes_seen=[None] * 6 if row == "rmjax" else [])
 
 
 def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, monkeypatch):
@@ -461,7 +476,8 @@ def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride, comp
     p_fail = [0.9 if value else 0.1 for value in truth] if faulted else [0.2, 0.2, 0.6, 0.2, 0.2, 0.2, 0.2, 0.2]
     predictions = [Prediction("reach", p, 0.0, latency_ms=5.0) for p in p_fail]
     return closed_loop.Trial(setup, row, 8, truth, np.zeros(8, int), predictions, ["reach"] * 8, [],
-                             success=not faulted, fault_onset=4 if faulted else None, outcome="done", seconds=0.0)
+                             success=not faulted, fault_onset=4 if faulted else None, outcome="done", seconds=0.0,
+                             frame_changes_seen=[None, 3.0, 3.0, None, None, 3.0, 3.0, 3.0])
 
 
 def test_shadow_row_calibrates_an_operating_point_on_its_own_trials(tmp_path, monkeypatch):

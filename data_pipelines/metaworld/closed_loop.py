@@ -393,6 +393,9 @@ class Trial:
     outcome: str                      # done / aborted / budget
     seconds: float
     film: list[np.ndarray] = dataclasses.field(default_factory=list)
+    # [T] the frame change the alarm was given (None where withheld: the skill held the arm on
+    # purpose, or a first frame; graph.Orchestrator), monitored rows only
+    frame_changes_seen: list[float | None] = dataclasses.field(default_factory=list)
 
     @property
     def alarms(self) -> list[int]:
@@ -503,4 +506,4 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     values = truth.refined()
     return Trial(setup, row, len(values), values, np.asarray(phases, np.int32), predictions,
                  ran, list(orchestrator.events), success, fault_onset, outcome,
-                 time.perf_counter() - start_time, frames)
+                 time.perf_counter() - start_time, frames, list(orchestrator.frame_changes_seen))

@@ -13,7 +13,8 @@ an operating point on trials), prints one progress line per trial, scores them
   OUT/table2.md     the table, the per-task counts and every incident
   OUT/filmstrips/<row>_<task>_<index>.jpg   the filmed trials (`film_trials`)
   OUT/trials.jsonl  the settings, then one record per played trial and row (with the monitor
-                    rows' p_fail, predicted phase and frame change per control step), appended
+                    rows' p_fail, predicted phase and frame change as the alarm got it per
+                    control step), appended
                     as each ends: a run that is cut
                     resumes there with the same command (the trials played before are not
                     played again; other settings are refused); `read_journal` reads it
@@ -72,8 +73,8 @@ def _record(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
             "latencies_ms": [p.latency_ms for p in trial.predictions if p is not None],
             "p_fail": [round(p.p_fail, 5) for p in trial.predictions] if trial.row in MONITOR_ROWS else [],
             **({"phase": [p.phase for p in trial.predictions],
-                "frame_change": [None if p.frame_change is None else round(p.frame_change, 5)
-                                 for p in trial.predictions]} if trial.row in MONITOR_ROWS else {}),
+                "frame_change": [None if change is None else round(change, 5) for change in trial.frame_changes_seen]}
+               if trial.row in MONITOR_ROWS else {}),
             "incidents": incidents}
 
 

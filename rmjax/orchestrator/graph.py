@@ -10,7 +10,9 @@ it decides which skill runs next:
     consecutive steps; DONE once ``p_comp >= completion_threshold`` for ``completion_steps``
     steps (the run's calibrated completion rule, ``calibration.calibrate_completion``, where given).
     Only the monitor's answer is read, never the simulator's state;
-  * recovery: on a raised alarm (``alarm.update(p_fail, phase, frame_change)``, the run's calibrated rule) the node's
+  * recovery: on a raised alarm (``alarm.update(p_fail, phase, frame_change)``, the run's calibrated
+    rule; the frame change is withheld, None, while the running skill reports itself finished and
+    so holds the arm still on purpose) the node's
     recovery runs (``recovery_if_lost`` when the monitor reports a phase before the node's:
     the object was lost). When the recovery skill finishes and the monitor now reports the
     object lost, the node's ``recovery_if_lost`` follows (once; e.g. back off, then see that a
@@ -183,6 +185,7 @@ class Orchestrator:
         self._complete_run = 0
         self._finished_run = 0       # consecutive steps the running skill has reported finished
         self._since_resume = 0
+        self.frame_changes_seen: list[float | None] = []   # per monitored step, as the alarm got it
 
     @property
     def finished(self) -> bool:
@@ -206,7 +209,11 @@ class Orchestrator:
             return
         if self._alarm is None:
             raise ValueError("an orchestrator without an alarm rule runs open loop: pass prediction=None")
-        alarm = self._alarm.update(float(prediction.p_fail), prediction.phase, prediction.frame_change)
+        # A skill that reports itself finished holds the arm on purpose (it waits for the monitor to
+        # confirm the next phase or completion): its still frames are no evidence of a jam.
+        change = None if skill_done else prediction.frame_change
+        self.frame_changes_seen.append(change)
+        alarm = self._alarm.update(float(prediction.p_fail), prediction.phase, change)
         if self.mode == RECOVER:
             if skill_done:
                 self._after_recovery(step, prediction)
