@@ -497,7 +497,7 @@ def test_shadow_row_calibrates_an_operating_point_on_its_own_trials(tmp_path, mo
     faulted = sum(setup.failure_type != "none" for setup in setups)
     assert table["rows"]["shadow"]["failure_events"] == faulted
     assert table["rows"]["shadow"]["failures_detected"] == table["rows"]["shadow"]["false_recovery_triggers"] == 0
-    assert "p_fail" not in table["trials"][0]                          # kept in trials.jsonl only
+    assert not set(table2.JOURNAL_ONLY) & set(table["trials"][0])     # kept in trials.jsonl only
     records = list(table2.read_journal(tmp_path / table2.TRIALS_FILE, settings).values())
     assert len(records) == len(setups) and records[0]["p_fail"] == [0.2, 0.2, 0.6, 0.2, 0.2, 0.2, 0.2, 0.2]
     point = table2.shadow_operating_point(records, 0.1, settings)

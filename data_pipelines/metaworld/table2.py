@@ -40,6 +40,8 @@ ROWS = ("open_loop", "rmjax", "oracle")   # Table II
 KNOWN_ROWS = ROWS + ("shadow",)           # and the calibration row (module docstring)
 MONITOR_ROWS = ("rmjax", "shadow")        # rows that watch the bundle
 TRIALS_FILE = "trials.jsonl"
+# Per-step fields of a trial's record kept in trials.jsonl only (table2.json holds the summaries).
+JOURNAL_ONLY = ("latencies_ms", "p_fail", "phase", "frame_change", "incidents")
 
 
 def film_trials(setups: Sequence[closed_loop.TrialSetup], per_task: int) -> set[str]:
@@ -209,7 +211,7 @@ def _table(records: Mapping[str, Sequence[Mapping]], settings: Mapping, planned:
             per_task.setdefault(task, {})[row] = scoring.table_row(
                 [score for record, score in zip(played, scores) if record["task"] == task])
         incidents[row] = [incident for record in played for incident in record["incidents"]]
-        trials += [{key: value for key, value in record.items() if key not in ("latencies_ms", "p_fail", "incidents")}
+        trials += [{key: value for key, value in record.items() if key not in JOURNAL_ONLY}
                    for record in played]
     return {"rows": rows, "per_task": per_task, "incidents": incidents, "trials": trials, "planned_trials": planned,
             "settings": dict(settings)}
