@@ -60,7 +60,7 @@ def _record(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
     incidents = [{"trial": trial.setup.trial_id, "failure_type": trial.setup.failure_type, "kind": "missed",
                   "step": event.start, "sim_phase": schema.PHASES[int(trial.sim_phase[event.start])]}
                  for event in score.events if event.detected_at is None]
-    raised = {event.step: event.detail.split(":")[0] for event in trial.events if event.kind == "alarm"}
+    raised = {event.step: event.raised_by for event in trial.events if event.kind == "alarm" and event.raised_by}
     incidents += [{"trial": trial.setup.trial_id, "failure_type": trial.setup.failure_type,
                    "kind": "false_trigger", "step": step, "sim_phase": schema.PHASES[int(trial.sim_phase[step])],
                    **({"raised_by": raised[step]} if step in raised else {})} for step in score.false_alarms]

@@ -426,9 +426,10 @@ def _rule_options(episodes: Sequence[metrics.EpisodePredictions], phase_ranks, r
         progress_options += [(int(m), [run >= m for run in runs]) for m in regress_grid]
     still_options: list[tuple[float | None, int | None, list | None]] = [(None, None, None)]
     if still_grid and all(e.frame_change is not None for e in episodes):
+        runs_at = {float(tolerance): [motion.still_runs(e.frame_change, tolerance) for e in episodes]
+                   for tolerance in dict.fromkeys(tolerance for tolerance, _ in still_grid)}
         for tolerance, steps in still_grid:
-            runs = [motion.still_runs(e.frame_change, tolerance) for e in episodes]
-            still_options.append((float(tolerance), int(steps), [run >= steps for run in runs]))
+            still_options.append((float(tolerance), int(steps), [run >= steps for run in runs_at[float(tolerance)]]))
     elif still_grid:
         logging.info("calibration: the episodes carry no frame changes; no stillness alarm")
     options = []
@@ -512,10 +513,8 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
                              "phase_ranks": {key: dict(value) for key, value in phase_ranks.items()}}
     if best["still_steps"] is not None:
         point["stillness"] = {"still_steps": best["still_steps"], "tolerance": best["still_tolerance"]}
-    logging.info("operating point: threshold %.4f, %d of %d%s%s; validation recall %s%%, delay %s, %s false alarms "
-                 "per nominal episode; conformal bound %.3f", point["threshold"], point["k"], point["n"],
-                 f", or the phase back for {best['regress_steps']} steps" if best["regress_steps"] else "",
-                 f", or the frames still for {best['still_steps']} steps" if best["still_steps"] else "",
+    logging.info("operating point: %s; validation recall %s%%, delay %s, %s false alarms per nominal episode; "
+                 "conformal bound %.3f", describe_alarm(point),
                  point["validation"]["failure_detection_recall"], point["validation"]["failure_detection_delay"],
                  point["validation"]["false_alarms_per_nominal_episode"], point["conformal_bound"])
     return point

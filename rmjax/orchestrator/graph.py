@@ -160,11 +160,13 @@ class ShadowAlarm:
 
 @dataclasses.dataclass(frozen=True)
 class Event:
-    """One orchestrator decision: ``kind`` in edge / timeout / done / alarm / recovery / resume / give_up."""
+    """One orchestrator decision: ``kind`` in edge / timeout / done / alarm / recovery / resume / give_up;
+    an alarm's ``raised_by`` names the alarm parts that raised it (``Alarm.parts``, joined by "+")."""
 
     step: int
     kind: str
     detail: str
+    raised_by: str = ""
 
 
 class Orchestrator:
@@ -223,10 +225,10 @@ class Orchestrator:
             self._armed = True
         if alarm and self._armed:
             self._armed = False
-            change = "" if prediction.frame_change is None else f", frame change {prediction.frame_change:.2f}"
-            raised = "+".join(getattr(self._alarm, "parts", ())) or "alarm"
+            shown = "" if prediction.frame_change is None else f", frame change {prediction.frame_change:.2f}"
+            raised = "+".join(self._alarm.parts)
             self.events.append(Event(step, "alarm", f"{raised}: p_fail {prediction.p_fail:.2f}, phase "
-                                                    f"{prediction.phase!r}{change} at {self.skill}"))
+                                                    f"{prediction.phase!r}{shown} at {self.skill}", raised))
             if self.recoveries >= self.graph.max_recoveries:
                 self._finish(step, ABORTED, f"alarm after {self.recoveries} recoveries")
                 return
