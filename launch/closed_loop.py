@@ -17,7 +17,9 @@ success and failure truth as the monitor). Alarms follow the run's calibrated op
 ``--operating_point`` (an ``operating_point.json``), else the bundle's own (chosen on the
 offline validation split), and so does the monitor's completion: the operating point's
 completion rule (p_comp >= threshold for ``steps`` steps in a row, chosen on the validation split
-by ``launch.calibrate``) where it has one, else the task graph's. The bundle is
+by ``launch.calibrate``) where it has one, else the task graph's; and so does the orchestrator's
+motion gate of the stillness alarm (``stillness.min_command`` of a point chosen by ``--calibrate``;
+``rmjax.orchestrator.graph``). The bundle is
 refused before the first trial when its cameras, frame size or phase vocabulary do not match
 the simulator and the task graphs. The simulator renders the bundle's cameras at the bundle's
 frame size unless ``--cameras`` / ``--image_size`` say otherwise (then a mismatch is refused);
@@ -32,7 +34,8 @@ episodes at its ground-truth failure events (``rmjax.orchestrator.scoring.shadow
 and chooses the alarm on them as ``launch.calibrate`` does on the validation split (the
 split-conformal threshold per (k, n) for ``--target_false_alarms`` per nominal episode, then the
 best detection; with the phase-progress alarm over the task graphs' phase order and the stillness
-alarm over the monitor's frame changes as candidates): DIR/operating_point.json, which records the seed, and DIR/detection_curve.png
+alarm over the monitor's frame changes, under each motion gate of ``table2.COMMAND_GRID``, as
+candidates): DIR/operating_point.json, which records the seed, and DIR/detection_curve.png
 (recall vs false alarms per nominal episode on those trials). The budget is not a setting of
 the trials: the same command with another ``--target_false_alarms`` re-chooses the point from
 the trials already played (and overwrites both files). A run with that operating
@@ -126,6 +129,11 @@ def completion_rule(points: list[dict]) -> tuple[float, int] | None:
     return None
 
 
+def still_min_command(point: dict | None) -> float:
+    """The motion gate of ``point``'s stillness alarm (``stillness.min_command``; 0: none)."""
+    return (calibration.stillness_rule(point or {}) or {}).get("min_command", 0.0)
+
+
 def check_not_calibrated_on(point: dict, seed: int, source: str) -> None:
     """Refuses an operating point that ``--calibrate`` chose on the trials of ``seed``."""
     trials = point.get("closed_loop") or {}
@@ -216,6 +224,7 @@ def main(argv):
                                  out_dir=FLAGS.out, films=table2.film_trials(setups, FLAGS.films),
                                  settings=settings, truth_stride=FLAGS.truth_stride, completion=completion,
                                  fresh_window_on_resume=FLAGS.fresh_window_on_resume,
+                                 still_min_command=still_min_command(point),
                                  log=lambda line: print(line, flush=True))
     finally:
         if monitor is not None:
@@ -235,7 +244,7 @@ def main(argv):
         if bundle_point.get("completion"):
             point["completion"] = bundle_point["completion"]    # the rule the shadow trials ran with
         (out / OPERATING_POINT_FILE).write_text(json.dumps(point, indent=1))
-        episodes = table2.shadow_calibration_episodes(shadow)
+        episodes = table2.shadow_calibration_episodes(shadow, still_min_command(point))
         curve = calibration.detection_curve(episodes, point["k"], point["n"],
                                             forced=calibration.forced_alarms(episodes, point))
         plots.plot_detection_curve(curve, point["validation"], point, str(out / DETECTION_CURVE_FILE))

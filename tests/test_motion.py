@@ -196,6 +196,22 @@ def test_streaming_alarm_with_stillness_fires_on_repeated_frames(tmp_path):
     assert monitor.step({camera: frames[7] for camera in bundle.cameras})["frame_change"] is None
 
 
+def test_a_point_with_the_orchestrators_motion_gate_is_checked_and_kept_out_of_bundles(tmp_path):
+    """``stillness.min_command`` (chosen on closed-loop trials) is validated with the point; a
+    monitor that sees only frames cannot apply it, so the bundle export refuses it."""
+    point = {"threshold": 0.9, "k": 1, "n": 1, "stillness": {"still_steps": 3, "tolerance": 1.0, "min_command": 0.2}}
+    assert calibration.stillness_rule(point) == {"still_steps": 3, "tolerance": 1.0, "min_command": 0.2}
+    calibration.check_operating_point(point)
+    with pytest.raises(ValueError, match=r"stillness.min_command must be a finite number >= 0, got -1"):
+        calibration.check_operating_point({**point, "stillness": {**point["stillness"], "min_command": -1}})
+    with pytest.raises(ValueError, match=r"P: its stillness alarm counts only steps the orchestrator commanded"):
+        calibration.check_operating_point(point, "P", frames_only=True)
+    ungated = {**point, "stillness": {**point["stillness"], "min_command": 0.0}}
+    calibration.check_operating_point(ungated, frames_only=True)
+    with pytest.raises(ValueError, match="min_command 0.2"):
+        export_tiny_bundle(str(tmp_path / "refused"), tiny_monitor(), operating_point=point)
+
+
 def test_compare_alarms_script_scores_the_point_with_and_without_stillness(tmp_path):
     import json
     import os

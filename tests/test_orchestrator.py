@@ -4,6 +4,7 @@ scoring, refusal of a mismatched bundle, and one short real Meta-World trial on 
 
 from __future__ import annotations
 
+import math
 import threading
 
 import pytest
@@ -51,7 +52,7 @@ def test_the_calibrated_completion_rule_ends_the_trial_only_after_its_steps_in_a
               ("reach", 0, 0.85, False), ("reach", 0, 0.95, False), ("reach", 0, 0.81, False)]
     assert _play(_orchestrator(graph), script) == ["reach"] * 5 + [graph_lib.DONE]
     assert _play(_orchestrator(), script[:2]) == ["reach", graph_lib.DONE]   # the graph's own: 0.5, twice
-    with pytest.raises(ValueError, match="completion_steps 0 >= 1"):
+    with pytest.raises(ValueError, match="completion_steps 0 must be >= 1"):
         dataclasses.replace(GRAPH, completion_steps=0)
 
 
@@ -225,7 +226,6 @@ def test_shadow_calibration_cuts_phases_and_frame_changes_and_can_choose_the_sti
     """Shadow records with the monitor's phases and frame changes: the pieces carry them (and the
     task's instruction), and stalls that p_fail does not see (frames unchanged from the event's
     start) are caught by the stillness alarm chosen on those trials."""
-    import math
 
     from data_pipelines.metaworld import table2
     from data_pipelines.metaworld.tasks import get_task
@@ -272,6 +272,66 @@ def test_the_alarm_gets_no_frame_change_while_the_skill_holds_the_arm():
         running.update(step, Prediction("reach", 0.0, 0.0, frame_change=None if step == 0 else 0.0), False)
     assert running.frame_changes_seen == [None, 0.0, 0.0, 0.0]
     assert [(e.step, e.kind) for e in running.events][:2] == [(3, "alarm"), (3, "recovery")]
+
+
+def test_the_motion_gate_passes_still_frames_only_where_the_arm_was_asked_to_move():
+    """Still frames behind a command below ``still_min_command`` (a converged controller) do not
+    count towards the stillness alarm; behind a larger one (a jam) they do; no command known
+    (the first step) passes the frame change on."""
+    import dataclasses
+
+    assert graph_lib.motion_gate(0.0, False, 0.05, 0.2) is None
+    assert graph_lib.motion_gate(0.0, False, 0.2, 0.2) == 0.0           # at the gate: asked to move
+    assert graph_lib.motion_gate(0.0, True, 0.9, 0.2) is None            # the skill holds the arm
+    assert graph_lib.motion_gate(3.0, False, None, 0.2) == 3.0
+    assert graph_lib.motion_gate(0.0, False, 0.0, 0.0) == 0.0            # no gate
+    point = {"threshold": 0.99, "k": 1, "n": 1, "stillness": {"still_steps": 3, "tolerance": 0.5}}
+    graph = dataclasses.replace(GRAPH, still_min_command=0.2)
+    runs = {}
+    for name, command in (("converged", 0.05), ("jammed", 0.8)):
+        orchestrator = graph_lib.Orchestrator(graph, AlarmState(point))
+        for step in range(5):
+            orchestrator.update(step, Prediction("reach", 0.0, 0.0, frame_change=None if step == 0 else 0.0), False,
+                                None if step == 0 else command)
+        runs[name] = orchestrator
+    assert runs["converged"].frame_changes_seen == [None] * 5 and not runs["converged"].events
+    assert runs["jammed"].frame_changes_seen == [None] + [0.0] * 4
+    assert [(e.step, e.kind, e.raised_by) for e in runs["jammed"].events][0] == (3, "alarm", "stillness")
+    with pytest.raises(ValueError, match="still_min_command -0.1 must be >= 0"):
+        dataclasses.replace(GRAPH, still_min_command=-0.1)
+
+
+def test_shadow_calibration_chooses_the_motion_gate_that_keeps_nominal_pauses_out():
+    """Nominal shadow trials pause with still frames behind small commands (a converged
+    controller); stalls freeze the frames behind large ones. Without a gate the stillness alarm
+    fires on every pause (infeasible); the smallest gate above the pauses' commands catches
+    every stall with no false alarm, and is what the point records."""
+    from data_pipelines.metaworld import table2
+
+    records = []
+    for i in range(12):   # nominal: a 9-step pause (longer than a stall) behind commands of 0.15
+        records.append({"trial": f"push/n{i}", "task": "push", "p_fail": [0.2] * 14, "events": [],
+                        "false_alarms": [], "success": True, "phase": ["reach"] * 14,
+                        "frame_change": [None] + [3.0] * 3 + [0.0] * 9 + [3.0],
+                        "commanded": [None] + [1.0] * 2 + [0.15] * 10 + [1.0]})
+    for i in range(6):    # a jam from step 6: frames still behind commands of 0.9
+        records.append({"trial": f"push/s{i}", "task": "push", "p_fail": [0.1] * 14,
+                        "events": [{"start": 6, "end": 14, "detected_at": None, "recovered": False}],
+                        "false_alarms": [], "success": False, "phase": ["reach"] * 14,
+                        "frame_change": [None] + [3.0] * 5 + [0.0] * 8, "commanded": [None] + [1.0] * 5 + [0.9] * 8})
+    point = table2.shadow_operating_point(records, 0.1, {}, command_grid=(0.0, 0.1, 0.2, 0.5))
+    assert point["stillness"] == {"still_steps": 3, "tolerance": 0.5, "min_command": 0.2}
+    assert point["validation"]["failure_detection_recall"] == 100.0
+    assert point["validation"]["false_alarms_per_nominal_episode"] == 0.0
+    by_gate = {gate["min_command"]: gate for gate in point["motion_gates"]}
+    assert by_gate[0.0]["stillness"] is None and by_gate[0.0]["failure_detection_recall"] == 0.0
+    assert by_gate[0.1]["stillness"] is None and by_gate[0.5]["stillness"]["still_steps"] == 3
+    gated = table2.shadow_calibration_episodes(records, 0.2)
+    assert [e.frame_change.tolist() for e in gated if e.episode_id == "push/n0/nominal0"][0][4:13] == [math.inf] * 9
+    bare = [{key: value for key, value in record.items() if key != "commanded"} for record in records]
+    assert "motion_gates" not in table2.shadow_operating_point(bare, 0.1, {})
+    with pytest.raises(ValueError, match="shadow trial push/n0 has no command per step"):
+        table2.shadow_calibration_episodes(bare, 0.2)
 
 
 # ------------------------------------------------------------------ bundle refusal, real trial
@@ -404,7 +464,7 @@ def test_http_client_checks_its_url():
 
 
 def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
-                    fresh_window_on_resume=False):
+                    fresh_window_on_resume=False, still_min_command=0.0):
     """Stands in for closed_loop.run_trial: a faulted trial fails at step 2 of 6, the monitor
     rows alarm at step 3 and recover; a nominal one completes (the rmjax row raises a false alarm)."""
     import numpy as np
@@ -462,7 +522,7 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
 
 
 def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
-                  fresh_window_on_resume=False):
+                  fresh_window_on_resume=False, still_min_command=0.0):
     """Stands in for closed_loop.run_trial in the shadow row: the alarm never fires; a faulted
     trial fails from step 4 of 8 (p_fail 0.9 there, 0.1 before), a nominal one has p_fail 0.2
     with one spike to 0.6."""
@@ -477,7 +537,8 @@ def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride, comp
     predictions = [Prediction("reach", p, 0.0, latency_ms=5.0) for p in p_fail]
     return closed_loop.Trial(setup, row, 8, truth, np.zeros(8, int), predictions, ["reach"] * 8, [],
                              success=not faulted, fault_onset=4 if faulted else None, outcome="done", seconds=0.0,
-                             frame_changes_seen=[None, 3.0, 3.0, None, None, 3.0, 3.0, 3.0])
+                             frame_changes_seen=[None, 3.0, 3.0, None, None, 3.0, 3.0, 3.0],
+                             commanded=[None] + [1.0] * 7)
 
 
 def test_shadow_row_calibrates_an_operating_point_on_its_own_trials(tmp_path, monkeypatch):

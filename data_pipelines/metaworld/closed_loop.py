@@ -396,6 +396,8 @@ class Trial:
     # [T] the frame change the alarm was given (None where withheld: the skill held the arm on
     # purpose, or a first frame; graph.Orchestrator), monitored rows only
     frame_changes_seen: list[float | None] = dataclasses.field(default_factory=list)
+    # [T] |xyz| of the skill's command behind each step's frame (the previous step's; None at 0)
+    commanded: list[float | None] = dataclasses.field(default_factory=list)
 
     @property
     def alarms(self) -> list[int]:
@@ -429,7 +431,7 @@ def nominal_layout(world: World, setup: TrialSetup) -> int:
 def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None = None,
               alarm: graph_lib.Alarm | None = None, *, film: bool = False, truth_stride: int = 3,
               max_steps: int | None = None, completion: tuple[float, int] | None = None,
-              fresh_window_on_resume: bool = False) -> Trial:
+              fresh_window_on_resume: bool = False, still_min_command: float = 0.0) -> Trial:
     """Plays one trial (module docstring).
 
     Args:
@@ -449,12 +451,16 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
       fresh_window_on_resume: when the graph resumes after a recovery, the monitor starts a new
         window (``monitor.reset``): it no longer sees the recovery's frames, which no episode it
         was trained on holds.
+      still_min_command: the orchestrator's motion gate in the monitor rows
+        (``graph.TaskGraph.still_min_command``; the point's ``stillness.min_command``).
     """
     start_time = time.perf_counter()
     task, graph = world.task, skills.GRAPHS[setup.task]
-    if completion is not None and row not in ("open_loop", "oracle"):
-        graph = dataclasses.replace(graph, completion_threshold=float(completion[0]),
-                                    completion_steps=int(completion[1]))
+    if row not in ("open_loop", "oracle"):
+        graph = dataclasses.replace(graph, still_min_command=float(still_min_command))
+        if completion is not None:
+            graph = dataclasses.replace(graph, completion_threshold=float(completion[0]),
+                                        completion_steps=int(completion[1]))
     if world.task.name != setup.task:
         raise ValueError(f"trial {setup.trial_id} needs a world of {setup.task!r}, got {world.task.name!r}")
     layout = nominal_layout(world, setup)
@@ -470,8 +476,9 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     epoch = orchestrator.epoch
     budget = int(BUDGET_FACTOR * task.max_steps) // world.action_repeat if max_steps is None else max_steps
     truth = _Truth(world, truth_stride)
-    phases, predictions, ran, frames = [], [], [], []
+    phases, predictions, ran, frames, commanded = [], [], [], [], []
     fault_onset, restarted = None, True
+    command = None          # |xyz| of the command behind the current frame (None before the first)
     for step in range(budget):
         failed = truth.observe(step, skill, orchestrator.node, orchestrator.mode == graph_lib.RECOVER, restarted)
         restarted = False
@@ -488,7 +495,8 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
         else:
             prediction = monitor.step(world.frames())
         predictions.append(prediction)
-        orchestrator.update(step, prediction, skill.finished(world.obs))
+        commanded.append(command)
+        orchestrator.update(step, prediction, skill.finished(world.obs), command)
         if orchestrator.finished:
             ran.append(orchestrator.skill)
             break
@@ -500,10 +508,12 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
                 world.faults.recovered()
             skill = _start(skills.make_skill(task.name, orchestrator.skill), world)
         ran.append(orchestrator.skill)
-        world.step(skill.action(world.obs))
+        action = skill.action(world.obs)
+        command = float(np.linalg.norm(action[:3]))
+        world.step(action)
     outcome = orchestrator.mode if orchestrator.finished else "budget"
     success = bool(world.success)
     values = truth.refined()
     return Trial(setup, row, len(values), values, np.asarray(phases, np.int32), predictions,
                  ran, list(orchestrator.events), success, fault_onset, outcome,
-                 time.perf_counter() - start_time, frames, list(orchestrator.frame_changes_seen))
+                 time.perf_counter() - start_time, frames, list(orchestrator.frame_changes_seen), commanded)

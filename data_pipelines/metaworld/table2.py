@@ -13,8 +13,8 @@ an operating point on trials), prints one progress line per trial, scores them
   OUT/table2.md     the table, the per-task counts and every incident
   OUT/filmstrips/<row>_<task>_<index>.jpg   the filmed trials (`film_trials`)
   OUT/trials.jsonl  the settings, then one record per played trial and row (with the monitor
-                    rows' p_fail, predicted phase and frame change as the alarm got it per
-                    control step), appended
+                    rows' p_fail, predicted phase, frame change as the alarm got it and the
+                    command behind the frame per control step), appended
                     as each ends: a run that is cut
                     resumes there with the same command (the trials played before are not
                     played again; other settings are refused); `read_journal` reads it
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
@@ -41,7 +42,7 @@ KNOWN_ROWS = ROWS + ("shadow",)           # and the calibration row (module docs
 MONITOR_ROWS = ("rmjax", "shadow")        # rows that watch the bundle
 TRIALS_FILE = "trials.jsonl"
 # Per-step fields of a trial's record kept in trials.jsonl only (table2.json holds the summaries).
-JOURNAL_ONLY = ("latencies_ms", "p_fail", "phase", "frame_change", "incidents")
+JOURNAL_ONLY = ("latencies_ms", "p_fail", "phase", "frame_change", "commanded", "incidents")
 
 
 def film_trials(setups: Sequence[closed_loop.TrialSetup], per_task: int) -> set[str]:
@@ -75,7 +76,8 @@ def _record(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
             "latencies_ms": [p.latency_ms for p in trial.predictions if p is not None],
             "p_fail": [round(p.p_fail, 5) for p in trial.predictions] if trial.row in MONITOR_ROWS else [],
             **({"phase": [p.phase for p in trial.predictions],
-                "frame_change": [None if change is None else round(change, 5) for change in trial.frame_changes_seen]}
+                "frame_change": [None if change is None else round(change, 5) for change in trial.frame_changes_seen],
+                "commanded": [None if command is None else round(command, 5) for command in trial.commanded]}
                if trial.row in MONITOR_ROWS else {}),
             "incidents": incidents}
 
@@ -146,7 +148,7 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
               make_world: Callable[[str, bool], closed_loop.World], *, monitor=None,
               make_alarm: Callable[[str, str], object], out_dir: str, films: set[str] = frozenset(),
               settings: Mapping, truth_stride: int = 3, completion: tuple[float, int] | None = None,
-              fresh_window_on_resume: bool = False, log=print) -> dict:
+              fresh_window_on_resume: bool = False, still_min_command: float = 0.0, log=print) -> dict:
     """Plays ``setups`` in every row, writes OUT (module docstring; after each trial) and returns
     table2.json's dict.
 
@@ -156,7 +158,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
       make_alarm: ``(task name, row) ->`` a fresh alarm rule per trial (the run's operating point).
       films: trial ids to film (`film_trials`).
       settings: recorded in table2.json; must hold ``control_period_ms``.
-      completion, fresh_window_on_resume: how the monitor rows run (``closed_loop.run_trial``).
+      completion, fresh_window_on_resume, still_min_command: how the monitor rows run
+        (``closed_loop.run_trial``).
     """
     unknown = [row for row in rows if row not in KNOWN_ROWS]
     if unknown or (set(rows) & set(MONITOR_ROWS) and monitor is None):
@@ -185,7 +188,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
                 else make_alarm(setup.task, row)
             trial = closed_loop.run_trial(world, setup, row, monitor if row in MONITOR_ROWS else None, alarm,
                                           film=setup.trial_id in films, truth_stride=truth_stride,
-                                          completion=completion, fresh_window_on_resume=fresh_window_on_resume)
+                                          completion=completion, fresh_window_on_resume=fresh_window_on_resume,
+                                          still_min_command=still_min_command)
             score = scoring.score_trial(trial.truth, trial.alarms, trial.success)
             records[row].append(_record(trial, score))
             with journal.open("a") as f:
@@ -238,21 +242,34 @@ def _markdown(table: Mapping) -> str:
 
 
 SHADOW_TRIALS = "closed-loop shadow trials"     # operating_point.json's chosen_on
+# min_command candidates of the orchestrator's motion gate (|xyz| of a command in [-1, 1]^3;
+# graph.motion_gate), tried by the shadow calibration with every other option; 0: no gate.
+COMMAND_GRID = (0.0, 0.1, 0.2, 0.3, 0.5)
 SHADOW_SETTINGS = ("bundle", "tasks", "trials_per_task", "seed", "cameras", "image_size", "action_repeat")
 
 
-def shadow_calibration_episodes(records: Sequence[Mapping]) -> list:
+def shadow_calibration_episodes(records: Sequence[Mapping], min_command: float = 0.0) -> list:
     """Shadow-row records (trials.jsonl) -> their nominal and failure episodes
     (``scoring.shadow_episodes``), in trial order, with their predicted phases, frame changes
-    and instruction where the records hold them (records of before those fields: p_fail only)."""
+    and instruction where the records hold them (records of before those fields: p_fail only).
+    ``min_command`` > 0: the frame changes as the orchestrator's motion gate would have passed
+    them to the alarm (``graph.motion_gate``; the recorded ones already withhold the steps of a
+    finished skill), from the records' commands."""
     if not records:
         raise ValueError("no shadow trials played")
     episodes = []
     for record in records:
         extra = {}
         if "phase" in record and "frame_change" in record:
+            change = record["frame_change"]
+            if min_command > 0:
+                if len(record.get("commanded", ())) != len(change):
+                    raise ValueError(f"shadow trial {record['trial']} has no command per step (of its {len(change)}): "
+                                     f"no motion gate (min_command {min_command}) can be applied")
+                change = [graph_lib.motion_gate(value, False, command, min_command)
+                          for value, command in zip(change, record["commanded"])]
             extra = {"pred_phase": [schema.PHASE_TO_INDEX[name] for name in record["phase"]],
-                     "frame_change": record["frame_change"], "instruction": get_task(record["task"]).instruction}
+                     "frame_change": change, "instruction": get_task(record["task"]).instruction}
         episodes += scoring.shadow_episodes(record["p_fail"], record_score(record), record["trial"], **extra)
     return episodes
 
@@ -267,17 +284,41 @@ def graph_phase_ranks(tasks: Sequence[str]) -> dict[str, dict[str, float]]:
     return ranks
 
 
+def _gate_ranking(point: Mapping) -> tuple:
+    """Sort key of the points of the motion gates, best first: within the budget, then the highest
+    recall, the smallest delay, the fewest false alarms (ties: the first, smallest gate)."""
+    scores = point["validation"]
+    recall, delay = scores["failure_detection_recall"], scores["failure_detection_delay"]
+    false_alarms = scores["false_alarms_per_nominal_episode"]
+    return (false_alarms > point["target_false_alarms_per_episode"], -(recall or 0.0),
+            math.inf if delay is None else delay, false_alarms)
+
+
 def shadow_operating_point(records: Sequence[Mapping], target_false_alarms_per_episode: float,
-                           settings: Mapping) -> dict:
+                           settings: Mapping, command_grid: Sequence[float] = COMMAND_GRID) -> dict:
     """The operating point chosen on shadow-row records as on a validation split
     (``calibration.calibrate`` over ``shadow_calibration_episodes``; with the records' phases the
-    phase-progress alarm over ``graph_phase_ranks`` and the stillness alarm are candidates too).
-    ``closed_loop`` records which trials (``SHADOW_SETTINGS``)."""
-    episodes = shadow_calibration_episodes(records)
+    phase-progress alarm over ``graph_phase_ranks`` and the stillness alarm are candidates too,
+    the latter under each motion gate of ``command_grid`` where the records hold their commands:
+    the best point's gate is its ``stillness.min_command``, every gate's choice is listed in
+    ``motion_gates``). ``closed_loop`` records which trials (``SHADOW_SETTINGS``)."""
     with_phases = all("phase" in record for record in records)
-    point = calibration.calibrate(
-        episodes, target_false_alarms_per_episode=target_false_alarms_per_episode, chosen_on=SHADOW_TRIALS,
-        phase_ranks=graph_phase_ranks(sorted({record["task"] for record in records})) if with_phases else None)
+    ranks = graph_phase_ranks(sorted({record["task"] for record in records})) if with_phases else None
+
+    def choose(min_command):
+        return calibration.calibrate(shadow_calibration_episodes(records, min_command), chosen_on=SHADOW_TRIALS,
+                                     target_false_alarms_per_episode=target_false_alarms_per_episode,
+                                     phase_ranks=ranks)
+
+    if not (command_grid and records and all("commanded" in record for record in records)):
+        point = choose(0.0)
+    else:
+        gates = {float(gate): choose(float(gate)) for gate in command_grid}
+        gate, point = min(gates.items(), key=lambda item: _gate_ranking(item[1]))
+        if "stillness" in point:
+            point["stillness"]["min_command"] = gate
+        point["motion_gates"] = [{"min_command": value, "stillness": chosen.get("stillness"), **chosen["validation"]}
+                                 for value, chosen in gates.items()]
     point["closed_loop"] = {"trials": len(records), **{key: settings.get(key) for key in SHADOW_SETTINGS}}
     return point
 

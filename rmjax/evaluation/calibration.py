@@ -124,14 +124,21 @@ def as_rule(point: AlarmRule | Mapping[str, Any], where: str = "operating point"
         raise ValueError(f"{where}: {error}") from None
 
 
-def check_operating_point(point: Mapping[str, Any], where: str = "operating point") -> AlarmRule:
+def check_operating_point(point: Mapping[str, Any], where: str = "operating point", *,
+                          frames_only: bool = False) -> AlarmRule:
     """``as_rule(point)``, and its completion rule (``completion``: threshold, steps) where it has
-    one; a ValueError naming ``where`` and the field otherwise."""
+    one; a ValueError naming ``where`` and the field otherwise. ``frames_only``: the point is for
+    a monitor that sees only frames (a serving bundle), so a stillness alarm gated on the robot's
+    commands (``stillness.min_command`` > 0, chosen on closed-loop trials) is refused."""
     rule = as_rule(point, where)
     if point.get("completion") is not None:
         completion_rule(point["completion"], f"{where}: completion")
     progress_rule(point, where)
-    stillness_rule(point, where)
+    stillness = stillness_rule(point, where)
+    if frames_only and stillness and stillness.get("min_command", 0.0) > 0:
+        raise ValueError(f"{where}: its stillness alarm counts only steps the orchestrator commanded to move "
+                         f"(stillness.min_command {stillness['min_command']}, chosen on closed-loop trials); a "
+                         "monitor that sees only frames cannot apply it: use the validation split's point")
     return rule
 
 
@@ -152,20 +159,25 @@ def progress_rule(point: Mapping[str, Any], where: str = "operating point") -> d
 
 
 def stillness_rule(point: Mapping[str, Any], where: str = "operating point") -> dict[str, Any] | None:
-    """The point's stillness alarm (``stillness``: still_steps, tolerance), or None without one;
-    a ValueError naming ``where`` and the field when it is malformed."""
+    """The point's stillness alarm (``stillness``: still_steps, tolerance and, for a point chosen
+    on closed-loop trials, min_command: the orchestrator's motion gate, ``rmjax.orchestrator.graph``),
+    or None without one; a ValueError naming ``where`` and the field when it is malformed."""
     section = point.get("stillness") if isinstance(point, Mapping) else None
     if section is None:
         return None
     if not isinstance(section, Mapping) or any(key not in section for key in STILLNESS_KEYS):
         raise ValueError(f"{where}: stillness must hold {list(STILLNESS_KEYS)}, got {section!r}")
-    steps, tolerance = section["still_steps"], section["tolerance"]
+    steps = section["still_steps"]
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"{where}: stillness.still_steps must be an integer >= 1, got {steps!r}")
-    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not (
-            math.isfinite(tolerance) and tolerance >= 0):
-        raise ValueError(f"{where}: stillness.tolerance must be a finite number >= 0, got {tolerance!r}")
-    return {"still_steps": steps, "tolerance": float(tolerance)}
+    rule = {"still_steps": steps}
+    for key in ("tolerance", "min_command"):
+        value = section.get(key, 0.0)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{where}: stillness.{key} must be a finite number >= 0, got {value!r}")
+        if key in section:
+            rule[key] = float(value)
+    return rule
 
 
 def completion_rule(completion: Mapping[str, Any], where: str = "completion rule") -> AlarmRule:

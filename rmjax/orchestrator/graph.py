@@ -11,8 +11,7 @@ it decides which skill runs next:
     steps (the run's calibrated completion rule, ``calibration.calibrate_completion``, where given).
     Only the monitor's answer is read, never the simulator's state;
   * recovery: on a raised alarm (``alarm.update(p_fail, phase, frame_change)``, the run's calibrated
-    rule; the frame change is withheld, None, while the running skill reports itself finished and
-    so holds the arm still on purpose) the node's
+    rule) the node's
     recovery runs (``recovery_if_lost`` when the monitor reports a phase before the node's:
     the object was lost). When the recovery skill finishes and the monitor now reports the
     object lost, the node's ``recovery_if_lost`` follows (once; e.g. back off, then see that a
@@ -21,6 +20,11 @@ it decides which skill runs next:
     the resume (a monitor still alarming then says the recovery did not remove the failure);
     after ``max_recoveries`` recoveries a further alarm aborts the trial (the orchestrator
     gives up);
+  * the motion gate of the stillness alarm: a frame that does not change is evidence of a jam only
+    if the arm was asked to move. The frame change is withheld (None: the still count restarts)
+    while the running skill reports itself finished (it holds the arm on purpose) and where the
+    command behind the frame (the previous step's, ``commanded``: |xyz| of the skill's action)
+    was below ``still_min_command`` (a controller that has converged, a grasp closing);
   * skill time-out (``skill_timeout_steps`` > 0): when the running skill has reported itself
     finished for that many steps in a row and the monitor has confirmed neither the next
     phase nor completion, the orchestrator falls back on the skill as open loop would: the
@@ -92,6 +96,8 @@ class TaskGraph:
         steps of the resumed graph (the recovery did not remove the failure: try again).
       skill_timeout_steps: steps a finished skill waits for the monitor's edge before the
         graph moves on without it (module docstring; 0: wait for the monitor forever).
+      still_min_command: the motion gate (module docstring): the smallest |xyz| command behind a
+        frame for its frame change to reach the alarm (0: every step of a running skill).
     """
 
     task: str
@@ -102,6 +108,7 @@ class TaskGraph:
     completion_steps: int = 2
     rearm_steps: int = 8
     skill_timeout_steps: int = 0
+    still_min_command: float = 0.0
 
     def __post_init__(self):
         if not self.nodes:
@@ -111,11 +118,11 @@ class TaskGraph:
         if unknown or len(set(phases)) != len(phases):
             raise ValueError(f"task graph {self.task!r}: node phases {phases} must be distinct names "
                              f"from {schema.PHASES}")
-        if self.max_recoveries < 0 or min(self.confirm_steps, self.completion_steps) < 1 \
-                or self.skill_timeout_steps < 0:
-            raise ValueError(f"task graph {self.task!r}: max_recoveries {self.max_recoveries} and "
-                             f"skill_timeout_steps {self.skill_timeout_steps} must be >= 0, confirm_steps "
-                             f"{self.confirm_steps} and completion_steps {self.completion_steps} >= 1")
+        bad = [f"{name} {getattr(self, name)} must be >= {low}" for name, low in (
+            ("max_recoveries", 0), ("skill_timeout_steps", 0), ("still_min_command", 0),
+            ("confirm_steps", 1), ("completion_steps", 1)) if not getattr(self, name) >= low]
+        if bad:
+            raise ValueError(f"task graph {self.task!r}: " + "; ".join(bad))
 
     @property
     def phases(self) -> tuple[str, ...]:
@@ -131,6 +138,15 @@ class TaskGraph:
         lost = reported is not None and reported < node
         entry = self.nodes[node]
         return entry.recovery_if_lost if (lost and entry.recovery_if_lost) else entry.recovery
+
+
+def motion_gate(frame_change: float | None, skill_done: bool, commanded: float | None,
+                min_command: float) -> float | None:
+    """The frame change the alarm gets (module docstring): None (withheld) while the skill
+    reports itself finished or where the command behind the frame was below ``min_command``
+    (still frames of an arm not asked to move are no evidence of a jam), else ``frame_change``."""
+    idle = commanded is not None and commanded < min_command
+    return None if (skill_done or idle) else frame_change
 
 
 class Alarm(Protocol):
@@ -202,8 +218,10 @@ class Orchestrator:
         self.mode = mode
         self.events.append(Event(step, "done" if mode == DONE else "give_up", detail))
 
-    def update(self, step: int, prediction: Prediction | None, skill_done: bool) -> None:
-        """Advances the graph by one control step (module docstring)."""
+    def update(self, step: int, prediction: Prediction | None, skill_done: bool,
+               commanded: float | None = None) -> None:
+        """Advances the graph by one control step (module docstring); ``commanded``: |xyz| of the
+        command behind this step's frame (None: unknown, or before the first command)."""
         if self.finished:
             return
         if prediction is None:
@@ -211,9 +229,7 @@ class Orchestrator:
             return
         if self._alarm is None:
             raise ValueError("an orchestrator without an alarm rule runs open loop: pass prediction=None")
-        # A skill that reports itself finished holds the arm on purpose (it waits for the monitor to
-        # confirm the next phase or completion): its still frames are no evidence of a jam.
-        change = None if skill_done else prediction.frame_change
+        change = motion_gate(prediction.frame_change, skill_done, commanded, self.graph.still_min_command)
         self.frame_changes_seen.append(change)
         alarm = self._alarm.update(float(prediction.p_fail), prediction.phase, change)
         if self.mode == RECOVER:
