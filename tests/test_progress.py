@@ -168,9 +168,14 @@ def test_an_instruction_without_a_phase_order_falls_back_to_p_fail(caplog):
     point = {"threshold": 0.5, "k": 1, "n": 1,
              "progress": {"regress_steps": 1, "hold_steps": 1, "phase_ranks": {TASK: RANKS}}}
     e = episode(["pick", "reach", "reach"], [0.1, 0.1, 0.9], instruction="open the drawer")
+    calibration._warn_no_phase_order.cache_clear()
     with caplog.at_level(logging.WARNING):
         assert calibration.episode_alarms(e, point).tolist() == [False, False, True]
     assert "no phase order for the instruction 'open the drawer'" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):   # once per instruction and point, not at every episode
+        assert calibration.episode_alarms(e, point).tolist() == [False, False, True]
+    assert "no phase order" not in caplog.text
     assert calibration.episode_alarms(episode(["pick", "reach", "reach"], [0.1, 0.1, 0.9]), point).tolist() == [
         False, True, True]
 

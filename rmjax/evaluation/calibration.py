@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import logging
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -228,9 +229,15 @@ def _task_ranks(section: Mapping[str, Any] | None, instruction: str | None) -> M
         raise ValueError("the operating point has a phase-progress alarm: it needs the episode's instruction")
     ranks = section["phase_ranks"].get(instruction)
     if ranks is None:
-        logging.warning("progress alarm: no phase order for the instruction %r (calibrated on %s); only the p_fail "
-                        "rule applies", instruction, sorted(section["phase_ranks"]))
+        _warn_no_phase_order(instruction, tuple(sorted(section["phase_ranks"])))
     return ranks
+
+
+@functools.lru_cache(maxsize=256)
+def _warn_no_phase_order(instruction: str, calibrated_on: tuple[str, ...]) -> None:
+    """The warning of ``_task_ranks``, once per (instruction, point) rather than at every reset."""
+    logging.warning("progress alarm: no phase order for the instruction %r (calibrated on %s); only the p_fail "
+                    "rule applies", instruction, list(calibrated_on))
 
 
 def progress_alarms(pred_phase, instruction: str | None, point: AlarmRule | Mapping[str, Any]) -> np.ndarray | None:
