@@ -8,7 +8,7 @@ r"""Closed-loop Meta-World trials with the skill-graph orchestrator: Table II an
 
     # An operating point calibrated on shadow trials of the loop itself (other seeds):
     python -m launch.closed_loop --bundle=BUNDLE --calibrate --seed=1 --trials=40 --out=CAL \
-        [--target_false_alarms=0.1]
+        [--target_false_alarms=0.1] [--per_task]
     python -m launch.closed_loop --bundle=BUNDLE --operating_point=CAL/operating_point.json --out=DIR
 
 Rows on the same seeds: open loop (no monitor), rmjax (the bundle, in process or with
@@ -36,7 +36,12 @@ split-conformal threshold per (k, n) for ``--target_false_alarms`` per nominal e
 best detection; with the phase-progress alarm over the task graphs' phase order and the stillness
 alarm over the monitor's frame changes, under each motion gate of ``table2.COMMAND_GRID``, as
 candidates): DIR/operating_point.json, which records the seed, and DIR/detection_curve.png
-(recall vs false alarms per nominal episode on those trials). The budget is not a setting of
+(recall vs false alarms per nominal episode on those trials). ``--per_task`` chooses one point
+per task instead, each on that task's shadow trials for the same budget (the monitor is given
+the instruction, so the orchestrator knows the task): ``{"per_task": {task: point}, ...}`` with
+the pooled detection in ``validation`` (``table2.shadow_operating_points_per_task``), one
+DIR/detection_curve_<task>.png each; a run with such a file gives each task's trials its own
+alarm and motion gate (a file without one of the run's tasks is refused). The budget is not a setting of
 the trials: the same command with another ``--target_false_alarms`` re-chooses the point from
 the trials already played (and overwrites both files). A run with that operating
 point on the same ``--seed`` is refused (it would be tested on the trials it was chosen on).
@@ -97,6 +102,8 @@ def define_flags():
                       "new window (it does not see the recovery's frames).")
     flags.DEFINE_bool("calibrate", False, "Play the shadow row (alarms not acted on) and choose the operating point on "
                       "its trials: OUT/operating_point.json (then test it on another --seed).")
+    flags.DEFINE_bool("per_task", False, "--calibrate: one operating point per task, each chosen on that task's "
+                      "shadow trials for the budget (the monitor knows the instruction).")
     flags.DEFINE_float("target_false_alarms", calibration.DEFAULT_TARGET_FALSE_ALARMS,
                        "--calibrate: false-alarm budget per nominal episode (alpha of the conformal bound).")
 
@@ -132,6 +139,26 @@ def completion_rule(points: list[dict]) -> tuple[float, int] | None:
 def still_min_command(point: dict | None) -> float:
     """The motion gate of ``point``'s stillness alarm (``stillness.min_command``; 0: none)."""
     return (calibration.stillness_rule(point or {}) or {}).get("min_command", 0.0)
+
+
+def alarm_settings(point: dict, by_task: dict) -> dict:
+    """What table2.json records of the alarm: its p_fail rule, regress_steps and stillness;
+    per task for a file of one point per task (``table2.task_points``)."""
+    def one(task_point):
+        rule = calibration.as_rule(task_point)
+        return {"threshold": rule.threshold, "k": rule.k, "n": rule.n,
+                "regress_steps": (calibration.progress_rule(task_point) or {}).get("regress_steps"),
+                "stillness": calibration.stillness_rule(task_point)}
+
+    return {task: one(task_point) for task, task_point in by_task.items()} if "per_task" in point else one(point)
+
+
+def write_detection_curve(records: list[dict], point: dict, path) -> None:
+    """The recall vs false-alarms PNG of ``point`` on its shadow ``records`` (``path``)."""
+    episodes = table2.shadow_calibration_episodes(records, still_min_command(point))
+    curve = calibration.detection_curve(episodes, point["k"], point["n"],
+                                        forced=calibration.forced_alarms(episodes, point))
+    plots.plot_detection_curve(curve, point["validation"], point, str(path))
 
 
 def check_not_calibrated_on(point: dict, seed: int, source: str) -> None:
@@ -171,7 +198,7 @@ def main(argv):
         raise app.UsageError(f"rows {list(rows)} need --bundle (or leave them out of --rows)")
     logging.getLogger().setLevel(logging.WARNING)
     tasks = tuple(get_task(name).name for name in FLAGS.tasks)
-    rule, point = None, None    # the alarm: none for the shadow row
+    by_task = {}    # task -> the alarm's operating point: none for the shadow row
     bundle_point = _bundle_point(FLAGS.bundle)
     points = [bundle_point]
     if not FLAGS.calibrate:
@@ -179,7 +206,7 @@ def main(argv):
             if (FLAGS.bundle or FLAGS.operating_point) else {"threshold": 0.5, "k": 1, "n": 1}
         source = FLAGS.operating_point or "the bundle's operating point"
         check_not_calibrated_on(point, FLAGS.seed, source)
-        rule = calibration.check_operating_point(point, source)
+        by_task = table2.task_points(point, tasks, source)
         points.insert(0, point)
     completion = completion_rule(points) if FLAGS.completion_rule == "calibrated" else None
     monitor, server = None, None
@@ -211,20 +238,18 @@ def main(argv):
     settings = {"bundle": FLAGS.bundle, "transport": "http" if FLAGS.http else "in_process", "tasks": list(tasks),
                 "trials_per_task": FLAGS.trials, "seed": FLAGS.seed, "cameras": list(cameras), "image_size": size,
                 "action_repeat": FLAGS.action_repeat, "control_period_ms": period, "truth_stride": FLAGS.truth_stride,
-                "operating_point": None if rule is None else {
-                    "threshold": rule.threshold, "k": rule.k, "n": rule.n,
-                    "regress_steps": (calibration.progress_rule(point) or {}).get("regress_steps"),
-                    "stillness": calibration.stillness_rule(point)},
+                "operating_point": alarm_settings(point, by_task) if by_task else None,
                 "completion": None if completion is None else {"threshold": completion[0], "steps": completion[1]},
                 "fresh_window_on_resume": FLAGS.fresh_window_on_resume}
     try:
         table = table2.run_table(setups, rows, make_world, monitor=monitor,
                                  make_alarm=lambda task, row: calibration.AlarmState(
-                                     point if row == "rmjax" else rule, instruction=get_task(task).instruction),
+                                     by_task[task] if row == "rmjax" else calibration.as_rule(by_task[task]),
+                                     instruction=get_task(task).instruction),
                                  out_dir=FLAGS.out, films=table2.film_trials(setups, FLAGS.films),
                                  settings=settings, truth_stride=FLAGS.truth_stride, completion=completion,
                                  fresh_window_on_resume=FLAGS.fresh_window_on_resume,
-                                 still_min_command=still_min_command(point),
+                                 still_min_command={task: still_min_command(p) for task, p in by_task.items()},
                                  log=lambda line: print(line, flush=True))
     finally:
         if monitor is not None:
@@ -240,15 +265,20 @@ def main(argv):
     if FLAGS.calibrate:
         shadow = [record for (row, _, _), record in table2.read_journal(out / table2.TRIALS_FILE, settings).items()
                   if row == "shadow"]
-        point = table2.shadow_operating_point(shadow, FLAGS.target_false_alarms, settings)
+        choose = table2.shadow_operating_points_per_task if FLAGS.per_task else table2.shadow_operating_point
+        point = choose(shadow, FLAGS.target_false_alarms, settings)
         if bundle_point.get("completion"):
             point["completion"] = bundle_point["completion"]    # the rule the shadow trials ran with
         (out / OPERATING_POINT_FILE).write_text(json.dumps(point, indent=1))
-        episodes = table2.shadow_calibration_episodes(shadow, still_min_command(point))
-        curve = calibration.detection_curve(episodes, point["k"], point["n"],
-                                            forced=calibration.forced_alarms(episodes, point))
-        plots.plot_detection_curve(curve, point["validation"], point, str(out / DETECTION_CURVE_FILE))
-        print(calibration.summary(point))
+        if FLAGS.per_task:
+            for task, task_point in point["per_task"].items():
+                print(f"{task}:\n" + calibration.summary(task_point))
+                write_detection_curve([r for r in shadow if r["task"] == task], task_point,
+                                      out / DETECTION_CURVE_FILE.replace(".png", f"_{task}.png"))
+            print("pooled over the tasks: " + ", ".join(f"{key} {value}" for key, value in point["validation"].items()))
+        else:
+            print(calibration.summary(point))
+            write_detection_curve(shadow, point, out / DETECTION_CURVE_FILE)
         print(f"operating point: {out / OPERATING_POINT_FILE} (test it on another --seed than {FLAGS.seed})")
 
 

@@ -112,6 +112,19 @@ def episode(p_fail, onset=None, episode_id=""):
                                       is_nominal=onset is None, episode_id=episode_id)
 
 
+def test_detection_of_given_alarms_by_hand():
+    """Alarms per episode (as from different points): recall over the failure episodes, delay
+    over the detected ones, false alarms as rising edges per nominal episode; no detection:
+    delay None (JSON), not NaN."""
+    episodes = [episode([0.0] * 6, onset=2), episode([0.0] * 6, onset=3), episode([0.0] * 6), episode([0.0] * 6)]
+    alarms = [np.array([0, 0, 0, 1, 1, 0], bool), np.zeros(6, bool),                 # delay 1; missed
+              np.array([1, 0, 1, 1, 0, 0], bool), np.zeros(6, bool)]                 # two rising edges; none
+    assert calibration.detection_of(episodes, alarms) == {
+        "failure_detection_recall": 50.0, "failure_detection_delay": 1.0,
+        "false_alarms_per_nominal_episode": 1.0, "false_alarm_episode_rate": 50.0}
+    assert calibration.detection_of(episodes[1:2], alarms[1:2])["failure_detection_delay"] is None
+
+
 def noisy_p_fail(rng, steps, level=0.2, spikes=0, rise_at=None, shape=()):
     """p_fail [*shape, steps] of a smooth-ish monitor: AR(1) noise around ``level``, optional
     one-step spikes, and a sustained rise to ~0.85 from ``rise_at`` (the last two for shape ())."""

@@ -334,6 +334,85 @@ def test_shadow_calibration_chooses_the_motion_gate_that_keeps_nominal_pauses_ou
         table2.shadow_calibration_episodes(bare, 0.2)
 
 
+def _p_fail_records(task: str, nominal_peak: float, failure_level: float) -> list[dict]:
+    """Shadow records of ``task``: 12 nominal trials at p_fail 0.1 with a rise to ``nominal_peak``
+    for 4 steps (longer than any debounce of the grid), 6 failing from step 6 with p_fail
+    ``failure_level`` there."""
+    records = [{"trial": f"{task}/n{i}", "task": task, "p_fail": [0.1] + [nominal_peak] * 4 + [0.1] * 7, "events": [],
+                "false_alarms": [], "success": True} for i in range(12)]
+    records += [{"trial": f"{task}/f{i}", "task": task, "p_fail": [0.1] * 6 + [failure_level] * 6,
+                 "events": [{"start": 6, "end": 12, "detected_at": None, "recovered": False}],
+                 "false_alarms": [], "success": False} for i in range(6)]
+    return records
+
+
+def test_per_task_shadow_calibration_gives_each_task_its_own_threshold():
+    """push's nominal trials spike to 0.6 and its failures reach 0.7; pick-place's failures reach
+    only 0.4 with nominal trials at 0.1. One point for both must sit above 0.6 and misses every
+    pick-place failure; one point per task catches all of them, with no false alarm, and the
+    file's pooled detection is that of each task's point on its own pieces."""
+    from data_pipelines.metaworld import table2
+
+    records = _p_fail_records("push", 0.6, 0.7) + _p_fail_records("pick-place", 0.1, 0.4)
+    settings = {"seed": 1, "tasks": ["push", "pick-place"]}
+    shared = table2.shadow_operating_point(records, 0.1, settings)
+    assert shared["threshold"] > 0.6 and shared["validation"]["failure_detection_recall"] == 50.0
+    point = table2.shadow_operating_points_per_task(records, 0.1, settings)
+    assert sorted(point["per_task"]) == ["pick-place", "push"]
+    assert 0.6 < point["per_task"]["push"]["threshold"] <= 0.7
+    assert 0.1 < point["per_task"]["pick-place"]["threshold"] <= 0.4
+    # Detected at the event's start, 2 steps after the piece's onset (the early tolerance).
+    assert point["validation"] == {"failure_detection_recall": 100.0, "failure_detection_delay": 2.0,
+                                   "false_alarms_per_nominal_episode": 0.0, "false_alarm_episode_rate": 0.0}
+    assert point["num_failure_episodes"] == 12 and point["num_nominal_episodes"] == 36   # 24 trials + 12 prefixes
+    assert point["chosen_on"] == table2.SHADOW_TRIALS and point["closed_loop"]["seed"] == 1
+    by_task = table2.task_points(point, ["push", "pick-place"], "CAL")
+    assert by_task["push"] is point["per_task"]["push"]
+    assert table2.task_points(shared, ["push", "pick-place"]) == {"push": shared, "pick-place": shared}
+    with pytest.raises(ValueError, match=r"CAL: per_task holds no operating point for \['button-press-topdown'\]"):
+        table2.task_points(point, ["push", "button-press-topdown"], "CAL")
+    broken = {"per_task": {"push": {"k": 1, "n": 1}}}
+    with pytest.raises(ValueError, match=r"CAL: per_task.push: lacks \['threshold'\]"):
+        table2.task_points(broken, ["push"], "CAL")
+    with pytest.raises(ValueError, match="no shadow trials played"):
+        table2.shadow_operating_points_per_task([], 0.1, settings)
+
+
+def test_a_per_task_point_gives_each_task_its_alarm_and_motion_gate(tmp_path, monkeypatch):
+    """launch.closed_loop with a file of one point per task: table2.json records each task's rule
+    and every trial of a task runs with that task's alarm and motion gate."""
+    import numpy as np
+
+    from data_pipelines.metaworld import closed_loop, table2
+    from launch.closed_loop import alarm_settings, still_min_command
+
+    still = {"still_steps": 3, "tolerance": 1.0}
+    point = {"per_task": {"push": {"threshold": 0.9, "k": 2, "n": 2, "stillness": dict(still, min_command=0.5)},
+                          "pick-place": {"threshold": 0.4, "k": 1, "n": 1}}}
+    by_task = table2.task_points(point, ["pick-place", "push"])
+    assert alarm_settings(point, by_task) == {
+        "pick-place": {"threshold": 0.4, "k": 1, "n": 1, "regress_steps": None, "stillness": None},
+        "push": {"threshold": 0.9, "k": 2, "n": 2, "regress_steps": None, "stillness": dict(still, min_command=0.5)}}
+    single = {"threshold": 0.4, "k": 1, "n": 1}
+    assert alarm_settings(single, table2.task_points(single, ["push"]))["threshold"] == 0.4
+    seen = []
+
+    def trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
+              fresh_window_on_resume=False, still_min_command=0.0):
+        seen.append((setup.task, alarm.rule.threshold, still_min_command))
+        return closed_loop.Trial(setup, row, 2, np.zeros(2, int), np.zeros(2, int),
+                                 [Prediction("reach", 0.0, 0.0, latency_ms=1.0)] * 2, ["reach"] * 2, [],
+                                 success=True, fault_onset=None, outcome="done", seconds=0.0,
+                                 frame_changes_seen=[None, None], commanded=[None, None])
+
+    monkeypatch.setattr(closed_loop, "run_trial", trial)
+    table2.run_table(closed_loop.plan_trials(("pick-place", "push"), 1), ("rmjax",), lambda task, cameras: None,
+                     monitor=object(), make_alarm=lambda task, row: AlarmState(by_task[task]), out_dir=str(tmp_path),
+                     settings={"control_period_ms": 25.0}, log=lambda line: None,
+                     still_min_command={task: still_min_command(p) for task, p in by_task.items()})
+    assert seen == [("pick-place", 0.4, 0.0), ("push", 0.9, 0.5)]
+
+
 # ------------------------------------------------------------------ bundle refusal, real trial
 
 

@@ -148,7 +148,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
               make_world: Callable[[str, bool], closed_loop.World], *, monitor=None,
               make_alarm: Callable[[str, str], object], out_dir: str, films: set[str] = frozenset(),
               settings: Mapping, truth_stride: int = 3, completion: tuple[float, int] | None = None,
-              fresh_window_on_resume: bool = False, still_min_command: float = 0.0, log=print) -> dict:
+              fresh_window_on_resume: bool = False, still_min_command: Mapping[str, float] | None = None,
+              log=print) -> dict:
     """Plays ``setups`` in every row, writes OUT (module docstring; after each trial) and returns
     table2.json's dict.
 
@@ -158,8 +159,9 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
       make_alarm: ``(task name, row) ->`` a fresh alarm rule per trial (the run's operating point).
       films: trial ids to film (`film_trials`).
       settings: recorded in table2.json; must hold ``control_period_ms``.
-      completion, fresh_window_on_resume, still_min_command: how the monitor rows run
-        (``closed_loop.run_trial``).
+      completion, fresh_window_on_resume: how the monitor rows run (``closed_loop.run_trial``).
+      still_min_command: task -> the orchestrator's motion gate in the monitor rows (its operating
+        point's ``stillness.min_command``; a task not in it, or None: no gate).
     """
     unknown = [row for row in rows if row not in KNOWN_ROWS]
     if unknown or (set(rows) & set(MONITOR_ROWS) and monitor is None):
@@ -189,7 +191,7 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
             trial = closed_loop.run_trial(world, setup, row, monitor if row in MONITOR_ROWS else None, alarm,
                                           film=setup.trial_id in films, truth_stride=truth_stride,
                                           completion=completion, fresh_window_on_resume=fresh_window_on_resume,
-                                          still_min_command=still_min_command)
+                                          still_min_command=(still_min_command or {}).get(setup.task, 0.0))
             score = scoring.score_trial(trial.truth, trial.alarms, trial.success)
             records[row].append(_record(trial, score))
             with journal.open("a") as f:
@@ -321,6 +323,50 @@ def shadow_operating_point(records: Sequence[Mapping], target_false_alarms_per_e
                                  for value, chosen in gates.items()]
     point["closed_loop"] = {"trials": len(records), **{key: settings.get(key) for key in SHADOW_SETTINGS}}
     return point
+
+
+def shadow_operating_points_per_task(records: Sequence[Mapping], target_false_alarms_per_episode: float,
+                                     settings: Mapping, command_grid: Sequence[float] = COMMAND_GRID) -> dict:
+    """One operating point per task (the monitor knows the instruction at deployment), each
+    chosen by ``shadow_operating_point`` on that task's shadow records alone for the same budget
+    per nominal piece::
+
+      {"per_task": {task: point}, "chosen_on", "target_false_alarms_per_episode",
+       "num_nominal_episodes", "num_failure_episodes", "validation": the detection of every task's
+       point on its own pieces, pooled (``calibration.detection_of``), "closed_loop"}
+
+    ``task_points`` reads it back (with a single point's file too)."""
+    if not records:
+        raise ValueError("no shadow trials played")
+    per_task, episodes, alarms = {}, [], []
+    for task in sorted({record["task"] for record in records}):
+        mine = [record for record in records if record["task"] == task]
+        point = per_task[task] = shadow_operating_point(mine, target_false_alarms_per_episode, settings, command_grid)
+        pieces = shadow_calibration_episodes(mine, (point.get("stillness") or {}).get("min_command", 0.0))
+        episodes += pieces
+        alarms += [calibration.episode_alarms(piece, point) for piece in pieces]
+    return {"per_task": per_task, "chosen_on": SHADOW_TRIALS,
+            "target_false_alarms_per_episode": target_false_alarms_per_episode,
+            "num_nominal_episodes": sum(e.is_nominal for e in episodes),
+            "num_failure_episodes": sum(not e.is_nominal for e in episodes),
+            "validation": calibration.detection_of(episodes, alarms),
+            "closed_loop": {"trials": len(records), **{key: settings.get(key) for key in SHADOW_SETTINGS}}}
+
+
+def task_points(point: Mapping, tasks: Sequence[str], where: str = "operating point") -> dict[str, Mapping]:
+    """task -> its operating point: ``point["per_task"][task]`` for a file of
+    ``shadow_operating_points_per_task`` (a ValueError naming ``where`` and the tasks it lacks),
+    else ``point`` for every task. Each is checked (``calibration.check_operating_point``)."""
+    if "per_task" not in point:
+        calibration.check_operating_point(point, where)
+        return {task: point for task in tasks}
+    per_task = point["per_task"]
+    missing = [task for task in tasks if task not in per_task]
+    if missing:
+        raise ValueError(f"{where}: per_task holds no operating point for {missing} (it has {sorted(per_task)})")
+    for task in tasks:
+        calibration.check_operating_point(per_task[task], f"{where}: per_task.{task}")
+    return {task: per_task[task] for task in tasks}
 
 
 def task_phases(tasks: Sequence[str]) -> dict[str, tuple[str, ...]]:

@@ -417,6 +417,14 @@ def _finite_or_none(value):
     return None if isinstance(value, float) and math.isnan(value) else value
 
 
+def detection_of(episodes: Sequence[metrics.EpisodePredictions], alarms: Sequence[np.ndarray]) -> dict[str, Any]:
+    """The ``DETECTION_KEYS`` of ``alarms`` (one bool [T] per episode, e.g. ``episode_alarms``
+    under each episode's own point) on ``episodes``, as a point's ``validation`` holds them
+    (None for an undefined one, e.g. no delay without a detection)."""
+    measured = metrics.failure_detection(episodes, alarms, warn=False)
+    return {key: _finite_or_none(measured[key]) for key in DETECTION_KEYS}
+
+
 def candidate_ranking(candidate: Mapping[str, Any]) -> tuple:
     """Sort key of the candidates, best first: feasible, then the highest recall, the smallest
     delay, the fewest false alarms, no progress alarm (else the largest regress_steps), no
