@@ -8,7 +8,7 @@ r"""Closed-loop Meta-World trials with the skill-graph orchestrator: Table II an
 
     # An operating point calibrated on shadow trials of the loop itself (other seeds):
     python -m launch.closed_loop --bundle=BUNDLE --calibrate --seed=1 --trials=40 --out=CAL \
-        [--target_false_alarms=0.1] [--per_task]
+        [--target_false_alarms=0.1] [--per_task] [--acting_trials=DIR,...]
     python -m launch.closed_loop --bundle=BUNDLE --operating_point=CAL/operating_point.json --out=DIR
 
 Rows on the same seeds: open loop (no monitor), rmjax (the bundle, in process or with
@@ -41,7 +41,11 @@ per task instead, each on that task's shadow trials for the same budget (the mon
 the instruction, so the orchestrator knows the task): ``{"per_task": {task: point}, ...}`` with
 the pooled detection in ``validation`` (``table2.shadow_operating_points_per_task``), one
 DIR/detection_curve_<task>.png each; a run with such a file gives each task's trials its own
-alarm and motion gate (a file without one of the run's tasks is refused). The budget is not a setting of
+alarm and motion gate (a file without one of the run's tasks is refused). Shadow trials never
+show a recovery; ``--acting_trials=DIR,...`` adds the rmjax-row trials of other runs of the
+bundle on other seeds, whose alarms acted (``table2.acting_records``), to the trials chosen on
+(their frame changes were gated by their own alarm, so only motion gates at least as strict
+are tried; a run on any of those seeds is refused like one on ``--seed``). The budget is not a setting of
 the trials: the same command with another ``--target_false_alarms`` re-chooses the point from
 the trials already played (and overwrites both files). A run with that operating
 point on the same ``--seed`` is refused (it would be tested on the trials it was chosen on).
@@ -102,6 +106,8 @@ def define_flags():
                       "new window (it does not see the recovery's frames).")
     flags.DEFINE_bool("calibrate", False, "Play the shadow row (alarms not acted on) and choose the operating point on "
                       "its trials: OUT/operating_point.json (then test it on another --seed).")
+    flags.DEFINE_list("acting_trials", [], "--calibrate: OUT dirs of other runs (other seeds) whose rmjax-row trials, "
+                      "alarms acted on, are chosen on with the shadow trials (they show recoveries).")
     flags.DEFINE_bool("per_task", False, "--calibrate: one operating point per task, each chosen on that task's "
                       "shadow trials for the budget (the monitor knows the instruction).")
     flags.DEFINE_float("target_false_alarms", calibration.DEFAULT_TARGET_FALSE_ALARMS,
@@ -162,9 +168,11 @@ def write_detection_curve(records: list[dict], point: dict, path) -> None:
 
 
 def check_not_calibrated_on(point: dict, seed: int, source: str) -> None:
-    """Refuses an operating point that ``--calibrate`` chose on the trials of ``seed``."""
+    """Refuses an operating point that ``--calibrate`` chose on the trials of ``seed`` (shadow
+    or, with ``--acting_trials``, acting)."""
     trials = point.get("closed_loop") or {}
-    if point.get("chosen_on") == table2.SHADOW_TRIALS and trials.get("seed") == seed:
+    seeds = {trials.get("seed"), *(run["seed"] for run in trials.get("acting_trials", ()))}
+    if point.get("chosen_on") == table2.SHADOW_TRIALS and seed in seeds:
         raise app.UsageError(f"{source} was calibrated on the shadow trials of --seed={seed}: test it on another "
                              "--seed")
 
@@ -265,8 +273,19 @@ def main(argv):
     if FLAGS.calibrate:
         shadow = [record for (row, _, _), record in table2.read_journal(out / table2.TRIALS_FILE, settings).items()
                   if row == "shadow"]
+        acting = []
+        for run in FLAGS.acting_trials:
+            records, run_settings = table2.acting_records(paths.as_path(run, "--acting_trials") / table2.TRIALS_FILE)
+            if run_settings.get("seed") == FLAGS.seed or run_settings.get("bundle") != FLAGS.bundle:
+                raise app.UsageError(f"--acting_trials={run}: its trials must be of this bundle and another --seed "
+                                     f"(it has seed {run_settings.get('seed')}, bundle {run_settings.get('bundle')})")
+            acting.append({"out": run, "seed": run_settings["seed"], "trials": len(records)})
+            shadow += records
         choose = table2.shadow_operating_points_per_task if FLAGS.per_task else table2.shadow_operating_point
         point = choose(shadow, FLAGS.target_false_alarms, settings)
+        if acting:
+            for block in [point] + list(point.get("per_task", {}).values()):
+                block["closed_loop"]["acting_trials"] = acting
         if bundle_point.get("completion"):
             point["completion"] = bundle_point["completion"]    # the rule the shadow trials ran with
         (out / OPERATING_POINT_FILE).write_text(json.dumps(point, indent=1))

@@ -332,6 +332,53 @@ def test_shadow_calibration_chooses_the_motion_gate_that_keeps_nominal_pauses_ou
     assert "motion_gates" not in table2.shadow_operating_point(bare, 0.1, {})
     with pytest.raises(ValueError, match="shadow trial push/n0 has no command per step"):
         table2.shadow_calibration_episodes(bare, 0.2)
+    # Records of a run whose alarm acted with gate 0.2 (``acting_records``): only gates at least as
+    # strict can be scored on their frame changes.
+    acting = [dict(record, still_gate=0.2) for record in records]
+    strict = table2.shadow_operating_point(acting, 0.1, {}, command_grid=(0.0, 0.1, 0.2, 0.5))
+    assert [gate["min_command"] for gate in strict["motion_gates"]] == [0.2, 0.5]
+    assert strict["stillness"]["min_command"] == 0.2
+    with pytest.raises(ValueError, match="ran with motion gate 0.2: its frame changes cannot be scored under the "
+                                         "weaker gate 0.1"):
+        table2.shadow_calibration_episodes(acting, 0.1)
+
+
+def test_acting_records_carry_the_gate_their_alarm_ran_with(tmp_path):
+    """Another run's trials.jsonl: its rmjax-row records, each with the motion gate of its task's
+    alarm (one point, or one per task); a journal without rmjax-row phases is refused; a point
+    chosen on acting trials of a seed is not tested on that seed."""
+    import json
+
+    from absl import app
+
+    from data_pipelines.metaworld import table2
+    from launch.closed_loop import check_not_calibrated_on
+
+    def journal(name, alarm, rows=("rmjax",), fields=True):
+        path = tmp_path / name
+        lines = [{"settings": {"seed": 2, "operating_point": alarm}}]
+        lines += [{"row": row, "trial": f"{task}/00", "seed": 7, "task": task,
+                   **({"phase": ["reach"], "frame_change": [None]} if fields else {})}
+                  for row in rows for task in ("push", "pick-place")]
+        path.write_text("\n".join(json.dumps(line) for line in lines) + "\n")
+        return path
+
+    still = {"still_steps": 3, "tolerance": 1.0}
+    per_task = {"push": {"threshold": 0.9, "k": 1, "n": 1, "stillness": dict(still, min_command=0.5)},
+                "pick-place": {"threshold": 0.5, "k": 1, "n": 1, "stillness": None}}
+    records, settings = table2.acting_records(journal("per_task.jsonl", per_task, rows=("rmjax", "oracle")))
+    assert settings["seed"] == 2 and {r["task"]: r["still_gate"] for r in records} == {"push": 0.5, "pick-place": 0.0}
+    one = {"threshold": 0.9, "k": 1, "n": 1, "regress_steps": None, "stillness": dict(still, min_command=0.3)}
+    records, _ = table2.acting_records(journal("one.jsonl", one))
+    assert [r["still_gate"] for r in records] == [0.3, 0.3]
+    with pytest.raises(ValueError, match="holds no rmjax-row trials with the monitor's phases"):
+        table2.acting_records(journal("open.jsonl", one, rows=("open_loop",)))
+    with pytest.raises(ValueError, match="no trials journal"):
+        table2.acting_records(tmp_path / "missing.jsonl")
+    point = {"chosen_on": table2.SHADOW_TRIALS, "closed_loop": {"seed": 1, "acting_trials": [{"seed": 2}]}}
+    with pytest.raises(app.UsageError, match="seed=2"):
+        check_not_calibrated_on(point, 2, "CAL/operating_point.json")
+    check_not_calibrated_on(point, 0, "CAL/operating_point.json")
 
 
 def _p_fail_records(task: str, nominal_peak: float, failure_level: float) -> list[dict]:

@@ -115,6 +115,26 @@ def read_journal(path, settings: Mapping) -> dict[tuple[str, str, int], dict]:
     return played
 
 
+def acting_records(path) -> tuple[list[dict], dict]:
+    """The rmjax-row records of another run's trials.jsonl (its alarms acted on: recoveries ran)
+    for calibrating on (``shadow_operating_point``), each with ``still_gate``: the motion gate its
+    alarm ran with (the run's settings, per task where the run had a point per task), as the
+    frame changes it recorded are gated by it; and the run's settings. A ValueError names a file
+    without such records (or records without phases and frame changes)."""
+    lines = path.read_text().splitlines() if path.exists() else []
+    if not lines:
+        raise ValueError(f"{path}: no trials journal")
+    settings = json.loads(lines[0]).get("settings", {})
+    alarm = settings.get("operating_point") or {}
+    records = [record for record in read_journal(path, settings).values() if record["row"] == "rmjax"]
+    if not records or not all("phase" in record and "frame_change" in record for record in records):
+        raise ValueError(f"{path}: holds no rmjax-row trials with the monitor's phases and frame changes")
+    for record in records:
+        rule = alarm.get(record["task"], alarm) if "threshold" not in alarm else alarm
+        record["still_gate"] = float(((rule or {}).get("stillness") or {}).get("min_command", 0.0))
+    return records, settings
+
+
 def _progress(trial: closed_loop.Trial, score: scoring.TrialScore, done: int, total: int) -> str:
     latencies = [p.latency_ms for p in trial.predictions if p is not None and p.latency_ms > 0]
     latency = f" monitor p50 {np.median(latencies):.1f} ms" if latencies else ""
@@ -256,7 +276,8 @@ def shadow_calibration_episodes(records: Sequence[Mapping], min_command: float =
     and instruction where the records hold them (records of before those fields: p_fail only).
     ``min_command`` > 0: the frame changes as the orchestrator's motion gate would have passed
     them to the alarm (``graph.motion_gate``; the recorded ones already withhold the steps of a
-    finished skill), from the records' commands."""
+    finished skill), from the records' commands; a record of a run with a stricter gate
+    (``still_gate``, ``acting_records``) is refused."""
     if not records:
         raise ValueError("no shadow trials played")
     episodes = []
@@ -264,6 +285,9 @@ def shadow_calibration_episodes(records: Sequence[Mapping], min_command: float =
         extra = {}
         if "phase" in record and "frame_change" in record:
             change = record["frame_change"]
+            if record.get("still_gate", 0.0) > min_command:
+                raise ValueError(f"trial {record['trial']} ran with motion gate {record['still_gate']}: its frame "
+                                 f"changes cannot be scored under the weaker gate {min_command}")
             if min_command > 0:
                 if len(record.get("commanded", ())) != len(change):
                     raise ValueError(f"shadow trial {record['trial']} has no command per step (of its {len(change)}): "
@@ -303,7 +327,8 @@ def shadow_operating_point(records: Sequence[Mapping], target_false_alarms_per_e
     phase-progress alarm over ``graph_phase_ranks`` and the stillness alarm are candidates too,
     the latter under each motion gate of ``command_grid`` where the records hold their commands:
     the best point's gate is its ``stillness.min_command``, every gate's choice is listed in
-    ``motion_gates``). ``closed_loop`` records which trials (``SHADOW_SETTINGS``)."""
+    ``motion_gates``; records of acting runs, ``acting_records``, admit only gates at least as
+    strict as theirs). ``closed_loop`` records which trials (``SHADOW_SETTINGS``)."""
     with_phases = all("phase" in record for record in records)
     ranks = graph_phase_ranks(sorted({record["task"] for record in records})) if with_phases else None
 
@@ -312,10 +337,11 @@ def shadow_operating_point(records: Sequence[Mapping], target_false_alarms_per_e
                                      target_false_alarms_per_episode=target_false_alarms_per_episode,
                                      phase_ranks=ranks)
 
+    strictest = max((record.get("still_gate", 0.0) for record in records), default=0.0)
     if not (command_grid and records and all("commanded" in record for record in records)):
-        point = choose(0.0)
+        point = choose(strictest)
     else:
-        gates = {float(gate): choose(float(gate)) for gate in command_grid}
+        gates = {gate: choose(gate) for gate in sorted({float(g) for g in command_grid if g >= strictest} | {strictest})}
         gate, point = min(gates.items(), key=lambda item: _gate_ranking(item[1]))
         if "stillness" in point:
             point["stillness"]["min_command"] = gate
