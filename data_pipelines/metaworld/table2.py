@@ -88,18 +88,19 @@ def record_score(record: Mapping) -> scoring.TrialScore:
                               tuple(record["false_alarms"]), record["success"])
 
 
-def read_journal(path, settings: Mapping) -> dict[tuple[str, str, int], dict]:
-    """(row, trial id, seed) -> record of OUT/trials.jsonl (empty when there is none); refuses a
-    file written with other settings. A last line cut by a kill is dropped (played again)."""
+def _journal(path, settings: Mapping | None = None) -> tuple[dict, dict[tuple[str, str, int], dict]]:
+    """(the settings of OUT/trials.jsonl's header, (row, trial id, seed) -> record); ({}, {})
+    when there is none. With ``settings``, a file written with other settings is refused. A
+    last line cut by a kill is dropped (played again)."""
     if not path.exists():
-        return {}
+        return {}, {}
     lines = path.read_text().splitlines()
     try:
         header = json.loads(lines[0]) if lines else {}
     except json.JSONDecodeError:
         header = {}
-    current, before = json.loads(json.dumps(settings)), header.get("settings", {})
-    if before != current:
+    before = header.get("settings", {})
+    if settings is not None and before != (current := json.loads(json.dumps(settings))):
         differ = sorted(key for key in set(current) | set(before) if before.get(key) != current.get(key))
         raise ValueError(f"{path} holds trials played with other settings ({', '.join(differ) or 'no header'}): "
                          "resume with the same flags, or pass another --out")
@@ -112,7 +113,13 @@ def read_journal(path, settings: Mapping) -> dict[tuple[str, str, int], dict]:
                 break
             raise ValueError(f"{path}: line {number} is not JSON") from None
         played[record["row"], record["trial"], record["seed"]] = record
-    return played
+    return before, played
+
+
+def read_journal(path, settings: Mapping) -> dict[tuple[str, str, int], dict]:
+    """(row, trial id, seed) -> record of OUT/trials.jsonl (empty when there is none); refuses a
+    file written with other settings. A last line cut by a kill is dropped (played again)."""
+    return _journal(path, settings)[1]
 
 
 def acting_records(path) -> tuple[list[dict], dict]:
@@ -121,12 +128,11 @@ def acting_records(path) -> tuple[list[dict], dict]:
     alarm ran with (the run's settings, per task where the run had a point per task), as the
     frame changes it recorded are gated by it; and the run's settings. A ValueError names a file
     without such records (or records without phases and frame changes)."""
-    lines = path.read_text().splitlines() if path.exists() else []
-    if not lines:
+    if not path.exists():
         raise ValueError(f"{path}: no trials journal")
-    settings = json.loads(lines[0]).get("settings", {})
+    settings, played = _journal(path)
     alarm = settings.get("operating_point") or {}
-    records = [record for record in read_journal(path, settings).values() if record["row"] == "rmjax"]
+    records = [record for record in played.values() if record["row"] == "rmjax"]
     if not records or not all("phase" in record and "frame_change" in record for record in records):
         raise ValueError(f"{path}: holds no rmjax-row trials with the monitor's phases and frame changes")
     for record in records:
