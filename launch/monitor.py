@@ -39,6 +39,7 @@ from absl import flags  # noqa: E402
 from configs import common  # noqa: E402
 from rmjax import logs, paths, runs, sharding  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
+from rmjax.data.distinct import distinct_inputs  # noqa: E402
 from rmjax.data.pipeline import make_eval_iterator, make_sft_iterator  # noqa: E402
 from rmjax.losses.monitor import MonitorLossWeights  # noqa: E402
 from rmjax.models import monitor  # noqa: E402
@@ -108,11 +109,17 @@ def initial_params(config, model: monitor.MonitorModel, rng, example, branch, ru
 
 
 def validate(eval_step, params, val_data, encoder, batch_sharding, num_batches: int) -> dict:
-    """``val_*`` means over the validation windows, and ``val_phase_accuracy`` of the final readout."""
+    """``val_*`` means over the validation windows, and ``val_phase_accuracy`` of the final readout
+    (each distinct frame of a batch encoded once: ``rmjax.data.distinct``)."""
     val_data.set_state({"batches_consumed": 0})
     limit = num_batches or val_data.num_batches
-    batches = [step.shard_batch(encoder.device_batch(batch), batch_sharding)
-               for _, batch in zip(range(limit), val_data)]
+    shards = step.local_batch_shards(batch_sharding)
+
+    def prepare(batch):
+        batch = encoder.device_batch(batch)
+        return {**batch, **distinct_inputs(batch["frames"], shards, jax.process_index())}
+
+    batches = [step.shard_batch(prepare(batch), batch_sharding) for _, batch in zip(range(limit), val_data)]
     # The monitor is deterministic: the rng is not read.
     metrics = step.mean_eval_metrics(eval_step, params, batches, jax.random.PRNGKey(0), "val_")
     metrics["val_phase_accuracy"] = metrics["val_phase_correct"] / max(float(metrics["val_phase_count"]), 1.0)

@@ -15,6 +15,7 @@ from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_da
 from rmjax.data import statistics as stats_lib
 from rmjax.data.budgets import write_budget_manifest
 from rmjax.data.config import DataConfig
+from rmjax.data.distinct import distinct_frames, ordered_pass_capacity
 from rmjax.data.pipeline import global_batch, make_eval_iterator, make_pretrain_iterator, make_sft_iterator
 from rmjax.sharding import make_mesh
 
@@ -237,3 +238,15 @@ def test_a_program_that_leaves_an_iterator_open_still_exits(dataset):
     result = subprocess.run([sys.executable, "-c", _EXIT_SCRIPT, path], capture_output=True, text=True,
                             timeout=120, cwd=REPO, env=dict(os.environ, PYTHONPATH=REPO))
     assert result.returncode == 0 and "read one batch" in result.stdout, result.stderr[-2000:]
+
+
+@pytest.mark.parametrize("batch_size", [3, 5])
+def test_ordered_pass_batches_fit_the_distinct_frame_bound(dataset, batch_size):
+    """Every batch of an eval pass (episodes of 8-14 steps across batch boundaries, padding rows at
+    the end) holds at most B + H + D - 1 distinct frames, so the towers never fall back to B * (H + D)."""
+    path, _, _ = dataset
+    capacity = ordered_pass_capacity(batch_size, H + DELTA)
+    for batch in make_eval_iterator(_config(path, split="train", batch_size=batch_size)):
+        source, index = distinct_frames(batch["frames"], capacity)
+        flat = batch["frames"].reshape(-1, *batch["frames"].shape[2:])
+        np.testing.assert_array_equal(flat[source][index], batch["frames"])

@@ -17,6 +17,7 @@ import pytest
 
 from configs.pretrain import TINY_QWEN3_VL, VISION_LORA_TARGETS
 from configs.monitor import LORA_TARGETS, TRAINABLE, TRAINABLE_WITH_BRANCH
+from rmjax.data.distinct import distinct_inputs
 from rmjax.lora import LoRAConfig, init_lora, merge_lora
 from rmjax.losses.monitor import MonitorLossWeights
 from rmjax.models import monitor, prompt
@@ -305,6 +306,32 @@ def test_predict_fn_gives_probabilities(setup):
     np.testing.assert_allclose(out["p_fail"], jax.nn.sigmoid(logits["fail_logits"]), atol=1e-6)
     np.testing.assert_allclose(out["p_comp"], jax.nn.sigmoid(logits["comp_logits"]), atol=1e-6)
     assert out["phase_probs"].shape == (2, H, 7)
+
+
+@pytest.mark.parametrize("ends", [(6, 7), (0, 3)])
+def test_distinct_frames_give_the_outputs_of_every_frame(setup, ends):
+    """Windows of one episode as an ordered pass lays them out (consecutive; or padded with
+    frame 0): both towers on the distinct frames only, gathered back, give the outputs of the
+    towers on every frame (params perturbed so the branch's zero-init fusion reaches the heads;
+    atol 1e-5: the same per-image computation in a smaller batch)."""
+    episode = np.random.default_rng(4).integers(0, 256, (8, C, SIZE, SIZE, 3), dtype=np.uint8)
+    times = np.asarray(ends)[:, None] - (H + DELTA - 1) + np.arange(H + DELTA)
+    host = dict(setup.host, frames=episode[np.clip(times, 0, None)])
+    batch = setup.encoder.device_batch(host)
+    distinct = distinct_inputs(batch["frames"])
+    assert distinct["frame_source"].shape == (2 + H + DELTA - 1,)
+    leaves, tree = jax.tree.flatten(setup.params)
+    noise = np.random.default_rng(5)
+    params = jax.tree.unflatten(tree, [leaf + 0.05 * noise.standard_normal(leaf.shape).astype(leaf.dtype)
+                                       for leaf in leaves])
+    every, once = setup.forward(params, batch), setup.forward(params, {**batch, **distinct})
+    assert float(jnp.max(jnp.abs(every["fused_fail"] - every["readout"]))) > 1e-3  # the branch counts
+    for key in every:
+        np.testing.assert_allclose(once[key], every[key], atol=1e-5, rtol=1e-5, err_msg=key)
+    predicted = monitor.make_predict_fn(setup.model, setup.encoder)(params, host)  # takes the distinct path
+    np.testing.assert_allclose(predicted["p_fail"], jax.nn.sigmoid(every["fail_logits"]), atol=1e-5)
+    with pytest.raises(ValueError, match="frame_source and frame_index together"):
+        setup.model.apply({"params": params}, *monitor.model_inputs(batch), distinct["frame_source"])
 
 
 def test_robomonitor_init_from_a_stage1_export(setup, tmp_path):

@@ -12,4 +12,5 @@
   sampling    deterministic example plans (order, resume, host slices, weighted mixtures)
   pipeline    ``make_pretrain_iterator``, ``make_sft_iterator``, ``make_eval_iterator``,
               ``global_batch``
+  distinct    the distinct frames of a batch of windows (each encoded once in ordered passes)
 """

@@ -20,6 +20,9 @@ Batch (``rmjax.data.pipeline`` SFT/eval layout after ``PromptEncoder.device_batc
   frames          uint8 [B, H + D, C, h, w, 3]  each frame once (window = frames[:, D:])
   input_ids       int32 [B, L]; attention_mask int32 [B, L]; position_ids int32 [B, 3, L]
 
+With ``frame_source [U]`` / ``frame_index [B, H + D]`` (``rmjax.data.distinct``: the distinct
+frames of an ordered pass, ~B + H + D of B * (H + D)) the towers encode those U frames only.
+
 Each frame is encoded once per branch: the VLM's tower sees the H window frames (one image
 per camera and step, in sequence order), the frozen tower sees all H + D frames and C_phi
 takes the pairs (frames[:, i], frames[:, D + i]) from those tokens. Padded timesteps (before
@@ -35,7 +38,7 @@ Public API::
   MonitorConfig, MonitorModel(config, qwen_config, layout, branch_vision, branch_pretrain)
       methods (model.apply(..., method=name); __call__ is their composition, serving calls
       them one at a time): vlm_image_tokens, branch_image_tokens, encode_frame, encode_pair,
-      context, readouts_from_tokens, readouts, heads
+      context, context_from_tokens, readouts_from_tokens, readouts, heads
   init_monitor_params(model, rng, batch) -> boxed params (+ stage-2 LoRA, B = 0)
   load_pretrained_into(params, branch) / load_vlm_into(params, vlm_params)
   monitor_loss(params, batch, model, weights) -> (loss, metrics)
@@ -64,6 +67,7 @@ import numpy as np
 from rmjax import sharding
 from rmjax.config_dataclass import DictConfig
 from rmjax.data import schema
+from rmjax.data.distinct import DISTINCT_FRAME_KEYS, distinct_inputs
 from rmjax.data.validation import image_hw
 from rmjax.lora import Dense, init_lora
 from rmjax.losses.monitor import MonitorLossWeights, monitor_objective
@@ -264,9 +268,11 @@ class MonitorModel(nn.Module):
     def context(self, frames):
         """Frozen E_theta + C_phi over a window: ``frames [B, H + D, C, h, w, 3]`` -> ``encode_pair`` of
         the pairs (j - delta, j): ``{"context_tokens" [B, H, 2CN, d], "summary" [B, H, d]}``."""
-        config = self.config
-        tokens = self.branch_image_tokens(frames)                                # each frame once
-        return self.encode_pair(tokens[:, :config.window], tokens[:, config.context_delta:])
+        return self.context_from_tokens(self.branch_image_tokens(frames))       # each frame once
+
+    def context_from_tokens(self, tokens):
+        """``context`` from the frozen tower's tokens of the window's frames ``[B, H + D, C, N, Do]``."""
+        return self.encode_pair(tokens[:, :self.config.window], tokens[:, self.config.context_delta:])
 
     # -- per window -----------------------------------------------------------------------------
 
@@ -339,13 +345,15 @@ class MonitorModel(nn.Module):
             "fused_fail": fused["fail"],
         }
 
-    def __call__(self, frames, input_ids, attention_mask, position_ids):
+    def __call__(self, frames, input_ids, attention_mask, position_ids, frame_source=None, frame_index=None):
         """Runs the monitor: ``heads(readouts(...), **context(frames))``.
 
         Args:
           frames: ``[B, H + D, C, h, w, 3]`` uint8 (``rmjax.data`` SFT layout).
           input_ids: ``[B, L]`` int32; attention_mask: ``[B, L]``; position_ids: ``[B, 3, L]``
             (``PromptEncoder``).
+          frame_source, frame_index: ``[U]`` and ``[B, H + D]`` int32, the batch's distinct frames
+            (``rmjax.data.distinct``): the towers then encode those U frames only (both or neither).
         Returns:
           the dict of ``heads``.
         """
@@ -357,17 +365,35 @@ class MonitorModel(nn.Module):
         if input_ids.shape != (frames.shape[0], self.layout.length):
             raise ValueError(f"input_ids must be [B, L = {self.layout.length}] (PromptEncoder), got "
                              f"{tuple(input_ids.shape)}")
-        readout = self.readouts(frames, input_ids, attention_mask, position_ids)
-        context = self.context(frames) if config.use_branch else {}
+        if (frame_source is None) != (frame_index is None):
+            raise ValueError("MonitorModel: pass frame_source and frame_index together (rmjax.data.distinct)")
+        if frame_source is None:
+            readout = self.readouts(frames, input_ids, attention_mask, position_ids)
+            context = self.context(frames) if config.use_branch else {}
+            return self.heads(readout, **context)
+        if frame_source.ndim != 1 or tuple(frame_index.shape) != tuple(frames.shape[:2]):
+            raise ValueError(f"frame_source must be [U] and frame_index [B, H + delta] = {tuple(frames.shape[:2])}, "
+                             f"got {tuple(frame_source.shape)} and {tuple(frame_index.shape)}")
+        distinct = frames.reshape(-1, *frames.shape[2:])[frame_source]          # [U, C, h, w, 3]
+        gather = lambda tokens: tokens[frame_index]  # noqa: E731  [U, C, N, D] -> [B, H + D, C, N, D]
+        window = lambda tokens: gather(tokens)[:, config.context_delta:]  # noqa: E731
+        vlm_tokens, vlm_deepstack = self.vlm_image_tokens(distinct)
+        readout = self.readouts_from_tokens(window(vlm_tokens), tuple(window(level) for level in vlm_deepstack),
+                                            input_ids, attention_mask, position_ids)
+        context = self.context_from_tokens(gather(self.branch_image_tokens(distinct))) if config.use_branch else {}
         return self.heads(readout, **context)
 
 
 def model_inputs(batch: Mapping[str, Any]) -> tuple:
-    """The positional arguments of ``MonitorModel.__call__`` from a device batch."""
+    """The positional arguments of ``MonitorModel.__call__`` from a device batch (with its
+    distinct frames when it holds ``DISTINCT_FRAME_KEYS``)."""
     missing = [key for key in MODEL_INPUT_KEYS if key not in batch]
     if missing:
         raise KeyError(f"monitor batch is missing {missing} (run PromptEncoder.device_batch); has {sorted(batch)}")
-    return tuple(batch[key] for key in MODEL_INPUT_KEYS)
+    distinct = [key in batch for key in DISTINCT_FRAME_KEYS]
+    if any(distinct) and not all(distinct):
+        raise KeyError(f"monitor batch has one of {list(DISTINCT_FRAME_KEYS)} without the other; has {sorted(batch)}")
+    return tuple(batch[key] for key in MODEL_INPUT_KEYS + (DISTINCT_FRAME_KEYS if all(distinct) else ()))
 
 
 def init_monitor_params(model: MonitorModel, rng: jax.Array, batch: Mapping[str, Any]):
@@ -471,7 +497,8 @@ def make_predict_fn(model: MonitorModel, encoder, rules=None):
 
     ``host_batch`` is a ``rmjax.data.pipeline`` batch (with ``instruction`` bytes); it is
     encoded on the host by ``encoder`` (``PromptEncoder``) and run through one jitted
-    forward (compiled once per batch shape).
+    forward (compiled once per batch shape), whose towers encode each distinct frame of the
+    batch once when it is an ordered pass's (``rmjax.data.distinct``).
     """
     rules = sharding.rules_from_config(rules)
 
@@ -482,7 +509,8 @@ def make_predict_fn(model: MonitorModel, encoder, rules=None):
 
     def predict_fn(params, host_batch):
         device = encoder.device_batch(host_batch)
-        outputs = forward(params, {key: device[key] for key in MODEL_INPUT_KEYS})
+        inputs = {key: device[key] for key in MODEL_INPUT_KEYS}
+        outputs = forward(params, {**inputs, **distinct_inputs(inputs["frames"])})
         return jax.tree.map(np.asarray, outputs)
 
     return predict_fn

@@ -39,9 +39,7 @@ def shard_batch(batch, sharding_of_batch: NamedSharding):
       batch: tree of arrays ``[B_local, ...]``; B_local = global batch / process count.
       sharding_of_batch: from ``batch_sharding``.
     """
-    mesh_shape = sharding_of_batch.mesh.shape
-    num_shards = int(np.prod([mesh_shape[axis] for axis in _batch_axes(sharding_of_batch)]))
-    local_shards = max(1, num_shards // jax.process_count())
+    local_shards = local_batch_shards(sharding_of_batch)
 
     def to_global(path, leaf):
         leaf = np.asarray(leaf)
@@ -58,6 +56,13 @@ def shard_batch(batch, sharding_of_batch: NamedSharding):
         return jax.make_array_from_process_local_data(sharding_of_batch, leaf)
 
     return jax.tree_util.tree_map_with_path(to_global, batch)
+
+
+def local_batch_shards(sharding_of_batch: NamedSharding) -> int:
+    """Shards of the batch axis on this process (a host batch's rows must divide by it)."""
+    mesh_shape = sharding_of_batch.mesh.shape
+    num_shards = int(np.prod([mesh_shape[axis] for axis in _batch_axes(sharding_of_batch)]))
+    return max(1, num_shards // jax.process_count())
 
 
 def _batch_axes(sharding_of_batch: NamedSharding) -> tuple[str, ...]:

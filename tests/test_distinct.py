@@ -1,0 +1,71 @@
+"""rmjax.data.distinct against a plain loop, and its bound on a real ordered pass."""
+
+import numpy as np
+import pytest
+
+from rmjax.data.distinct import distinct_frames, distinct_inputs, ordered_pass_capacity
+
+
+def _reference_slots(frames):
+    """Per (row, position): the rank of the first equal frame among the distinct ones (a loop)."""
+    flat = frames.reshape(frames.shape[0] * frames.shape[1], -1)
+    firsts, slots = [], []
+    for frame in flat:
+        match = [slot for slot, first in enumerate(firsts) if np.array_equal(flat[first], frame)]
+        if not match:
+            firsts.append(len(slots))
+            match = [len(firsts) - 1]
+        slots.append(match[0])
+    return firsts, np.array(slots).reshape(frames.shape[:2])
+
+
+def _windows(episode, ends, per_row):
+    """Rows of an ordered pass: the windows ending at ``ends``, frame 0 before the start."""
+    times = np.asarray(ends)[:, None] - per_row + 1 + np.arange(per_row)
+    return episode[np.clip(times, 0, None)]
+
+
+def test_matches_a_loop_and_rebuilds_every_frame():
+    rng = np.random.default_rng(0)
+    episode = rng.integers(0, 256, (9, 2, 4, 4, 3), dtype=np.uint8)
+    episode[5] = episode[3]            # a still robot renders equal frames: found by content
+    frames = _windows(episode, [0, 1, 7, 8], per_row=5)
+    source, index = distinct_frames(frames, capacity=10)
+    firsts, slots = _reference_slots(frames)
+    assert source.dtype == index.dtype == np.int32 and source.shape == (10,) and index.shape == (4, 5)
+    np.testing.assert_array_equal(source[:len(firsts)], firsts)
+    np.testing.assert_array_equal(source[len(firsts):], firsts[0])  # unused slots repeat the first
+    np.testing.assert_array_equal(index, slots)
+    flat = frames.reshape(20, *frames.shape[2:])
+    np.testing.assert_array_equal(flat[source][index], frames)
+    # frames 0 (x5, padding), 1, 3 (= 5), 4, 6, 7, 8: 7 distinct of 20
+    assert len(firsts) == 7
+
+
+def test_over_capacity_is_none_and_no_inputs():
+    frames = np.arange(2 * 3 * 2, dtype=np.uint8).reshape(2, 3, 2, 1)  # 6 distinct frames
+    assert distinct_frames(frames, capacity=5) is None
+    assert distinct_inputs(frames) == {}  # capacity 2 + 3 - 1 = 4
+    assert distinct_frames(frames, capacity=6) is not None
+
+
+def test_process_index_gives_global_indices():
+    rng = np.random.default_rng(1)
+    frames = _windows(rng.integers(0, 256, (6, 1, 2, 2, 3), dtype=np.uint8), [3, 4], per_row=3)
+    local_source, local_index = distinct_frames(frames, capacity=4)
+    source, index = distinct_frames(frames, capacity=4, process_index=2)
+    np.testing.assert_array_equal(source, local_source + 2 * 2 * 3)   # rows of process 2 start at 2 * B
+    np.testing.assert_array_equal(index, local_index + 2 * 4)          # its slots at 2 * capacity
+    inputs = distinct_inputs(frames, multiple=3)
+    assert inputs["frame_source"].shape == (6,) and inputs["frame_index"].shape == (2, 3)  # 4 -> 6
+
+
+def test_capacity_and_errors():
+    assert ordered_pass_capacity(8, 12) == 19
+    assert ordered_pass_capacity(8, 12, multiple=4) == 20
+    with pytest.raises(ValueError, match="multiple=0"):
+        ordered_pass_capacity(8, 12, multiple=0)
+    with pytest.raises(ValueError, match=r"\[B, F, \.\.\.\]"):
+        distinct_frames(np.zeros((4, 3), np.uint8), capacity=4)
+    with pytest.raises(ValueError, match="capacity"):
+        distinct_frames(np.zeros((1, 2, 3), np.uint8), capacity=0)
