@@ -250,3 +250,12 @@ def test_ordered_pass_batches_fit_the_distinct_frame_bound(dataset, batch_size):
         source, index = distinct_frames(batch["frames"], capacity)
         flat = batch["frames"].reshape(-1, *batch["frames"].shape[2:])
         np.testing.assert_array_equal(flat[source][index], batch["frames"])
+
+
+@pytest.mark.parametrize("make", [make_sft_iterator, make_pretrain_iterator, make_eval_iterator])
+def test_pipelines_run_without_the_autotune_model_thread(dataset, make):
+    """Every size of the pipeline is explicit; with autotuning on, tearing an iterator down waits
+    for its model thread's backoff sleep (stalls of up to a minute at the end of eval passes)."""
+    path, _, _ = dataset
+    iterator = make(_config(path, split="train"))
+    assert iterator._build(0).options().autotune.enabled is False

@@ -291,6 +291,11 @@ class _Context:
         options.experimental_optimization.map_parallelization = True
         options.threading.private_threadpool_size = (max(1, self.config.num_parallel_reads)
                                                      + max(1, self.config.num_parallel_calls))
+        # Every parallelism and buffer size above is explicit, so autotuning has nothing to tune,
+        # and its model thread sleeps between rounds with a backoff that reaches ~41-60 s: tearing
+        # an iterator down (the end of an evaluation pass, each validation's reopen) waits for it
+        # to wake, stalls of up to a minute measured at random.
+        options.autotune.enabled = False
         return dataset.with_options(options).prefetch(self.config.prefetch)
 
     def frames(self, encoded: tf.Tensor, aug_seed: tf.Tensor, augment: bool) -> tf.Tensor:
