@@ -308,22 +308,33 @@ def test_predict_fn_gives_probabilities(setup):
     assert out["phase_probs"].shape == (2, H, 7)
 
 
+def _ordered_windows(setup, ends):
+    """``(host, device)`` batches of the windows of one episode ending at ``ends``, laid out as an
+    ordered pass does (frame 0 before the episode start)."""
+    episode = np.random.default_rng(4).integers(0, 256, (8, C, SIZE, SIZE, 3), dtype=np.uint8)
+    times = np.asarray(ends)[:, None] - (H + DELTA - 1) + np.arange(H + DELTA)
+    host = dict(setup.host, frames=episode[np.clip(times, 0, None)])
+    return host, setup.encoder.device_batch(host)
+
+
+def _perturbed(params, seed=5):
+    """``params`` + 0.05 N(0, 1): the zero-init fusion residuals then reach the heads."""
+    leaves, tree = jax.tree.flatten(params)
+    noise = np.random.default_rng(seed)
+    return jax.tree.unflatten(tree, [leaf + 0.05 * noise.standard_normal(leaf.shape).astype(leaf.dtype)
+                                     for leaf in leaves])
+
+
 @pytest.mark.parametrize("ends", [(6, 7), (0, 3)])
 def test_distinct_frames_give_the_outputs_of_every_frame(setup, ends):
     """Windows of one episode as an ordered pass lays them out (consecutive; or padded with
     frame 0): both towers on the distinct frames only, gathered back, give the outputs of the
     towers on every frame (params perturbed so the branch's zero-init fusion reaches the heads;
     atol 1e-5: the same per-image computation in a smaller batch)."""
-    episode = np.random.default_rng(4).integers(0, 256, (8, C, SIZE, SIZE, 3), dtype=np.uint8)
-    times = np.asarray(ends)[:, None] - (H + DELTA - 1) + np.arange(H + DELTA)
-    host = dict(setup.host, frames=episode[np.clip(times, 0, None)])
-    batch = setup.encoder.device_batch(host)
+    host, batch = _ordered_windows(setup, ends)
     distinct = distinct_inputs(batch["frames"])
     assert distinct["frame_source"].shape == (2 + H + DELTA - 1,)
-    leaves, tree = jax.tree.flatten(setup.params)
-    noise = np.random.default_rng(5)
-    params = jax.tree.unflatten(tree, [leaf + 0.05 * noise.standard_normal(leaf.shape).astype(leaf.dtype)
-                                       for leaf in leaves])
+    params = _perturbed(setup.params)
     every, once = setup.forward(params, batch), setup.forward(params, {**batch, **distinct})
     assert float(jnp.max(jnp.abs(every["fused_fail"] - every["readout"]))) > 1e-3  # the branch counts
     for key in every:
@@ -332,6 +343,24 @@ def test_distinct_frames_give_the_outputs_of_every_frame(setup, ends):
     np.testing.assert_allclose(predicted["p_fail"], jax.nn.sigmoid(every["fail_logits"]), atol=1e-5)
     with pytest.raises(ValueError, match="frame_source and frame_index together"):
         setup.model.apply({"params": params}, *monitor.model_inputs(batch), distinct["frame_source"])
+
+
+def test_distinct_frames_sharded_over_the_batch(setup):
+    """Rows split over 2 devices and frame_source padded to a multiple of 2 (as validation shards
+    them): the gathers cross the shards and give the one-device outputs (atol 1e-5)."""
+    if jax.device_count() < 2:
+        pytest.skip("needs 2 devices (tests/conftest.py simulates 8 CPU devices)")
+    _, batch = _ordered_windows(setup, (6, 7))
+    distinct = distinct_inputs(batch["frames"], multiple=2)
+    assert distinct["frame_source"].shape == (8,)  # 7 distinct frames, one slot of padding
+    params = _perturbed(setup.params)
+    mesh = jax.make_mesh((2,), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=jax.devices()[:2])
+    rows = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+    sharded = jax.device_put({**batch, **distinct}, rows)
+    assert len(sharded["frame_source"].sharding.device_set) == 2
+    every, split = setup.forward(params, batch), setup.forward(params, sharded)
+    for key in every:
+        np.testing.assert_allclose(split[key], every[key], atol=1e-5, rtol=1e-5, err_msg=key)
 
 
 def test_robomonitor_init_from_a_stage1_export(setup, tmp_path):
