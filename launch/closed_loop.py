@@ -142,11 +142,6 @@ def completion_rule(points: list[dict]) -> tuple[float, int] | None:
     return None
 
 
-def still_min_command(point: dict | None) -> float:
-    """The motion gate of ``point``'s stillness alarm (``stillness.min_command``; 0: none)."""
-    return (calibration.stillness_rule(point or {}) or {}).get("min_command", 0.0)
-
-
 def alarm_settings(point: dict, by_task: dict) -> dict:
     """What table2.json records of the alarm: its p_fail rule, regress_steps and stillness;
     per task for a file of one point per task (``table2.task_points``)."""
@@ -161,7 +156,7 @@ def alarm_settings(point: dict, by_task: dict) -> dict:
 
 def write_detection_curve(records: list[dict], point: dict, path) -> None:
     """The recall vs false-alarms PNG of ``point`` on its shadow ``records`` (``path``)."""
-    episodes = table2.shadow_calibration_episodes(records, still_min_command(point))
+    episodes = table2.shadow_calibration_episodes(records, calibration.motion_gate(point))
     curve = calibration.detection_curve(episodes, point["k"], point["n"],
                                         forced=calibration.forced_alarms(episodes, point))
     plots.plot_detection_curve(curve, point["validation"], point, str(path))
@@ -257,7 +252,7 @@ def main(argv):
                                  out_dir=FLAGS.out, films=table2.film_trials(setups, FLAGS.films),
                                  settings=settings, truth_stride=FLAGS.truth_stride, completion=completion,
                                  fresh_window_on_resume=FLAGS.fresh_window_on_resume,
-                                 still_min_command={task: still_min_command(p) for task, p in by_task.items()},
+                                 still_min_command={task: calibration.motion_gate(p) for task, p in by_task.items()},
                                  log=lambda line: print(line, flush=True))
     finally:
         if monitor is not None:

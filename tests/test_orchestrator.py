@@ -9,6 +9,7 @@ import threading
 
 import pytest
 
+from rmjax.evaluation import calibration
 from rmjax.evaluation.calibration import AlarmState
 from rmjax.orchestrator import graph as graph_lib
 from rmjax.orchestrator import monitors, scoring
@@ -431,7 +432,7 @@ def test_a_per_task_point_gives_each_task_its_alarm_and_motion_gate(tmp_path, mo
     import numpy as np
 
     from data_pipelines.metaworld import closed_loop, table2
-    from launch.closed_loop import alarm_settings, still_min_command
+    from launch.closed_loop import alarm_settings
 
     still = {"still_steps": 3, "tolerance": 1.0}
     point = {"per_task": {"push": {"threshold": 0.9, "k": 2, "n": 2, "stillness": dict(still, min_command=0.5)},
@@ -456,7 +457,7 @@ def test_a_per_task_point_gives_each_task_its_alarm_and_motion_gate(tmp_path, mo
     table2.run_table(closed_loop.plan_trials(("pick-place", "push"), 1), ("rmjax",), lambda task, cameras: None,
                      monitor=object(), make_alarm=lambda task, row: AlarmState(by_task[task]), out_dir=str(tmp_path),
                      settings={"control_period_ms": 25.0}, log=lambda line: None,
-                     still_min_command={task: still_min_command(p) for task, p in by_task.items()})
+                     still_min_command={task: calibration.motion_gate(p) for task, p in by_task.items()})
     assert seen == [("pick-place", 0.4, 0.0), ("push", 0.9, 0.5)]
 
 
@@ -674,7 +675,7 @@ def test_shadow_row_calibrates_an_operating_point_on_its_own_trials(tmp_path, mo
 
     from data_pipelines.metaworld import closed_loop, table2
     from launch.closed_loop import check_not_calibrated_on
-    from rmjax.evaluation import calibration, plots
+    from rmjax.evaluation import plots
 
     monkeypatch.setattr(closed_loop, "run_trial", _shadow_trial)
     setups = closed_loop.plan_trials(("pick-place", "push"), 12, seed=1)

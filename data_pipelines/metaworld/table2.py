@@ -137,7 +137,7 @@ def acting_records(path) -> tuple[list[dict], dict]:
         raise ValueError(f"{path}: holds no rmjax-row trials with the monitor's phases and frame changes")
     for record in records:
         rule = alarm.get(record["task"], alarm) if "threshold" not in alarm else alarm
-        record["still_gate"] = float(((rule or {}).get("stillness") or {}).get("min_command", 0.0))
+        record["still_gate"] = calibration.motion_gate(rule or {})
     return records, settings
 
 
@@ -374,7 +374,7 @@ def shadow_operating_points_per_task(records: Sequence[Mapping], target_false_al
     for task in sorted({record["task"] for record in records}):
         mine = [record for record in records if record["task"] == task]
         point = per_task[task] = shadow_operating_point(mine, target_false_alarms_per_episode, settings, command_grid)
-        pieces = shadow_calibration_episodes(mine, (point.get("stillness") or {}).get("min_command", 0.0))
+        pieces = shadow_calibration_episodes(mine, calibration.motion_gate(point))
         episodes += pieces
         alarms += [calibration.episode_alarms(piece, point) for piece in pieces]
     return {"per_task": per_task, "chosen_on": SHADOW_TRIALS,

@@ -136,7 +136,7 @@ def check_operating_point(point: Mapping[str, Any], where: str = "operating poin
         completion_rule(point["completion"], f"{where}: completion")
     progress_rule(point, where)
     stillness = stillness_rule(point, where)
-    if frames_only and stillness and stillness.get("min_command", 0.0) > 0:
+    if frames_only and motion_gate(point) > 0:
         raise ValueError(f"{where}: its stillness alarm counts only steps the orchestrator commanded to move "
                          f"(stillness.min_command {stillness['min_command']}, chosen on closed-loop trials); a "
                          "monitor that sees only frames cannot apply it: use the validation split's point")
@@ -179,6 +179,12 @@ def stillness_rule(point: Mapping[str, Any], where: str = "operating point") -> 
         if key in section:
             rule[key] = float(value)
     return rule
+
+
+def motion_gate(point: Mapping[str, Any]) -> float:
+    """The orchestrator's motion gate of the point's stillness alarm (``stillness.min_command``;
+    0.0 without a stillness alarm or a gate)."""
+    return float((stillness_rule(point) or {}).get("min_command", 0.0))
 
 
 def completion_rule(completion: Mapping[str, Any], where: str = "completion rule") -> AlarmRule:
