@@ -4,10 +4,11 @@ The batches of ``make_eval_iterator`` (consecutive windows: B windows of H + del
 ~B + H + delta distinct ones) go through ``monitor.predict`` jitted once, called two ways on the
 same batches, alternating which goes first batch by batch after a warm-up (compilation
 excluded): with the batch's distinct frames (``rmjax.data.distinct``: what ``make_predict_fn``,
-validation, calibration and evaluation run) and with all B * (H + delta) frames. Prints the
-windows/s of each and their ratio, the distinct frames per batch, the host time of finding
-them, the batches that fell back to every frame (must be 0 on an ordered pass) and the max
-abs difference of the outputs.
+validation, calibration and evaluation run; the VLM tower's over the window, the frozen
+tower's over all H + delta frames) and with every frame. Prints the windows/s of each and
+their ratio, the distinct frames per batch and tower, the host time of finding them, the
+batches that fell back to every frame (must be 0 on an ordered pass) and the max abs
+difference of the outputs.
 
   OMP_NUM_THREADS=1 python benchmarks/eval_pass.py [--checkpoint RUN [--data DIR]] [--batches 40]
 
@@ -39,7 +40,7 @@ from configs import monitor as monitor_configs  # noqa: E402
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset  # noqa: E402
 from rmjax import runs  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
-from rmjax.data.distinct import distinct_inputs  # noqa: E402
+from rmjax.data.distinct import BRANCH_FRAME_KEYS, WINDOW_FRAME_KEYS, distinct_inputs  # noqa: E402
 from rmjax.data.pipeline import make_eval_iterator  # noqa: E402
 from rmjax.evaluation import offline  # noqa: E402
 from rmjax.models import monitor  # noqa: E402
@@ -82,7 +83,8 @@ def main() -> None:
         batches = [encoder.device_batch(batch) for _, batch in zip(range(args.batches + 1), iterator)]
     inputs = [{key: batch[key] for key in monitor.MODEL_INPUT_KEYS} for batch in batches]
     start = time.perf_counter()
-    distinct = [distinct_inputs(batch["frames"]) for batch in inputs]
+    distinct = [distinct_inputs(batch["frames"], model.config.context_delta, model.config.use_branch, ordered=True)
+                for batch in inputs]
     host_ms = 1e3 * (time.perf_counter() - start) / len(inputs)
     forward = jax.jit(lambda params, batch: monitor.predict(params, batch, model))
     calls = {"every frame": lambda i: forward(params, inputs[i]),
@@ -102,12 +104,17 @@ def main() -> None:
                                        for key in outputs["every frame"]))
     rows, frames_per_row = inputs[0]["frames"].shape[:2]
     windows = rows * (len(inputs) - 1)
-    used = [len(set(d["frame_source"].tolist())) for d in distinct if d]
     print(f"{len(inputs) - 1} batches of {rows} windows x {frames_per_row} frames ({data_config.split} split of "
           f"{data_config.dataset_dir}); {jax.devices()[0].platform}")
-    print(f"distinct frames per batch: mean {np.mean(used):.1f} of {rows * frames_per_row} (capacity "
-          f"{len(distinct[0]['frame_source']) if distinct[0] else '-'}); fell back to every frame: "
-          f"{sum(not d for d in distinct)} batches; host time to find them {host_ms:.1f} ms per batch")
+    towers = {"VLM tower (window)": (WINDOW_FRAME_KEYS, rows * model.config.window)}
+    if model.config.use_branch:
+        towers["frozen tower (all frames)"] = (BRANCH_FRAME_KEYS, rows * frames_per_row)
+    for tower, ((source, index), every) in towers.items():
+        used = [len(set(d[index].ravel().tolist())) for d in distinct if source in d]
+        print(f"{tower}: distinct frames per batch mean {np.mean(used):.1f} of {every} (capacity "
+              f"{len(distinct[0][source]) if source in distinct[0] else '-'}); fell back to every frame: "
+              f"{sum(source not in d for d in distinct)} batches")
+    print(f"host time to find them {host_ms:.1f} ms per batch")
     for name, total in seconds.items():
         print(f"{name:>16}: {windows / total:8.1f} windows/s ({1e3 * total / (len(inputs) - 1):.1f} ms per batch)")
     print(f"ratio distinct / every: {seconds['every frame'] / seconds['distinct frames']:.2f}x the windows/s; "

@@ -108,17 +108,24 @@ def initial_params(config, model: monitor.MonitorModel, rng, example, branch, ru
     return jax.device_put(params, run.shardings.params)  # loaded leaves -> the params' own shardings
 
 
-def validate(eval_step, params, val_data, encoder, batch_sharding, num_batches: int) -> dict:
+def with_distinct_frames(batch: dict, model_config: monitor.MonitorConfig, batch_sharding, *, ordered: bool) -> dict:
+    """``batch`` (a device batch) with the entries of ``rmjax.data.distinct.distinct_inputs``,
+    so that each vision tower encodes each distinct frame once: an ordered validation batch's
+    at its static bound, a training batch's at its own count (one process only; with several,
+    training batches keep every frame)."""
+    if not ordered and jax.process_count() > 1:
+        return batch
+    distinct = distinct_inputs(batch["frames"], model_config.context_delta, model_config.use_branch,
+                               ordered=ordered, multiple=step.local_batch_shards(batch_sharding),
+                               process_index=jax.process_index() if ordered else 0)
+    return {**batch, **distinct}
+
+
+def validate(eval_step, params, val_data, prepare, batch_sharding, num_batches: int) -> dict:
     """``val_*`` means over the validation windows, and ``val_phase_accuracy`` of the final readout
-    (each distinct frame of a batch encoded once: ``rmjax.data.distinct``)."""
+    (``prepare``: host batch -> device batch)."""
     val_data.set_state({"batches_consumed": 0})
     limit = num_batches or val_data.num_batches
-    shards = step.local_batch_shards(batch_sharding)
-
-    def prepare(batch):
-        batch = encoder.device_batch(batch)
-        return {**batch, **distinct_inputs(batch["frames"], shards, jax.process_index())}
-
     batches = [step.shard_batch(prepare(batch), batch_sharding) for _, batch in zip(range(limit), val_data)]
     # The monitor is deterministic: the rng is not read.
     metrics = step.mean_eval_metrics(eval_step, params, batches, jax.random.PRNGKey(0), "val_")
@@ -153,11 +160,15 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int 
             params = initial_params(config, model, params_rng, example, branch, run)
             return state.train_state_from_params(params, run.optimizer.tx, train_rng, run.shardings)
 
+        def prepare(batch, ordered=False):
+            return with_distinct_frames(encoder.device_batch(batch), model.config, run.batch_sharding,
+                                        ordered=ordered)
+
         return loop.train(
             workdir, run, loop.LoopConfig.from_config(config), loss_fn=loss_fn, data=train_data,
-            init_state=init_state, prepare=encoder.device_batch,
-            evaluate=lambda params: validate(eval_step, params, val_data, encoder, run.batch_sharding,
-                                             config.eval_batches),
+            init_state=init_state, prepare=prepare,
+            evaluate=lambda params: validate(eval_step, params, val_data, lambda batch: prepare(batch, True),
+                                             run.batch_sharding, config.eval_batches),
             stop_at_step=stop_at_step)
 
 

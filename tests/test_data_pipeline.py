@@ -15,7 +15,8 @@ from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_da
 from rmjax.data import statistics as stats_lib
 from rmjax.data.budgets import write_budget_manifest
 from rmjax.data.config import DataConfig
-from rmjax.data.distinct import distinct_frames, ordered_pass_capacity
+from rmjax.data.distinct import BRANCH_FRAME_KEYS, WINDOW_FRAME_KEYS, distinct_frames, distinct_inputs, \
+    ordered_pass_capacity
 from rmjax.data.pipeline import global_batch, make_eval_iterator, make_pretrain_iterator, make_sft_iterator
 from rmjax.sharding import make_mesh
 
@@ -250,6 +251,25 @@ def test_ordered_pass_batches_fit_the_distinct_frame_bound(dataset, batch_size):
         source, index = distinct_frames(batch["frames"], capacity)
         flat = batch["frames"].reshape(-1, *batch["frames"].shape[2:])
         np.testing.assert_array_equal(flat[source][index], batch["frames"])
+
+
+def test_training_pairs_rebuild_from_their_distinct_frames(dataset):
+    """Shuffled SFT batches of overlapping pairs (B = 8: 4 pairs of H = 4 windows, 16 + sum of
+    the shifts distinct window frames of 32): each tower's entries at the training capacity
+    rebuild the batch's frames exactly, and most batches need fewer slots than every frame."""
+    path, _, _ = dataset
+    iterator = make_sft_iterator(_config(path, split="train", batch_size=8))
+    saved = 0
+    for batch in _take(iterator, 12):
+        inputs = distinct_inputs(batch["frames"], DELTA, True, ordered=False)
+        for (source, index), frames in ((WINDOW_FRAME_KEYS, batch["frames"][:, DELTA:]),
+                                        (BRANCH_FRAME_KEYS, batch["frames"])):
+            if source in inputs:
+                assert inputs[source].shape[0] % 8 == 0 and inputs[source].shape[0] < frames.shape[0] * frames.shape[1]
+                flat = frames.reshape(-1, *frames.shape[2:])
+                np.testing.assert_array_equal(flat[inputs[source]][inputs[index]], frames)
+        saved += WINDOW_FRAME_KEYS[0] in inputs
+    assert saved >= 6, f"only {saved} of 12 batches held fewer distinct window frames than 24"
 
 
 @pytest.mark.parametrize("make", [make_sft_iterator, make_pretrain_iterator, make_eval_iterator])

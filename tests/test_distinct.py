@@ -1,9 +1,10 @@
-"""rmjax.data.distinct against a plain loop, and its bound on a real ordered pass."""
+"""rmjax.data.distinct against a plain loop: slots, capacities, the two towers' entries."""
 
 import numpy as np
 import pytest
 
-from rmjax.data.distinct import distinct_frames, distinct_inputs, ordered_pass_capacity
+from rmjax.data.distinct import TRAIN_SLOT_GRANULE, WINDOW_FRAME_KEYS, distinct_frames, distinct_inputs, \
+    ordered_pass_capacity
 
 
 def _reference_slots(frames):
@@ -45,7 +46,7 @@ def test_matches_a_loop_and_rebuilds_every_frame():
 def test_over_capacity_is_none_and_no_inputs():
     frames = np.arange(2 * 3 * 2, dtype=np.uint8).reshape(2, 3, 2, 1)  # 6 distinct frames
     assert distinct_frames(frames, capacity=5) is None
-    assert distinct_inputs(frames) == {}  # capacity 2 + 3 - 1 = 4
+    assert distinct_inputs(frames, 0, True, ordered=True) == {}  # capacity 2 + 3 - 1 = 4
     assert distinct_frames(frames, capacity=6) is not None
 
 
@@ -56,8 +57,45 @@ def test_process_index_gives_global_indices():
     source, index = distinct_frames(frames, capacity=4, process_index=2)
     np.testing.assert_array_equal(source, local_source + 2 * 2 * 3)   # rows of process 2 start at 2 * B
     np.testing.assert_array_equal(index, local_index + 2 * 4)          # its slots at 2 * capacity
-    inputs = distinct_inputs(frames, multiple=3)
-    assert inputs["frame_source"].shape == (6,) and inputs["frame_index"].shape == (2, 3)  # 4 -> 6
+    three = _windows(rng.integers(0, 256, (6, 1, 2, 2, 3), dtype=np.uint8), [3, 4, 5], per_row=3)
+    inputs = distinct_inputs(three, 0, False, ordered=True, multiple=3)
+    assert inputs["window_source"].shape == (6,) and inputs["window_index"].shape == (3, 3)  # 5 -> 6
+    with pytest.raises(ValueError, match="one process only"):
+        distinct_inputs(frames, 0, False, ordered=False, process_index=1)
+
+
+def test_each_tower_gets_its_frames():
+    """The VLM tower's entries index the window frames[:, D:], the branch's all H + D frames;
+    a batch of consecutive windows rebuilds both exactly at the ordered-pass capacities."""
+    rng = np.random.default_rng(2)
+    episode = rng.integers(0, 256, (12, 2, 3, 3, 3), dtype=np.uint8)
+    frames = _windows(episode, [5, 6, 7, 8], per_row=6)              # H = 4, D = 2
+    inputs = distinct_inputs(frames, 2, True, ordered=True)
+    window = frames[:, 2:]
+    assert inputs["window_source"].shape == (4 + 4 - 1,) and inputs["frame_source"].shape == (4 + 6 - 1,)
+    np.testing.assert_array_equal(window.reshape(16, *window.shape[2:])[inputs["window_source"]][inputs["window_index"]],
+                                  window)
+    np.testing.assert_array_equal(frames.reshape(24, *frames.shape[2:])[inputs["frame_source"]][inputs["frame_index"]],
+                                  frames)
+    assert set(distinct_inputs(frames, 2, False, ordered=True)) == set(WINDOW_FRAME_KEYS)
+
+
+def test_training_capacity_is_the_count_in_granules():
+    """Shuffled pairs (shift 1..H-1): the capacity is the batch's own count rounded up to
+    TRAIN_SLOT_GRANULE (and to the shards), {} once it would reach every frame."""
+    rng = np.random.default_rng(3)
+    episode = rng.integers(0, 256, (60, 1, 2, 2, 3), dtype=np.uint8)
+    ends = [10, 13, 25, 26, 40, 47, 55, 56]                           # 4 pairs, shifts 3, 1, 7, 1
+    frames = _windows(episode, ends, per_row=8)
+    count = len(_reference_slots(frames)[0])
+    assert count == 8 * 4 + 3 + 1 + 7 + 1                             # 44 of 64
+    inputs = distinct_inputs(frames, 0, False, ordered=False)
+    assert TRAIN_SLOT_GRANULE == 8 and inputs["window_source"].shape == (48,)
+    np.testing.assert_array_equal(frames.reshape(64, *frames.shape[2:])[inputs["window_source"]][inputs["window_index"]],
+                                  frames)
+    assert distinct_inputs(frames, 0, False, ordered=False, multiple=3)["window_source"].shape == (48,)  # lcm 24
+    unshared = _windows(episode, [7, 15, 23, 31, 39], per_row=8)     # 40 distinct of 40: no saving
+    assert distinct_inputs(unshared, 0, False, ordered=False) == {}
 
 
 def test_capacity_and_errors():
@@ -69,3 +107,5 @@ def test_capacity_and_errors():
         distinct_frames(np.zeros((4, 3), np.uint8), capacity=4)
     with pytest.raises(ValueError, match="capacity"):
         distinct_frames(np.zeros((1, 2, 3), np.uint8), capacity=0)
+    with pytest.raises(ValueError, match="D = 3"):
+        distinct_inputs(np.zeros((1, 3, 2, 2), np.uint8), 3, True, ordered=True)

@@ -17,7 +17,7 @@ import pytest
 
 from configs.pretrain import TINY_QWEN3_VL, VISION_LORA_TARGETS
 from configs.monitor import LORA_TARGETS, TRAINABLE, TRAINABLE_WITH_BRANCH
-from rmjax.data.distinct import distinct_inputs
+from rmjax.data.distinct import BRANCH_FRAME_KEYS, DISTINCT_FRAME_KEYS, WINDOW_FRAME_KEYS, distinct_inputs
 from rmjax.lora import LoRAConfig, init_lora, merge_lora
 from rmjax.losses.monitor import MonitorLossWeights
 from rmjax.models import monitor, prompt
@@ -313,7 +313,9 @@ def _ordered_windows(setup, ends):
     ordered pass does (frame 0 before the episode start)."""
     episode = np.random.default_rng(4).integers(0, 256, (8, C, SIZE, SIZE, 3), dtype=np.uint8)
     times = np.asarray(ends)[:, None] - (H + DELTA - 1) + np.arange(H + DELTA)
-    host = dict(setup.host, frames=episode[np.clip(times, 0, None)])
+    rows = np.arange(len(ends)) % 2                               # the 2 rows of setup.host, repeated
+    host = {key: value[rows] for key, value in setup.host.items()}
+    host["frames"] = episode[np.clip(times, 0, None)]
     return host, setup.encoder.device_batch(host)
 
 
@@ -328,31 +330,62 @@ def _perturbed(params, seed=5):
 @pytest.mark.parametrize("ends", [(6, 7), (0, 3)])
 def test_distinct_frames_give_the_outputs_of_every_frame(setup, ends):
     """Windows of one episode as an ordered pass lays them out (consecutive; or padded with
-    frame 0): both towers on the distinct frames only, gathered back, give the outputs of the
-    towers on every frame (params perturbed so the branch's zero-init fusion reaches the heads;
-    atol 1e-5: the same per-image computation in a smaller batch)."""
+    frame 0): each tower on its distinct frames only (the VLM's over the window, the frozen
+    one's over all H + D), gathered back, gives the outputs of the towers on every frame (params
+    perturbed so the branch's zero-init fusion reaches the heads; atol 1e-5: the same per-image
+    computation in a smaller batch). Either tower alone on its distinct frames too."""
     host, batch = _ordered_windows(setup, ends)
-    distinct = distinct_inputs(batch["frames"])
+    distinct = distinct_inputs(batch["frames"], DELTA, True, ordered=True)
+    assert distinct["window_source"].shape == (2 + H - 1,) and distinct["window_index"].shape == (2, H)
     assert distinct["frame_source"].shape == (2 + H + DELTA - 1,)
     params = _perturbed(setup.params)
-    every, once = setup.forward(params, batch), setup.forward(params, {**batch, **distinct})
+    every = setup.forward(params, batch)
     assert float(jnp.max(jnp.abs(every["fused_fail"] - every["readout"]))) > 1e-3  # the branch counts
-    for key in every:
-        np.testing.assert_allclose(once[key], every[key], atol=1e-5, rtol=1e-5, err_msg=key)
+    for keys in (DISTINCT_FRAME_KEYS, WINDOW_FRAME_KEYS, BRANCH_FRAME_KEYS):
+        once = setup.forward(params, {**batch, **{key: distinct[key] for key in keys}})
+        for key in every:
+            np.testing.assert_allclose(once[key], every[key], atol=1e-5, rtol=1e-5, err_msg=f"{keys}: {key}")
     predicted = monitor.make_predict_fn(setup.model, setup.encoder)(params, host)  # takes the distinct path
     np.testing.assert_allclose(predicted["p_fail"], jax.nn.sigmoid(every["fail_logits"]), atol=1e-5)
-    with pytest.raises(ValueError, match="frame_source and frame_index together"):
-        setup.model.apply({"params": params}, *monitor.model_inputs(batch), distinct["frame_source"])
+    with pytest.raises(ValueError, match="window_source and window_index together"):
+        setup.model.apply({"params": params}, *monitor.model_inputs(batch),
+                          {"window_source": distinct["window_source"]})
+    with pytest.raises(ValueError, match="unknown distinct-frame entries"):
+        setup.model.apply({"params": params}, *monitor.model_inputs(batch), {"source": distinct["frame_source"]})
+
+
+def test_distinct_frames_of_training_pairs_give_the_gradients_of_every_frame(setup):
+    """A batch of two pairs of overlapping training windows (shift 1, as ``sampling.sft_epoch``
+    pairs them; one pair at the episode start): its distinct frames at the training capacity (the
+    count rounded up to 8 slots) give
+    the loss and the gradient of every trainable leaf of every frame (atol 1e-5 relative to
+    the largest entry): the tokens of a shared frame gather the gradient of both windows."""
+    _, batch = _ordered_windows(setup, (2, 3, 6, 7))
+    distinct = distinct_inputs(batch["frames"], DELTA, True, ordered=False)
+    # frames 0..7 of the episode: 8 distinct of the 16 window frames and of all 24
+    assert distinct["window_source"].shape == (8,) and distinct["frame_source"].shape == (8,)
+    params = _perturbed(setup.params)
+    (loss_every, _), grad_every = setup.grad(params, batch)
+    (loss_once, _), grad_once = setup.grad(params, {**batch, **distinct})
+    np.testing.assert_allclose(float(loss_once), float(loss_every), rtol=1e-5)
+    every, once = _flat(grad_every), _flat(grad_once)
+    trained = [path for path, trains in _flat(setup.mask).items() if trains]
+    assert any("visual" in path for path in trained)  # the gradient crosses the VLM tower's gather
+    for path in trained:
+        scale = max(float(np.max(np.abs(every[path]))), 1e-6)
+        np.testing.assert_allclose(np.asarray(once[path]) / scale, np.asarray(every[path]) / scale,
+                                   atol=1e-5, err_msg=path)
 
 
 def test_distinct_frames_sharded_over_the_batch(setup):
-    """Rows split over 2 devices and frame_source padded to a multiple of 2 (as validation shards
+    """Rows split over 2 devices and the sources padded to a multiple of 2 (as validation shards
     them): the gathers cross the shards and give the one-device outputs (atol 1e-5)."""
     if jax.device_count() < 2:
         pytest.skip("needs 2 devices (tests/conftest.py simulates 8 CPU devices)")
     _, batch = _ordered_windows(setup, (6, 7))
-    distinct = distinct_inputs(batch["frames"], multiple=2)
-    assert distinct["frame_source"].shape == (8,)  # 7 distinct frames, one slot of padding
+    distinct = distinct_inputs(batch["frames"], DELTA, True, ordered=True, multiple=2)
+    assert distinct["window_source"].shape == (6,)  # 5 distinct window frames, one slot of padding
+    assert distinct["frame_source"].shape == (8,)   # 7 distinct frames, one slot of padding
     params = _perturbed(setup.params)
     mesh = jax.make_mesh((2,), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=jax.devices()[:2])
     rows = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))

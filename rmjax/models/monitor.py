@@ -20,8 +20,10 @@ Batch (``rmjax.data.pipeline`` SFT/eval layout after ``PromptEncoder.device_batc
   frames          uint8 [B, H + D, C, h, w, 3]  each frame once (window = frames[:, D:])
   input_ids       int32 [B, L]; attention_mask int32 [B, L]; position_ids int32 [B, 3, L]
 
-With ``frame_source [U]`` / ``frame_index [B, H + D]`` (``rmjax.data.distinct``: the distinct
-frames of an ordered pass, ~B + H + D of B * (H + D)) the towers encode those U frames only.
+With the entries of ``rmjax.data.distinct.distinct_inputs`` (``window_source`` / ``window_index``,
+and ``frame_source`` / ``frame_index`` for the branch) each tower encodes the batch's distinct
+frames only: ~B + H of B * H window frames in an ordered pass, about three quarters of them in a
+batch of overlapping training pairs.
 
 Each frame is encoded once per branch: the VLM's tower sees the H window frames (one image
 per camera and step, in sequence order), the frozen tower sees all H + D frames and C_phi
@@ -38,7 +40,7 @@ Public API::
   MonitorConfig, MonitorModel(config, qwen_config, layout, branch_vision, branch_pretrain)
       methods (model.apply(..., method=name); __call__ is their composition, serving calls
       them one at a time): vlm_image_tokens, branch_image_tokens, encode_frame, encode_pair,
-      context, context_from_tokens, readouts_from_tokens, readouts, heads
+      context_from_tokens, readouts_from_tokens, heads
   init_monitor_params(model, rng, batch) -> boxed params (+ stage-2 LoRA, B = 0)
   load_pretrained_into(params, branch) / load_vlm_into(params, vlm_params)
   monitor_loss(params, batch, model, weights) -> (loss, metrics)
@@ -67,7 +69,7 @@ import numpy as np
 from rmjax import sharding
 from rmjax.config_dataclass import DictConfig
 from rmjax.data import schema
-from rmjax.data.distinct import DISTINCT_FRAME_KEYS, distinct_inputs
+from rmjax.data.distinct import BRANCH_FRAME_KEYS, DISTINCT_FRAME_KEYS, WINDOW_FRAME_KEYS, distinct_inputs
 from rmjax.data.validation import image_hw
 from rmjax.lora import Dense, init_lora
 from rmjax.losses.monitor import MonitorLossWeights, monitor_objective
@@ -265,13 +267,9 @@ class MonitorModel(nn.Module):
         return {"context_tokens": jax.lax.stop_gradient(context_tokens.reshape(*lead, *context_tokens.shape[1:])),
                 "summary": jax.lax.stop_gradient(summary.reshape(*lead, summary.shape[-1]))}
 
-    def context(self, frames):
-        """Frozen E_theta + C_phi over a window: ``frames [B, H + D, C, h, w, 3]`` -> ``encode_pair`` of
-        the pairs (j - delta, j): ``{"context_tokens" [B, H, 2CN, d], "summary" [B, H, d]}``."""
-        return self.context_from_tokens(self.branch_image_tokens(frames))       # each frame once
-
     def context_from_tokens(self, tokens):
-        """``context`` from the frozen tower's tokens of the window's frames ``[B, H + D, C, N, Do]``."""
+        """Frozen C_phi over a window from the frozen tower's tokens of its frames ``[B, H + D, C, N, Do]``:
+        ``encode_pair`` of the pairs (j - delta, j), ``{"context_tokens" [B, H, 2CN, d], "summary" [B, H, d]}``."""
         return self.encode_pair(tokens[:, :self.config.window], tokens[:, self.config.context_delta:])
 
     # -- per window -----------------------------------------------------------------------------
@@ -314,11 +312,6 @@ class MonitorModel(nn.Module):
         readout = jnp.where(jnp.all(jnp.sum(visual_mask, axis=-1) == images_per_row), readout, jnp.nan)
         return _readout_constraint(readout)
 
-    def readouts(self, frames, input_ids, attention_mask, position_ids):
-        """VLM readouts ``r [B, H, D]`` float32 of a window (arguments as in ``__call__``)."""
-        vlm_tokens, vlm_deepstack = self.vlm_image_tokens(frames[:, self.config.context_delta:])
-        return self.readouts_from_tokens(vlm_tokens, vlm_deepstack, input_ids, attention_mask, position_ids)
-
     def heads(self, readout, summary=None, context_tokens=None):
         """Fusion (with ``use_branch``) and the heads F_phase, F_comp (on r~^prog), F_fail (on r~^fail).
 
@@ -345,15 +338,18 @@ class MonitorModel(nn.Module):
             "fused_fail": fused["fail"],
         }
 
-    def __call__(self, frames, input_ids, attention_mask, position_ids, frame_source=None, frame_index=None):
-        """Runs the monitor: ``heads(readouts(...), **context(frames))``.
+    def __call__(self, frames, input_ids, attention_mask, position_ids, distinct=None):
+        """Runs the monitor: ``heads(readouts_from_tokens(vlm_image_tokens(window)), **context_from_tokens(
+        branch_image_tokens(frames)))``.
 
         Args:
           frames: ``[B, H + D, C, h, w, 3]`` uint8 (``rmjax.data`` SFT layout).
           input_ids: ``[B, L]`` int32; attention_mask: ``[B, L]``; position_ids: ``[B, 3, L]``
             (``PromptEncoder``).
-          frame_source, frame_index: ``[U]`` and ``[B, H + D]`` int32, the batch's distinct frames
-            (``rmjax.data.distinct``): the towers then encode those U frames only (both or neither).
+          distinct: optional ``rmjax.data.distinct.distinct_inputs`` of the batch: with
+            ``window_source [Uw]`` / ``window_index [B, H]`` the VLM tower encodes those Uw
+            window frames only, with ``frame_source [U]`` / ``frame_index [B, H + D]`` the
+            frozen tower those U frames (each pair both or neither; a missing pair: every frame).
         Returns:
           the dict of ``heads``.
         """
@@ -365,35 +361,45 @@ class MonitorModel(nn.Module):
         if input_ids.shape != (frames.shape[0], self.layout.length):
             raise ValueError(f"input_ids must be [B, L = {self.layout.length}] (PromptEncoder), got "
                              f"{tuple(input_ids.shape)}")
-        if (frame_source is None) != (frame_index is None):
-            raise ValueError("MonitorModel: pass frame_source and frame_index together (rmjax.data.distinct)")
-        if frame_source is None:
-            readout = self.readouts(frames, input_ids, attention_mask, position_ids)
-            context = self.context(frames) if config.use_branch else {}
-            return self.heads(readout, **context)
-        if frame_source.ndim != 1 or tuple(frame_index.shape) != tuple(frames.shape[:2]):
-            raise ValueError(f"frame_source must be [U] and frame_index [B, H + delta] = {tuple(frames.shape[:2])}, "
-                             f"got {tuple(frame_source.shape)} and {tuple(frame_index.shape)}")
-        distinct = frames.reshape(-1, *frames.shape[2:])[frame_source]          # [U, C, h, w, 3]
-        gather = lambda tokens: tokens[frame_index]  # noqa: E731  [U, C, N, D] -> [B, H + D, C, N, D]
-        window = lambda tokens: gather(tokens)[:, config.context_delta:]  # noqa: E731
-        vlm_tokens, vlm_deepstack = self.vlm_image_tokens(distinct)
-        readout = self.readouts_from_tokens(window(vlm_tokens), tuple(window(level) for level in vlm_deepstack),
-                                            input_ids, attention_mask, position_ids)
-        context = self.context_from_tokens(gather(self.branch_image_tokens(distinct))) if config.use_branch else {}
-        return self.heads(readout, **context)
+        distinct = dict(distinct or {})
+        unknown = sorted(set(distinct) - set(DISTINCT_FRAME_KEYS))
+        if unknown:
+            raise ValueError(f"MonitorModel: unknown distinct-frame entries {unknown}; known: "
+                             f"{list(DISTINCT_FRAME_KEYS)} (rmjax.data.distinct)")
+        window_frames = frames[:, config.context_delta:]
+        vlm_tokens, vlm_deepstack = _distinct_tokens(self.vlm_image_tokens, window_frames, distinct,
+                                                     WINDOW_FRAME_KEYS)
+        readout = self.readouts_from_tokens(vlm_tokens, vlm_deepstack, input_ids, attention_mask, position_ids)
+        if not config.use_branch:
+            return self.heads(readout)
+        branch_tokens = _distinct_tokens(self.branch_image_tokens, frames, distinct, BRANCH_FRAME_KEYS)
+        return self.heads(readout, **self.context_from_tokens(branch_tokens))
+
+
+def _distinct_tokens(encode, frames, distinct: Mapping[str, Any], keys: tuple[str, str]):
+    """``encode(frames [B, F, C, h, w, 3])`` -> a tree of ``[B, F, C, N, D]``, run on the distinct
+    frames named by ``distinct[keys]`` (``source [U]``, ``index [B, F]``) when it holds them."""
+    present = [key in distinct for key in keys]
+    if not any(present):
+        return encode(frames)
+    if not all(present):
+        raise ValueError(f"MonitorModel: pass {keys[0]} and {keys[1]} together (rmjax.data.distinct)")
+    source, index = (distinct[key] for key in keys)
+    if source.ndim != 1 or tuple(index.shape) != tuple(frames.shape[:2]):
+        raise ValueError(f"{keys[0]} must be [U] and {keys[1]} [B, F] = {tuple(frames.shape[:2])}, got "
+                         f"{tuple(source.shape)} and {tuple(index.shape)}")
+    tokens = encode(frames.reshape(-1, *frames.shape[2:])[source])           # [U, C, N, D] leaves
+    return jax.tree.map(lambda leaf: leaf[index], tokens)                    # [B, F, C, N, D]
 
 
 def model_inputs(batch: Mapping[str, Any]) -> tuple:
     """The positional arguments of ``MonitorModel.__call__`` from a device batch (with its
-    distinct frames when it holds ``DISTINCT_FRAME_KEYS``)."""
+    distinct-frame entries, ``DISTINCT_FRAME_KEYS``, when it holds them)."""
     missing = [key for key in MODEL_INPUT_KEYS if key not in batch]
     if missing:
         raise KeyError(f"monitor batch is missing {missing} (run PromptEncoder.device_batch); has {sorted(batch)}")
-    distinct = [key in batch for key in DISTINCT_FRAME_KEYS]
-    if any(distinct) and not all(distinct):
-        raise KeyError(f"monitor batch has one of {list(DISTINCT_FRAME_KEYS)} without the other; has {sorted(batch)}")
-    return tuple(batch[key] for key in MODEL_INPUT_KEYS + (DISTINCT_FRAME_KEYS if all(distinct) else ()))
+    distinct = {key: batch[key] for key in DISTINCT_FRAME_KEYS if key in batch}
+    return tuple(batch[key] for key in MODEL_INPUT_KEYS) + ((distinct,) if distinct else ())
 
 
 def init_monitor_params(model: MonitorModel, rng: jax.Array, batch: Mapping[str, Any]):
@@ -510,7 +516,9 @@ def make_predict_fn(model: MonitorModel, encoder, rules=None):
     def predict_fn(params, host_batch):
         device = encoder.device_batch(host_batch)
         inputs = {key: device[key] for key in MODEL_INPUT_KEYS}
-        outputs = forward(params, {**inputs, **distinct_inputs(inputs["frames"])})
+        distinct = distinct_inputs(inputs["frames"], model.config.context_delta, model.config.use_branch,
+                                   ordered=True)
+        outputs = forward(params, {**inputs, **distinct})
         return jax.tree.map(np.asarray, outputs)
 
     return predict_fn

@@ -1,0 +1,125 @@
+"""The Temporal SFT train step with each distinct frame of a batch encoded once vs every frame.
+
+A batch of B / 2 overlapping window pairs (``sampling.sft_epoch``: shift s in 1..H-1) lists
+B * H window frames and holds ``B * H / 2 + sum(s)`` or fewer distinct ones; ``launch.monitor``
+gives each tower those at the batch's own count rounded up to ``TRAIN_SLOT_GRANULE`` slots
+(``rmjax.data.distinct``, ``ordered=False``). This runs the jitted train step every training run
+builds (``rmjax.train.setup``: optimizer, shardings, state donated) both ways on the same
+batches of the SFT iterator, alternating which goes first batch by batch, after compiling
+every shape (compilation timed apart). Prints the s/step of each and their ratio, the
+distinct window frames per batch and the capacities compiled, and the largest difference of
+the loss.
+
+  OMP_NUM_THREADS=1 python benchmarks/sft_step.py [--run RUN] [--steps 20]
+
+Without ``--run``: the ``configs/monitor.py:small`` Qwen3-VL baseline (128 px, H = 8, delta = 4,
+2 cameras, batch 8) on a synthetic training split of 12 episodes in a temporary directory.
+With it: that stage-2 run's config and training data (random params: the time does not depend
+on them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import sys
+import tempfile
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+import ml_collections  # noqa: E402
+import numpy as np  # noqa: E402
+
+from configs import monitor as monitor_configs  # noqa: E402
+from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset  # noqa: E402
+from launch import monitor as monitor_launch  # noqa: E402
+from rmjax import sharding  # noqa: E402
+from rmjax.data.distinct import WINDOW_FRAME_KEYS  # noqa: E402
+from rmjax.data.pipeline import make_sft_iterator  # noqa: E402
+from rmjax.losses.monitor import MonitorLossWeights  # noqa: E402
+from rmjax.models import monitor  # noqa: E402
+from rmjax.train import setup, state, step  # noqa: E402
+from rmjax.tree import unboxed  # noqa: E402
+
+
+def synthetic_config(directory: str) -> ml_collections.ConfigDict:
+    """``configs/monitor.py:small`` on a synthetic training split written to ``directory``."""
+    config = monitor_configs.get_config("small")
+    cameras, size = tuple(config.data.cameras), int(config.data.image_size)
+    episodes = make_synthetic_episodes(12, T=(30, 60), cameras=cameras, image_size=size, seed=0)
+    config.data.dataset_dir = write_synthetic_dataset(directory, splits={"train": episodes}, cameras=cameras,
+                                                      image_size=size)
+    config.data.label_budget = None
+    return config
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", help="a stage-2 run directory (its config.json and training data)")
+    parser.add_argument("--steps", type=int, default=20, help="timed steps of each kind")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as directory:
+        config = (ml_collections.ConfigDict(json.loads((pathlib.Path(args.run) / "config.json").read_text()))
+                  if args.run else synthetic_config(directory))
+        stage1 = monitor_launch.load_stage1(config)[1]
+        model, encoder = monitor.monitor_from_config(config, stage1.branch_document)
+        train_config, _ = monitor_launch.data_configs(config)
+        iterator = make_sft_iterator(dataclasses.replace(train_config, augment=False))
+        batches = [encoder.device_batch(next(iterator)) for _ in range(args.steps)]
+    mesh = setup.make_mesh(config.mesh, 1)
+    rules = sharding.rules_from_config(config.sharding.rules)
+    example = {key: value[:1] for key, value in batches[0].items() if key in monitor.MODEL_INPUT_KEYS}
+    with jax.set_mesh(mesh):
+        run = setup.make_setup(lambda key: monitor.init_monitor_params(model, key, example), jax.random.PRNGKey(0),
+                               monitor_launch.optimizer_config(config, model.config.use_branch), 1000, mesh, rules)
+        train_step = run.train_step(monitor.make_loss_fn(model, MonitorLossWeights.from_dict(config.loss), rules))
+        params = jax.jit(lambda key: unboxed(monitor.init_monitor_params(model, key, example)),
+                         out_shardings=run.shardings.params)(jax.random.PRNGKey(0))
+        initial = state.train_state_from_params(params, run.optimizer.tx, jax.random.PRNGKey(1), run.shardings)
+        kinds = {"every frame": batches,
+                 "distinct frames": [monitor_launch.with_distinct_frames(batch, model.config, run.batch_sharding,
+                                                                         ordered=False) for batch in batches]}
+        placed = {kind: [step.shard_batch(batch, run.batch_sharding) for batch in kinds[kind]] for kind in kinds}
+        states = {kind: jax.tree.map(lambda leaf: leaf.copy(), initial) for kind in kinds}
+        shapes = {kind: {} for kind in kinds}
+        for kind, batches_of_kind in placed.items():   # compile every shape once, timed apart
+            for batch in batches_of_kind:
+                key = tuple(batch[WINDOW_FRAME_KEYS[0]].shape) if WINDOW_FRAME_KEYS[0] in batch else ()
+                if key not in shapes[kind]:
+                    start = time.perf_counter()
+                    jax.block_until_ready(train_step(jax.tree.map(lambda leaf: leaf.copy(), initial), batch))
+                    shapes[kind][key] = time.perf_counter() - start
+        seconds = {kind: 0.0 for kind in kinds}
+        losses = {kind: [] for kind in kinds}
+        for i in range(args.steps):
+            for kind in (list(kinds) if i % 2 else list(kinds)[::-1]):
+                start = time.perf_counter()
+                states[kind], metrics = train_step(states[kind], placed[kind][i])
+                losses[kind].append(float(jax.block_until_ready(metrics["loss"])))
+                seconds[kind] += time.perf_counter() - start
+    rows, per_row = batches[0]["frames"][:, config.data.context_delta:].shape[:2]
+    used = [len(set(batch[WINDOW_FRAME_KEYS[1]].ravel().tolist())) if WINDOW_FRAME_KEYS[1] in batch else rows * per_row
+            for batch in kinds["distinct frames"]]
+    print(f"{args.steps} steps of {rows} windows x {per_row} window frames ({train_config.dataset_dir}); "
+          f"{jax.devices()[0].platform}, method {stage1.method}")
+    print(f"distinct window frames per batch: mean {np.mean(used):.1f} of {rows * per_row} (min {min(used)}, "
+          f"max {max(used)}); capacities compiled: "
+          + ", ".join(f"{key[0] if key else 'every frame'} ({seconds_:.1f} s)"
+                      for key, seconds_ in sorted(shapes["distinct frames"].items())))
+    for kind, total in seconds.items():
+        print(f"{kind:>16}: {total / args.steps:.3f} s/step")
+    print(f"ratio distinct / every: {seconds['every frame'] / seconds['distinct frames']:.2f}x the steps/s; "
+          f"max abs difference of the loss over the steps "
+          f"{max(abs(a - b) for a, b in zip(*losses.values())):.2e}")
+
+
+if __name__ == "__main__":
+    main()
