@@ -15,6 +15,8 @@ set -euo pipefail
 cd "$(dirname "$0")"
 DEMO_DIR=${DEMO_DIR:-runs/demo}
 export OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 MUJOCO_GL=egl TOKENIZERS_PARALLELISM=false
+# JAX's persistent compilation cache: a re-run (or a resumed stage) does not compile again.
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$DEMO_DIR/jax_cache}
 
 if [ "${DEMO_FRESH:-0}" = "1" ]; then
   echo "[demo] DEMO_FRESH=1: removing $DEMO_DIR"

@@ -31,9 +31,10 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
                   and 800. Cost, measured on 2 idle cores (2026-12-20, 25 episodes per task):
                   0.53 s/step without the frozen branch (~7 min of steps), 0.9 s/step with it
                   (RoboMonitor: the whole run, both validation passes over the 40 validation
-                  episodes included, took 914 s); calibration 153 s. Since ordered passes encode
-                  each distinct frame once (``rmjax.data.distinct``): a ``qwen_temporal`` run
-                  636 s in all (2026-12-22), a validation pass ~37 s.
+                  episodes included, took 914 s); calibration 153 s. Since each tower encodes
+                  each distinct frame of a batch once (``rmjax.data.distinct``; ordered passes
+                  2.1x, training batches of pairs 1.16x): a ``qwen_temporal`` run 621-623 s in
+                  all from a cold compilation cache (2026-12-22), calibration ~50 s.
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B from ``init.hf_dir`` (weights + tokenizer) or
                   ``init.orbax_path`` (``launch.convert_hf`` output: its tokenizer copy is found
                   beside it; else set ``init.tokenizer_dir``: without a tokenizer it stops), visual

@@ -33,6 +33,10 @@ complete. SIGTERM / SIGINT are passed on to the running step (the launchers save
 checkpoint) and the sweep then exits; if the sweep itself is killed, its step receives
 SIGTERM too (``PR_SET_PDEATHSIG``). One sweep at a time per ROOT (``ROOT/.sweep.lock``). A
 failed step is reported and its dependents skipped; the others go on (exit status 1 at the end).
+The steps share JAX's persistent compilation cache in ``ROOT/jax_cache`` (or
+``$JAX_COMPILATION_CACHE_DIR``): runs of one method differ in budget and seed, not in the
+programs they compile, so only a sweep's first run of each pays for compiling them (keyed by
+program, flags and JAX version: a stale entry is never read).
 
 ``--only=PATTERN,...`` keeps the jobs whose names match (``fnmatch``) and the stage-1 jobs they
 need, e.g. ``--only='random_*'`` (no stage-1 data needed). ``--collect=DEST`` copies the small files of every finished job (``report.json``,
@@ -77,6 +81,7 @@ PARTIAL_SUFFIX = ".partial"
 TABLE_FILE = "table1.md"  # = rmjax.evaluation.report.TABLE_FILE (not imported: keeps this CLI light)
 COMMANDS_FILE = "commands.md"
 LOCK_FILE = ".sweep.lock"
+COMPILATION_CACHE_DIR = "jax_cache"  # JAX_COMPILATION_CACHE_DIR of the steps, under ROOT
 MARKER_DIR = ".sweep"
 LOG_FILE = "sweep.log"
 STAGE1_PREFIX = "stage1_"
@@ -529,7 +534,9 @@ def run_all(all_jobs: Sequence[Job], root: str, python: str = sys.executable, ou
     except BlockingIOError:
         raise RuntimeError(f"another sweep is running on {root} ({LOCK_FILE} is locked)") from None
     env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"),
-               TF_CPP_MIN_LOG_LEVEL=os.environ.get("TF_CPP_MIN_LOG_LEVEL", "2"))
+               TF_CPP_MIN_LOG_LEVEL=os.environ.get("TF_CPP_MIN_LOG_LEVEL", "2"),
+               JAX_COMPILATION_CACHE_DIR=os.environ.get("JAX_COMPILATION_CACHE_DIR",
+                                                        os.path.join(root, COMPILATION_CACHE_DIR)))
     executor = Executor(env)
     executor.install()
     write_commands(all_jobs, root, python, argv or sys.argv)

@@ -165,6 +165,7 @@ FAKE_LAUNCHER = textwrap.dedent('''
         step, out = "calibrate", args["checkpoint"]
         name = os.path.basename(out)
     os.makedirs(out, exist_ok=True)
+    open(os.path.join(out, "compilation_cache"), "w").write(os.environ.get("JAX_COMPILATION_CACHE_DIR", ""))
     with open(os.environ["FAKE_CALLS"], "a") as f:
         f.write(f"{step} {name}\\n")
     if step == slow and not os.path.exists(os.environ["FAKE_TERMINATED"]):
@@ -207,6 +208,7 @@ def _fake_sweep_module(tmp_path, points=(("a", "{stage1_s}"), ("b", "{stage1_s}"
 def _sweep(tmp_path, root, slow=""):
     env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{REPO}", FAKE_CALLS=str(tmp_path / "calls"),
                FAKE_TERMINATED=str(tmp_path / "terminated"), FAKE_SLOW_STEP=slow, OMP_NUM_THREADS="1")
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)  # tests/conftest.py's: the sweep then picks ROOT/jax_cache
     return subprocess.Popen([sys.executable, "-m", "launch.sweep", f"--sweep={_fake_sweep_module(tmp_path)}",
                              f"--workdir={root}", "--run"], cwd=REPO, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
@@ -250,6 +252,8 @@ def test_run_resumes_after_being_stopped_mid_step(tmp_path, kill):
     assert _calls(tmp_path)[3:] == ["calibrate a_b13_s0", "evaluate a_b13_s0", "train b_b13_s0",
                                     "calibrate b_b13_s0", "evaluate b_b13_s0"]
     assert json.loads((root / "b_b13_s0" / "eval" / "report.json").read_text())["phase_accuracy"] == 50.0
+    # every step compiles through one persistent cache under ROOT
+    assert (root / "b_b13_s0" / "compilation_cache").read_text() == str(root / "jax_cache")
     assert not (root / "b_b13_s0" / "eval.partial").exists()
     assert (root / "table1.md").read_text().count("/eval") == 2
     commands = (root / "commands.md").read_text()
