@@ -53,7 +53,7 @@ stage data "$PY" -m data_pipelines.metaworld.generate --preset demo --out "$DATA
 # Stage 1 on the unlabelled corpus (held-out loss on its validation split).
 # Meta-World's robot state is 4-D (hand xyz + gripper opening).
 # Step counts: the tiny configs' defaults are sized for tests; the demo trains 1500 + 3000 steps
-# (measured on 2 idle cores: 199 + 423 s, 754 s for the whole demo, 951 s before validation
+# (measured on 2 idle cores: 195 + 438 s, 769 s for the whole demo, 951 s before validation
 # encoded each distinct frame once; 489 + 932 s with the study
 # training beside them; SFT validates every 250 steps, as every 50 it took 2264 s; its test
 # figures are in README.md).
