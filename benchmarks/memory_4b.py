@@ -38,7 +38,6 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import ml_collections  # noqa: E402
 import numpy as np  # noqa: E402
 
 from configs import monitor as monitor_configs  # noqa: E402
@@ -47,7 +46,7 @@ from rmjax import sharding  # noqa: E402
 from rmjax.data.validation import image_hw  # noqa: E402
 from rmjax.losses.monitor import MonitorLossWeights  # noqa: E402
 from rmjax.models import monitor, pretrain  # noqa: E402
-from rmjax.train import setup  # noqa: E402
+from rmjax.train import optim, setup  # noqa: E402
 
 H100_BYTES = 79.6 * 2**30   # an 80 GB H100's device memory
 MEMORY_FRACTION = 0.92      # XLA_PYTHON_CLIENT_MEM_FRACTION in docs/launching.md
@@ -115,9 +114,7 @@ def monitor_step(variant: str):
     example = {key: jnp.asarray(value[:1]) for key, value in device_batch.items() if key in monitor.MODEL_INPUT_KEYS}
     mesh = setup.make_mesh(config.mesh, NUM_DEVICES)
     rules = sharding.rules_from_config(config.sharding.rules)
-    optim_config = ml_collections.ConfigDict(config.optim.to_dict())  # with the branch: fusion trainable too
-    optim_config.trainable = list(config.optim.trainable) + list(config.optim.trainable_with_branch)
-    del optim_config.trainable_with_branch
+    optim_config = optim.with_branch_trainable(config.optim, use_branch=True)  # fusion trainable too
     with jax.set_mesh(mesh), nn.logical_axis_rules(rules):
         run = setup.make_setup(lambda key: monitor.init_monitor_params(model, key, example), jax.random.PRNGKey(0),
                                optim_config, config.total_steps, mesh, rules)

@@ -40,13 +40,13 @@ import numpy as np  # noqa: E402
 
 from configs import monitor as monitor_configs  # noqa: E402
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset  # noqa: E402
-from launch import monitor as monitor_launch  # noqa: E402
-from rmjax import sharding  # noqa: E402
-from rmjax.data.distinct import WINDOW_FRAME_KEYS  # noqa: E402
+from rmjax import runs, sharding  # noqa: E402
+from rmjax.data.config import DataConfig  # noqa: E402
+from rmjax.data.distinct import WINDOW_FRAME_KEYS, with_distinct_frames  # noqa: E402
 from rmjax.data.pipeline import make_sft_iterator  # noqa: E402
 from rmjax.losses.monitor import MonitorLossWeights  # noqa: E402
 from rmjax.models import monitor  # noqa: E402
-from rmjax.train import setup, state, step  # noqa: E402
+from rmjax.train import optim, setup, state, step  # noqa: E402
 from rmjax.tree import unboxed  # noqa: E402
 
 
@@ -69,9 +69,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as directory:
         config = (ml_collections.ConfigDict(json.loads((pathlib.Path(args.run) / "config.json").read_text()))
                   if args.run else synthetic_config(directory))
-        stage1 = monitor_launch.load_stage1(config)[1]
-        model, encoder = monitor.monitor_from_config(config, stage1.branch_document)
-        train_config, _ = monitor_launch.data_configs(config)
+        document = runs.read_monitor_run(args.run).branch_document if args.run else None
+        model, encoder = monitor.monitor_from_config(config, document)
+        train_config = DataConfig.from_dict(config.data)
         iterator = make_sft_iterator(dataclasses.replace(train_config, augment=False))
         batches = [encoder.device_batch(next(iterator)) for _ in range(args.steps)]
     mesh = setup.make_mesh(config.mesh, 1)
@@ -79,14 +79,14 @@ def main() -> None:
     example = {key: value[:1] for key, value in batches[0].items() if key in monitor.MODEL_INPUT_KEYS}
     with jax.set_mesh(mesh):
         run = setup.make_setup(lambda key: monitor.init_monitor_params(model, key, example), jax.random.PRNGKey(0),
-                               monitor_launch.optimizer_config(config, model.config.use_branch), 1000, mesh, rules)
+                               optim.with_branch_trainable(config.optim, model.config.use_branch), 1000, mesh, rules)
         train_step = run.train_step(monitor.make_loss_fn(model, MonitorLossWeights.from_dict(config.loss), rules))
         params = jax.jit(lambda key: unboxed(monitor.init_monitor_params(model, key, example)),
                          out_shardings=run.shardings.params)(jax.random.PRNGKey(0))
         initial = state.train_state_from_params(params, run.optimizer.tx, jax.random.PRNGKey(1), run.shardings)
         kinds = {"every frame": batches,
-                 "distinct frames": [monitor_launch.with_distinct_frames(batch, model.config, run.batch_sharding,
-                                                                         ordered=False) for batch in batches]}
+                 "distinct frames": [with_distinct_frames(batch, model.config.context_delta, model.config.use_branch,
+                                                          ordered=False) for batch in batches]}
         placed = {kind: [step.shard_batch(batch, run.batch_sharding) for batch in kinds[kind]] for kind in kinds}
         states = {kind: jax.tree.map(lambda leaf: leaf.copy(), initial) for kind in kinds}
         shapes = {kind: {} for kind in kinds}
@@ -109,7 +109,7 @@ def main() -> None:
     used = [len(set(batch[WINDOW_FRAME_KEYS[1]].ravel().tolist())) if WINDOW_FRAME_KEYS[1] in batch else rows * per_row
             for batch in kinds["distinct frames"]]
     print(f"{args.steps} steps of {rows} windows x {per_row} window frames ({train_config.dataset_dir}); "
-          f"{jax.devices()[0].platform}, method {stage1.method}")
+          f"{jax.devices()[0].platform}, use_branch {model.config.use_branch}")
     print(f"distinct window frames per batch: mean {np.mean(used):.1f} of {rows * per_row} (min {min(used)}, "
           f"max {max(used)}); capacities compiled: "
           + ", ".join(f"{key[0] if key else 'every frame'} ({seconds_:.1f} s)"

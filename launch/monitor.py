@@ -39,11 +39,11 @@ from absl import flags  # noqa: E402
 from configs import common  # noqa: E402
 from rmjax import logs, paths, runs, sharding  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
-from rmjax.data.distinct import distinct_inputs  # noqa: E402
+from rmjax.data.distinct import with_distinct_frames  # noqa: E402
 from rmjax.data.pipeline import make_eval_iterator, make_sft_iterator  # noqa: E402
 from rmjax.losses.monitor import MonitorLossWeights  # noqa: E402
 from rmjax.models import monitor  # noqa: E402
-from rmjax.train import distributed, loop, setup, state, step  # noqa: E402
+from rmjax.train import distributed, loop, optim, setup, state, step  # noqa: E402
 from rmjax.tree import unboxed  # noqa: E402
 
 
@@ -79,15 +79,6 @@ def load_stage1(config: ml_collections.ConfigDict) -> tuple[object, runs.Monitor
     return branch, runs.MonitorRun(config, branch_document, tower_document)
 
 
-def optimizer_config(config: ml_collections.ConfigDict, use_branch: bool) -> ml_collections.ConfigDict:
-    """``config.optim`` with the fusion modules among the trainable regexes iff the branch exists."""
-    optim_config = ml_collections.ConfigDict(config.optim.to_dict())
-    optim_config.trainable = list(config.optim.trainable) + (
-        list(config.optim.trainable_with_branch) if use_branch else [])
-    del optim_config.trainable_with_branch
-    return optim_config
-
-
 def initial_params(config, model: monitor.MonitorModel, rng, example, branch, run: setup.Setup):
     """Step-0 params (unboxed, on the mesh): random, the VLM or its tower from ``config.init``
     (``runs.load_init``), and for RoboMonitor the stage-1 E_theta and C_phi; the stage-2 LoRA
@@ -106,19 +97,6 @@ def initial_params(config, model: monitor.MonitorModel, rng, example, branch, ru
         params = monitor.load_pretrained_into(params, dataclasses.replace(branch, params=on_mesh))
         logging.info("initialised the vision tower and the frozen branch from %s", config.init.pretrained_branch)
     return jax.device_put(params, run.shardings.params)  # loaded leaves -> the params' own shardings
-
-
-def with_distinct_frames(batch: dict, model_config: monitor.MonitorConfig, batch_sharding, *, ordered: bool) -> dict:
-    """``batch`` (a device batch) with the entries of ``rmjax.data.distinct.distinct_inputs``,
-    so that each vision tower encodes each distinct frame once: an ordered validation batch's
-    at its static bound, a training batch's at its own count (one process only; with several,
-    training batches keep every frame)."""
-    if not ordered and jax.process_count() > 1:
-        return batch
-    distinct = distinct_inputs(batch["frames"], model_config.context_delta, model_config.use_branch,
-                               ordered=ordered, multiple=step.local_batch_shards(batch_sharding),
-                               process_index=jax.process_index() if ordered else 0)
-    return {**batch, **distinct}
 
 
 def validate(eval_step, params, val_data, prepare, batch_sharding, num_batches: int) -> dict:
@@ -152,7 +130,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int 
     with jax.set_mesh(mesh):
         params_rng, train_rng = jax.random.split(jax.random.PRNGKey(config.seed))
         run = setup.make_setup(lambda key: monitor.init_monitor_params(model, key, example), params_rng,
-                               optimizer_config(config, branch is not None), config.total_steps, mesh, rules)
+                               optim.with_branch_trainable(config.optim, branch is not None), config.total_steps, mesh, rules)
         loss_fn = monitor.make_loss_fn(model, MonitorLossWeights.from_dict(config.loss), rules)
         eval_step = run.eval_step(loss_fn)
 
@@ -161,8 +139,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int 
             return state.train_state_from_params(params, run.optimizer.tx, train_rng, run.shardings)
 
         def prepare(batch, ordered=False):
-            return with_distinct_frames(encoder.device_batch(batch), model.config, run.batch_sharding,
-                                        ordered=ordered)
+            return with_distinct_frames(encoder.device_batch(batch), model.config.context_delta,
+                                        model.config.use_branch, ordered=ordered,
+                                        multiple=step.local_batch_shards(run.batch_sharding))
 
         return loop.train(
             workdir, run, loop.LoopConfig.from_config(config), loss_fn=loss_fn, data=train_data,

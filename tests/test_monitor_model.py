@@ -298,6 +298,28 @@ def test_trainable_set_and_zero_gradients_for_frozen_params(setup):
     assert np.any(np.asarray(plain["vlm/language_model/layers_0/mlp/down_proj/kernel"]))
 
 
+def test_detach_fail_keeps_the_failure_terms_off_the_vlm(setup):
+    """``detach_fail``: the same outputs; the failure terms alone (every other weight 0) give
+    the VLM's LoRA and the readout embedding a zero gradient, and still train fusion_fail and
+    F_fail; without it they reach the VLM (so the test can fail)."""
+    detached = dataclasses.replace(setup.model, config=dataclasses.replace(setup.model.config, detach_fail=True))
+    params = _perturbed(setup.params)
+    np.testing.assert_array_equal(jax.jit(lambda p, b: detached.apply({"params": p}, *monitor.model_inputs(b)))(
+        params, setup.batch)["fail_logits"], setup.forward(params, setup.batch)["fail_logits"])
+    fail_only = MonitorLossWeights(lambda_phase=0.0, lambda_comp=0.0, lambda_within=0.0)  # overlap: no pairs here
+
+    def fail_grads(model):
+        loss = lambda p: monitor.monitor_loss(p, setup.batch, model, fail_only)[0]  # noqa: E731
+        return _flat(jax.jit(jax.grad(loss))(params))
+
+    vlm = re.compile(r"vlm/.*/lora_b|readout_embedding")
+    for model, reaches_vlm in ((detached, False), (setup.model, True)):
+        grads = fail_grads(model)
+        assert any(np.any(np.asarray(g)) for p, g in grads.items() if vlm.fullmatch(p)) == reaches_vlm
+        assert np.any(np.asarray(grads["fail_head/kernel"])) and np.any(np.asarray(grads["fusion_fail/adapter_out/kernel"]))
+        assert not np.any(np.asarray(grads["phase_head/kernel"]))
+
+
 def test_predict_fn_gives_probabilities(setup):
     predict_fn = monitor.make_predict_fn(setup.model, setup.encoder)
     out = predict_fn(setup.params, setup.host)

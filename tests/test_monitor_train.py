@@ -15,6 +15,7 @@ from rmjax import runs
 from rmjax.data.pipeline import make_eval_iterator
 from rmjax.losses.monitor import MonitorLossWeights
 from rmjax.models import monitor
+from rmjax.train import optim
 
 TOTAL_STEPS, STOP_AT = 100, 60
 
@@ -28,9 +29,9 @@ def test_config_variants_select_the_method():
     big = monitor_configs.get_config("qwen3vl_4b,budget=13,seed=1")
     assert big.data.label_budget == "13" and big.seed == 1 and big.data.window == 8
     assert MonitorLossWeights.from_dict(config.loss).to_dict() == config.loss.to_dict()
-    trainable = launch.optimizer_config(config, use_branch=False).trainable
+    trainable = optim.with_branch_trainable(config.optim, use_branch=False).trainable
     assert not any("fusion" in regex for regex in trainable)
-    assert any("fusion" in regex for regex in launch.optimizer_config(config, use_branch=True).trainable)
+    assert any("fusion" in regex for regex in optim.with_branch_trainable(config.optim, use_branch=True).trainable)
     with pytest.raises(ValueError, match="config.data.dataset_dir is empty"):
         launch.data_configs(config)
     config.loss.lambda_phse = 1.0
@@ -104,7 +105,6 @@ def test_qwen3vl_4b_robomonitor_builds(tmp_path):
     import jax
 
     from configs import pretrain as pretrain_configs
-    from rmjax.train.optim import trainable_mask
     from tiny_tokenizer import save_tiny_tokenizer
 
     config = monitor_configs.get_config("qwen3vl_4b")
@@ -116,7 +116,7 @@ def test_qwen3vl_4b_robomonitor_builds(tmp_path):
     assert encoder.tokenizer.readout_token_id < model.qwen_config.text.vocab_size
     example = monitor.example_batch(model, (224, 224))
     abstract = jax.eval_shape(lambda rng: monitor.init_monitor_params(model, rng, example), jax.random.PRNGKey(0))
-    mask = trainable_mask(abstract, launch.optimizer_config(config, use_branch=True).trainable)
+    mask = optim.trainable_mask(abstract, optim.with_branch_trainable(config.optim, use_branch=True).trainable)
     sizes = [int(np.prod(leaf.shape)) for leaf in jax.tree.leaves(jax.tree.map(lambda x: x.value, abstract,
              is_leaf=lambda x: hasattr(x, "value")))]
     total = sum(sizes)

@@ -38,7 +38,10 @@ on several).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import Any
 
+import jax
 import numpy as np
 
 WINDOW_FRAME_KEYS = ("window_source", "window_index")   # the VLM tower's frames, frames[:, D:]
@@ -141,3 +144,14 @@ def distinct_inputs(frames: np.ndarray, context_delta: int, use_branch: bool, *,
     if use_branch:
         inputs.update(_tower_inputs(frames, BRANCH_FRAME_KEYS, ordered, multiple, process_index))
     return inputs
+
+
+def with_distinct_frames(batch: Mapping[str, Any], context_delta: int, use_branch: bool, *, ordered: bool,
+                         multiple: int = 1) -> dict[str, Any]:
+    """``batch`` (a device batch with ``frames [B, H + D, ...]``) plus its ``distinct_inputs``
+    (this process's index; ``multiple``: its batch shards). A training batch (``ordered=False``)
+    of several processes keeps every frame: its capacity would differ between them."""
+    if not ordered and jax.process_count() > 1:
+        return dict(batch)
+    return {**batch, **distinct_inputs(batch["frames"], context_delta, use_branch, ordered=ordered,
+                                       multiple=multiple, process_index=jax.process_index() if ordered else 0)}

@@ -99,6 +99,9 @@ class MonitorConfig(DictConfig):
       use_branch: frozen stage-1 branch + fusion (RoboMonitor) or not (Qwen3-VL baselines).
       fusion_heads: heads of R_h's attention (must divide the VLM hidden size).
       adapter_hidden: hidden width of A_h's MLP (0: the VLM hidden size).
+      detach_fail: the failure head's path (fusion_fail, F_fail) reads the readout r under
+        ``stop_gradient``: the failure terms of the loss train that path only, not the VLM's
+        LoRA and readout embedding (which phase and completion train). Forward unchanged.
     """
 
     num_cameras: int
@@ -108,6 +111,7 @@ class MonitorConfig(DictConfig):
     use_branch: bool = True
     fusion_heads: int = 4
     adapter_hidden: int = 0
+    detach_fail: bool = False
 
     def __post_init__(self):
         for name in ("num_cameras", "window", "context_delta", "num_phases", "fusion_heads"):
@@ -323,12 +327,13 @@ class MonitorModel(nn.Module):
           dict: ``phase_logits [B, H, K]``, ``fail_logits [B, H]``, ``comp_logits [B, H]``,
           ``readout [B, H, D]`` (r), ``fused_prog`` / ``fused_fail [B, H, D]`` (r~).
         """
-        fused = {target: readout for target in FUSION_TARGETS}
+        inputs = {"prog": readout, "fail": jax.lax.stop_gradient(readout) if self.config.detach_fail else readout}
+        fused = inputs
         if self.config.use_branch:
             if summary is None or context_tokens is None:
                 raise ValueError("MonitorModel.heads: a monitor with the stage-1 branch needs summary and "
                                  "context_tokens (encode_pair)")
-            fused = {target: self.fusion[target](readout, summary, context_tokens) for target in FUSION_TARGETS}
+            fused = {target: self.fusion[target](inputs[target], summary, context_tokens) for target in FUSION_TARGETS}
         return {
             "phase_logits": self.phase_head(fused["prog"]),
             "comp_logits": self.comp_head(fused["prog"])[..., 0],

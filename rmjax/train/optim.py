@@ -57,6 +57,16 @@ def warmup_cosine_schedule(
     )
 
 
+def with_branch_trainable(optim_config, use_branch: bool):
+    """Stage 2's ``config.optim`` (a ``ConfigDict``) as ``make_optimizer`` reads it: its
+    ``trainable_with_branch`` regexes (the fusion modules) join ``trainable`` iff the monitor has
+    the stage-1 branch, and the key goes."""
+    merged = type(optim_config)(optim_config.to_dict())
+    merged.trainable = list(optim_config.trainable) + (list(optim_config.trainable_with_branch) if use_branch else [])
+    del merged.trainable_with_branch
+    return merged
+
+
 def trainable_mask(params, trainable_regexes) -> Any:
     """Params-shaped tree of bools: True where some regex fullmatches the leaf path.
 
