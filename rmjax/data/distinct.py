@@ -31,8 +31,8 @@ A tower whose frames fit no smaller capacity than B * F gets no entries (it enco
 frame). With several processes each deduplicates its own rows; ``process_index`` turns the
 indices into the global batch's, whose rows of process p are ``p * B .. (p + 1) * B - 1`` (as
 ``pipeline``'s ``overlap_partner``). A capacity that varies per batch would differ between
-processes, so ``ordered=False`` is for one process (``launch.monitor`` trains with every frame
-on several).
+processes, so ``ordered=False`` is for one process (``with_distinct_frames``, what
+``launch.monitor`` calls, keeps every frame of a training batch on several).
 """
 
 from __future__ import annotations
