@@ -138,10 +138,11 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int 
             params = initial_params(config, model, params_rng, example, branch, run)
             return state.train_state_from_params(params, run.optimizer.tx, train_rng, run.shardings)
 
+        shards = step.local_batch_shards(run.batch_sharding)
+
         def prepare(batch, ordered=False):
             return with_distinct_frames(encoder.device_batch(batch), model.config.context_delta,
-                                        model.config.use_branch, ordered=ordered,
-                                        multiple=step.local_batch_shards(run.batch_sharding))
+                                        model.config.use_branch, ordered=ordered, multiple=shards)
 
         return loop.train(
             workdir, run, loop.LoopConfig.from_config(config), loss_fn=loss_fn, data=train_data,

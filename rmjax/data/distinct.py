@@ -112,7 +112,7 @@ def _tower_inputs(frames: np.ndarray, keys: tuple[str, str], ordered: bool, mult
     every_frame = frames.shape[0] * frames.shape[1]
     if ordered:
         capacity = ordered_pass_capacity(*frames.shape[:2], multiple)
-        found = _find_distinct(frames, capacity) if capacity < every_frame else None
+        found = _find_distinct(frames, capacity)
     else:
         found = _find_distinct(frames, None)
         capacity = _round_up(len(found[0]), math.lcm(TRAIN_SLOT_GRANULE, multiple))
