@@ -2,8 +2,8 @@
 
 A batch of B / 2 overlapping window pairs (``sampling.sft_epoch``: shift s in 1..H-1) lists
 B * H window frames and holds ``B * H / 2 + sum(s)`` or fewer distinct ones; ``launch.monitor``
-gives each tower those at the batch's own count rounded up to ``TRAIN_SLOT_GRANULE`` slots
-(``rmjax.data.distinct``, ``ordered=False``). This runs the jitted train step every training run
+gives each tower those at the smallest of a few fixed capacities that holds the batch's count
+(``rmjax.data.distinct.training_capacities``, ``ordered=False``). This runs the jitted train step every training run
 builds (``rmjax.train.setup``: optimizer, shardings, state donated) both ways on the same
 batches of the SFT iterator, alternating which goes first batch by batch, after compiling
 every shape (compilation timed apart). Prints the s/step of each and their ratio, the
@@ -42,7 +42,7 @@ from configs import monitor as monitor_configs  # noqa: E402
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset  # noqa: E402
 from rmjax import runs, sharding  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
-from rmjax.data.distinct import WINDOW_FRAME_KEYS, with_distinct_frames  # noqa: E402
+from rmjax.data.distinct import BRANCH_FRAME_KEYS, WINDOW_FRAME_KEYS, with_distinct_frames  # noqa: E402
 from rmjax.data.pipeline import make_sft_iterator  # noqa: E402
 from rmjax.losses.monitor import MonitorLossWeights  # noqa: E402
 from rmjax.models import monitor  # noqa: E402
@@ -90,9 +90,12 @@ def main() -> None:
         placed = {kind: [step.shard_batch(batch, run.batch_sharding) for batch in kinds[kind]] for kind in kinds}
         states = {kind: jax.tree.map(lambda leaf: leaf.copy(), initial) for kind in kinds}
         shapes = {kind: {} for kind in kinds}
+        rows, frames_per_row = batches[0]["frames"].shape[:2]
+        capacity_keys = [(WINDOW_FRAME_KEYS[0], rows * model.config.window)] + (
+            [(BRANCH_FRAME_KEYS[0], rows * frames_per_row)] if model.config.use_branch else [])
         for kind, batches_of_kind in placed.items():   # compile every shape once, timed apart
             for batch in batches_of_kind:
-                key = tuple(batch[WINDOW_FRAME_KEYS[0]].shape) if WINDOW_FRAME_KEYS[0] in batch else ()
+                key = tuple(len(batch[source]) if source in batch else every for source, every in capacity_keys)
                 if key not in shapes[kind]:
                     start = time.perf_counter()
                     jax.block_until_ready(train_step(jax.tree.map(lambda leaf: leaf.copy(), initial), batch))
@@ -105,15 +108,17 @@ def main() -> None:
                 states[kind], metrics = train_step(states[kind], placed[kind][i])
                 losses[kind].append(float(jax.block_until_ready(metrics["loss"])))
                 seconds[kind] += time.perf_counter() - start
-    rows, per_row = batches[0]["frames"][:, config.data.context_delta:].shape[:2]
-    used = [len(set(batch[WINDOW_FRAME_KEYS[1]].ravel().tolist())) if WINDOW_FRAME_KEYS[1] in batch else rows * per_row
+    window = model.config.window
+    used = [len(set(batch[WINDOW_FRAME_KEYS[1]].ravel().tolist())) if WINDOW_FRAME_KEYS[1] in batch else rows * window
             for batch in kinds["distinct frames"]]
-    print(f"{args.steps} steps of {rows} windows x {per_row} window frames ({train_config.dataset_dir}); "
+    print(f"{args.steps} steps of {rows} windows x {window} window frames ({train_config.dataset_dir}); "
           f"{jax.devices()[0].platform}, use_branch {model.config.use_branch}")
-    print(f"distinct window frames per batch: mean {np.mean(used):.1f} of {rows * per_row} (min {min(used)}, "
+    print(f"distinct window frames per batch: mean {np.mean(used):.1f} of {rows * window} (min {min(used)}, "
           f"max {max(used)}); capacities compiled: "
-          + ", ".join(f"{key[0] if key else 'every frame'} ({seconds_:.1f} s)"
-                      for key, seconds_ in sorted(shapes["distinct frames"].items())))
+          + ", ".join(f"{'/'.join(map(str, key))} ({seconds_:.1f} s)"
+                      for key, seconds_ in sorted(shapes["distinct frames"].items()))
+          + f" (slots of the {' / '.join(source for source, _ in capacity_keys)} tower entries; "
+            f"every frame = {' / '.join(str(every) for _, every in capacity_keys)})")
     for kind, total in seconds.items():
         print(f"{kind:>16}: {total / args.steps:.3f} s/step")
     print(f"ratio distinct / every: {seconds['every frame'] / seconds['distinct frames']:.2f}x the steps/s; "

@@ -16,7 +16,7 @@ from rmjax.data import statistics as stats_lib
 from rmjax.data.budgets import write_budget_manifest
 from rmjax.data.config import DataConfig
 from rmjax.data.distinct import BRANCH_FRAME_KEYS, WINDOW_FRAME_KEYS, distinct_frames, distinct_inputs, \
-    ordered_pass_capacity
+    ordered_pass_capacity, training_capacities
 from rmjax.data.pipeline import global_batch, make_eval_iterator, make_pretrain_iterator, make_sft_iterator
 from rmjax.sharding import make_mesh
 
@@ -265,7 +265,7 @@ def test_training_pairs_rebuild_from_their_distinct_frames(dataset):
         for (source, index), frames in ((WINDOW_FRAME_KEYS, batch["frames"][:, DELTA:]),
                                         (BRANCH_FRAME_KEYS, batch["frames"])):
             if source in inputs:
-                assert inputs[source].shape[0] % 8 == 0 and inputs[source].shape[0] < frames.shape[0] * frames.shape[1]
+                assert inputs[source].shape[0] in training_capacities(frames.shape[0] * frames.shape[1])
                 flat = frames.reshape(-1, *frames.shape[2:])
                 np.testing.assert_array_equal(flat[inputs[source]][inputs[index]], frames)
         saved += WINDOW_FRAME_KEYS[0] in inputs

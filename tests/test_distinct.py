@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from rmjax.data.distinct import TRAIN_SLOT_GRANULE, WINDOW_FRAME_KEYS, distinct_frames, distinct_inputs, \
-    ordered_pass_capacity
+from rmjax.data.distinct import WINDOW_FRAME_KEYS, distinct_frames, distinct_inputs, \
+    ordered_pass_capacity, training_capacities
 
 
 def _reference_slots(frames):
@@ -80,20 +80,28 @@ def test_each_tower_gets_its_frames():
     assert set(distinct_inputs(frames, 2, False, ordered=True)) == set(WINDOW_FRAME_KEYS)
 
 
-def test_training_capacity_is_the_count_in_granules():
-    """Shuffled pairs (shift 1..H-1): the capacity is the batch's own count rounded up to
-    TRAIN_SLOT_GRANULE (and to the shards), {} once it would reach every frame."""
+def test_training_capacity_is_the_smallest_rung_that_holds_the_count():
+    """Shuffled pairs (shift 1..H-1): the capacity is the smallest of ``training_capacities``
+    (3/4 and 7/8 of every frame, rounded up to the shards) holding the batch's count; {} above
+    them (every frame)."""
+    assert training_capacities(64) == (48, 56) and training_capacities(96) == (72, 84)
+    assert training_capacities(64, multiple=5) == (50, 60) and training_capacities(4) == (3,)
+    assert training_capacities(1) == ()
     rng = np.random.default_rng(3)
-    episode = rng.integers(0, 256, (60, 1, 2, 2, 3), dtype=np.uint8)
+    episode = rng.integers(0, 256, (80, 1, 2, 2, 3), dtype=np.uint8)
     ends = [10, 13, 25, 26, 40, 47, 55, 56]                           # 4 pairs, shifts 3, 1, 7, 1
     frames = _windows(episode, ends, per_row=8)
     count = len(_reference_slots(frames)[0])
     assert count == 8 * 4 + 3 + 1 + 7 + 1                             # 44 of 64
     inputs = distinct_inputs(frames, 0, False, ordered=False)
-    assert TRAIN_SLOT_GRANULE == 8 and inputs["window_source"].shape == (48,)
+    assert inputs["window_source"].shape == (48,)
     np.testing.assert_array_equal(frames.reshape(64, *frames.shape[2:])[inputs["window_source"]][inputs["window_index"]],
                                   frames)
-    assert distinct_inputs(frames, 0, False, ordered=False, multiple=3)["window_source"].shape == (48,)  # lcm 24
+    assert distinct_inputs(frames, 0, False, ordered=False, multiple=5)["window_source"].shape == (50,)
+    wider = _windows(episode, [10, 17, 25, 32, 40, 47, 60, 67], per_row=8)   # shifts 7, 7, 7, 7: 60 of 64
+    assert len(_reference_slots(wider)[0]) == 60 and distinct_inputs(wider, 0, False, ordered=False) == {}
+    middle = _windows(episode, [10, 17, 25, 32, 40, 47, 60, 62], per_row=8)  # shifts 7, 7, 7, 2: 55
+    assert distinct_inputs(middle, 0, False, ordered=False)["window_source"].shape == (56,)
     unshared = _windows(episode, [7, 15, 23, 31, 39], per_row=8)     # 40 distinct of 40: no saving
     assert distinct_inputs(unshared, 0, False, ordered=False) == {}
 

@@ -379,13 +379,13 @@ def test_distinct_frames_give_the_outputs_of_every_frame(setup, ends):
 def test_distinct_frames_of_training_pairs_give_the_gradients_of_every_frame(setup):
     """A batch of two pairs of overlapping training windows (shift 1, as ``sampling.sft_epoch``
     pairs them; one pair at the episode start): its distinct frames at the training capacity (the
-    count rounded up to 8 slots) give
+    smallest rung of ``training_capacities`` holding the count) give
     the loss and the gradient of every trainable leaf of every frame (atol 1e-5 relative to
     the largest entry): the tokens of a shared frame gather the gradient of both windows."""
     _, batch = _ordered_windows(setup, (2, 3, 6, 7))
     distinct = distinct_inputs(batch["frames"], DELTA, True, ordered=False)
-    # frames 0..7 of the episode: 8 distinct of the 16 window frames and of all 24
-    assert distinct["window_source"].shape == (8,) and distinct["frame_source"].shape == (8,)
+    # frames 0..7 of the episode: 8 distinct of the 16 window frames and of all 24 (rungs 12 and 18)
+    assert distinct["window_source"].shape == (12,) and distinct["frame_source"].shape == (18,)
     params = _perturbed(setup.params)
     (loss_every, _), grad_every = setup.grad(params, batch)
     (loss_once, _), grad_once = setup.grad(params, {**batch, **distinct})

@@ -12,8 +12,9 @@ batch share frames:
   capacity, one compiled shape (``ordered=True``);
 * the two windows of an overlapping training pair (``sampling.sft_epoch``, shift s in 1..H-1)
   share F - s, so a shuffled batch of B / 2 pairs holds ``B * F / 2 + sum(s)`` or fewer, a
-  count that varies from batch to batch: its capacity is the count rounded up to
-  ``TRAIN_SLOT_GRANULE`` slots, a few compiled shapes (``ordered=False``).
+  count that varies from batch to batch (~3/4 of B * F on average): its capacity is the
+  smallest rung of a fixed ladder, ``TRAIN_CAPACITY_FRACTIONS`` of B * F, that holds it, else
+  every frame; at most three compiled shapes per tower (``ordered=False``).
 
 For each tower the host finds them by content (``distinct_frames``; bytes as dict keys: a hash,
 then an exact comparison, so the result never depends on the pipeline's conventions) and the
@@ -47,8 +48,11 @@ import numpy as np
 WINDOW_FRAME_KEYS = ("window_source", "window_index")   # the VLM tower's frames, frames[:, D:]
 BRANCH_FRAME_KEYS = ("frame_source", "frame_index")     # the frozen tower's, all H + D frames
 DISTINCT_FRAME_KEYS = WINDOW_FRAME_KEYS + BRANCH_FRAME_KEYS
-# Training batches: capacities in steps of this many slots (each one more compiled shape).
-TRAIN_SLOT_GRANULE = 8
+# Training batches: the capacities, as fractions of every frame of the batch (each rung one more
+# compiled shape of the train step; a batch above the last encodes every frame). Few rungs on
+# purpose: on the study's pairs (27-59 distinct of 64 window frames, median 45) one compiled shape
+# costs as much as ~2 slots over the 800 steps of a run, and the two towers' rungs multiply.
+TRAIN_CAPACITY_FRACTIONS = (3 / 4, 7 / 8)
 
 
 def ordered_pass_capacity(rows: int, frames_per_row: int, multiple: int = 1) -> int:
@@ -62,6 +66,15 @@ def ordered_pass_capacity(rows: int, frames_per_row: int, multiple: int = 1) -> 
 
 def _round_up(count: int, multiple: int) -> int:
     return -(-count // multiple) * multiple
+
+
+def training_capacities(every_frame: int, multiple: int = 1) -> tuple[int, ...]:
+    """The capacities of a training batch of ``every_frame`` frames: ``TRAIN_CAPACITY_FRACTIONS``
+    of it rounded up to a multiple of ``multiple``, those below ``every_frame``, ascending."""
+    if every_frame < 1 or multiple < 1:
+        raise ValueError(f"training_capacities: every_frame={every_frame} and multiple={multiple} must be >= 1")
+    rungs = {_round_up(math.ceil(fraction * every_frame), multiple) for fraction in TRAIN_CAPACITY_FRACTIONS}
+    return tuple(sorted(rung for rung in rungs if rung < every_frame))
 
 
 def distinct_frames(frames: np.ndarray, capacity: int, process_index: int = 0
@@ -115,7 +128,8 @@ def _tower_inputs(frames: np.ndarray, keys: tuple[str, str], ordered: bool, mult
         found = _find_distinct(frames, capacity)
     else:
         found = _find_distinct(frames, None)
-        capacity = _round_up(len(found[0]), math.lcm(TRAIN_SLOT_GRANULE, multiple))
+        capacity = next((rung for rung in training_capacities(every_frame, multiple) if rung >= len(found[0])),
+                        every_frame)
     if found is None or capacity >= every_frame:
         return {}
     return dict(zip(keys, _padded(*found, capacity, process_index)))
@@ -128,8 +142,8 @@ def distinct_inputs(frames: np.ndarray, context_delta: int, use_branch: bool, *,
 
     Args:
       context_delta: D, the frames before the window (``frames[:, D:]`` is the window).
-      ordered: an ordered pass's batch (its static bound) or a training batch (its own count,
-        rounded up to ``TRAIN_SLOT_GRANULE``).
+      ordered: an ordered pass's batch (its static bound) or a training batch (the smallest of
+        ``training_capacities`` that holds its count).
       multiple: capacities are multiples of it (the batch shards of one process).
       process_index: this process's index (global indices; ``ordered`` batches only).
     """
