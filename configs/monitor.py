@@ -34,7 +34,9 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
                   episodes included, took 914 s); calibration 153 s. Since each tower encodes
                   each distinct frame of a batch once (``rmjax.data.distinct``; ordered passes
                   2.1x, training batches of pairs 1.16x): a ``qwen_temporal`` run 621-623 s in
-                  all from a cold compilation cache (2026-12-22), calibration ~50 s.
+                  all from a cold compilation cache (2026-12-22), calibration ~50 s; 3 compiled
+                  train-step shapes (RoboMonitor 4) since the capacities form a fixed ladder
+                  (``rmjax.data.distinct.training_capacities``).
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B from ``init.hf_dir`` (weights + tokenizer) or
                   ``init.orbax_path`` (``launch.convert_hf`` output: its tokenizer copy is found
                   beside it; else set ``init.tokenizer_dir``: without a tokenizer it stops), visual
