@@ -3,12 +3,12 @@
 A batch of B / 2 overlapping window pairs (``sampling.sft_epoch``: shift s in 1..H-1) lists
 B * H window frames and holds ``B * H / 2 + sum(s)`` or fewer distinct ones; ``launch.monitor``
 gives each tower those at the smallest of a few fixed capacities that holds the batch's count
-(``rmjax.data.distinct.training_capacities``, ``ordered=False``). This runs the jitted train step every training run
-builds (``rmjax.train.setup``: optimizer, shardings, state donated) both ways on the same
-batches of the SFT iterator, alternating which goes first batch by batch, after compiling
-every shape (compilation timed apart). Prints the s/step of each and their ratio, the
-distinct window frames per batch and the capacities compiled, and the largest difference of
-the loss.
+(``rmjax.data.distinct.training_capacities``, ``ordered=False``). This runs the jitted train
+step every training run builds (``rmjax.train.setup``: optimizer, shardings, state donated)
+both ways on the same batches of the SFT iterator, alternating which goes first batch by
+batch, after compiling every shape (compilation timed apart). Prints the s/step of each and
+their ratio, the distinct window frames per batch, the capacities compiled (both towers' with
+the frozen branch) and the largest difference of the loss.
 
   OMP_NUM_THREADS=1 python benchmarks/sft_step.py [--run RUN] [--steps 20]
 

@@ -51,7 +51,7 @@ DISTINCT_FRAME_KEYS = WINDOW_FRAME_KEYS + BRANCH_FRAME_KEYS
 # Training batches: the capacities, as fractions of every frame of the batch (each rung one more
 # compiled shape of the train step; a batch above the last encodes every frame). Few rungs on
 # purpose: on the study's pairs (27-59 distinct of 64 window frames, median 45) one compiled shape
-# costs as much as ~2 slots over the 800 steps of a run, and the two towers' rungs multiply.
+# costs as much as 2-3 slots in every step of an 800-step run, and the two towers' rungs multiply.
 TRAIN_CAPACITY_FRACTIONS = (3 / 4, 7 / 8)
 
 
