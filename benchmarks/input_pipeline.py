@@ -9,13 +9,18 @@ References, measured in the same process:
 * start-up (building the pre-training iterator and its first batch) on a dataset of N and of
   10 N episodes, with the episode index and without it (the scan), as the ratio 10 N / N
   (1: flat in the number of episodes);
+* reuse: CPU per batch of an ordered pass (twice: each validation repeats it) and of training
+  pairs (no augmentation, as the CPU variants train), with decoded frames kept
+  (``DataConfig.frame_cache_mb``) and the pipelines' heap top pad (``pipeline._HEAP_TOP_PAD``),
+  as ratios to neither (cache off, glibc's 128 KiB pad); each of the four in a fresh process,
+  its malloc state untouched by the others;
 * readers: pre-training examples/s with 1, 2 and 4 readers (``num_parallel_reads`` =
   ``num_parallel_calls``), as ratios to 1 reader, with the index and without (whole-episode
   reads); on a machine with few cores decoding bounds the gain.
 
   OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python benchmarks/input_pipeline.py \
       [--dataset DIR --cameras a,b,c] [--image-size 128] [--batches 20] [--startup-episodes 20] \
-      [--generation-episodes 2]
+      [--generation-episodes 2] [--reuse-batches 200] [--reuse-rounds 2]
 
 Without ``--dataset`` it writes a synthetic dataset (3 cameras, 128 px, 8 x 60 steps) to a
 temporary directory; the start-up datasets are synthetic (1 camera, 64 px, 40 steps). Generation
@@ -26,7 +31,9 @@ episodes of the tiny preset, when that module imports (0 episodes skips it).
 from __future__ import annotations
 
 import argparse
+import ctypes
 import dataclasses
+import multiprocessing
 import os
 import shutil
 import sys
@@ -42,7 +49,7 @@ import tensorflow_datasets as tfds  # noqa: E402
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
 from rmjax.data.index import INDEX_DIR  # noqa: E402
-from rmjax.data.pipeline import make_pretrain_iterator, make_sft_iterator  # noqa: E402
+from rmjax.data.pipeline import make_eval_iterator, make_pretrain_iterator, make_sft_iterator  # noqa: E402
 
 
 def raw_decode_rate(dataset_dir: str, split: str, max_episodes: int) -> float:
@@ -65,6 +72,48 @@ def iterator_rate(make, config: DataConfig, batches: int) -> tuple[float, float]
     for _ in range(batches):
         next(iterator)
     return batches * config.batch_size / (time.perf_counter() - start), build
+
+
+M_TOP_PAD, GLIBC_TOP_PAD = -2, 128 << 10  # mallopt's parameter and glibc's default (man mallopt)
+
+
+def reuse_cpu(config: DataConfig, eval_split: str, batches: int, cache: bool, pad: bool) -> dict[str, float]:
+    """CPU ms per batch (all threads) of two ordered passes over ``eval_split`` and of
+    ``batches`` training batches; run in a fresh process (``reuse_comparison``)."""
+    config = dataclasses.replace(config, frame_cache_mb=config.frame_cache_mb if cache else 0)
+    iterators = {"eval": make_eval_iterator(dataclasses.replace(config, split=eval_split, pairs=False,
+                                                                augment=False)),
+                 "sft": make_sft_iterator(config)}
+    if not pad:  # the iterators set the pipelines' pad: back to glibc's default
+        ctypes.CDLL("libc.so.6").mallopt(M_TOP_PAD, GLIBC_TOP_PAD)
+    cpu = {}
+    for name, passes, count in (("eval", 2, iterators["eval"].num_batches), ("sft", 1, batches)):
+        for number in range(passes):
+            iterators[name].set_state({"batches_consumed": 0})
+            start = time.process_time()
+            for _ in range(count):
+                next(iterators[name])
+            cpu[f"{name} pass {number + 1}" if passes > 1 else name] = 1e3 * (time.process_time() - start) / count
+    return cpu
+
+
+def reuse_comparison(config: DataConfig, eval_split: str, batches: int, rounds: int) -> None:
+    """The four (cache, pad) settings in turn, ``rounds`` times; each figure the least of its rounds
+    (these VMs' speed moves 10-20 % between runs)."""
+    spawn = multiprocessing.get_context("spawn")
+    settings = ((False, False), (True, False), (False, True), (True, True))
+    results = {setting: {} for setting in settings}
+    for _ in range(rounds):
+        for cache, pad in settings:
+            with spawn.Pool(1) as pool:
+                cpu = pool.apply(reuse_cpu, (config, eval_split, batches, cache, pad))
+            best = results[cache, pad]
+            results[cache, pad] = {name: min(value, best.get(name, value)) for name, value in cpu.items()}
+    reference = results[False, False]
+    for (cache, pad), cpu in results.items():
+        label = f"frame cache {'on ' if cache else 'off'}, heap pad {'on ' if pad else 'off'}"
+        print(f"reuse, {label}: CPU ms/batch (least of {rounds}) " + ", ".join(
+            f"{name} {value:.1f} (x{reference[name] / value:.2f})" for name, value in cpu.items()))
 
 
 def without_index(dataset_dir: str) -> str:
@@ -135,6 +184,10 @@ def main():
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--startup-episodes", type=int, default=20, help="N of the start-up comparison (0: skip)")
     parser.add_argument("--generation-episodes", type=int, default=2)
+    parser.add_argument("--eval-split", default=None, help="split of the ordered passes (default: --split)")
+    parser.add_argument("--reuse-batches", type=int, default=200, help="training batches of the reuse comparison "
+                        "(0: skip it)")
+    parser.add_argument("--reuse-rounds", type=int, default=2)
     args = parser.parse_args()
 
     if args.dataset is None:
@@ -161,6 +214,9 @@ def main():
     no_aug = dataclasses.replace(config, augment=False, pairs=False)
     plain, _ = iterator_rate(make_sft_iterator, no_aug, args.batches)
     print(f"sft windows without pairs/augmentation: {plain:.1f} windows/s")
+    if args.reuse_batches > 0:
+        reuse_comparison(dataclasses.replace(config, augment=False), args.eval_split or args.split, args.reuse_batches,
+                         args.reuse_rounds)
     reader_scaling(config, args.batches)
     if args.startup_episodes > 0:
         startup_scaling(args.startup_episodes)

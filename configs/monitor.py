@@ -36,7 +36,9 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
                   2.1x, training batches of pairs 1.16x): a ``qwen_temporal`` run 621-623 s in
                   all from a cold compilation cache (2026-12-22), calibration ~50 s; 3 compiled
                   train-step shapes (RoboMonitor 4) since the capacities form a fixed ladder
-                  (``rmjax.data.distinct.training_capacities``).
+                  (``rmjax.data.distinct.training_capacities``). With decoded frames kept
+                  (``DataConfig.frame_cache_mb``): 670 s against 811-866 s for the code before,
+                  on the slower machine of 2026-12-23 afternoon.
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B from ``init.hf_dir`` (weights + tokenizer) or
                   ``init.orbax_path`` (``launch.convert_hf`` output: its tokenizer copy is found
                   beside it; else set ``init.tokenizer_dir``: without a tokenizer it stops), visual

@@ -189,3 +189,22 @@ def test_corrupt_frame_found_when_read_through_the_index(clean_dataset, tmp_path
         next(iterator)  # its first window shows frame 0 of episode 0
     with pytest.raises(EpisodeError, match="corrupt record"):
         make_sft_iterator(_config(path, verify_episodes=True))
+
+
+def test_undecodable_frame_names_the_episode_camera_and_step(clean_dataset, monkeypatch):
+    """Image bytes that pass the CRC but are no image: the error names the frame, not a TF kernel."""
+    read_parts = EpisodeSource.read_parts
+
+    def garbled(self, index, keys, frames):
+        serialized, images = read_parts(self, index, keys, frames)
+        return serialized, [[b"not an image"] * len(steps) for steps in images]
+
+    monkeypatch.setattr(EpisodeSource, "read_parts", garbled)
+    with pytest.raises(tf.errors.OpError, match=r"split 'train' episode '[^']+' steps/observation/image_front"
+                                                r"\[0\]: the stored bytes are not an image"):
+        next(make_eval_iterator(_config(clean_dataset)))
+
+
+def test_negative_frame_cache_is_refused(clean_dataset):
+    with pytest.raises(ValueError, match=r"frame_cache_mb \(-1\) must be >= 0"):
+        _config(clean_dataset, frame_cache_mb=-1)

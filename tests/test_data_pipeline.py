@@ -138,6 +138,37 @@ def test_eval_covers_every_timestep_in_order(dataset):
     assert iterator.num_batches == -(-len(seen) // 3)
 
 
+def _assert_same_batches(expected, got):
+    assert len(expected) == len(got)
+    for a, b in zip(expected, got):
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_frame_cache_decodes_each_frame_once_and_changes_no_batch(dataset):
+    """An ordered pass decodes every frame of the split once (each shows in H + D windows), a
+    second pass (``set_state``, as each validation does) none, and the batches are the ones
+    of an iterator that decodes every time (``frame_cache_mb=0``)."""
+    path, splits, _ = dataset
+    config = _config(path, split="test", batch_size=3, num_parallel_reads=1)  # one reader: no race to decode
+    uncached = make_eval_iterator(dataclasses.replace(config, frame_cache_mb=0))
+    cached = make_eval_iterator(config)
+    reference = list(uncached)
+    first_pass = list(cached)
+    frames_of_split = sum(e.num_steps for e in splits["test"]) * len(CAMERAS)
+    assert cached.frame_cache.misses == len(cached.frame_cache) == frames_of_split
+    assert uncached.frame_cache.misses > 3 * frames_of_split and len(uncached.frame_cache) == 0
+    cached.set_state({"batches_consumed": 0})
+    second_pass = list(cached)
+    assert cached.frame_cache.misses == frames_of_split
+    _assert_same_batches(reference, first_pass)
+    _assert_same_batches(reference, second_pass)
+    train = _config(path, augment=True)  # training pairs, augmented after the cache
+    _assert_same_batches(_take(make_sft_iterator(dataclasses.replace(train, frame_cache_mb=0)), 4),
+                         _take(make_sft_iterator(train), 4))
+
+
 @pytest.mark.parametrize("make", [make_sft_iterator, make_pretrain_iterator])
 def test_deterministic_resumable_and_host_sharded(dataset, make):
     path, _, _ = dataset

@@ -10,6 +10,7 @@
   index       the episode index written beside the data (start-up without a scan)
   reader      random access to an RLDS split, the table from the index or the checking scan
   sampling    deterministic example plans (order, resume, host slices, weighted mixtures)
+  frame_cache decoded frames kept between the windows that show them (LRU, bounded in bytes)
   pipeline    ``make_pretrain_iterator``, ``make_sft_iterator``, ``make_eval_iterator``,
               ``global_batch``
   distinct    the distinct frames of a batch of windows (each encoded once in ordered passes)

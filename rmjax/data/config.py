@@ -180,11 +180,14 @@ class DataConfig:
         examples in total (members cycled or cut to it), shuffled together; deterministic and
         resumable like one dataset. Evaluation reads every member's split in order, one after
         the other. All members must give the same cameras, state and action sizes.
-      num_parallel_reads: examples read at once (I/O: the threads reading their frames'
-        bytes; raise it for remote storage).
-      num_parallel_calls: examples decoded at once (CPU: image decoding and augmentation);
-        -1 (here and in ``num_parallel_reads``) lets tf.data choose.
+      num_parallel_reads: examples read at once (the threads reading their frames' bytes and
+        decoding those not in the frame cache; raise it for remote storage).
+      num_parallel_calls: examples parsed and resized/augmented at once (CPU); -1 (here and in
+        ``num_parallel_reads``) lets tf.data choose.
       prefetch: batches prefetched.
+      frame_cache_mb: host memory (MiB, per iterator) keeping decoded frames for the windows
+        that show them again (``rmjax.data.frame_cache``; least recently used out first): a
+        frame appears in up to window + context_delta windows. 0 decodes every time.
     """
 
     dataset_dir: str
@@ -211,6 +214,7 @@ class DataConfig:
     num_parallel_reads: int = 4
     num_parallel_calls: int = 2
     prefetch: int = 2
+    frame_cache_mb: int = 2048
 
     def __post_init__(self):
         if self.window < 1 or self.context_delta < 1:
@@ -222,6 +226,8 @@ class DataConfig:
         for name in ("num_parallel_reads", "num_parallel_calls"):
             if getattr(self, name) < 1 and getattr(self, name) != -1:
                 raise ValueError(f"{name} ({getattr(self, name)}) must be >= 1, or -1 for tf.data.AUTOTUNE")
+        if self.frame_cache_mb < 0:
+            raise ValueError(f"frame_cache_mb ({self.frame_cache_mb}) must be >= 0 (0: no cache)")
         if not 0.0 < self.crop_scale <= 1.0:
             raise ValueError(f"crop_scale {self.crop_scale} must be in (0, 1]")
         object.__setattr__(self, "spec", spec_or_none(self.spec, "DataConfig.spec"))

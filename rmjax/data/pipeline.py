@@ -40,7 +40,9 @@ episode: row 2k is window a (ending at t_a), row 2k+1 window b (ending at t_a + 
 Every iterator has ``get_state()`` (``{"batches_consumed": k}``) and ``set_state`` (resumes
 at batch k without reading earlier data), ``report`` (episodes skipped, see
 ``reader.ScanReport``), ``table`` (the episodes used), ``statistics`` (the state/action
-statistics used to normalise; save them with the model) and ``num_batches`` (evaluation).
+statistics used to normalise; save them with the model), ``num_batches`` (evaluation) and
+``frame_cache`` (decoded frames, ``DataConfig.frame_cache_mb``: each frame is decoded once while
+it fits, across the windows that show it and across ``set_state``, e.g. every validation pass).
 ``global_batch`` turns a host batch into global ``jax.Array``s for a sharding.
 
 A ``DataConfig.mixture`` reads several datasets as one: their episode tables one after the
@@ -53,6 +55,7 @@ the concatenated state (``check_state_dim`` compares it with a model's).
 from __future__ import annotations
 
 import atexit
+import ctypes
 import functools
 import logging
 import weakref
@@ -65,6 +68,7 @@ import tensorflow as tf
 from rmjax.data import schema
 from rmjax.data.budgets import load_budget
 from rmjax.data.config import DataConfig, DatasetSpec, MixtureMember
+from rmjax.data.frame_cache import FrameCache
 from rmjax.data.reader import (EpisodeSource, EpisodeTable, ScanReport, index_table, parse_spec, resolve_spec,
                                scan_split, state_dims)
 from rmjax.data.sampling import (PRETRAIN_COLUMNS, SFT_COLUMNS, ExamplePlan, MixturePlan, eval_rows, pretrain_epoch,
@@ -76,6 +80,27 @@ from rmjax.data.validation import image_hw
 # finalises (its prefetch threads calling back into Python: from_generator, numpy_function)
 # hangs the process after the program's last line.
 _OPEN_ITERATORS: weakref.WeakSet = weakref.WeakSet()
+
+
+# glibc's malloc hands the free memory at the top of a heap back to the system as soon as it
+# passes the (128 KiB) default pad, and a pipeline allocates and frees several ~1 MB tensors per
+# example (a window's frames, read, stacked, batched): every allocation then faults in fresh
+# zeroed pages. Measured on an ordered pass of the paper preset: 5.0 M page faults and 52 ms of
+# CPU per batch of 8 windows at the default, 0.32 M and 18 ms with a 64 MiB pad (RSS +250 MB).
+_HEAP_TOP_PAD = 64 << 20
+_M_TOP_PAD = -2   # mallopt parameter (malloc.h)
+
+
+@functools.cache
+def _pad_heap_tops() -> None:
+    """Has glibc keep ``_HEAP_TOP_PAD`` free at the top of each heap (once per process; a no-op
+    on another C library)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    if not libc.mallopt(_M_TOP_PAD, _HEAP_TOP_PAD):
+        logging.warning("mallopt(M_TOP_PAD) failed: the input pipeline runs with glibc's default heap trimming")
 
 
 @atexit.register
@@ -91,12 +116,14 @@ class DataIterator:
 
     def __init__(self, build: Callable[[int], tf.data.Dataset], postprocess: Callable[[dict], dict], *,
                  context: "_Context", num_batches: int | None, start_batch: int = 0):
+        _pad_heap_tops()
         self._build = build
         self._postprocess = postprocess
         self.report = context.table.report
         self.table = context.table
         self.statistics = context.statistics  # state/action statistics used to normalise (save with the model)
         self.indexed = context.indexed  # started from episode indexes (no scan)
+        self.frame_cache = context.frame_cache  # decoded frames kept across batches and set_state
         self.state_parts = context.state_parts  # [(state key, size)] in concatenation order
         self.state_dim = sum(dim for _, dim in self.state_parts) if self.state_parts else None
         self.num_batches = num_batches
@@ -229,37 +256,80 @@ class _Context:
         self.state_parts = first.state_parts
         self.indexed = all(member.source.index is not None for member in self.members)
         self.image_size = image_hw(config.image_size)
+        self.frame_cache = FrameCache(config.frame_cache_mb * 2**20)
         self.episode_ids = tf.constant(self.table.episode_ids)
         self.instructions = tf.constant(self.table.instructions)
 
-    def member_of(self, episode: int) -> tuple[_Member, int]:
-        """(member, its own episode index) of a table episode."""
+    def member_of(self, episode: int) -> tuple[int, int]:
+        """(member index, its own episode index) of a table episode."""
         index = int(np.searchsorted(self.offsets, episode, side="right")) - 1
-        return self.members[index], episode - int(self.offsets[index])
+        return index, episode - int(self.offsets[index])
 
-    def read(self, row: np.ndarray, frame_times: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """One plan row -> (serialized Example of the non-image features, encoded frames ``[C, N]``).
+    def read(self, row: np.ndarray, frame_times: Callable[[np.ndarray], np.ndarray]) -> list[np.ndarray]:
+        """One plan row -> [serialized Example of the non-image features] + ``_FRAME_PARTS`` per
+        camera: the frames ``frame_cache`` holds, at the timesteps that show them in order (uint8
+        ``[K, h, w, 3]``, or ``[0, 0, 0, 3]``), the encoded frames of the other steps (``[M]``
+        bytes, each step once) and those steps (int64 ``[M]``, to cache them once decoded:
+        ``store``), and for each of the N timesteps the position of its frame in the cached
+        frames followed by the decoded ones (int32 ``[N]``; ``arange(N)`` when all are cached).
 
         ``frame_times(row)``: the N timesteps the example shows (clamped into the episode here).
         """
-        member, episode = self.member_of(int(row[0]))  # column 0 is the episode in every plan
-        num_steps = int(member.table.num_steps[episode])
-        times = np.clip(frame_times(row), 0, num_steps - 1)
-        serialized, frames = member.source.read_parts(int(member.table.record_index[episode]), list(member.parse),
-                                                      {key: times for key in member.image_keys})
-        return np.asarray(serialized, object), np.asarray(frames, object).reshape(len(self.cameras), len(times))
+        member_index, episode = self.member_of(int(row[0]))  # column 0 is the episode in every plan
+        member = self.members[member_index]
+        times = np.clip(frame_times(row), 0, int(member.table.num_steps[episode]) - 1)
+        where = f"{member.dataset_dir} split {self.config.split!r} episode {member.table.episode_ids[episode]!r}"
+        parts = [self._cached(member_index, episode, camera, times, f"{where} {image_key}")
+                 for camera, image_key in enumerate(member.image_keys)]
+        wanted = {image_key: to_decode for image_key, (_, _, to_decode) in zip(member.image_keys, parts)
+                  if len(to_decode)}
+        serialized, images = member.source.read_parts(int(member.table.record_index[episode]), list(member.parse),
+                                                      wanted)
+        encoded = dict(zip(wanted, images))
+        out = [np.asarray(serialized, object)]
+        for image_key, (cached, position, to_decode) in zip(member.image_keys, parts):
+            frames = encoded.get(image_key, [])
+            for t, image in zip(to_decode, frames):
+                _check_image_header(image, f"{where} {image_key}[{t}]")
+            out += [cached, np.asarray(frames, object), to_decode, position]
+        return out
+
+    def _cached(self, member_index: int, episode: int, camera: int, times: np.ndarray, where: str
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One camera's part of ``read``: (cached frames in time order ``[K, h, w, 3]``, position
+        of each timestep's frame int32 ``[N]``, the steps to decode int64 ``[M]``)."""
+        steps = np.unique(times).tolist()
+        found = dict(zip(steps, self.frame_cache.get([(member_index, episode, camera, t) for t in steps])))
+        cached = [found[t] for t in times.tolist() if found[t] is not None]
+        if len({frame.shape for frame in cached}) > 1:
+            raise ValueError(f"{where}: frames of {sorted({frame.shape for frame in cached})}; one camera's frames "
+                             "must share one size")
+        to_decode = np.array([t for t in steps if found[t] is None], np.int64)
+        hit = np.array([found[t] is not None for t in times.tolist()])
+        position = np.where(hit, np.cumsum(hit) - 1, len(cached) + np.searchsorted(to_decode, times))
+        return (np.stack(cached) if cached else np.zeros((0, 0, 0, 3), np.uint8)), position.astype(np.int32), to_decode
+
+    def store(self, row: np.ndarray, decoded: list[np.ndarray]) -> np.ndarray:
+        """Keeps a row's newly decoded frames in ``frame_cache``; ``decoded``: per camera its
+        steps (int64 ``[M]``) and frames (uint8 ``[M, h, w, 3]``), as ``read`` asked for them."""
+        member_index, episode = self.member_of(int(row[0]))
+        for camera in range(len(self.cameras)):
+            steps, frames = decoded[2 * camera], decoded[2 * camera + 1]
+            for t, frame in zip(steps, frames):  # a copy: not a view into TensorFlow's buffer
+                self.frame_cache.put((member_index, episode, camera, int(t)), frame.copy())
+        return np.asarray(True)
 
     def per_member(self, make_example: Callable[[_Member], Callable]) -> Callable:
-        """``example(serialized, encoded, row)`` that parses each row with its own member's
+        """``example(serialized, frames, row)`` that parses each row with its own member's
         ``make_example(member)`` (a ``tf.switch_case`` on the row's episode for a mixture)."""
         examples = [make_example(member) for member in self.members]
         if len(examples) == 1:
             return examples[0]
         bounds = tf.constant(self.offsets[1:-1], tf.int64)
 
-        def example(serialized, encoded, row):
+        def example(serialized, frames, row):
             index = tf.cast(tf.searchsorted(bounds, row[:1], side="right")[0], tf.int32)
-            return tf.switch_case(index, [functools.partial(fn, serialized, encoded, row) for fn in examples])
+            return tf.switch_case(index, [functools.partial(fn, serialized, frames, row) for fn in examples])
 
         return example
 
@@ -275,14 +345,27 @@ class _Context:
 
     def dataset(self, plan: ExamplePlan, start_batch: int, num_columns: int, num_frames: int,
                 frame_times: Callable[[np.ndarray], np.ndarray], example_fn) -> tf.data.Dataset:
-        """Plan rows from ``start_batch`` on -> parallel reads -> parallel decoding -> batches."""
+        """Plan rows from ``start_batch`` on -> parallel reads (decoding the frames not cached) ->
+        parallel parsing and resizing -> batches."""
         rows = tf.data.Dataset.from_generator(lambda: plan.host_rows(start_batch),
                                               output_signature=tf.TensorSpec([num_columns], tf.int64))
 
+        num_cameras = len(self.cameras)
+        frame_types = [tf.uint8, tf.string, tf.int64, tf.int32]   # read's _FRAME_PARTS of one camera
+
         def read(row):
-            serialized, frames = tf.numpy_function(lambda r: self.read(r, frame_times), [row], [tf.string, tf.string],
-                                                   stateful=False)
-            return (tf.ensure_shape(serialized, []), tf.ensure_shape(frames, [len(self.cameras), num_frames]), row)
+            read_out = tf.numpy_function(lambda r: self.read(r, frame_times), [row],
+                                         [tf.string] + frame_types * num_cameras, stateful=False)
+            parts = [read_out[1 + _FRAME_PARTS * camera: 1 + _FRAME_PARTS * (camera + 1)]
+                     for camera in range(num_cameras)]
+            decoded = [_decode_images(encoded) for _, encoded, _, _ in parts]
+            stored = tf.numpy_function(lambda r, *new: self.store(r, new),
+                                       [row] + [x for (_, _, steps, _), frames in zip(parts, decoded)
+                                                for x in (steps, frames)], tf.bool, stateful=True)
+            with tf.control_dependencies([stored]):
+                frames = tuple(tf.ensure_shape(_in_order(cached, new, position), [num_frames, None, None, 3])
+                               for (cached, _, _, position), new in zip(parts, decoded))
+            return tf.ensure_shape(read_out[0], []), frames, row
 
         dataset = rows.map(read, num_parallel_calls=self.config.num_parallel_reads, deterministic=True)
         dataset = dataset.map(example_fn, num_parallel_calls=self.config.num_parallel_calls, deterministic=True)
@@ -298,14 +381,11 @@ class _Context:
         options.autotune.enabled = False
         return dataset.with_options(options).prefetch(self.config.prefetch)
 
-    def frames(self, encoded: tf.Tensor, aug_seed: tf.Tensor, augment: bool) -> tf.Tensor:
-        """Encoded frames ``[C, N]`` (from ``read``) -> decoded uint8 ``[N, C, h, w, 3]``."""
-        per_camera = []
-        for camera in range(len(self.cameras)):
-            decoded = tf.map_fn(_decode_image, encoded[camera],
-                                fn_output_signature=tf.TensorSpec([None, None, 3], tf.uint8))
-            per_camera.append(_resize_and_augment(decoded, self.image_size, aug_seed, augment, self.config))
-        return tf.stack(per_camera, axis=1)
+    def frames(self, decoded: tuple[tf.Tensor, ...], aug_seed: tf.Tensor, augment: bool) -> tf.Tensor:
+        """Decoded frames per camera (uint8 ``[N, h0, w0, 3]`` each, from ``dataset``'s read) -> uint8
+        ``[N, C, h, w, 3]`` at the pipeline's image size."""
+        return tf.stack([_resize_and_augment(frames, self.image_size, aug_seed, augment, self.config)
+                         for frames in decoded], axis=1)
 
 
 def _check_same_sizes(members: list[_Member]) -> None:
@@ -325,8 +405,39 @@ def check_state_dim(iterator: "DataIterator", expected: int, field: str) -> None
                          f"spec's order) but {field}={expected}: set --{field}={iterator.state_dim}")
 
 
-def _decode_image(encoded: tf.Tensor) -> tf.Tensor:
-    return tf.io.decode_image(encoded, channels=3, expand_animations=False)
+_FRAME_PARTS = 4  # what _Context.read gives per camera: cached, encoded, their steps, positions
+# The formats tf.io.decode_image reads, by their first bytes.
+_IMAGE_SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"GIF87a", b"GIF89a", b"BM")
+
+
+def _check_image_header(encoded: bytes, where: str) -> None:
+    """A ValueError naming the frame (``where``) for bytes that are not a PNG/JPEG/GIF/BMP
+    (else the decoder's error would name no episode)."""
+    if not encoded.startswith(_IMAGE_SIGNATURES):
+        raise ValueError(f"{where}: the stored bytes are not an image (they start {encoded[:8]!r}, no PNG, JPEG, "
+                         "GIF or BMP signature)")
+
+
+def _decode_images(encoded: tf.Tensor) -> tf.Tensor:
+    """Encoded frames ``[M]`` -> uint8 ``[M, h, w, 3]`` (``[0, 0, 0, 3]`` for M = 0)."""
+    def decode():
+        return tf.map_fn(lambda image: tf.io.decode_image(image, channels=3, expand_animations=False), encoded,
+                         fn_output_signature=tf.TensorSpec([None, None, 3], tf.uint8))
+
+    return tf.cond(tf.size(encoded) > 0, decode, lambda: tf.zeros([0, 0, 0, 3], tf.uint8))
+
+
+def _in_order(cached: tf.Tensor, decoded: tf.Tensor, position: tf.Tensor) -> tf.Tensor:
+    """``[N, h, w, 3]``: frame ``position[i]`` of the cached frames followed by the decoded ones
+    (either may be empty, ``[0, 0, 0, 3]``); the cached frames as they are when nothing was
+    decoded (they are then in time order)."""
+    num_cached, num_decoded = tf.shape(cached)[0], tf.shape(decoded)[0]
+
+    def gathered():
+        every = tf.cond(num_cached > 0, lambda: tf.concat([cached, decoded], axis=0), lambda: decoded)
+        return tf.gather(every, position)
+
+    return tf.cond(num_decoded > 0, gathered, lambda: cached)
 
 
 def _resize_and_augment(frames: tf.Tensor, size: tuple[int, int], seed: tf.Tensor, augment: bool,
@@ -379,7 +490,7 @@ def _window_example_fn(context: _Context, member: _Member, *, augment: bool, pai
     column = {name: index for index, name in enumerate(SFT_COLUMNS)}
     num_overlap = window - 1
 
-    def example(serialized, encoded, row):
+    def example(serialized, frames, row):
         parsed = tf.io.parse_single_example(serialized, member.parse)
         end = row[column["end"]]
         times = end - (window + delta) + 1 + tf.range(window + delta, dtype=tf.int64)   # [H + D]
@@ -390,7 +501,7 @@ def _window_example_fn(context: _Context, member: _Member, *, augment: bool, pai
         num_steps = tf.shape(parsed[spec.action_key], out_type=tf.int64)[0]
         label_index = tf.clip_by_value(window_times, 0, num_steps - 1)
         out = {
-            "frames": context.frames(encoded, seed, augment),
+            "frames": context.frames(frames, seed, augment),
             "frame_pad_mask": frame_pad_mask,
             "pad_mask": pad_mask,
             "timestep": tf.cast(window_times, tf.int32),
@@ -489,11 +600,11 @@ def _pretrain_example_fn(context: _Context, member: _Member):
     column = {name: index for index, name in enumerate(PRETRAIN_COLUMNS)}
     normalise_state, normalise_action = member.normaliser("state"), member.normaliser("action")
 
-    def example(serialized, encoded, row):
+    def example(serialized, frames, row):
         parsed = tf.io.parse_single_example(serialized, member.parse)
         time, tau = row[column["time"]], row[column["tau"]]
         seed = tf.stack([tf.constant(config.seed, tf.int64), row[column["aug_id"]]])
-        frames = context.frames(encoded, seed, config.augment)                        # [4, C, h, w, 3]
+        frames = context.frames(frames, seed, config.augment)                         # [4, C, h, w, 3]
         actions = parsed[spec.action_key]
         steps = tf.range(tau_max, dtype=tf.int64)
         action_mask = steps < tau
