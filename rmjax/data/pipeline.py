@@ -85,8 +85,9 @@ _OPEN_ITERATORS: weakref.WeakSet = weakref.WeakSet()
 # glibc's malloc hands the free memory at the top of a heap back to the system as soon as it
 # passes the (128 KiB) default pad, and a pipeline allocates and frees several ~1 MB tensors per
 # example (a window's frames, read, stacked, batched): every allocation then faults in fresh
-# zeroed pages. Measured on an ordered pass of the paper preset: 5.0 M page faults and 52 ms of
-# CPU per batch of 8 windows at the default, 0.32 M and 18 ms with a 64 MiB pad (RSS +250 MB).
+# zeroed pages. Measured on two ordered passes of the paper preset's validation split, frames
+# cached: 5.0 M page faults at the default, 0.32 M with a 64 MiB pad (RSS +250 MB); CPU per batch
+# of 8 windows 1.05-2.9x less across measurements (docs/results/study/retrained_2026-12-23/).
 _HEAP_TOP_PAD = 64 << 20
 _M_TOP_PAD = -2   # mallopt parameter (malloc.h)
 
