@@ -2,7 +2,7 @@
 
 Each window of H + D timesteps shows a frame that H + D - 1 other windows show too: an ordered
 evaluation pass reads every frame 12 times at H = 8, D = 4, and a Temporal SFT epoch of random
-windows about as often. Decoding (PNG/JPEG) is most of the input pipeline's CPU, so the
+windows about as often. Decoding (PNG/JPEG) is much of the input pipeline's CPU, so the
 pipelines decode a frame once and keep it here, keyed by ``(member, episode, camera, step)``;
 the least recently used frames go first once ``max_bytes`` is reached (0 keeps nothing).
 Cached arrays are read-only: a caller copies (``np.stack``) before changing them.
