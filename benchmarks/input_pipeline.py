@@ -11,8 +11,9 @@ References, measured in the same process:
   (1: flat in the number of episodes);
 * reuse: CPU per batch of an ordered pass (twice: each validation repeats it) and of training
   pairs (no augmentation, as the CPU variants train), with decoded frames kept
-  (``DataConfig.frame_cache_mb``) and the pipelines' heap top pad (``pipeline._HEAP_TOP_PAD``),
-  as ratios to neither (cache off, glibc's 128 KiB pad); each of the four in a fresh process,
+  (``DataConfig.frame_cache_mb``) and the malloc settings of ``import rmjax``
+  (``rmjax.host_memory``: a 64 MiB heap top pad, on a CPU host one heap that keeps freed memory),
+  as ratios to neither (cache off, glibc's defaults); each of the four in a fresh process,
   its malloc state untouched by the others;
 * readers: pre-training examples/s with 1, 2 and 4 readers (``num_parallel_reads`` =
   ``num_parallel_calls``), as ratios to 1 reader, with the index and without (whole-episode
@@ -31,7 +32,6 @@ episodes of the tiny preset, when that module imports (0 episodes skips it).
 from __future__ import annotations
 
 import argparse
-import ctypes
 import dataclasses
 import multiprocessing
 import os
@@ -47,6 +47,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import tensorflow_datasets as tfds  # noqa: E402
 
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset  # noqa: E402
+from rmjax import host_memory  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
 from rmjax.data.index import INDEX_DIR  # noqa: E402
 from rmjax.data.pipeline import make_eval_iterator, make_pretrain_iterator, make_sft_iterator  # noqa: E402
@@ -74,18 +75,13 @@ def iterator_rate(make, config: DataConfig, batches: int) -> tuple[float, float]
     return batches * config.batch_size / (time.perf_counter() - start), build
 
 
-M_TOP_PAD, GLIBC_TOP_PAD = -2, 128 << 10  # mallopt's parameter and glibc's default (man mallopt)
-
-
-def reuse_cpu(config: DataConfig, eval_split: str, batches: int, cache: bool, pad: bool) -> dict[str, float]:
+def reuse_cpu(config: DataConfig, eval_split: str, batches: int, cache: bool) -> dict[str, float]:
     """CPU ms per batch (all threads) of two ordered passes over ``eval_split`` and of
     ``batches`` training batches; run in a fresh process (``reuse_comparison``)."""
     config = dataclasses.replace(config, frame_cache_mb=config.frame_cache_mb if cache else 0)
     iterators = {"eval": make_eval_iterator(dataclasses.replace(config, split=eval_split, pairs=False,
                                                                 augment=False)),
                  "sft": make_sft_iterator(config)}
-    if not pad:  # the iterators set the pipelines' pad: back to glibc's default
-        ctypes.CDLL("libc.so.6").mallopt(M_TOP_PAD, GLIBC_TOP_PAD)
     cpu = {}
     for name, passes, count in (("eval", 2, iterators["eval"].num_batches), ("sft", 1, batches)):
         for number in range(passes):
@@ -98,20 +94,20 @@ def reuse_cpu(config: DataConfig, eval_split: str, batches: int, cache: bool, pa
 
 
 def reuse_comparison(config: DataConfig, eval_split: str, batches: int, rounds: int) -> None:
-    """The four (cache, pad) settings in turn, ``rounds`` times; each figure the least of its rounds
+    """The four (frame cache, malloc settings) in turn, ``rounds`` times; each figure the least of its rounds
     (these VMs' speed moves 10-20 % between runs)."""
     spawn = multiprocessing.get_context("spawn")
     settings = ((False, False), (True, False), (False, True), (True, True))
     results = {setting: {} for setting in settings}
     for _ in range(rounds):
-        for cache, pad in settings:
-            with spawn.Pool(1) as pool:
-                cpu = pool.apply(reuse_cpu, (config, eval_split, batches, cache, pad))
-            best = results[cache, pad]
-            results[cache, pad] = {name: min(value, best.get(name, value)) for name, value in cpu.items()}
+        for cache, tuned in settings:
+            with host_memory.for_new_processes("auto" if tuned else "glibc"), spawn.Pool(1) as pool:
+                cpu = pool.apply(reuse_cpu, (config, eval_split, batches, cache))
+            best = results[cache, tuned]
+            results[cache, tuned] = {name: min(value, best.get(name, value)) for name, value in cpu.items()}
     reference = results[False, False]
-    for (cache, pad), cpu in results.items():
-        label = f"frame cache {'on ' if cache else 'off'}, heap pad {'on ' if pad else 'off'}"
+    for (cache, tuned), cpu in results.items():
+        label = f"frame cache {'on ' if cache else 'off'}, malloc {'rmjax ' if tuned else 'glibc'}"
         print(f"reuse, {label}: CPU ms/batch (least of {rounds}) " + ", ".join(
             f"{name} {value:.1f} (x{reference[name] / value:.2f})" for name, value in cpu.items()))
 

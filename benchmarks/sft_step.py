@@ -10,7 +10,13 @@ batch, after compiling every shape (compilation timed apart). Prints the s/step 
 their ratio, the distinct window frames per batch, the capacities compiled (both towers' with
 the frozen branch) and the largest difference of the loss.
 
-  OMP_NUM_THREADS=1 python benchmarks/sft_step.py [--run RUN] [--steps 20]
+Then the malloc comparison: the distinct-frame train step under the malloc settings ``import
+rmjax`` makes (``rmjax.host_memory``: on a CPU host one heap that keeps freed memory, so XLA's
+per-step temporaries stop being mapped and faulted in anew) vs glibc's defaults
+(``RMJAX_HOST_MALLOC=glibc``), each in a fresh process, ``--malloc-rounds`` interleaved rounds:
+s/step, process CPU s/step, page faults per step (the least of the rounds) and the ratios.
+
+  OMP_NUM_THREADS=1 python benchmarks/sft_step.py [--run RUN] [--steps 20] [--malloc-rounds 2]
 
 Without ``--run``: the ``configs/monitor.py:small`` Qwen3-VL baseline (128 px, H = 8, delta = 4,
 2 cameras, batch 8) on a synthetic training split of 12 episodes in a temporary directory.
@@ -23,8 +29,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import multiprocessing
 import os
 import pathlib
+import resource
 import sys
 import tempfile
 import time
@@ -40,7 +48,7 @@ import numpy as np  # noqa: E402
 
 from configs import monitor as monitor_configs  # noqa: E402
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset  # noqa: E402
-from rmjax import runs, sharding  # noqa: E402
+from rmjax import host_memory, runs, sharding  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
 from rmjax.data.distinct import BRANCH_FRAME_KEYS, WINDOW_FRAME_KEYS, with_distinct_frames  # noqa: E402
 from rmjax.data.pipeline import make_sft_iterator  # noqa: E402
@@ -61,22 +69,23 @@ def synthetic_config(directory: str) -> ml_collections.ConfigDict:
     return config
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--run", help="a stage-2 run directory (its config.json and training data)")
-    parser.add_argument("--steps", type=int, default=20, help="timed steps of each kind")
-    args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as directory:
-        config = (ml_collections.ConfigDict(json.loads((pathlib.Path(args.run) / "config.json").read_text()))
-                  if args.run else synthetic_config(directory))
-        document = runs.read_monitor_run(args.run).branch_document if args.run else None
-        model, encoder = monitor.monitor_from_config(config, document)
-        train_config = DataConfig.from_dict(config.data)
-        iterator = make_sft_iterator(dataclasses.replace(train_config, augment=False))
-        batches = [encoder.device_batch(next(iterator)) for _ in range(args.steps)]
+def sft_batches(run_dir: str | None, steps: int, directory: str):
+    """``(config, model, training DataConfig, steps host batches)`` of the run at ``run_dir``, or of
+    the synthetic ``small`` baseline written to ``directory``."""
+    config = (ml_collections.ConfigDict(json.loads((pathlib.Path(run_dir) / "config.json").read_text()))
+              if run_dir else synthetic_config(directory))
+    document = runs.read_monitor_run(run_dir).branch_document if run_dir else None
+    model, encoder = monitor.monitor_from_config(config, document)
+    train_config = DataConfig.from_dict(config.data)
+    iterator = make_sft_iterator(dataclasses.replace(train_config, augment=False))
+    return config, model, train_config, [encoder.device_batch(next(iterator)) for _ in range(steps)]
+
+
+def train_step_and_state(config, model, example_batch):
+    """``(mesh, setup.TrainSetup, jitted train step, initial train state)`` with random params."""
     mesh = setup.make_mesh(config.mesh, 1)
     rules = sharding.rules_from_config(config.sharding.rules)
-    example = {key: value[:1] for key, value in batches[0].items() if key in monitor.MODEL_INPUT_KEYS}
+    example = {key: value[:1] for key, value in example_batch.items() if key in monitor.MODEL_INPUT_KEYS}
     with jax.set_mesh(mesh):
         run = setup.make_setup(lambda key: monitor.init_monitor_params(model, key, example), jax.random.PRNGKey(0),
                                optim.with_branch_trainable(config.optim, model.config.use_branch), 1000, mesh, rules)
@@ -84,25 +93,40 @@ def main() -> None:
         params = jax.jit(lambda key: unboxed(monitor.init_monitor_params(model, key, example)),
                          out_shardings=run.shardings.params)(jax.random.PRNGKey(0))
         initial = state.train_state_from_params(params, run.optimizer.tx, jax.random.PRNGKey(1), run.shardings)
+    return mesh, run, train_step, initial
+
+
+def capacity_key(batch, model, rows: int, frames_per_row: int) -> tuple[int, ...]:
+    """The tower capacities of a batch (the compiled shape it needs): slots of the VLM tower's
+    entries, and of the frozen tower's with the branch (every frame where a batch has none)."""
+    capacity_keys = [(WINDOW_FRAME_KEYS[0], rows * model.config.window)] + (
+        [(BRANCH_FRAME_KEYS[0], rows * frames_per_row)] if model.config.use_branch else [])
+    return tuple(len(batch[source]) if source in batch else every for source, every in capacity_keys)
+
+
+def compare_distinct(run_dir: str | None, steps: int) -> None:
+    """The train step on each batch's distinct frames vs every frame, interleaved."""
+    with tempfile.TemporaryDirectory() as directory:
+        config, model, train_config, batches = sft_batches(run_dir, steps, directory)
+    mesh, run, train_step, initial = train_step_and_state(config, model, batches[0])
+    rows, frames_per_row = batches[0]["frames"].shape[:2]
+    with jax.set_mesh(mesh):
         kinds = {"every frame": batches,
                  "distinct frames": [with_distinct_frames(batch, model.config.context_delta, model.config.use_branch,
                                                           ordered=False) for batch in batches]}
         placed = {kind: [step.shard_batch(batch, run.batch_sharding) for batch in kinds[kind]] for kind in kinds}
         states = {kind: jax.tree.map(lambda leaf: leaf.copy(), initial) for kind in kinds}
         shapes = {kind: {} for kind in kinds}
-        rows, frames_per_row = batches[0]["frames"].shape[:2]
-        capacity_keys = [(WINDOW_FRAME_KEYS[0], rows * model.config.window)] + (
-            [(BRANCH_FRAME_KEYS[0], rows * frames_per_row)] if model.config.use_branch else [])
         for kind, batches_of_kind in placed.items():   # compile every shape once, timed apart
             for batch in batches_of_kind:
-                key = tuple(len(batch[source]) if source in batch else every for source, every in capacity_keys)
+                key = capacity_key(batch, model, rows, frames_per_row)
                 if key not in shapes[kind]:
                     start = time.perf_counter()
                     jax.block_until_ready(train_step(jax.tree.map(lambda leaf: leaf.copy(), initial), batch))
                     shapes[kind][key] = time.perf_counter() - start
         seconds = {kind: 0.0 for kind in kinds}
         losses = {kind: [] for kind in kinds}
-        for i in range(args.steps):
+        for i in range(steps):
             for kind in (list(kinds) if i % 2 else list(kinds)[::-1]):
                 start = time.perf_counter()
                 states[kind], metrics = train_step(states[kind], placed[kind][i])
@@ -111,19 +135,78 @@ def main() -> None:
     window = model.config.window
     used = [len(set(batch[WINDOW_FRAME_KEYS[1]].ravel().tolist())) if WINDOW_FRAME_KEYS[1] in batch else rows * window
             for batch in kinds["distinct frames"]]
-    print(f"{args.steps} steps of {rows} windows x {window} window frames ({train_config.dataset_dir}); "
+    sources = [WINDOW_FRAME_KEYS[0]] + ([BRANCH_FRAME_KEYS[0]] if model.config.use_branch else [])
+    every = capacity_key({}, model, rows, frames_per_row)
+    print(f"{steps} steps of {rows} windows x {window} window frames ({train_config.dataset_dir}); "
           f"{jax.devices()[0].platform}, use_branch {model.config.use_branch}")
     print(f"distinct window frames per batch: mean {np.mean(used):.1f} of {rows * window} (min {min(used)}, "
           f"max {max(used)}); capacities compiled: "
           + ", ".join(f"{'/'.join(map(str, key))} ({seconds_:.1f} s)"
                       for key, seconds_ in sorted(shapes["distinct frames"].items()))
-          + f" (slots of the {' / '.join(source for source, _ in capacity_keys)} tower entries; "
-            f"every frame = {' / '.join(str(every) for _, every in capacity_keys)})")
+          + f" (slots of the {' / '.join(sources)} tower entries; every frame = {' / '.join(map(str, every))})")
     for kind, total in seconds.items():
-        print(f"{kind:>16}: {total / args.steps:.3f} s/step")
+        print(f"{kind:>16}: {total / steps:.3f} s/step")
     print(f"ratio distinct / every: {seconds['every frame'] / seconds['distinct frames']:.2f}x the steps/s; "
           f"max abs difference of the loss over the steps "
           f"{max(abs(a - b) for a, b in zip(*losses.values())):.2e}")
+
+
+def malloc_steps(run_dir: str | None, steps: int) -> dict[str, float]:
+    """Seconds, process CPU seconds (all threads) and page faults per distinct-frame train step,
+    every shape compiled first; run in a fresh process (``compare_malloc``)."""
+    with tempfile.TemporaryDirectory() as directory:
+        config, model, _, batches = sft_batches(run_dir, steps, directory)
+    mesh, run, train_step, train_state = train_step_and_state(config, model, batches[0])
+    rows, frames_per_row = batches[0]["frames"].shape[:2]
+    with jax.set_mesh(mesh):
+        placed = [step.shard_batch(with_distinct_frames(batch, model.config.context_delta, model.config.use_branch,
+                                                        ordered=False), run.batch_sharding) for batch in batches]
+        compiled = set()
+        for batch in placed:
+            key = capacity_key(batch, model, rows, frames_per_row)
+            if key not in compiled:
+                compiled.add(key)
+                jax.block_until_ready(train_step(jax.tree.map(lambda leaf: leaf.copy(), train_state), batch))
+        faults, cpu, start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.process_time(), time.perf_counter()
+        for batch in placed:
+            train_state, metrics = train_step(train_state, batch)
+        jax.block_until_ready(metrics["loss"])
+        wall = time.perf_counter() - start
+    return {"s/step": wall / steps, "CPU s/step": (time.process_time() - cpu) / steps,
+            "page faults/step": (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / steps}
+
+
+def compare_malloc(run_dir: str | None, steps: int, rounds: int) -> None:
+    """The distinct-frame train step under ``import rmjax``'s malloc settings vs glibc's defaults
+    (``rmjax.host_memory``), each in a fresh process, ``rounds`` interleaved rounds; each figure
+    the least of its rounds (these VMs' speed moves 10-20 % between runs)."""
+    spawn = multiprocessing.get_context("spawn")
+    results: dict[str, dict[str, float]] = {}
+    for _ in range(rounds):
+        for choice in ("glibc", "auto"):
+            with host_memory.for_new_processes(choice), spawn.Pool(1) as pool:
+                measured = pool.apply(malloc_steps, (run_dir, steps))
+            best = results.setdefault(choice, measured)
+            results[choice] = {name: min(value, best[name]) for name, value in measured.items()}
+    reference = results["glibc"]
+    for choice, label in (("glibc", "glibc's defaults"), ("auto", "rmjax.host_memory")):
+        print(f"malloc, {label:>17}: " + ", ".join(
+            f"{name} {value:.3f}" if value < 100 else f"{name} {value:.0f}" for name, value in results[choice].items())
+              + (f" (least of {rounds} rounds)" if choice == "glibc" else
+                 f"; ratio {reference['s/step'] / results['auto']['s/step']:.2f}x the steps/s, "
+                 f"{reference['CPU s/step'] / results['auto']['CPU s/step']:.2f}x less CPU"))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", help="a stage-2 run directory (its config.json and training data)")
+    parser.add_argument("--steps", type=int, default=20, help="timed steps of each kind")
+    parser.add_argument("--malloc-rounds", type=int, default=2,
+                        help="rounds of the malloc comparison (a fresh process per setting; 0 skips it)")
+    args = parser.parse_args()
+    compare_distinct(args.run, args.steps)
+    if args.malloc_rounds:
+        compare_malloc(args.run, args.steps, args.malloc_rounds)
 
 
 if __name__ == "__main__":

@@ -38,7 +38,9 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
                   train-step shapes (RoboMonitor 4) since the capacities form a fixed ladder
                   (``rmjax.data.distinct.training_capacities``). With decoded frames kept
                   (``DataConfig.frame_cache_mb``): 670 s against 811-866 s for the code before,
-                  on the slower machine of 2026-12-23 afternoon.
+                  on the slower machine of 2026-12-23 afternoon; with XLA's temporaries kept
+                  mapped (``rmjax.host_memory``) 645 s against 807 s, RoboMonitor 890 s against
+                  1023 s, that evening.
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B from ``init.hf_dir`` (weights + tokenizer) or
                   ``init.orbax_path`` (``launch.convert_hf`` output: its tokenizer copy is found
                   beside it; else set ``init.tokenizer_dir``: without a tokenizer it stops), visual

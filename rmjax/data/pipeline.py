@@ -55,7 +55,6 @@ the concatenated state (``check_state_dim`` compares it with a model's).
 from __future__ import annotations
 
 import atexit
-import ctypes
 import functools
 import logging
 import weakref
@@ -82,28 +81,6 @@ from rmjax.data.validation import image_hw
 _OPEN_ITERATORS: weakref.WeakSet = weakref.WeakSet()
 
 
-# glibc's malloc hands the free memory at the top of a heap back to the system as soon as it
-# passes the (128 KiB) default pad, and a pipeline allocates and frees several ~1 MB tensors per
-# example (a window's frames, read, stacked, batched): every allocation then faults in fresh
-# zeroed pages. Measured on two ordered passes of the paper preset's validation split, frames
-# cached: 5.0 M page faults at the default, 0.32 M with a 64 MiB pad (RSS +250 MB); CPU per batch
-# of 8 windows 1.05-2.9x less across measurements (docs/results/study/retrained_2026-12-23/).
-_HEAP_TOP_PAD = 64 << 20
-_M_TOP_PAD = -2   # mallopt parameter (malloc.h)
-
-
-@functools.cache
-def _pad_heap_tops() -> None:
-    """Has glibc keep ``_HEAP_TOP_PAD`` free at the top of each heap (once per process; a no-op
-    on another C library)."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return
-    if not libc.mallopt(_M_TOP_PAD, _HEAP_TOP_PAD):
-        logging.warning("mallopt(M_TOP_PAD) failed: the input pipeline runs with glibc's default heap trimming")
-
-
 @atexit.register
 def _close_open_iterators() -> None:
     for iterator in list(_OPEN_ITERATORS):
@@ -117,7 +94,6 @@ class DataIterator:
 
     def __init__(self, build: Callable[[int], tf.data.Dataset], postprocess: Callable[[dict], dict], *,
                  context: "_Context", num_batches: int | None, start_batch: int = 0):
-        _pad_heap_tops()
         self._build = build
         self._postprocess = postprocess
         self.report = context.table.report
