@@ -104,6 +104,20 @@ def capacity_key(batch, model, rows: int, frames_per_row: int) -> tuple[int, ...
     return tuple(len(batch[source]) if source in batch else every for source, every in capacity_keys)
 
 
+def compile_every_shape(train_step, train_state, placed, model) -> dict[tuple[int, ...], float]:
+    """Runs ``train_step`` once on a copy of ``train_state`` for the first batch of each capacity
+    key in ``placed`` (compiling it); the seconds each took, by key."""
+    rows, frames_per_row = placed[0]["frames"].shape[:2]
+    seconds = {}
+    for batch in placed:
+        key = capacity_key(batch, model, rows, frames_per_row)
+        if key not in seconds:
+            start = time.perf_counter()
+            jax.block_until_ready(train_step(jax.tree.map(lambda leaf: leaf.copy(), train_state), batch))
+            seconds[key] = time.perf_counter() - start
+    return seconds
+
+
 def compare_distinct(run_dir: str | None, steps: int) -> None:
     """The train step on each batch's distinct frames vs every frame, interleaved."""
     with tempfile.TemporaryDirectory() as directory:
@@ -116,14 +130,7 @@ def compare_distinct(run_dir: str | None, steps: int) -> None:
                                                           ordered=False) for batch in batches]}
         placed = {kind: [step.shard_batch(batch, run.batch_sharding) for batch in kinds[kind]] for kind in kinds}
         states = {kind: jax.tree.map(lambda leaf: leaf.copy(), initial) for kind in kinds}
-        shapes = {kind: {} for kind in kinds}
-        for kind, batches_of_kind in placed.items():   # compile every shape once, timed apart
-            for batch in batches_of_kind:
-                key = capacity_key(batch, model, rows, frames_per_row)
-                if key not in shapes[kind]:
-                    start = time.perf_counter()
-                    jax.block_until_ready(train_step(jax.tree.map(lambda leaf: leaf.copy(), initial), batch))
-                    shapes[kind][key] = time.perf_counter() - start
+        shapes = {kind: compile_every_shape(train_step, initial, placed[kind], model) for kind in kinds}
         seconds = {kind: 0.0 for kind in kinds}
         losses = {kind: [] for kind in kinds}
         for i in range(steps):
@@ -157,16 +164,10 @@ def malloc_steps(run_dir: str | None, steps: int) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as directory:
         config, model, _, batches = sft_batches(run_dir, steps, directory)
     mesh, run, train_step, train_state = train_step_and_state(config, model, batches[0])
-    rows, frames_per_row = batches[0]["frames"].shape[:2]
     with jax.set_mesh(mesh):
         placed = [step.shard_batch(with_distinct_frames(batch, model.config.context_delta, model.config.use_branch,
                                                         ordered=False), run.batch_sharding) for batch in batches]
-        compiled = set()
-        for batch in placed:
-            key = capacity_key(batch, model, rows, frames_per_row)
-            if key not in compiled:
-                compiled.add(key)
-                jax.block_until_ready(train_step(jax.tree.map(lambda leaf: leaf.copy(), train_state), batch))
+        compile_every_shape(train_step, train_state, placed, model)
         faults, cpu, start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.process_time(), time.perf_counter()
         for batch in placed:
             train_state, metrics = train_step(train_state, batch)
