@@ -10,6 +10,12 @@ batch, after compiling every shape (compilation timed apart). Prints the s/step 
 their ratio, the distinct window frames per batch, the capacities compiled (both towers' with
 the frozen branch) and the largest difference of the loss.
 
+With a RoboMonitor ``--run`` (a frozen branch) next: the train step with the branch on each
+batch's distinct frames vs its context gathered from a table built once over the training
+split (``rmjax.models.branch_context``, what ``launch.monitor`` does with ``precompute_branch``),
+interleaved on the same batches: s/step of each, their ratio, the table's build time and the
+steps after which it has paid for itself, and the largest difference of the loss.
+
 Then the malloc comparison: the distinct-frame train step under the malloc settings ``import
 rmjax`` makes (``rmjax.host_memory``: on a CPU host one heap that keeps freed memory, so XLA's
 per-step temporaries stop being mapped and faulted in anew) vs glibc's defaults
@@ -51,9 +57,9 @@ from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_da
 from rmjax import host_memory, runs, sharding  # noqa: E402
 from rmjax.data.config import DataConfig  # noqa: E402
 from rmjax.data.distinct import BRANCH_FRAME_KEYS, WINDOW_FRAME_KEYS, with_distinct_frames  # noqa: E402
-from rmjax.data.pipeline import make_sft_iterator  # noqa: E402
+from rmjax.data.pipeline import make_eval_iterator, make_sft_iterator  # noqa: E402
 from rmjax.losses.monitor import MonitorLossWeights  # noqa: E402
-from rmjax.models import monitor  # noqa: E402
+from rmjax.models import branch_context, monitor  # noqa: E402
 from rmjax.train import optim, setup, state, step  # noqa: E402
 from rmjax.tree import unboxed  # noqa: E402
 
@@ -70,15 +76,16 @@ def synthetic_config(directory: str) -> ml_collections.ConfigDict:
 
 
 def sft_batches(run_dir: str | None, steps: int, directory: str):
-    """``(config, model, training DataConfig, steps host batches)`` of the run at ``run_dir``, or of
-    the synthetic ``small`` baseline written to ``directory``."""
+    """``(config, model, training DataConfig, steps device batches, their host batches)`` of the run
+    at ``run_dir``, or of the synthetic ``small`` baseline written to ``directory``."""
     config = (ml_collections.ConfigDict(json.loads((pathlib.Path(run_dir) / "config.json").read_text()))
               if run_dir else synthetic_config(directory))
     document = runs.read_monitor_run(run_dir).branch_document if run_dir else None
     model, encoder = monitor.monitor_from_config(config, document)
-    train_config = DataConfig.from_dict(config.data)
-    iterator = make_sft_iterator(dataclasses.replace(train_config, augment=False))
-    return config, model, train_config, [encoder.device_batch(next(iterator)) for _ in range(steps)]
+    train_config = dataclasses.replace(DataConfig.from_dict(config.data), augment=False)
+    iterator = make_sft_iterator(train_config)
+    hosts = [next(iterator) for _ in range(steps)]
+    return config, model, train_config, [encoder.device_batch(host) for host in hosts], hosts
 
 
 def train_step_and_state(config, model, example_batch):
@@ -118,27 +125,39 @@ def compile_every_shape(train_step, train_state, placed, model) -> dict[tuple[in
     return seconds
 
 
-def compare_distinct(run_dir: str | None, steps: int) -> None:
-    """The train step on each batch's distinct frames vs every frame, interleaved."""
-    with tempfile.TemporaryDirectory() as directory:
-        config, model, train_config, batches = sft_batches(run_dir, steps, directory)
-    mesh, run, train_step, initial = train_step_and_state(config, model, batches[0])
-    rows, frames_per_row = batches[0]["frames"].shape[:2]
+def interleaved_steps(mesh, run, train_step, initial, kinds: dict[str, list], model):
+    """``kinds``' batches (``{kind: host-side device batches}``, one list per kind, equally long)
+    placed, every shape of each compiled, then one step of each kind per batch, the order
+    alternating: ``(seconds per kind, losses per kind, compile seconds by capacity key per kind)``."""
     with jax.set_mesh(mesh):
-        kinds = {"every frame": batches,
-                 "distinct frames": [with_distinct_frames(batch, model.config.context_delta, model.config.use_branch,
-                                                          ordered=False) for batch in batches]}
         placed = {kind: [step.shard_batch(batch, run.batch_sharding) for batch in kinds[kind]] for kind in kinds}
         states = {kind: jax.tree.map(lambda leaf: leaf.copy(), initial) for kind in kinds}
         shapes = {kind: compile_every_shape(train_step, initial, placed[kind], model) for kind in kinds}
         seconds = {kind: 0.0 for kind in kinds}
         losses = {kind: [] for kind in kinds}
-        for i in range(steps):
+        for i in range(len(next(iter(kinds.values())))):
             for kind in (list(kinds) if i % 2 else list(kinds)[::-1]):
                 start = time.perf_counter()
                 states[kind], metrics = train_step(states[kind], placed[kind][i])
                 losses[kind].append(float(jax.block_until_ready(metrics["loss"])))
                 seconds[kind] += time.perf_counter() - start
+    return seconds, losses, shapes
+
+
+def max_loss_difference(losses: dict[str, list[float]]) -> float:
+    return max(abs(a - b) for a, b in zip(*losses.values()))
+
+
+def compare_distinct(run_dir: str | None, steps: int) -> None:
+    """The train step on each batch's distinct frames vs every frame, interleaved."""
+    with tempfile.TemporaryDirectory() as directory:
+        config, model, train_config, batches, _ = sft_batches(run_dir, steps, directory)
+    mesh, run, train_step, initial = train_step_and_state(config, model, batches[0])
+    rows, frames_per_row = batches[0]["frames"].shape[:2]
+    kinds = {"every frame": batches,
+             "distinct frames": [with_distinct_frames(batch, model.config.context_delta, model.config.use_branch,
+                                                      ordered=False) for batch in batches]}
+    seconds, losses, shapes = interleaved_steps(mesh, run, train_step, initial, kinds, model)
     window = model.config.window
     used = [len(set(batch[WINDOW_FRAME_KEYS[1]].ravel().tolist())) if WINDOW_FRAME_KEYS[1] in batch else rows * window
             for batch in kinds["distinct frames"]]
@@ -154,15 +173,41 @@ def compare_distinct(run_dir: str | None, steps: int) -> None:
     for kind, total in seconds.items():
         print(f"{kind:>16}: {total / steps:.3f} s/step")
     print(f"ratio distinct / every: {seconds['every frame'] / seconds['distinct frames']:.2f}x the steps/s; "
-          f"max abs difference of the loss over the steps "
-          f"{max(abs(a - b) for a, b in zip(*losses.values())):.2e}")
+          f"max abs difference of the loss over the steps {max_loss_difference(losses):.2e}")
+
+
+def compare_branch_table(run_dir: str, steps: int) -> None:
+    """RoboMonitor's train step with its frozen branch on each batch's distinct frames vs the
+    branch's context from a table of the training split, interleaved (module docstring)."""
+    with tempfile.TemporaryDirectory() as directory:
+        config, model, train_config, batches, hosts = sft_batches(run_dir, steps, directory)
+    mesh, run, train_step, initial = train_step_and_state(config, model, batches[0])
+    start = time.perf_counter()
+    ordered_pass = make_eval_iterator(train_config.held_out(train_config.split, label_budget=train_config.label_budget))
+    table = branch_context.build_branch_context(
+        model, {name: initial.params[name] for name in ("branch_visual", "context_encoder")}, ordered_pass,
+        name="training split", progress=False)
+    ordered_pass.close()
+    build = time.perf_counter() - start
+    delta = model.config.context_delta
+    kinds = {"branch on frames": [with_distinct_frames(batch, delta, True, ordered=False) for batch in batches],
+             "branch table": [{**with_distinct_frames(batch, delta, False, ordered=False), **table.batch_entries(host)}
+                              for batch, host in zip(batches, hosts)]}
+    seconds, losses, _ = interleaved_steps(mesh, run, train_step, initial, kinds, model)
+    for kind, total in seconds.items():
+        print(f"{kind:>16}: {total / steps:.3f} s/step")
+    saved = (seconds["branch on frames"] - seconds["branch table"]) / steps
+    payback = f"paid back after {build / saved:.0f} steps" if saved > 0 else "never paid back"
+    print(f"ratio table / frames: {seconds['branch on frames'] / seconds['branch table']:.2f}x the steps/s; table of "
+          f"{len(table.summary)} timesteps built in {build:.1f} s (decoding included), {payback}; max abs "
+          f"difference of the loss over the steps {max_loss_difference(losses):.2e}")
 
 
 def malloc_steps(run_dir: str | None, steps: int) -> dict[str, float]:
     """Seconds, process CPU seconds (all threads) and page faults per distinct-frame train step,
     every shape compiled first; run in a fresh process (``compare_malloc``)."""
     with tempfile.TemporaryDirectory() as directory:
-        config, model, _, batches = sft_batches(run_dir, steps, directory)
+        config, model, _, batches, _ = sft_batches(run_dir, steps, directory)
     mesh, run, train_step, train_state = train_step_and_state(config, model, batches[0])
     with jax.set_mesh(mesh):
         placed = [step.shard_batch(with_distinct_frames(batch, model.config.context_delta, model.config.use_branch,
@@ -206,6 +251,8 @@ def main() -> None:
                         help="rounds of the malloc comparison (a fresh process per setting; 0 skips it)")
     args = parser.parse_args()
     compare_distinct(args.run, args.steps)
+    if args.run and runs.read_monitor_run(args.run).branch_document is not None:
+        compare_branch_table(args.run, args.steps)
     if args.malloc_rounds:
         compare_malloc(args.run, args.steps, args.malloc_rounds)
 

@@ -113,6 +113,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.tensorboard = True
     config.progress = True
     config.on_non_finite = "stop"  # or "skip": skip (and count) a step with a NaN/inf loss or gradient
+    # RoboMonitor: the frozen branch's H_j, z_j computed once per timestep of the training and
+    # validation episodes before step 0 (rmjax.models.branch_context), not in every step; needs
+    # data.augment=False and the tables in host memory (~25 kB per timestep at small).
+    config.precompute_branch = cpu
 
     config.mesh = stage1.mesh
     config.sharding = stage1.sharding

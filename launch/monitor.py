@@ -21,6 +21,10 @@ rebuilds the model), ``metrics.jsonl`` / ``tensorboard/`` (loss terms, grad norm
 ``eval_every`` steps ``val_loss``, ``val_phase_accuracy`` ...), ``checkpoints/`` (resume) and
 ``best/``: the params with the highest validation phase accuracy of the final readout
 (``best_metric``).
+
+With ``precompute_branch`` (``configs/monitor.py`` tiny / small) a RoboMonitor run computes its
+frozen branch's H_j, z_j once per timestep of the training and validation episodes before step 0
+(``rmjax.models.branch_context``) and its steps gather them instead of running the branch.
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ from rmjax.data.config import DataConfig  # noqa: E402
 from rmjax.data.distinct import with_distinct_frames  # noqa: E402
 from rmjax.data.pipeline import make_eval_iterator, make_sft_iterator  # noqa: E402
 from rmjax.losses.monitor import MonitorLossWeights  # noqa: E402
-from rmjax.models import monitor  # noqa: E402
+from rmjax.models import branch_context, monitor  # noqa: E402
 from rmjax.train import distributed, loop, optim, setup, state, step  # noqa: E402
 from rmjax.tree import unboxed  # noqa: E402
 
@@ -99,6 +103,34 @@ def initial_params(config, model: monitor.MonitorModel, rng, example, branch, ru
     return jax.device_put(params, run.shardings.params)  # loaded leaves -> the params' own shardings
 
 
+def branch_context_tables(config, model: monitor.MonitorModel, branch, train_config: DataConfig,
+                          val_config: DataConfig, val_data) -> dict[str, branch_context.BranchContextTable]:
+    """``{"train": table, "validation": table}`` of the frozen branch's context (``config.precompute_branch``
+    on a RoboMonitor run), else ``{}``. The training table covers the label budget's episodes of
+    the training split, built by one ordered pass of its own; the validation one reads ``val_data``
+    (``val_config``'s iterator: its frames then stay decoded for the validation passes) on one
+    process, a pass of its own over every validation episode on several."""
+    if branch is None or not config.get("precompute_branch", False):
+        return {}
+    branch_context.check_usable(train_config.augment, "config.precompute_branch")
+    params = jax.device_put(monitor.branch_params(branch), jax.local_devices()[0])
+    whole = {"process_index": 0, "process_count": 1}  # every episode: a batch of this process may read any
+    train_pass = make_eval_iterator(train_config.held_out(train_config.split, label_budget=train_config.label_budget),
+                                    **whole)
+    own_val = jax.process_count() > 1
+    val_pass = make_eval_iterator(val_config, **whole) if own_val else val_data
+    val_data.set_state({"batches_consumed": 0})  # from its first batch
+    try:
+        return {split: branch_context.build_branch_context(model, params, batches, name=f"split {split!r}",
+                                                           progress=config.progress)
+                for split, batches in (("train", train_pass), ("validation", val_pass))}
+    finally:
+        train_pass.close()
+        if own_val:
+            val_pass.close()
+        val_data.set_state({"batches_consumed": 0})
+
+
 def validate(eval_step, params, val_data, prepare, batch_sharding, num_batches: int) -> dict:
     """``val_*`` means over the validation windows, and ``val_phase_accuracy`` of the final readout
     (``prepare``: host batch -> device batch)."""
@@ -139,10 +171,15 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int 
             return state.train_state_from_params(params, run.optimizer.tx, train_rng, run.shardings)
 
         shards = step.local_batch_shards(run.batch_sharding)
+        tables = branch_context_tables(config, model, branch, train_config, val_config, val_data)
 
         def prepare(batch, ordered=False):
-            return with_distinct_frames(encoder.device_batch(batch), model.config.context_delta,
-                                        model.config.use_branch, ordered=ordered, multiple=shards)
+            device = encoder.device_batch(batch)
+            table = tables.get("validation" if ordered else "train")
+            if table is not None:
+                device.update(table.batch_entries(batch))
+            return with_distinct_frames(device, model.config.context_delta, model.config.use_branch and table is None,
+                                        ordered=ordered, multiple=shards)
 
         return loop.train(
             workdir, run, loop.LoopConfig.from_config(config), loss_fn=loss_fn, data=train_data,

@@ -23,7 +23,9 @@ Batch (``rmjax.data.pipeline`` SFT/eval layout after ``PromptEncoder.device_batc
 With the entries of ``rmjax.data.distinct.distinct_inputs`` (``window_source`` / ``window_index``,
 and ``frame_source`` / ``frame_index`` for the branch) each tower encodes the batch's distinct
 frames only: ~B + H of B * H window frames in an ordered pass, about three quarters of them in a
-batch of overlapping training pairs.
+batch of overlapping training pairs. With the entries of ``rmjax.models.branch_context``
+(``branch_context_tokens [B, H, 2CN, d]``, ``branch_summary [B, H, d]``: the branch's output,
+computed once per timestep of a split) the frozen branch does not run at all.
 
 Each frame is encoded once per branch: the VLM's tower sees the H window frames (one image
 per camera and step, in sequence order), the frozen tower sees all H + D frames and C_phi
@@ -43,6 +45,8 @@ Public API::
       context_from_tokens, readouts_from_tokens, heads
   init_monitor_params(model, rng, batch) -> boxed params (+ stage-2 LoRA, B = 0)
   load_pretrained_into(params, branch) / load_vlm_into(params, vlm_params)
+  branch_params(branch) -> {branch_visual, context_encoder} of a stage-1 export (frozen)
+  FrozenBranch.of(model): that branch alone (branch_image_tokens, encode_pair) on those params
   monitor_loss(params, batch, model, weights) -> (loss, metrics)
   make_loss_fn(model, weights, rules) -> (params, batch, rng) -> (loss, metrics)
   probabilities(outputs) -> {phase_probs, p_fail, p_comp} (softmax / sigmoid of the logits)
@@ -84,6 +88,8 @@ from rmjax.tree import merge_params
 
 # Keys of the device batch the model reads (see the module docstring).
 MODEL_INPUT_KEYS = ("frames", "input_ids", "attention_mask", "position_ids")
+# Batch entries of a precomputed branch context (rmjax.models.branch_context) -> branch_context names.
+BRANCH_CONTEXT_KEYS = {"branch_context_tokens": "context_tokens", "branch_summary": "summary"}
 FUSION_TARGETS = ("prog", "fail")
 
 _zeros = nn.initializers.zeros_init()
@@ -224,9 +230,8 @@ class MonitorModel(nn.Module):
             if self.branch_pretrain.num_cameras != config.num_cameras:
                 raise ValueError(f"stage-1 branch has {self.branch_pretrain.num_cameras} cameras, monitor "
                                  f"{config.num_cameras}")
-            self.branch_visual = Qwen3VisionModel(self.branch_vision, dtype=qwen.dtype, param_dtype=qwen.param_dtype,
-                                                  attention_impl=qwen.attention_impl)
-            self.context_encoder = ContextEncoder(self.branch_pretrain)
+            self.branch_visual, self.context_encoder = _frozen_branch_modules(self.branch_vision, self.branch_pretrain,
+                                                                              qwen)
             self.fusion = {target: ContextFusion(config.fusion_heads, config.adapter_hidden)
                            for target in FUSION_TARGETS}  # params fusion_prog / fusion_fail
         self.phase_head = _dense(config.num_phases, ("embed", None), "phase_head")
@@ -262,14 +267,7 @@ class MonitorModel(nn.Module):
         """Frozen C_phi on E_theta tokens of the frames j - delta (``earlier_tokens``) and j (``tokens``),
         both ``[..., C, N, Do]`` -> ``{"context_tokens" [..., 2CN, d] (H_j), "summary" [..., d] (z_j)}``;
         no gradient flows into the branch."""
-        if earlier_tokens.shape != tokens.shape:
-            raise ValueError(f"encode_pair: earlier_tokens {tuple(earlier_tokens.shape)} and tokens "
-                             f"{tuple(tokens.shape)} must have one shape [..., C, N, Do]")
-        lead = tokens.shape[:-3]
-        pairs = jnp.stack([earlier_tokens, tokens], axis=-4).reshape(-1, 2, *tokens.shape[-3:])
-        context_tokens, summary = self.context_encoder(pairs)
-        return {"context_tokens": jax.lax.stop_gradient(context_tokens.reshape(*lead, *context_tokens.shape[1:])),
-                "summary": jax.lax.stop_gradient(summary.reshape(*lead, summary.shape[-1]))}
+        return _pair_context(self.context_encoder, earlier_tokens, tokens)
 
     def context_from_tokens(self, tokens):
         """Frozen C_phi over a window from the frozen tower's tokens of its frames ``[B, H + D, C, N, Do]``:
@@ -343,7 +341,7 @@ class MonitorModel(nn.Module):
             "fused_fail": fused["fail"],
         }
 
-    def __call__(self, frames, input_ids, attention_mask, position_ids, distinct=None):
+    def __call__(self, frames, input_ids, attention_mask, position_ids, distinct=None, branch_context=None):
         """Runs the monitor: ``heads(readouts_from_tokens(vlm_image_tokens(window)), **context_from_tokens(
         branch_image_tokens(frames)))``.
 
@@ -355,6 +353,9 @@ class MonitorModel(nn.Module):
             ``window_source [Uw]`` / ``window_index [B, H]`` the VLM tower encodes those Uw
             window frames only, with ``frame_source [U]`` / ``frame_index [B, H + D]`` the
             frozen tower those U frames (each pair both or neither; a missing pair: every frame).
+          branch_context: optional ``{"context_tokens" [B, H, 2CN, d], "summary" [B, H, d]}``, the
+            branch's output for these windows (``rmjax.models.branch_context``): the branch then
+            does not run (no ``frame_source`` / ``frame_index`` with it).
         Returns:
           the dict of ``heads``.
         """
@@ -376,9 +377,76 @@ class MonitorModel(nn.Module):
                                                      WINDOW_FRAME_KEYS)
         readout = self.readouts_from_tokens(vlm_tokens, vlm_deepstack, input_ids, attention_mask, position_ids)
         if not config.use_branch:
+            if branch_context is not None:
+                raise ValueError("MonitorModel: branch_context given to a monitor without the frozen branch")
             return self.heads(readout)
-        branch_tokens = _distinct_tokens(self.branch_image_tokens, frames, distinct, BRANCH_FRAME_KEYS)
-        return self.heads(readout, **self.context_from_tokens(branch_tokens))
+        if branch_context is None:
+            branch_tokens = _distinct_tokens(self.branch_image_tokens, frames, distinct, BRANCH_FRAME_KEYS)
+            return self.heads(readout, **self.context_from_tokens(branch_tokens))
+        return self.heads(readout, **self._checked_branch_context(branch_context, frames.shape[0], distinct))
+
+    def _checked_branch_context(self, branch_context, batch: int, distinct) -> dict:
+        """``branch_context`` with its two entries checked against ``[B, H, ...]``."""
+        names = set(BRANCH_CONTEXT_KEYS.values())
+        if set(branch_context) != names:
+            raise ValueError(f"MonitorModel: branch_context must hold {sorted(names)}, got {sorted(branch_context)}")
+        if any(key in distinct for key in BRANCH_FRAME_KEYS):
+            raise ValueError(f"MonitorModel: {list(BRANCH_FRAME_KEYS)} select the branch's frames, but branch_context "
+                             "replaces the branch: pass one or the other")
+        for name, value in branch_context.items():
+            if tuple(value.shape[:2]) != (batch, self.config.window):
+                raise ValueError(f"MonitorModel: branch_context[{name!r}] must be [B, H, ...] = [{batch}, "
+                                 f"{self.config.window}, ...], got {tuple(value.shape)}")
+        return dict(branch_context)
+
+
+class FrozenBranch(nn.Module):
+    """The monitor's frozen branch on its own: E_theta and C_phi under the monitor's param names
+    (``branch_visual``, ``context_encoder``: ``branch_params`` of an export, or those leaves of a
+    monitor's params), for computing its context apart from the monitor
+    (``rmjax.models.branch_context``). Methods as ``MonitorModel``'s::
+
+      branch_image_tokens(frames [..., C, h, w, 3]) -> [..., C, N, Do]
+      encode_pair(earlier [..., C, N, Do], tokens [..., C, N, Do]) -> {context_tokens, summary}
+    """
+
+    branch_vision: Qwen3VLVisionConfig
+    branch_pretrain: PretrainConfig
+    qwen_config: Qwen3VLConfig   # dtypes and attention kernel
+
+    @classmethod
+    def of(cls, model: "MonitorModel") -> "FrozenBranch":
+        if not model.config.use_branch:
+            raise ValueError("FrozenBranch.of: the monitor has no frozen branch (MonitorConfig.use_branch)")
+        return cls(model.branch_vision, model.branch_pretrain, model.qwen_config)
+
+    def setup(self):
+        self.branch_visual, self.context_encoder = _frozen_branch_modules(self.branch_vision, self.branch_pretrain,
+                                                                          self.qwen_config)
+
+    def branch_image_tokens(self, frames):
+        return _tower_tokens(self.branch_visual, self.branch_vision, frames)[0]
+
+    def encode_pair(self, earlier_tokens, tokens):
+        return _pair_context(self.context_encoder, earlier_tokens, tokens)
+
+
+def _frozen_branch_modules(vision: Qwen3VLVisionConfig, pretrain: PretrainConfig, qwen: Qwen3VLConfig):
+    """``(E_theta, C_phi)`` modules of the frozen branch (assign them in a ``setup``)."""
+    return (Qwen3VisionModel(vision, dtype=qwen.dtype, param_dtype=qwen.param_dtype, attention_impl=qwen.attention_impl),
+            ContextEncoder(pretrain))
+
+
+def _pair_context(context_encoder, earlier_tokens, tokens):
+    """``MonitorModel.encode_pair`` with a bound C_phi."""
+    if earlier_tokens.shape != tokens.shape:
+        raise ValueError(f"encode_pair: earlier_tokens {tuple(earlier_tokens.shape)} and tokens "
+                         f"{tuple(tokens.shape)} must have one shape [..., C, N, Do]")
+    lead = tokens.shape[:-3]
+    pairs = jnp.stack([earlier_tokens, tokens], axis=-4).reshape(-1, 2, *tokens.shape[-3:])
+    context_tokens, summary = context_encoder(pairs)
+    return {"context_tokens": jax.lax.stop_gradient(context_tokens.reshape(*lead, *context_tokens.shape[1:])),
+            "summary": jax.lax.stop_gradient(summary.reshape(*lead, summary.shape[-1]))}
 
 
 def _distinct_tokens(encode, frames, distinct: Mapping[str, Any], keys: tuple[str, str]):
@@ -399,12 +467,15 @@ def _distinct_tokens(encode, frames, distinct: Mapping[str, Any], keys: tuple[st
 
 def model_inputs(batch: Mapping[str, Any]) -> tuple:
     """The positional arguments of ``MonitorModel.__call__`` from a device batch (with its
-    distinct-frame entries, ``DISTINCT_FRAME_KEYS``, when it holds them)."""
+    distinct-frame entries, ``DISTINCT_FRAME_KEYS``, and its precomputed branch context,
+    ``BRANCH_CONTEXT_KEYS``, when it holds them)."""
     missing = [key for key in MODEL_INPUT_KEYS if key not in batch]
     if missing:
         raise KeyError(f"monitor batch is missing {missing} (run PromptEncoder.device_batch); has {sorted(batch)}")
     distinct = {key: batch[key] for key in DISTINCT_FRAME_KEYS if key in batch}
-    return tuple(batch[key] for key in MODEL_INPUT_KEYS) + ((distinct,) if distinct else ())
+    context = {name: batch[key] for key, name in BRANCH_CONTEXT_KEYS.items() if key in batch}
+    optional = (distinct, context) if context else (distinct,) if distinct else ()
+    return tuple(batch[key] for key in MODEL_INPUT_KEYS) + optional
 
 
 def init_monitor_params(model: MonitorModel, rng: jax.Array, batch: Mapping[str, Any]):
@@ -443,12 +514,19 @@ def load_pretrained_into(params, branch):
     (``vlm/visual``, its stage-2 LoRA leaves kept) and the frozen copy ``branch_visual``;
     the exported C_phi becomes ``context_encoder``.
     """
-    visual = branch.vision_tower()
-    params = load_vision_tower_into(params, visual)
-    params["branch_visual"] = merge_params(params["branch_visual"], visual, where="stage-1 E_theta -> branch_visual")
-    params["context_encoder"] = merge_params(params["context_encoder"], branch.params["context_encoder"],
-                                             where="stage-1 C_phi -> context_encoder")
+    frozen = branch_params(branch)
+    params = load_vision_tower_into(params, frozen["branch_visual"])
+    for name, where in (("branch_visual", "stage-1 E_theta -> branch_visual"),
+                        ("context_encoder", "stage-1 C_phi -> context_encoder")):
+        params[name] = merge_params(params[name], frozen[name], where=where)
     return params
+
+
+def branch_params(branch) -> dict:
+    """The frozen branch's params of a stage-1 export (``rmjax.models.pretrain.PretrainedBranch``):
+    ``{"branch_visual": E_theta (LoRA merged), "context_encoder": C_phi}``, what
+    ``load_pretrained_into`` puts in a monitor and ``branch_context.build_branch_context`` runs."""
+    return {"branch_visual": branch.vision_tower(), "context_encoder": branch.params["context_encoder"]}
 
 
 def phase_accuracy_counts(phase_logits, phase, label_mask):
