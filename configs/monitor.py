@@ -27,8 +27,9 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
   ``small``       the stage-1 small tower (configs/pretrain.py) + a 3-layer decoder of width 192
                   (3x tiny), byte-level tokenizer (64 tokens: the Meta-World instructions are
                   52-59 bytes), H=8, delta 4, 128 px, the Meta-World cameras ``corner4``,
-                  ``behindGripper``; LoRA rank 16, batch 8, 800 steps, validation at steps 400
-                  and 800. Cost, measured on 2 idle cores (2026-12-20, 25 episodes per task):
+                  ``behindGripper``; LoRA rank 16, batch 8, 800 steps, validation at the last
+                  one (every 800 steps of a longer run; at steps 400 and 800 before 2026-12-23).
+                  Cost, measured on 2 idle cores (2026-12-20, 25 episodes per task):
                   0.53 s/step without the frozen branch (~7 min of steps), 0.9 s/step with it
                   (RoboMonitor: the whole run, both validation passes over the 40 validation
                   episodes included, took 914 s); calibration 153 s. Since each tower encodes
@@ -41,7 +42,7 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
                   on the slower machine of 2026-12-23 afternoon; with XLA's temporaries kept
                   mapped (``rmjax.host_memory``) 645 s against 807 s, RoboMonitor 890 s against
                   1023 s, that evening; RoboMonitor with its frozen branch precomputed
-                  (``precompute_branch``) 795 s.
+                  (``precompute_branch``) 795 s; validating once, at the end: 738 s.
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B from ``init.hf_dir`` (weights + tokenizer) or
                   ``init.orbax_path`` (``launch.convert_hf`` output: its tokenizer copy is found
                   beside it; else set ``init.tokenizer_dir``: without a tokenizer it stops), visual
@@ -105,7 +106,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.total_steps = arg.total_steps or pick(150, SMALL_STEPS, 8_000)
     config.batch_size = arg.batch_size or pick(8, 8, 64)
     config.log_every = pick(10, 25, 50)
-    config.eval_every = pick(50, SMALL_STEPS // 2, 500)
+    # small: once, at step 800 (it beat step 400 on validation in all 18 runs of the study, and a
+    # pass over the validation split costs ~45 s of the 10-minute budget).
+    config.eval_every = pick(50, SMALL_STEPS, 500)
     config.eval_batches = 0  # 0: the whole validation split
     config.checkpoint_every = pick(50, 100, 500)
     config.keep_checkpoints = 2
