@@ -185,7 +185,7 @@ def compare_branch_table(run_dir: str, steps: int) -> None:
     start = time.perf_counter()
     ordered_pass = make_eval_iterator(train_config.held_out(train_config.split, label_budget=train_config.label_budget))
     table = branch_context.build_branch_context(
-        model, {name: initial.params[name] for name in ("branch_visual", "context_encoder")}, ordered_pass,
+        model, monitor.frozen_branch_leaves(initial.params), ordered_pass,
         name="training split", progress=False)
     ordered_pass.close()
     build = time.perf_counter() - start

@@ -119,7 +119,7 @@ def branch_context_tables(config, model: monitor.MonitorModel, branch, train_con
                                     **whole)
     own_val = jax.process_count() > 1
     val_pass = make_eval_iterator(val_config, **whole) if own_val else val_data
-    val_data.set_state({"batches_consumed": 0})  # from its first batch
+    val_pass.set_state({"batches_consumed": 0})  # from its first batch (validate() rewinds it again)
     try:
         return {split: branch_context.build_branch_context(model, params, batches, name=f"split {split!r}",
                                                            progress=config.progress)
@@ -128,7 +128,6 @@ def branch_context_tables(config, model: monitor.MonitorModel, branch, train_con
         train_pass.close()
         if own_val:
             val_pass.close()
-        val_data.set_state({"batches_consumed": 0})
 
 
 def validate(eval_step, params, val_data, prepare, batch_sharding, num_batches: int) -> dict:

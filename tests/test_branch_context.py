@@ -50,15 +50,12 @@ def tiny(dataset):
     return untrained
 
 
-def _branch_params(tiny):
-    return {name: tiny.params[name] for name in ("branch_visual", "context_encoder")}
-
-
 @pytest.fixture(scope="module")
 def tables(tiny):
     train_config, val_config = launch.data_configs(tiny.config)
-    return {split: branch_context.build_branch_context(tiny.model, _branch_params(tiny), make_eval_iterator(config),
-                                                       name=split, pair_chunk=8, progress=False)
+    branch = monitor.frozen_branch_leaves(tiny.params)
+    return {split: branch_context.build_branch_context(tiny.model, branch, make_eval_iterator(config), name=split,
+                                                       pair_chunk=8, progress=False)
             for split, config in (("train", train_config.held_out("train")), ("validation", val_config))}
 
 
@@ -127,8 +124,8 @@ def test_bad_tables_and_batches_are_named(tiny, tables):
         tables["validation"].batch_entries({key: value for key, value in host.items() if key != "timestep"})
     shuffled = make_sft_iterator(launch.data_configs(tiny.config)[0])
     with pytest.raises(ValueError, match="ordered pass"):
-        branch_context.build_branch_context(tiny.model, _branch_params(tiny), [next(shuffled)], name="pairs",
-                                            progress=False)
+        branch_context.build_branch_context(tiny.model, monitor.frozen_branch_leaves(tiny.params), [next(shuffled)],
+                                            name="pairs", progress=False)
     shuffled.close()
     with pytest.raises(ValueError, match="augmentation"):
         branch_context.check_usable(True, "config.precompute_branch")

@@ -95,8 +95,8 @@ def build_branch_context(model, branch_params, batches: Iterable[Mapping[str, np
 
     Args:
       model: the ``MonitorModel`` (with ``use_branch``); only its frozen branch runs (``FrozenBranch``).
-      branch_params: ``{"branch_visual": ..., "context_encoder": ...}`` (``monitor.branch_params``, or
-        those entries of the monitor's params).
+      branch_params: ``{"branch_visual": ..., "context_encoder": ...}`` (``monitor.branch_params`` of an
+        export, or ``monitor.frozen_branch_leaves`` of a monitor's params).
       batches: window batches with ``frames [B, H + D, C, h, w, 3]``, ``timestep [B, H]``,
         ``episode_id [B]``, ``valid [B]``; every timestep of each episode in order (an ordered
         pass): the newest frame of each row (frames[:, -1], timestep t) is encoded.

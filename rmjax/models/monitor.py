@@ -46,6 +46,7 @@ Public API::
   init_monitor_params(model, rng, batch) -> boxed params (+ stage-2 LoRA, B = 0)
   load_pretrained_into(params, branch) / load_vlm_into(params, vlm_params)
   branch_params(branch) -> {branch_visual, context_encoder} of a stage-1 export (frozen)
+  frozen_branch_leaves(params) -> those entries of a monitor's params
   FrozenBranch.of(model): that branch alone (branch_image_tokens, encode_pair) on those params
   monitor_loss(params, batch, model, weights) -> (loss, metrics)
   make_loss_fn(model, weights, rules) -> (params, batch, rng) -> (loss, metrics)
@@ -91,6 +92,7 @@ MODEL_INPUT_KEYS = ("frames", "input_ids", "attention_mask", "position_ids")
 # Batch entries of a precomputed branch context (rmjax.models.branch_context) -> branch_context names.
 BRANCH_CONTEXT_KEYS = {"branch_context_tokens": "context_tokens", "branch_summary": "summary"}
 FUSION_TARGETS = ("prog", "fail")
+FROZEN_BRANCH_PARAMS = ("branch_visual", "context_encoder")   # E_theta, C_phi (FrozenBranch's params)
 
 _zeros = nn.initializers.zeros_init()
 
@@ -433,8 +435,8 @@ class FrozenBranch(nn.Module):
 
 def _frozen_branch_modules(vision: Qwen3VLVisionConfig, pretrain: PretrainConfig, qwen: Qwen3VLConfig):
     """``(E_theta, C_phi)`` modules of the frozen branch (assign them in a ``setup``)."""
-    return (Qwen3VisionModel(vision, dtype=qwen.dtype, param_dtype=qwen.param_dtype, attention_impl=qwen.attention_impl),
-            ContextEncoder(pretrain))
+    tower = Qwen3VisionModel(vision, dtype=qwen.dtype, param_dtype=qwen.param_dtype, attention_impl=qwen.attention_impl)
+    return tower, ContextEncoder(pretrain)
 
 
 def _pair_context(context_encoder, earlier_tokens, tokens):
@@ -527,6 +529,11 @@ def branch_params(branch) -> dict:
     ``{"branch_visual": E_theta (LoRA merged), "context_encoder": C_phi}``, what
     ``load_pretrained_into`` puts in a monitor and ``branch_context.build_branch_context`` runs."""
     return {"branch_visual": branch.vision_tower(), "context_encoder": branch.params["context_encoder"]}
+
+
+def frozen_branch_leaves(params) -> dict:
+    """Those entries (``FROZEN_BRANCH_PARAMS``) of a RoboMonitor's params."""
+    return {name: params[name] for name in FROZEN_BRANCH_PARAMS}
 
 
 def phase_accuracy_counts(phase_logits, phase, label_mask):
