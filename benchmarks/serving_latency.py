@@ -11,7 +11,9 @@ printed). Prints p50 / p95 per step, the ratio, the same for the process CPU tim
 and a per-step cost breakdown: the ``stream_step`` device call timed inside the very steps
 timed (the bundle's jitted call, blocked until ready), the host overhead of each of those steps
 (its latency minus its device call: frame checks, prompt lookup, dispatch, outputs to the host,
-the answer dict), and the pieces of ``stream_step`` jitted alone (new-frame encoding, C_phi,
+the answer dict), ``stream_step``'s floating-point operations (XLA's cost analysis) and the rate
+the device call reaches (what bounds the latency on a given machine: the step at its peak
+rate), and the pieces of ``stream_step`` jitted alone (new-frame encoding, C_phi,
 decoder pass for the final readout and for all H readouts), timed round-robin with the whole
 ``stream_step`` and ``window_step`` so that one load hits them all (jitted alone they cost more
 than fused in the one step: attribution, not a bound). Then the bound on the ratio this design
@@ -177,6 +179,17 @@ def float_types(exported) -> list[str]:
     return sorted(set(re.findall(r"\b(bf16|f16|f32|f64)\b", exported.mlir_module())))
 
 
+def stream_step_flops(bundle) -> float:
+    """XLA's count of floating-point operations in one ``stream_step`` call at B = 1 (its cost
+    analysis of the compiled exported function)."""
+    length = bundle.encoder.layout.length
+    state = jax.tree.map(lambda leaf: leaf[None], bundle.initial_state)
+    inputs = (np.zeros((1, len(bundle.cameras), *bundle.image_hw, 3), np.uint8), np.ones(1, bool),
+              np.zeros((1, length), np.int32), np.ones((1, length), np.int32), np.zeros((1, 3, length), np.int32))
+    cost = jax.jit(bundle.exported["stream_step"].call).lower(bundle.params, state, *inputs).compile().cost_analysis()
+    return float((cost[0] if isinstance(cost, list) else cost)["flops"])
+
+
 def frame_body(bundle, seed: int) -> bytes:
     rng = np.random.default_rng(seed)
     frames = {camera: rng.integers(0, 256, (*bundle.image_hw, 3), dtype=np.uint8) for camera in bundle.cameras}
@@ -324,6 +337,7 @@ def main():
         bundle._stream = device.function
         device_ms = device.ms[-args.steps:]
         pieces = breakdown(bundle, untrained, monitors["streaming"]) if untrained is not None else {}
+        flops = stream_step_flops(bundle)
 
     print(f"bundle: {args.bundle or 'tiny random (configs/monitor.py:tiny)'}  cameras {list(bundle.cameras)}  "
           f"frames {bundle.image_hw}  H={bundle.window}  delta={bundle.context_delta}  device {jax.devices()[0]}  "
@@ -347,6 +361,8 @@ def main():
     call, overhead = percentiles(device_ms), percentiles(host)
     print(f"  {'stream_step device call, in the timed steps':<50} {call[0]:8.2f}   {call[1]:8.2f}")
     print(f"  {'host overhead (step - its device call)':<50} {overhead[0]:8.2f}   {overhead[1]:8.2f}")
+    print(f"  stream_step: {flops / 1e9:.3f} GFLOP per call (XLA cost analysis, B = 1): {flops / call[0] / 1e6:.1f} "
+          f"GFLOP/s at the device call's p50; at R GFLOP/s a step takes at least {flops / 1e6:.0f} / R ms")
     if pieces:
         print(f"  its pieces, each jitted alone, round-robin with the whole steps ({PIECE_ROUNDS} rounds; "
               "share of encoding + C_phi + final-readout decoder at p50):")
