@@ -42,7 +42,8 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
                   on the slower machine of 2026-12-23 afternoon; with XLA's temporaries kept
                   mapped (``rmjax.host_memory``) 645 s against 807 s, RoboMonitor 890 s against
                   1023 s, that evening; RoboMonitor with its frozen branch precomputed
-                  (``precompute_branch``) 795 s; validating once, at the end: 738 s.
+                  (``precompute_branch``) 795 s; validating once, at the end: 738 s (the
+                  baseline 589 s); on the machine of 2026-12-24, 627 s (the baseline 568 s).
   ``qwen3vl_4b``  the paper's scale: Qwen3-VL-4B from ``init.hf_dir`` (weights + tokenizer) or
                   ``init.orbax_path`` (``launch.convert_hf`` output: its tokenizer copy is found
                   beside it; else set ``init.tokenizer_dir``: without a tokenizer it stops), visual
