@@ -180,13 +180,12 @@ def float_types(exported) -> list[str]:
 
 
 def stream_step_flops(bundle) -> float:
-    """XLA's count of floating-point operations in one ``stream_step`` call at B = 1 (its cost
-    analysis of the compiled exported function)."""
-    length = bundle.encoder.layout.length
-    state = jax.tree.map(lambda leaf: leaf[None], bundle.initial_state)
-    inputs = (np.zeros((1, len(bundle.cameras), *bundle.image_hw, 3), np.uint8), np.ones(1, bool),
-              np.zeros((1, length), np.int32), np.ones((1, length), np.int32), np.zeros((1, 3, length), np.int32))
-    cost = jax.jit(bundle.exported["stream_step"].call).lower(bundle.params, state, *inputs).compile().cost_analysis()
+    """XLA's count of floating-point operations in one streaming step of one session (the cost
+    analysis of the bundle's own jitted call, the one ``StreamingMonitor`` runs, at B = 1)."""
+    frames = np.zeros((1, len(bundle.cameras), *bundle.image_hw, 3), np.uint8)
+    lowered = bundle._stream.lower(bundle.params, (bundle.initial_state,), frames, np.ones(1, bool),
+                                   *bundle.blank_prompts(1))
+    cost = lowered.compile().cost_analysis()
     return float((cost[0] if isinstance(cost, list) else cost)["flops"])
 
 

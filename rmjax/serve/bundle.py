@@ -428,20 +428,24 @@ class Bundle:
         outputs = self._window(self.params, np.asarray(frames, np.uint8), *(np.asarray(x, np.int32) for x in prompts))
         return {key: np.asarray(value) for key, value in outputs.items()}
 
+    def blank_prompts(self, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(input_ids, attention_mask, position_ids)`` of ``size`` sessions, zeros (mask ones): the
+        prompt shapes ``step_batch`` and ``window_batch`` take, for compiling and cost analysis."""
+        length = self.encoder.layout.length
+        return (np.zeros((size, length), np.int32), np.ones((size, length), np.int32),
+                np.zeros((size, 3, length), np.int32))
+
     def warm_up(self, sizes: tuple[int, ...] | None = None, window: bool = False) -> None:
         """Compiles ``stream_step`` at ``sizes`` (default every batch size) and with ``window``
         ``window_step`` at B = 1, by calls on zeros."""
-        length = self.encoder.layout.length
         for size in self.batch_sizes if sizes is None else sizes:
-            prompts = (np.zeros((size, length), np.int32), np.ones((size, length), np.int32),
-                       np.zeros((size, 3, length), np.int32))
+            prompts = self.blank_prompts(size)
             frames = np.zeros((size, len(self.cameras), *self.image_hw, 3), np.uint8)
             _, states = self.step_batch([self.initial_state] * size, frames, np.ones(size, bool), prompts)
             self.step_batch(states, frames, np.zeros(size, bool), prompts)   # running sessions: same compile
         if window:
             frames = np.zeros((1, self.window + self.context_delta, len(self.cameras), *self.image_hw, 3), np.uint8)
-            self.window_batch(frames, (np.zeros((1, length), np.int32), np.ones((1, length), np.int32),
-                                       np.zeros((1, 3, length), np.int32)))
+            self.window_batch(frames, self.blank_prompts(1))
 
 
 def _load_bundle_tokenizer(directory: epath.Path):
