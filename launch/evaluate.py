@@ -26,10 +26,14 @@ e.g. the runs collected under ``docs/results/study``)::
 
   python -m launch.evaluate --diagnose --out=DIR RUN_DIR [RUN_DIR ...]
 
-writes ``DIR/<RUN_DIR name>/confusion_matrix.png`` and ``learning_curves.png`` (whichever the
-run's files allow; none with ``--noplots``) and ``DIR/phase_accuracy_by_part.md``: per run, the phase accuracy on nominal
-episodes, on failure episodes before and from the onset, and near / away from a true phase
-change (``rmjax.metrics.phase_accuracy_by_part``), also printed.
+writes ``DIR/<RUN_DIR name>/confusion_matrix.png``, ``failure_onset.png`` and
+``learning_curves.png`` (whichever the run's files allow; none with ``--noplots``),
+``DIR/phase_accuracy_by_part.md``: per run, the phase accuracy on nominal episodes, on failure
+episodes before and from the onset, and near / away from a true phase change
+(``rmjax.metrics.phase_accuracy_by_part``), and ``DIR/failure_onset.md``: per run and split
+(test; validation where the run holds ``calibration_predictions.csv``) how p_fail moves at the
+failures' onsets against the nominal episodes' largest p_fail
+(``rmjax.metrics.failure_onset_profile``), both also printed.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ from rmjax.train import metrics_writer
 
 FLAGS = flags.FLAGS
 ACCURACY_BY_PART_FILE = "phase_accuracy_by_part.md"
+ONSET_PROFILE_TABLE_FILE = "failure_onset.md"
 
 
 def define_flags():
@@ -81,23 +86,27 @@ def write_table(run_dirs, out_dir: str) -> str:
 
 
 def diagnose(run_dirs, out_dir: str) -> str:
-    """``offline.diagnose_run`` of every run directory into ``out_dir/<its name>``, and the phase
-    accuracy by part of those with predictions in ``out_dir/ACCURACY_BY_PART_FILE``; returns its path."""
+    """``offline.diagnose_run`` of every run directory into ``out_dir/<its name>``, the phase
+    accuracy by part of those with predictions in ``out_dir/ACCURACY_BY_PART_FILE`` and their
+    onset profiles in ``out_dir/ONSET_PROFILE_TABLE_FILE``; returns the first table's path."""
     if not run_dirs:
         raise app.UsageError("--diagnose needs at least one run directory (holding predictions.csv or metrics.jsonl)")
-    by_part = {}
+    by_part, profiles = {}, {}
     for run_dir in run_dirs:
         name = paths.as_path(run_dir).name
         found = offline.diagnose_run(run_dir, paths.as_path(out_dir, "--out") / name, plot=FLAGS.plots)
         print("\n".join(found.paths))
         if found.accuracy_by_part is not None:
             by_part[name] = found.accuracy_by_part
-    table = report.accuracy_by_part_markdown(by_part)
-    path = paths.as_path(out_dir) / ACCURACY_BY_PART_FILE
-    path.write_text(table)
-    print(table)
-    print(f"phase accuracy by part: {path}")
-    return str(path)
+        profiles.update({f"{name}, {split}": profile for split, profile in found.onset_profiles.items()})
+    tables = ((ACCURACY_BY_PART_FILE, report.accuracy_by_part_markdown(by_part), "phase accuracy by part"),
+              (ONSET_PROFILE_TABLE_FILE, report.onset_profile_markdown(profiles), "p_fail at the failure onset"))
+    for file_name, table, what in tables:
+        path = paths.as_path(out_dir) / file_name
+        path.write_text(table)
+        print(table)
+        print(f"{what}: {path}")
+    return str(paths.as_path(out_dir) / ACCURACY_BY_PART_FILE)
 
 
 def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):

@@ -20,7 +20,9 @@ returns the paper's metrics plus the segmental MS-TCN metrics and failure-detect
 ``phase_confusion`` gives the counts behind the phase metrics: labelled steps per (true,
 predicted) phase, pooled over episodes; ``phase_accuracy_by_part`` the phase accuracy on parts
 of the labelled steps (nominal episodes, failure episodes before / from the onset, steps near /
-away from a true phase change), to tell where the errors are.
+away from a true phase change), to tell where the errors are; ``failure_onset_profile`` how
+p_fail moves at a failure's onset against the nominal episodes' largest p_fail (whether the
+failure head separates the two at all).
 
 Rates are percent (0-100); delays are steps. A metric with nothing to average (no positive
 label for an AP, no failure episode, ...) is NaN and logged as a warning.
@@ -50,6 +52,8 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 F1_THRESHOLDS = (0.10, 0.25, 0.50)
+# failure_onset_profile's window: steps before and from a failure's onset.
+ONSET_BEFORE, ONSET_AFTER = 4, 16
 
 
 @dataclasses.dataclass
@@ -304,6 +308,61 @@ def detection_delay(alarms: np.ndarray, onset: int) -> int | None:
     """Steps from ``onset`` to the first alarm at t >= onset; None if missed. alarms: bool [T]."""
     hits = np.nonzero(np.asarray(alarms, bool)[onset:])[0]
     return int(hits[0]) if hits.size else None
+
+
+def failure_onset_profile(episodes: Sequence[EpisodePredictions | Mapping[str, Any]], *, before: int = ONSET_BEFORE,
+                          after: int = ONSET_AFTER) -> dict[str, Any]:
+    """How p_fail moves at a failure's onset, against the nominal episodes' largest p_fail.
+
+    For each failure episode (onset = ``failure_onset``), the p_fail of steps onset - ``before``
+    .. onset + ``after`` - 1 that exist in it; for each nominal episode its largest p_fail (what a
+    threshold alarm must stay under). Returns:
+      offsets                 [before + after] ints, the steps relative to the onset
+      failure_mean, failure_q25, failure_q75   [before + after] p_fail over the failure episodes
+                              that have that step (NaN where none has it)
+      failure_count           [before + after] how many have it
+      nominal_max             sorted largest p_fail of each nominal episode
+      rises_after_onset       % of failure episodes whose largest p_fail in the ``after`` steps
+                              from the onset exceeds their largest p_fail before it (NaN without
+                              failure episodes; an onset at step 0 has nothing before: counted as a rise)
+      above_nominal_median    % of failure episodes whose largest p_fail in those steps exceeds the
+                              median of ``nominal_max`` (NaN without nominal or failure episodes)
+    """
+    if before < 0 or after < 1:
+        raise ValueError(f"failure_onset_profile: need before >= 0 and after >= 1, got {before}, {after}")
+    offsets = np.arange(-before, after)
+    traces, peaks_after, peaks_before, nominal_max = [], [], [], []
+    for e in (as_episode(episode) for episode in episodes):
+        onset = failure_onset(e.true_fail, e.label_mask)
+        if onset is None:
+            if e.is_nominal:
+                nominal_max.append(float(np.max(e.p_fail)))
+            continue
+        steps = onset + offsets
+        present = (steps >= 0) & (steps < e.p_fail.size)
+        traces.append(np.where(present, e.p_fail[np.clip(steps, 0, e.p_fail.size - 1)], np.nan))
+        peaks_after.append(float(np.max(e.p_fail[onset:onset + after])))
+        peaks_before.append(float(np.max(e.p_fail[:onset])) if onset else -np.inf)
+    table = np.asarray(traces, float).reshape(-1, offsets.size)
+    count = np.sum(~np.isnan(table), axis=0)
+
+    def over_episodes(reduce):
+        return np.array([reduce(column[~np.isnan(column)]) if n else np.nan for column, n in zip(table.T, count)])
+
+    peaks_after = np.asarray(peaks_after)
+    nominal_max = np.sort(np.asarray(nominal_max, float))
+    num = peaks_after.size
+    return {
+        "offsets": offsets,
+        "failure_mean": over_episodes(np.mean),
+        "failure_q25": over_episodes(lambda x: np.quantile(x, 0.25)),
+        "failure_q75": over_episodes(lambda x: np.quantile(x, 0.75)),
+        "failure_count": count,
+        "nominal_max": nominal_max,
+        "rises_after_onset": 100.0 * float(np.mean(peaks_after > np.asarray(peaks_before))) if num else float("nan"),
+        "above_nominal_median": (100.0 * float(np.mean(peaks_after > np.median(nominal_max)))
+                                 if num and nominal_max.size else float("nan")),
+    }
 
 
 # ----------------------------------------------------------------------------- report

@@ -15,6 +15,7 @@ Kept apart from the pure model modules (as Octo's ``OctoModel.save_pretrained`` 
     WORKDIR/checkpoints/<step>/   TrainStates (Checkpointer)
     WORKDIR/best/<step>/          params of the best validation score (Checkpointer)
     WORKDIR/operating_point.json  the calibrated alarm rule (``write_operating_point``)
+    WORKDIR/calibration_predictions.csv  the validation predictions it was chosen on (``calibrate_run``)
 
 ``resolve(path)`` turns "a run folder or one of its step directories" into a ``RunRef``;
 ``load_monitor(path)`` loads a stage-2 run (best-by-validation or a step) for evaluation,
@@ -275,13 +276,16 @@ def calibrate_run(path: str, *, target_false_alarms_per_episode: float = calibra
     """Chooses the operating point (alarm and completion rules) of the stage-2 run at ``path`` on its validation
     split (``offline.calibrate_monitor``; ``data_config`` default: the run's ``eval_split``; ``phase_progress``,
     ``stillness``: those alarms are candidates) with its best-by-validation params, writes
-    ``WORKDIR/operating_point.json``; returns it."""
+    ``WORKDIR/operating_point.json`` and the validation predictions it was chosen on
+    (``WORKDIR/calibration_predictions.csv``); returns the point."""
     loaded = load_monitor(path)
     data_config = data_config or offline.run_validation_data_config(loaded.config, batch_size=batch_size)
     point = offline.calibrate_monitor(loaded.predict_fn, data_config, grid=grid, progress=progress,
                                       target_false_alarms_per_episode=target_false_alarms_per_episode,
                                       target_premature_per_episode=target_premature_per_episode,
-                                      phase_progress=phase_progress, stillness=stillness)
+                                      phase_progress=phase_progress, stillness=stillness,
+                                      predictions_path=paths.as_path(loaded.workdir, "workdir")
+                                      / offline.CALIBRATION_PREDICTIONS_FILE)
     point["provenance"].update(checkpoint=loaded.workdir, step=loaded.step)
     write_operating_point(loaded.workdir, point)
     return point

@@ -18,7 +18,7 @@ import pytest
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
 from rmjax import metrics, runs
 from rmjax.data.config import DataConfig
-from rmjax.evaluation import calibration, offline
+from rmjax.evaluation import calibration, offline, report
 from rmjax.serve import StreamingMonitor
 from rmjax.serve.bundle import BundleError, load_bundle
 from tiny_monitor import export_tiny_bundle, tiny_monitor
@@ -341,7 +341,12 @@ def test_calibrate_monitor_runs_a_predictor_over_the_validation_split(tmp_path):
         return {"phase_probs": np.ones(batch["phase"].shape + (4,), np.float32) / 4, "p_fail": p_fail,
                 "p_comp": 0.05 + 0.9 * batch["completion"].astype(np.float32)}
 
-    point = offline.calibrate_monitor(labels_as_p_fail, config, grid=[(1, 1), (2, 2)])
+    written = tmp_path / "run" / offline.CALIBRATION_PREDICTIONS_FILE
+    point = offline.calibrate_monitor(labels_as_p_fail, config, grid=[(1, 1), (2, 2)], predictions_path=written)
+    chosen_on = report.read_predictions_csv(written)   # the predictions the point was chosen on
+    assert len(chosen_on) == len(generated)
+    for e in chosen_on:
+        np.testing.assert_allclose(e.p_fail, 0.05 + 0.85 * e.true_fail, atol=1e-6)
     assert point["num_failure_episodes"] == sum(e.failure_type != "none" for e in generated) > 0
     assert point["validation"]["failure_detection_recall"] == 100.0
     assert point["validation"]["failure_detection_delay"] == 0.0 and (point["k"], point["n"]) == (1, 1)

@@ -19,6 +19,7 @@ from rmjax.data import schema
 from rmjax.data.config import DataConfig
 from rmjax.data.pipeline import make_eval_iterator
 from rmjax.evaluation import calibration, offline, plots, report, runner
+from rmjax import metrics
 from rmjax.metrics import compute_report
 
 CAMERAS = ("front", "wrist")
@@ -261,6 +262,8 @@ def test_table_cli_writes_table1_from_run_dirs(tmp_path):
 
 
 def test_diagnose_cli_draws_confusion_curves_and_accuracy_by_part_from_run_files(dataset, tmp_path):
+    """Figures and both tables from a run's files; the validation predictions of
+    ``calibration_predictions.csv`` (here a copy of the test ones) add a validation row."""
     import os
     import subprocess
     import sys
@@ -272,6 +275,7 @@ def test_diagnose_cli_draws_confusion_curves_and_accuracy_by_part_from_run_files
                 "phase_correct": step % 8, "phase_count": 8} for step in range(25, 425, 25)]
     records.append({"step": 400, "val_loss_phase": 0.01, "val_loss_fail": 0.9, "val_phase_accuracy": 0.75})
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    (run_dir / offline.CALIBRATION_PREDICTIONS_FILE).write_text((run_dir / report.PREDICTIONS_FILE).read_text())
     stage1 = tmp_path / "stage1_full"
     stage1.mkdir()
     stage1_records = [{"step": 25, "loss": 1.0, "loss_future": 0.5},
@@ -288,8 +292,8 @@ def test_diagnose_cli_draws_confusion_curves_and_accuracy_by_part_from_run_files
     done = diagnose(run_dir, stage1)
     assert done.returncode == 0, done.stderr
     written = sorted(p.relative_to(tmp_path / "figs").as_posix() for p in (tmp_path / "figs").rglob("*.png"))
-    assert written == ["robomonitor_b13_s0/confusion_matrix.png", "robomonitor_b13_s0/learning_curves.png",
-                       "stage1_full/learning_curves.png"]
+    assert written == ["robomonitor_b13_s0/confusion_matrix.png", "robomonitor_b13_s0/failure_onset.png",
+                       "robomonitor_b13_s0/learning_curves.png", "stage1_full/learning_curves.png"]
     with Image.open(tmp_path / "figs" / "robomonitor_b13_s0" / "learning_curves.png") as image:
         assert image.size == (800, 640)  # two panels: losses, accuracies
     with Image.open(tmp_path / "figs" / "stage1_full" / "learning_curves.png") as image:
@@ -299,6 +303,15 @@ def test_diagnose_cli_draws_confusion_curves_and_accuracy_by_part_from_run_files
     assert table[0] == ("| run | nominal | failure before onset | failure from onset | near boundary | "
                         "away from boundary |")
     assert len(table) == 3 and table[2].startswith("| robomonitor_b13_s0 | 100.0 (")
+    # p_fail = t / 100 at every final readout: the onset profile follows it exactly.
+    episodes = report.read_predictions_csv(run_dir / report.PREDICTIONS_FILE)
+    profile = metrics.failure_onset_profile(episodes)
+    assert np.max(profile["failure_count"]) == sum(not e.is_nominal for e in episodes) > 0
+    onset_table = (tmp_path / "figs" / "failure_onset.md").read_text().splitlines()
+    assert onset_table[0].startswith("| run, split | failure episodes | p_fail before onset |")
+    rows = [line.split(" | ")[0] for line in onset_table[2:]]
+    assert rows == ["| robomonitor_b13_s0, test", "| robomonitor_b13_s0, validation"]
+    assert onset_table[2].split(" | ")[1:] == onset_table[3].split(" | ")[1:]
     assert not (tmp_path / "figs" / "log.txt").exists()  # a summary over runs leaves no log in --out
     failed = diagnose(tmp_path / "empty")
     assert failed.returncode != 0 and "holds neither predictions.csv nor metrics.jsonl" in failed.stderr

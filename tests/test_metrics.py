@@ -252,6 +252,45 @@ def test_phase_accuracy_by_part_by_hand_and_against_a_loop():
     assert sum(parts[k]["num_steps"] for k in ("nominal", "failure_before_onset", "failure_from_onset")) == total
 
 
+def test_failure_onset_profile_by_hand_and_against_a_loop():
+    # Failure from step 2 of 5: p_fail .1 .3 | .2 .6 .7 (before 2 steps, after 3); a second from
+    # step 0 (nothing before it: counted as a rise); nominal episodes peak at .4 and .8.
+    failed = episode([0] * 5, [0] * 5, true_fail=[0, 0, 1, 1, 1], p_fail=[0.1, 0.3, 0.2, 0.6, 0.7], is_nominal=False)
+    at_start = episode([0] * 3, [0] * 3, true_fail=[1, 1, 1], p_fail=[0.05, 0.1, 0.2], is_nominal=False)
+    nominal = [episode([0] * 3, [0] * 3, p_fail=[0.1, 0.4, 0.2]), episode([0] * 2, [0] * 2, p_fail=[0.8, 0.0])]
+    profile = metrics.failure_onset_profile([failed, at_start, *nominal], before=2, after=3)
+    np.testing.assert_array_equal(profile["offsets"], [-2, -1, 0, 1, 2])
+    np.testing.assert_allclose(profile["failure_mean"], [0.1, 0.3, 0.125, 0.35, 0.45])
+    np.testing.assert_array_equal(profile["failure_count"], [1, 1, 2, 2, 2])
+    np.testing.assert_allclose(profile["nominal_max"], [0.4, 0.8])
+    assert profile["rises_after_onset"] == 100.0       # .7 > .3, and the onset at step 0
+    assert profile["above_nominal_median"] == 50.0     # median .6: .7 above, .2 not
+    # Against a loop on random episodes.
+    rng = np.random.default_rng(3)
+    episodes = []
+    for index in range(10):
+        steps = int(rng.integers(3, 30))
+        onset = int(rng.integers(0, steps)) if index % 3 else steps
+        episodes.append(episode([0] * steps, [0] * steps, true_fail=(np.arange(steps) >= onset).astype(int),
+                                p_fail=rng.random(steps), is_nominal=onset == steps))
+    profile = metrics.failure_onset_profile(episodes, before=4, after=6)
+    for i, offset in enumerate(range(-4, 6)):
+        values = []
+        for e in episodes:
+            onsets = [t for t in range(len(e["true_fail"])) if e["true_fail"][t] == 1]
+            if onsets and 0 <= onsets[0] + offset < len(e["p_fail"]):
+                values.append(e["p_fail"][onsets[0] + offset])
+        assert profile["failure_count"][i] == len(values)
+        if values:
+            assert profile["failure_mean"][i] == pytest.approx(sum(values) / len(values))
+            assert profile["failure_q25"][i] == pytest.approx(np.quantile(values, 0.25))
+    assert sorted(max(e["p_fail"]) for e in episodes if e["is_nominal"]) == pytest.approx(profile["nominal_max"])
+    empty = metrics.failure_onset_profile(nominal)
+    assert np.isnan(empty["rises_after_onset"]) and np.all(np.isnan(empty["failure_mean"]))
+    with pytest.raises(ValueError, match="after >= 1"):
+        metrics.failure_onset_profile(nominal, after=0)
+
+
 def test_bad_episodes_raise_clear_errors():
     good = episode([0, 1, 1], [0, 1, 1])
     with pytest.raises(ValueError, match="different lengths"):

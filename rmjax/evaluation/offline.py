@@ -15,10 +15,12 @@ fake predictor. It writes into ``out_dir``::
                     threshold of the operating point's k-of-n rule sweeps, the point marked
   timelines/<episode>.png   one timeline per episode
 
-``diagnose_run(run_dir, out_dir)`` draws the confusion matrix and the learning curves
-(``learning_curves.png``, from the run's ``metrics.jsonl``) again from files alone, an
-evaluated run's ``predictions.csv`` and its training metrics, and returns the phase accuracy by
-part (``python -m launch.evaluate --diagnose``, for runs collected under ``docs/results``).
+``diagnose_run(run_dir, out_dir)`` draws the confusion matrix, p_fail around the failures'
+onsets (``failure_onset.png``) and the learning curves (``learning_curves.png``, from the run's
+``metrics.jsonl``) again from files alone, an evaluated run's ``predictions.csv`` (and the
+validation predictions its operating point was chosen on, ``calibration_predictions.csv``) and
+its training metrics, and returns the phase accuracy by part and the onset profiles (``python
+-m launch.evaluate --diagnose``, for runs collected under ``docs/results``).
 
 The failure-detection metrics are those of the alarm at the run's operating point
 (``operating_point.json``, ``rmjax.evaluation.calibration``; chosen on the validation split);
@@ -45,6 +47,10 @@ TIMELINES_DIR = "timelines"
 CURVE_FILE = "detection_curve.png"
 CONFUSION_FILE = "confusion_matrix.png"
 LEARNING_CURVES_FILE = "learning_curves.png"
+ONSET_PROFILE_FILE = "failure_onset.png"
+# What diagnose_run reads in a run directory besides its test predictions: the validation
+# predictions its operating point was chosen on (rmjax.runs.calibrate_run writes them).
+CALIBRATION_PREDICTIONS_FILE = "calibration_predictions.csv"
 
 
 def eval_data_config(base: DataConfig, *, dataset_dir: str, split: str, batch_size: int | None = None,
@@ -85,16 +91,21 @@ def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *,
                       target_false_alarms_per_episode: float = calibration.DEFAULT_TARGET_FALSE_ALARMS,
                       grid=calibration.DEFAULT_GRID, progress: bool = False,
                       target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE,
-                      phase_progress: bool = True, stillness: bool = True) -> dict[str, Any]:
+                      phase_progress: bool = True, stillness: bool = True,
+                      predictions_path: str | os.PathLike | None = None) -> dict[str, Any]:
     """The operating point (``calibration.calibrate``) of a monitor on the validation split
     ``data_config`` (never ``test``), with its completion rule under ``completion``
     (``calibration.calibrate_completion``); its ``provenance`` names the data and split.
+    ``predictions_path``: the validation predictions it was chosen on are written there too
+    (``report.write_predictions_csv``).
     ``phase_progress``: the phase-progress alarm is a candidate too, over the phase order of the
     split's own nominal labels (``rmjax.evaluation.progress``); ``stillness``: the stillness
     alarm over the frames' changes (``rmjax.evaluation.motion``); ``progress``: a progress bar."""
     if data_config.split == "test":
         raise ValueError("calibration reads the validation split, never the test split (got split 'test')")
     results, _ = collect_split(predict_fn, data_config, strip_frames=0, progress=progress)
+    if predictions_path is not None:
+        report.write_predictions_csv(predictions_path, results)
     episodes = [result.predictions for result in results]
     point = calibration.calibrate(episodes, grid=grid, target_false_alarms_per_episode=target_false_alarms_per_episode,
                                   phase_ranks=progress_lib.phase_ranks(episodes) if phase_progress else None,
@@ -183,27 +194,39 @@ def write_learning_curves(metrics_path: str | os.PathLike, out_path: str | os.Pa
 
 @dataclasses.dataclass
 class Diagnosis:
-    """What ``diagnose_run`` wrote (PNG paths) and found (None without ``predictions.csv``)."""
+    """What ``diagnose_run`` wrote (PNG paths) and found: the phase accuracy by part (None
+    without ``predictions.csv``) and ``metrics.failure_onset_profile`` per split it has
+    predictions of (``{"test": ..., "validation": ...}``, whichever exist)."""
 
     paths: list[str]
     accuracy_by_part: dict[str, dict[str, float]] | None
+    onset_profiles: dict[str, dict[str, Any]]
 
 
 def diagnose_run(run_dir: str | os.PathLike, out_dir: str | os.PathLike, *, plot: bool = True) -> Diagnosis:
-    """The confusion matrix and phase accuracy by part (from ``run_dir/predictions.csv``) and the
-    learning curves (from ``run_dir/metrics.jsonl``), whichever ``run_dir`` holds, the figures
-    written into ``out_dir`` unless not ``plot`` (a stage-1 run has learning curves only)."""
+    """The confusion matrix and phase accuracy by part (from ``run_dir/predictions.csv``), p_fail
+    around the failures' onsets (``failure_onset.png``: the test predictions and, where the run
+    holds them, the validation ones of ``calibration_predictions.csv``) and the learning curves
+    (from ``run_dir/metrics.jsonl``), whichever ``run_dir`` holds, the figures written into
+    ``out_dir`` unless not ``plot`` (a stage-1 run has learning curves only)."""
     run_dir, out_dir = paths.as_path(run_dir, "run_dir"), paths.as_path(out_dir, "out_dir")
     predictions, metrics_path = run_dir / report.PREDICTIONS_FILE, run_dir / metrics_writer.METRICS_FILE
     if not predictions.exists() and not metrics_path.exists():
         raise FileNotFoundError(f"{run_dir} holds neither {report.PREDICTIONS_FILE} nor {metrics_writer.METRICS_FILE}")
-    written, by_part = [], None
+    written, by_part, profiles = [], None, {}
     if predictions.exists():
         episodes = report.read_predictions_csv(predictions)
         by_part = metrics.phase_accuracy_by_part(episodes)
+        profiles["test"] = metrics.failure_onset_profile(episodes)
         if plot:
             written.append(plots.plot_confusion(metrics.phase_confusion(episodes, len(PHASES)), PHASES,
                                                 str(out_dir / CONFUSION_FILE), title=run_dir.name))
+    if (run_dir / CALIBRATION_PREDICTIONS_FILE).exists():
+        profiles["validation"] = metrics.failure_onset_profile(
+            report.read_predictions_csv(run_dir / CALIBRATION_PREDICTIONS_FILE))
+    if plot and profiles:
+        written.append(plots.plot_onset_profile(profiles, str(out_dir / ONSET_PROFILE_FILE),
+                                                title=f"{run_dir.name}: p_fail around the failure onset"))
     if plot and metrics_path.exists():
         written.append(write_learning_curves(metrics_path, out_dir / LEARNING_CURVES_FILE, title=run_dir.name))
-    return Diagnosis(written, by_part)
+    return Diagnosis(written, by_part, profiles)

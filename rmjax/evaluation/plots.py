@@ -1,6 +1,7 @@
 """Timeline PNG of one evaluated episode (what the monitor said at every timestep), the
 detection curve of a split (failure-detection recall vs false alarms per nominal episode), the
-phase confusion matrix of a split and the learning curves of a run (its ``metrics.jsonl``).
+phase confusion matrix of a split, p_fail around the failures' onsets against the nominal
+episodes' (``plot_onset_profile``) and the learning curves of a run (its ``metrics.jsonl``).
 
 Three panels sharing the time axis: true vs predicted phase (step plots over the PHASES
 labels), p_fail and p_comp with the alarm threshold and the true failure onset, and a strip of
@@ -159,6 +160,35 @@ def plot_confusion(counts, labels, path: str, *, title: str = "") -> str:
     axis.set_ylabel("true phase (labelled steps)")
     accuracy = 100.0 * np.trace(counts) / max(counts.sum(), 1)
     axis.set_title(f"{title}  phase accuracy {accuracy:.2f}%".strip(), fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_onset_profile(profiles, path: str, *, title: str = "") -> str:
+    """Writes p_fail around a failure's onset (``metrics.failure_onset_profile``) to ``path``:
+    per entry of ``profiles`` ({label: profile}, e.g. one per split) the mean over the failure
+    episodes with their inter-quartile band against the steps from the onset, and the median and
+    90th percentile of the nominal episodes' largest p_fail as horizontal lines of the same
+    colour (a threshold alarm must stay above those to keep nominal runs quiet)."""
+    fig, axis = plt.subplots(figsize=(7, 4.5))
+    for index, (label, profile) in enumerate(profiles.items()):
+        color = f"C{index}"
+        offsets = np.asarray(profile["offsets"])
+        axis.plot(offsets, profile["failure_mean"], color=color, marker=".",
+                  label=f"{label}: failure episodes, mean ({int(np.max(profile['failure_count']))})")
+        axis.fill_between(offsets, profile["failure_q25"], profile["failure_q75"], color=color, alpha=0.15)
+        nominal = np.asarray(profile["nominal_max"])
+        if nominal.size:
+            for quantile, style in ((0.5, ":"), (0.9, "--")):
+                axis.axhline(float(np.quantile(nominal, quantile)), color=color, linestyle=style, linewidth=1,
+                             label=f"{label}: nominal episodes' largest p_fail, {int(quantile * 100)}th pct")
+    axis.axvline(0, color="grey", linewidth=1)
+    axis.set_xlabel("steps from the failure onset")
+    axis.set_ylabel("p_fail")
+    axis.set_ylim(-0.02, 1.02)
+    axis.grid(alpha=0.3)
+    axis.legend(loc="upper left", fontsize=7)
+    axis.set_title(title, fontsize=9)
     fig.tight_layout()
     return _save(fig, path)
 

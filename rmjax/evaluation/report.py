@@ -219,6 +219,38 @@ def accuracy_by_part_markdown(runs: Mapping[str, Mapping[str, Mapping[str, float
     return "\n".join(lines) + "\n"
 
 
+def _mean_over(profile: Mapping[str, Any], first: int, last: int) -> float:
+    """Mean of ``failure_mean`` over the offsets first .. last (NaN where none is present)."""
+    offsets, means = np.asarray(profile["offsets"]), np.asarray(profile["failure_mean"], float)
+    chosen = means[(offsets >= first) & (offsets <= last)]
+    chosen = chosen[~np.isnan(chosen)]
+    return float(chosen.mean()) if chosen.size else float("nan")
+
+
+def onset_profile_markdown(rows: Mapping[str, Mapping[str, Any]]) -> str:
+    """One row per (run, split) label -> ``metrics.failure_onset_profile``: the failure episodes'
+    mean p_fail before the onset, in its first 4 steps and in the rest of the profile, the
+    nominal episodes' largest p_fail (median, 90th percentile), and the % of failure episodes
+    whose p_fail rises after the onset / exceeds that median."""
+    lines = ["| run, split | failure episodes | p_fail before onset | steps 0-3 | steps 4+ | nominal max p_fail: "
+             "median | 90th pct | rises after onset | above nominal median |",
+             "| --- |" + " ---: |" * 8]
+
+    def number(value, form="{:.2f}"):
+        return MISSING if value is None or not np.isfinite(value) else form.format(value)
+
+    for label, profile in rows.items():
+        nominal = np.asarray(profile["nominal_max"], float)
+        quantile = (lambda q: float(np.quantile(nominal, q))) if nominal.size else (lambda q: None)
+        cells = [str(int(np.max(profile["failure_count"], initial=0))),
+                 number(_mean_over(profile, -len(profile["offsets"]), -1)), number(_mean_over(profile, 0, 3)),
+                 number(_mean_over(profile, 4, int(np.max(profile["offsets"])))), number(quantile(0.5)),
+                 number(quantile(0.9)), number(profile["rises_after_onset"], "{:.0f} %"),
+                 number(profile["above_nominal_median"], "{:.0f} %")]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 # ----------------------------------------------------------------------------- Table I
 
 
