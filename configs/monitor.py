@@ -149,7 +149,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # rmjax.models.monitor.MonitorConfig's own fields; its sizes (cameras, window H, delta) and
     # use_branch follow config.data and config.init.
     config.model = ml_collections.ConfigDict({"fusion_heads": pick(2, 4, 8), "adapter_hidden": 0,
-                                               "detach_fail": False})
+                                               "detach_fail": False, "fusion_dropout": 0.0})
     # tokenizer: "byte" (tiny/small: random decoders, no tokenizer files) or "hf" (the 4B release's
     # tokenizer, from init.tokenizer_dir / hf_dir / orbax_path: rmjax.models.monitor.tokenizer_source;
     # none of them is an error naming the flag to set).

@@ -162,8 +162,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int 
         params_rng, train_rng = jax.random.split(jax.random.PRNGKey(config.seed))
         run = setup.make_setup(lambda key: monitor.init_monitor_params(model, key, example), params_rng,
                                optim.with_branch_trainable(config.optim, branch is not None), config.total_steps, mesh, rules)
-        loss_fn = monitor.make_loss_fn(model, MonitorLossWeights.from_dict(config.loss), rules)
-        eval_step = run.eval_step(loss_fn)
+        weights = MonitorLossWeights.from_dict(config.loss)
+        loss_fn = monitor.make_loss_fn(model, weights, rules)
+        eval_step = run.eval_step(monitor.make_loss_fn(model, weights, rules, train=False))
 
         def init_state():
             params = initial_params(config, model, params_rng, example, branch, run)

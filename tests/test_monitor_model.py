@@ -320,6 +320,43 @@ def test_detach_fail_keeps_the_failure_terms_off_the_vlm(setup):
         assert not np.any(np.asarray(grads["phase_head/kernel"]))
 
 
+def test_fusion_dropout_drops_the_residual_in_training_only(setup):
+    """``fusion_dropout`` = 0.5: inference (and a loss with ``train=False``) equals the model
+    without it exactly; a ``train`` loss drops each element of the residual A(z) + R(r, H) or
+    scales it by 2 (checked on r~ - r against inference's residual, 1e-5 of max |r|), differs per rng and
+    is reproducible for one rng; a rate of 1 is refused."""
+    rate = 0.5
+    dropping = dataclasses.replace(setup.model, config=dataclasses.replace(setup.model.config, fusion_dropout=rate))
+    params = _perturbed(setup.params)
+    inputs = monitor.model_inputs(setup.batch)
+    plain = setup.forward(params, setup.batch)
+    inference = jax.jit(lambda p: dropping.apply({"params": p}, *inputs))(params)
+    for key in ("fused_prog", "fused_fail", "phase_logits"):
+        np.testing.assert_array_equal(inference[key], plain[key])
+    train = jax.jit(lambda p, rng: dropping.apply({"params": p}, *inputs, train=True, rngs={"dropout": rng}))
+    first, second = train(params, jax.random.PRNGKey(1)), train(params, jax.random.PRNGKey(2))
+    for key in ("fused_prog", "fused_fail"):
+        residual = np.asarray(plain[key] - plain["readout"])
+        kept = np.asarray(first[key] - first["readout"])
+        large = np.abs(residual) > 1e-3   # perturbed params: the residual reaches the features
+        assert large.mean() > 0.9
+        tolerance = 1e-5 * max(1.0, float(np.abs(plain["readout"]).max()))   # r~ - r cancels in float32
+        dropped = np.isclose(kept[large], 0.0, atol=tolerance)
+        assert np.all(dropped | np.isclose(kept[large], residual[large] / (1 - rate), rtol=0, atol=tolerance))
+        assert 0.3 < dropped.mean() < 0.7
+        assert not np.allclose(first[key], second[key])
+    np.testing.assert_array_equal(train(params, jax.random.PRNGKey(1))["fused_fail"], first["fused_fail"])
+    losses = {train_: monitor.make_loss_fn(dropping, setup.weights, train=train_) for train_ in (True, False)}
+    eval_loss = jax.jit(losses[False])
+    np.testing.assert_array_equal(eval_loss(params, setup.batch, jax.random.PRNGKey(1))[0],
+                                  eval_loss(params, setup.batch, jax.random.PRNGKey(2))[0])
+    train_loss = jax.jit(losses[True])
+    assert train_loss(params, setup.batch, jax.random.PRNGKey(1))[0] != train_loss(params, setup.batch,
+                                                                                    jax.random.PRNGKey(2))[0]
+    with pytest.raises(ValueError, match="fusion_dropout"):
+        dataclasses.replace(setup.model.config, fusion_dropout=1.0)
+
+
 def test_predict_fn_gives_probabilities(setup):
     predict_fn = monitor.make_predict_fn(setup.model, setup.encoder)
     out = predict_fn(setup.params, setup.host)

@@ -49,7 +49,7 @@ Public API::
   frozen_branch_leaves(params) -> those entries of a monitor's params
   FrozenBranch.of(model): that branch alone (branch_image_tokens, encode_pair) on those params
   monitor_loss(params, batch, model, weights) -> (loss, metrics)
-  make_loss_fn(model, weights, rules) -> (params, batch, rng) -> (loss, metrics)
+  make_loss_fn(model, weights, rules, train=True) -> (params, batch, rng) -> (loss, metrics)
   probabilities(outputs) -> {phase_probs, p_fail, p_comp} (softmax / sigmoid of the logits)
   predict(params, batch, model) -> {phase_probs [B,H,K], p_fail [B,H], p_comp [B,H]}
   make_predict_fn(model, encoder, rules) -> predict(params, host_batch)
@@ -110,6 +110,9 @@ class MonitorConfig(DictConfig):
       detach_fail: the failure head's path (fusion_fail, F_fail) reads the readout r under
         ``stop_gradient``: the failure terms of the loss train that path only, not the VLM's
         LoRA and readout embedding (which phase and completion train). Forward unchanged.
+      fusion_dropout: in training (``train=True``), dropout at this rate on each fusion's
+        residual A(z) + R(r, H) (elementwise, rescaled by 1 / (1 - rate)), so the heads cannot
+        lean on the branch's per-frame features alone; 0: none. Inference never drops.
     """
 
     num_cameras: int
@@ -120,11 +123,14 @@ class MonitorConfig(DictConfig):
     fusion_heads: int = 4
     adapter_hidden: int = 0
     detach_fail: bool = False
+    fusion_dropout: float = 0.0
 
     def __post_init__(self):
         for name in ("num_cameras", "window", "context_delta", "num_phases", "fusion_heads"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"MonitorConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= float(self.fusion_dropout) < 1.0:
+            raise ValueError(f"MonitorConfig.fusion_dropout must be in [0, 1), got {self.fusion_dropout}")
 
 
 
@@ -145,14 +151,16 @@ class ContextFusion(nn.Module):
     ``readout [B, H, D]``, ``summary [B, H, d]`` (z_j), ``context_tokens [B, H, M, d]`` (H_j)
     -> ``[B, H, D]`` float32.
     A: MLP d -> hidden -> D.  R: multi-head attention with one query from r_j over the M
-    context tokens of its own timestep j.
+    context tokens of its own timestep j. With ``train`` and ``dropout_rate`` > 0 the residual
+    A(z) + R(r, H) goes through dropout (rng stream ``"dropout"``).
     """
 
     num_heads: int
     adapter_hidden: int = 0
+    dropout_rate: float = 0.0
 
     @nn.compact
-    def __call__(self, readout, summary, context_tokens):
+    def __call__(self, readout, summary, context_tokens, train: bool = False):
         batch, steps, width = readout.shape
         if width % self.num_heads:
             raise ValueError(f"ContextFusion: readout width {width} not divisible by {self.num_heads} heads")
@@ -173,7 +181,8 @@ class ContextFusion(nn.Module):
         value = nn.with_logical_constraint(value, ("act_batch", "act_length", "act_heads", None))
         attended = jax.nn.dot_product_attention(query, key, value).reshape(batch, steps, width)
         attended = _dense(width, ("heads", "embed"), "attention_out", zero=True)(attended)
-        return _readout_constraint(readout + adapted + attended)
+        residual = nn.Dropout(self.dropout_rate, deterministic=not train)(adapted + attended)
+        return _readout_constraint(readout + residual)
 
 
 def _tower_tokens(tower, vision_config: Qwen3VLVisionConfig, frames):
@@ -234,7 +243,7 @@ class MonitorModel(nn.Module):
                                  f"{config.num_cameras}")
             self.branch_visual, self.context_encoder = _frozen_branch_modules(self.branch_vision, self.branch_pretrain,
                                                                               qwen)
-            self.fusion = {target: ContextFusion(config.fusion_heads, config.adapter_hidden)
+            self.fusion = {target: ContextFusion(config.fusion_heads, config.adapter_hidden, config.fusion_dropout)
                            for target in FUSION_TARGETS}  # params fusion_prog / fusion_fail
         self.phase_head = _dense(config.num_phases, ("embed", None), "phase_head")
         self.comp_head = _dense(1, ("embed", None), "comp_head")
@@ -316,13 +325,14 @@ class MonitorModel(nn.Module):
         readout = jnp.where(jnp.all(jnp.sum(visual_mask, axis=-1) == images_per_row), readout, jnp.nan)
         return _readout_constraint(readout)
 
-    def heads(self, readout, summary=None, context_tokens=None):
+    def heads(self, readout, summary=None, context_tokens=None, train: bool = False):
         """Fusion (with ``use_branch``) and the heads F_phase, F_comp (on r~^prog), F_fail (on r~^fail).
 
         Args:
           readout: ``[B, H, D]`` r_j.
           summary: ``[B, H, d]`` z_j; context_tokens: ``[B, H, M, d]`` H_j (``encode_pair``);
             read with ``use_branch`` only.
+          train: the training forward (``MonitorConfig.fusion_dropout`` applies).
         Returns:
           dict: ``phase_logits [B, H, K]``, ``fail_logits [B, H]``, ``comp_logits [B, H]``,
           ``readout [B, H, D]`` (r), ``fused_prog`` / ``fused_fail [B, H, D]`` (r~).
@@ -333,7 +343,8 @@ class MonitorModel(nn.Module):
             if summary is None or context_tokens is None:
                 raise ValueError("MonitorModel.heads: a monitor with the stage-1 branch needs summary and "
                                  "context_tokens (encode_pair)")
-            fused = {target: self.fusion[target](inputs[target], summary, context_tokens) for target in FUSION_TARGETS}
+            fused = {target: self.fusion[target](inputs[target], summary, context_tokens, train)
+                     for target in FUSION_TARGETS}
         return {
             "phase_logits": self.phase_head(fused["prog"]),
             "comp_logits": self.comp_head(fused["prog"])[..., 0],
@@ -343,7 +354,8 @@ class MonitorModel(nn.Module):
             "fused_fail": fused["fail"],
         }
 
-    def __call__(self, frames, input_ids, attention_mask, position_ids, distinct=None, branch_context=None):
+    def __call__(self, frames, input_ids, attention_mask, position_ids, distinct=None, branch_context=None,
+                 train: bool = False):
         """Runs the monitor: ``heads(readouts_from_tokens(vlm_image_tokens(window)), **context_from_tokens(
         branch_image_tokens(frames)))``.
 
@@ -358,6 +370,7 @@ class MonitorModel(nn.Module):
           branch_context: optional ``{"context_tokens" [B, H, 2CN, d], "summary" [B, H, d]}``, the
             branch's output for these windows (``rmjax.models.branch_context``): the branch then
             does not run (no ``frame_source`` / ``frame_index`` with it).
+          train: the training forward (``heads``).
         Returns:
           the dict of ``heads``.
         """
@@ -384,8 +397,9 @@ class MonitorModel(nn.Module):
             return self.heads(readout)
         if branch_context is None:
             branch_tokens = _distinct_tokens(self.branch_image_tokens, frames, distinct, BRANCH_FRAME_KEYS)
-            return self.heads(readout, **self.context_from_tokens(branch_tokens))
-        return self.heads(readout, **self._checked_branch_context(branch_context, frames.shape[0], distinct))
+            return self.heads(readout, **self.context_from_tokens(branch_tokens), train=train)
+        return self.heads(readout, **self._checked_branch_context(branch_context, frames.shape[0], distinct),
+                          train=train)
 
     def _checked_branch_context(self, branch_context, batch: int, distinct) -> dict:
         """``branch_context`` with its two entries checked against ``[B, H, ...]``."""
@@ -546,10 +560,13 @@ def phase_accuracy_counts(phase_logits, phase, label_mask):
     return jnp.sum(correct.astype(jnp.float32)), jnp.sum(labelled.astype(jnp.float32))
 
 
-def monitor_loss(params, batch, model: MonitorModel, weights: MonitorLossWeights):
+def monitor_loss(params, batch, model: MonitorModel, weights: MonitorLossWeights, dropout_rng=None):
     """L_mon of one batch (``rmjax.losses.monitor.monitor_objective``) plus the final-readout
-    ``phase_correct`` / ``phase_count`` sums (validation accuracy = their ratio)."""
-    outputs = model.apply({"params": params}, *model_inputs(batch))
+    ``phase_correct`` / ``phase_count`` sums (validation accuracy = their ratio). ``dropout_rng``:
+    the training forward with that key for ``MonitorConfig.fusion_dropout``; None: inference's."""
+    train = dropout_rng is not None
+    outputs = model.apply({"params": params}, *model_inputs(batch), train=train,
+                          rngs={"dropout": dropout_rng} if train else None)
     loss, metrics = monitor_objective(outputs, batch, weights)
     metrics = dict(metrics)
     metrics["phase_correct"], metrics["phase_count"] = phase_accuracy_counts(
@@ -557,15 +574,16 @@ def monitor_loss(params, batch, model: MonitorModel, weights: MonitorLossWeights
     return loss, metrics
 
 
-def make_loss_fn(model: MonitorModel, weights: MonitorLossWeights, rules=None):
+def make_loss_fn(model: MonitorModel, weights: MonitorLossWeights, rules=None, *, train: bool = True):
     """``(params, batch, rng) -> (loss, metrics)`` under the logical-axis ``rules``, as
-    ``rmjax.train.step`` expects (the monitor is deterministic: ``rng`` is unused)."""
+    ``rmjax.train.step`` expects. ``rng`` keys the fusion dropout of a ``train`` loss with
+    ``MonitorConfig.fusion_dropout`` > 0 and is unused otherwise (the monitor is then deterministic)."""
     rules = sharding.rules_from_config(rules)
+    drops = train and model.config.use_branch and model.config.fusion_dropout > 0
 
     def loss_fn(params, batch, rng):
-        del rng
         with nn.logical_axis_rules(rules):
-            return monitor_loss(params, batch, model, weights)
+            return monitor_loss(params, batch, model, weights, dropout_rng=rng if drops else None)
 
     return loss_fn
 
