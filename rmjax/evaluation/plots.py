@@ -19,6 +19,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib import ticker  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
@@ -183,6 +184,7 @@ def plot_onset_profile(profiles, path: str, *, title: str = "") -> str:
                 axis.axhline(float(np.quantile(nominal, quantile)), color=color, linestyle=style, linewidth=1,
                              label=f"{label}: nominal episodes' largest p_fail, {int(quantile * 100)}th pct")
     axis.axvline(0, color="grey", linewidth=1)
+    axis.xaxis.set_major_locator(ticker.MaxNLocator(integer=True))
     axis.set_xlabel("steps from the failure onset")
     axis.set_ylabel("p_fail")
     axis.set_ylim(-0.02, 1.02)
