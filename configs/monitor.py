@@ -27,7 +27,9 @@ Variants (``--config=configs/monitor.py:VARIANT,key=value``):
   ``small``       the stage-1 small tower (configs/pretrain.py) + a 3-layer decoder of width 192
                   (3x tiny), byte-level tokenizer (64 tokens: the Meta-World instructions are
                   52-59 bytes), H=8, delta 4, 128 px, the Meta-World cameras ``corner4``,
-                  ``behindGripper``; LoRA rank 16, batch 8, 800 steps, validation at the last
+                  ``behindGripper``; RoboMonitor's fusion residuals under dropout 0.5 in training
+                  (``model.fusion_dropout``, from 2026-12-24; the study's committed RoboMonitor
+                  runs predate it); LoRA rank 16, batch 8, 800 steps, validation at the last
                   one (every 800 steps of a longer run; at steps 400 and 800 before 2026-12-23).
                   Cost, measured on 2 idle cores (2026-12-20, 25 episodes per task):
                   0.53 s/step without the frozen branch (~7 min of steps), 0.9 s/step with it
@@ -148,8 +150,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Monitor heads / fusion (rmjax.models.monitor.MonitorConfig) and the prompt.
     # rmjax.models.monitor.MonitorConfig's own fields; its sizes (cameras, window H, delta) and
     # use_branch follow config.data and config.init.
+    # fusion_dropout (RoboMonitor only): small 0.5, chosen on the validation split of two seeds at 25
+    # episodes per task (phase accuracy 0.828 -> 0.841 and 0.821 -> 0.854, detection at 0.1 false
+    # alarms per nominal episode 75 -> 85 % and 40 -> 70 %; 0.8 at seed 1: 0.847, 65 %;
+    # docs/results/study/fusion_dropout_2026-12-24/). tiny (the demo) and the 4B release keep 0.
     config.model = ml_collections.ConfigDict({"fusion_heads": pick(2, 4, 8), "adapter_hidden": 0,
-                                               "detach_fail": False, "fusion_dropout": 0.0})
+                                               "detach_fail": False, "fusion_dropout": pick(0.0, 0.5, 0.0)})
     # tokenizer: "byte" (tiny/small: random decoders, no tokenizer files) or "hf" (the 4B release's
     # tokenizer, from init.tokenizer_dir / hf_dir / orbax_path: rmjax.models.monitor.tokenizer_source;
     # none of them is an error naming the flag to set).
