@@ -142,9 +142,12 @@ def validate(eval_step, params, val_data, prepare, batch_sharding, num_batches: 
     return metrics
 
 
-def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int | None = None) -> loop.LoopResult:
-    """Runs (or resumes, from ``workdir``) the loop; ``stop_at_step`` ends the call after that
-    step as a preemption would (checkpoint saved), so a later call resumes."""
+def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int | None = None,
+          allow_config_change: bool = False) -> loop.LoopResult:
+    """Runs (or resumes, from ``workdir``: under the config its start recorded, ``runs.check_resume_config``,
+    unless ``allow_config_change``) the loop; ``stop_at_step`` ends the call after that step as a
+    preemption would (checkpoint saved), so a later call resumes."""
+    runs.check_resume_config(workdir, config, runs.CONFIG_FILE, allow_change=allow_config_change)
     distributed.maybe_initialize_distributed()
     mesh = setup.make_mesh(config.mesh, config.num_devices)
     rules = sharding.rules_from_config(config.sharding.rules)
@@ -197,10 +200,12 @@ def main(argv):
     paths.exit_unless_writable(FLAGS.workdir, "--workdir")
     paths.exit_unless_supported(FLAGS.config.data.dataset_dir, "--config.data.dataset_dir")
     logs.setup(FLAGS.workdir)
-    train(FLAGS.config, FLAGS.workdir)
+    train(FLAGS.config, FLAGS.workdir, allow_config_change=FLAGS.allow_config_change)
 
 
 if __name__ == "__main__":
     common.define_config_flag("config", "configs/monitor.py:VARIANT")
     flags.DEFINE_string("workdir", None, "run directory (config, checkpoints, best, metrics)", required=True)
+    flags.DEFINE_bool("allow_config_change", False, "Resume a workdir whose checkpoints were trained under "
+                      "another config (the differences are logged); default: an error listing them.")
     common.run(main)

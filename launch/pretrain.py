@@ -133,9 +133,13 @@ def initial_state(config: ml_collections.ConfigDict, stage1: Stage1) -> state.Tr
     return state.train_state_from_params(params, run.optimizer.tx, train_rng, run.shardings)
 
 
-def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int | None = None) -> loop.LoopResult:
-    """Runs (or resumes, from ``workdir``) the loop; at the end writes ``export/``."""
+def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int | None = None,
+          allow_config_change: bool = False) -> loop.LoopResult:
+    """Runs (or resumes, from ``workdir``: under the config its start recorded, ``runs.check_resume_config``,
+    unless ``allow_config_change``) the loop; at the end writes ``export/``."""
+    runs.check_resume_config(workdir, config, runs.PRETRAIN_CONFIG_FILE, allow_change=allow_config_change)
     distributed.maybe_initialize_distributed()
+    runs.write_run_config(workdir, config, runs.PRETRAIN_CONFIG_FILE)
     mesh = setup.make_mesh(config.mesh, config.num_devices)
     train_config, eval_config = data_configs(config)
     train_data = make_pretrain_iterator(train_config)
@@ -173,10 +177,12 @@ def main(argv):
     paths.exit_unless_writable(FLAGS.workdir, "--workdir")
     paths.exit_unless_supported(FLAGS.config.data.dataset_dir, "--config.data.dataset_dir")
     logs.setup(FLAGS.workdir)
-    train(FLAGS.config, FLAGS.workdir)
+    train(FLAGS.config, FLAGS.workdir, allow_config_change=FLAGS.allow_config_change)
 
 
 if __name__ == "__main__":
     common.define_config_flag("config", "configs/pretrain.py:VARIANT")
     flags.DEFINE_string("workdir", None, "run directory (checkpoints, metrics, export)", required=True)
+    flags.DEFINE_bool("allow_config_change", False, "Resume a workdir whose checkpoints were trained under "
+                      "another config (the differences are logged); default: an error listing them.")
     common.run(main)

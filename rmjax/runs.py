@@ -7,8 +7,10 @@ Kept apart from the pure model modules (as Octo's ``OctoModel.save_pretrained`` 
     WORKDIR/checkpoints/<step>/   TrainState + data position (``rmjax.train.checkpoint.Checkpointer``,
                                   the only code that spells this layout)
     WORKDIR/export/               E_theta + C_phi for stage 2 (``write_branch_export``)
+    WORKDIR/pretrain_config.json  the run's ConfigDict (``write_run_config``; a resumed run must match it)
   stage-2 run (``launch/monitor.py``)
-    WORKDIR/config.json           the run's ConfigDict (``write_monitor_run``)
+    WORKDIR/config.json           the run's ConfigDict (``write_monitor_run``; a resumed run must match
+                                  it but for ``RESUME_FREE_KEYS``: ``check_resume_config``)
     WORKDIR/stage1_branch.json    the stage-1 export's config.json (RoboMonitor only)
     WORKDIR/stage1_tower.json     the config.json of the export ``init.vision_tower`` names
     WORKDIR/phases.json           the phase vocabulary, index order of ``phase_probs``
@@ -68,6 +70,71 @@ def _read_json(path):
 
 
 # --------------------------------------------------------------------------------------------
+# Resuming a run: the same config
+# --------------------------------------------------------------------------------------------
+
+PRETRAIN_CONFIG_FILE = "pretrain_config.json"   # a stage-1 workdir's config (config.json marks stage 2)
+# Top-level config keys a resumed run may change: how it reports and saves, not what it trains.
+RESUME_FREE_KEYS = ("progress", "tensorboard", "log_every", "checkpoint_every", "keep_checkpoints",
+                    "on_non_finite", "num_devices")
+
+
+def _flat(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a.b": leaf}`` of nested mappings (lists and tuples compare as lists)."""
+    flat = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            flat.update(_flat(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+    return flat
+
+
+def config_changes(recorded: Mapping[str, Any], current: Mapping[str, Any],
+                   free: tuple[str, ...] = RESUME_FREE_KEYS) -> list[str]:
+    """``"key: recorded -> current"`` for every dotted key whose value differs (or exists in one
+    of the two only), but for those under a top-level key in ``free``; sorted by key."""
+    old, new = _flat(recorded), _flat(current)
+    missing = object()
+    return [f"{key}: {old.get(key, '(absent)')!r} -> {new.get(key, '(absent)')!r}"
+            for key in sorted(set(old) | set(new))
+            if key.split(".")[0] not in free and old.get(key, missing) != new.get(key, missing)]
+
+
+def check_resume_config(workdir: str | os.PathLike, config: ml_collections.ConfigDict, file_name: str, *,
+                        allow_change: bool = False) -> None:
+    """Before a run (re)starts in ``workdir``: when it holds a checkpoint and ``file_name`` (the
+    config its earlier start recorded), ``config`` must equal that one but for
+    ``RESUME_FREE_KEYS``, since resuming under other settings (a changed default, a forgotten
+    flag) would silently train the rest of the run otherwise. A ValueError lists the changes;
+    ``allow_change`` logs them as a warning instead."""
+    workdir = paths.as_path(workdir, "workdir")
+    recorded_path, checkpoints = workdir / file_name, workdir / checkpoint.CHECKPOINTS_DIR
+    if not (recorded_path.is_file() and checkpoints.is_dir()
+            and any(path.name.isdigit() for path in checkpoints.iterdir())):
+        return
+    changes = config_changes(_read_json(recorded_path), json.loads(config.to_json()))
+    if not changes:
+        return
+    listed = "\n  ".join(changes)
+    if allow_change:
+        logging.warning("resuming %s with a config that differs from %s:\n  %s", workdir, recorded_path, listed)
+        return
+    raise ValueError(f"{workdir} holds checkpoints of a run with another config ({recorded_path}):\n  {listed}\n"
+                     "resume with the same flags, start a fresh --workdir, or pass --allow_config_change")
+
+
+def write_run_config(workdir: str | os.PathLike, config: ml_collections.ConfigDict, file_name: str) -> str:
+    """``WORKDIR/file_name``: the run's ConfigDict as JSON (process 0), what ``check_resume_config``
+    compares a resumed run against; returns the path."""
+    path = paths.as_path(workdir, "workdir") / file_name
+    if jax.process_index() == 0:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        paths.write_text_atomic(path, config.to_json(indent=1) + "\n")
+    return str(path)
+
+
+# --------------------------------------------------------------------------------------------
 # Stage 1: the branch export
 # --------------------------------------------------------------------------------------------
 
@@ -122,8 +189,7 @@ def write_monitor_run(workdir: str, run: MonitorRun) -> None:
     if jax.process_index() != 0:
         return
     workdir = paths.as_path(workdir, "workdir")
-    workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / CONFIG_FILE).write_text(run.config.to_json(indent=1))
+    write_run_config(workdir, run.config, CONFIG_FILE)
     _write_json(workdir / PHASES_FILE, {"phases": list(schema.PHASES)})
     for name, document in ((BRANCH_DOCUMENT_FILE, run.branch_document), (TOWER_DOCUMENT_FILE, run.tower_document)):
         if document is not None:

@@ -67,6 +67,10 @@ def test_train_resume_and_beat_the_majority_baseline(dataset, tmp_path):
     assert stopped.step == int(stopped.state.step) == STOP_AT and not stopped.finished
     final = launch.train(config, workdir)                             # resumes from the checkpoint
     assert final.step == int(final.state.step) == TOTAL_STEPS and final.finished
+    changed = _config(dataset)
+    changed.optim.lr = config.optim.lr / 2
+    with pytest.raises(ValueError, match=r"another config .*\n  optim.lr: "):   # not under other settings
+        launch.train(changed, workdir)
 
     with open(os.path.join(workdir, "metrics.jsonl")) as f:
         records = [json.loads(line) for line in f]

@@ -1,0 +1,64 @@
+"""A resumed run must keep its config (``rmjax.runs.check_resume_config``): what changed is listed."""
+
+import logging
+
+import ml_collections
+import pytest
+
+from rmjax import runs
+
+
+def _config(**changes):
+    config = ml_collections.ConfigDict({
+        "seed": 0, "progress": True, "total_steps": 800,
+        "model": {"fusion_dropout": 0.5, "fusion_heads": 4},
+        "data": {"cameras": ["corner4", "behindGripper"], "window": 8},
+    })
+    for key, value in changes.items():
+        target = config
+        *parents, leaf = key.split(".")
+        for parent in parents:
+            target = target[parent]
+        target[leaf] = value
+    return config
+
+
+def _resumable(tmp_path, config):
+    runs.write_run_config(tmp_path, config, runs.CONFIG_FILE)
+    (tmp_path / "checkpoints" / "100").mkdir(parents=True)
+    return tmp_path
+
+
+def test_a_resumed_run_with_another_config_is_refused_naming_every_change(tmp_path):
+    workdir = _resumable(tmp_path, _config())
+    runs.check_resume_config(workdir, _config(), runs.CONFIG_FILE)                  # the same: resumes
+    runs.check_resume_config(workdir, _config(progress=False), runs.CONFIG_FILE)    # how it reports: free
+    changed = _config(**{"model.fusion_dropout": 0.0, "data.cameras": ["corner4"]})
+    with pytest.raises(ValueError) as error:
+        runs.check_resume_config(workdir, changed, runs.CONFIG_FILE)
+    message = str(error.value)
+    assert "model.fusion_dropout: 0.5 -> 0.0" in message
+    assert "data.cameras: ['corner4', 'behindGripper'] -> ['corner4']" in message
+    assert "--allow_config_change" in message and "total_steps" not in message
+    added = _config()
+    added.model.detach_fail = True
+    with pytest.raises(ValueError, match=r"model.detach_fail: '\(absent\)' -> True"):
+        runs.check_resume_config(workdir, added, runs.CONFIG_FILE)
+
+
+def test_allow_change_warns_and_a_fresh_workdir_is_not_checked(tmp_path, caplog):
+    workdir = _resumable(tmp_path / "run", _config())
+    with caplog.at_level(logging.WARNING):
+        runs.check_resume_config(workdir, _config(seed=3), runs.CONFIG_FILE, allow_change=True)
+    assert "seed: 0 -> 3" in caplog.text
+    fresh = tmp_path / "fresh"                       # a recorded config but no checkpoint yet
+    runs.write_run_config(fresh, _config(), runs.CONFIG_FILE)
+    runs.check_resume_config(fresh, _config(seed=3), runs.CONFIG_FILE)
+    (fresh / "checkpoints").mkdir()
+    runs.check_resume_config(fresh, _config(seed=3), runs.CONFIG_FILE)   # an empty checkpoints/ neither
+    runs.check_resume_config(tmp_path / "absent", _config(seed=3), runs.CONFIG_FILE)
+
+
+def test_config_changes_compares_nested_values_and_tuples_as_lists():
+    assert runs.config_changes({"a": {"b": [1, 2]}, "c": 1}, {"a": {"b": (1, 2)}, "c": 1}) == []
+    assert runs.config_changes({"a": {"b": 1}}, {"a": {"b": 2}, "log_every": 5}) == ["a.b: 1 -> 2"]
