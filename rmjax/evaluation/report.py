@@ -242,9 +242,10 @@ def onset_profile_markdown(rows: Mapping[str, Mapping[str, Any]]) -> str:
     for label, profile in rows.items():
         nominal = np.asarray(profile["nominal_max"], float)
         quantile = (lambda q: float(np.quantile(nominal, q))) if nominal.size else (lambda q: None)
+        offsets = np.asarray(profile["offsets"])
         cells = [str(int(np.max(profile["failure_count"], initial=0))),
-                 number(_mean_over(profile, -len(profile["offsets"]), -1)), number(_mean_over(profile, 0, 3)),
-                 number(_mean_over(profile, 4, int(np.max(profile["offsets"])))), number(quantile(0.5)),
+                 number(_mean_over(profile, int(offsets.min()), -1)), number(_mean_over(profile, 0, 3)),
+                 number(_mean_over(profile, 4, int(offsets.max()))), number(quantile(0.5)),
                  number(quantile(0.9)), number(profile["rises_after_onset"], "{:.0f} %"),
                  number(profile["above_nominal_median"], "{:.0f} %")]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
