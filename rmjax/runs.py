@@ -37,6 +37,7 @@ from typing import Any
 
 import jax
 import ml_collections
+from flax import traverse_util
 import numpy as np
 
 from rmjax import convert, paths, sharding
@@ -79,22 +80,12 @@ RESUME_FREE_KEYS = ("progress", "tensorboard", "log_every", "checkpoint_every", 
                     "on_non_finite", "num_devices")
 
 
-def _flat(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """``{"a.b": leaf}`` of nested mappings (lists and tuples compare as lists)."""
-    flat = {}
-    for key, value in tree.items():
-        if isinstance(value, Mapping):
-            flat.update(_flat(value, f"{prefix}{key}."))
-        else:
-            flat[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
-    return flat
-
-
 def config_changes(recorded: Mapping[str, Any], current: Mapping[str, Any],
                    free: tuple[str, ...] = RESUME_FREE_KEYS) -> list[str]:
     """``"key: recorded -> current"`` for every dotted key whose value differs (or exists in one
-    of the two only), but for those under a top-level key in ``free``; sorted by key."""
-    old, new = _flat(recorded), _flat(current)
+    of the two only), but for those under a top-level key in ``free``; sorted by key. Both go
+    through JSON first, so tuples and lists compare alike."""
+    old, new = (traverse_util.flatten_dict(json.loads(json.dumps(tree)), sep=".") for tree in (recorded, current))
     missing = object()
     return [f"{key}: {old.get(key, '(absent)')!r} -> {new.get(key, '(absent)')!r}"
             for key in sorted(set(old) | set(new))
