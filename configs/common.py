@@ -195,6 +195,19 @@ def define_config_flag(name: str = "config", help_string: str = "config file: FI
                                            sys_argv=sys_argv)
 
 
+
+def resolve_config(argv: list[str], name: str = "config") -> ml_collections.ConfigDict:
+    """The ConfigDict a launcher's command line ``argv`` gives its ``--<name>`` flag (the file,
+    its ``:variant,key=value`` argument and every ``--<name>.KEY=VALUE`` override), parsed in
+    its own ``FlagValues``: many command lines resolve in one process. Other flags are ignored."""
+    own = [argument for argument in argv if argument.startswith((f"--{name}=", f"--{name}."))]
+    flag_values = flags.FlagValues()
+    define_config_flag(name, flag_values=flag_values, sys_argv=["resolve", *own])
+    flag_values(["resolve", *own])
+    if flag_values[name].value is None:
+        raise ValueError(f"the command line has no --{name}=FILE.py[:arg]: {argv}")
+    return flag_values[name].value
+
 # --------------------------------------------------------------------------------------------
 # Config errors a person can read
 # --------------------------------------------------------------------------------------------

@@ -27,9 +27,13 @@ cluster scheduler. With ``--run`` they run here one after another, one progress 
 (the commands' own output goes to ``<job>/sweep.log``), and ``ROOT/commands.md`` records the
 machine (``nproc``, CPU model, date, commit) and every command. Resumable at any point: a
 finished step leaves ``<job>/.sweep/<step>.done`` (written only after the step exits with
-0) and is skipped; an interrupted step is redone, and the launchers resume from their own
-checkpoints; the evaluation writes into ``eval.partial`` and is renamed to ``eval`` when
-complete. SIGTERM / SIGINT are passed on to the running step (the launchers save a
+0) and is skipped, if the run is still the one its command makes: ``launch.check_config``
+(one process) first compares the config each finished run recorded with the one its command
+resolves to now, and a job that differs (a default changed in the config file, another
+``--var``) is reported STALE with the changed keys and counted as failed (its dependents are
+skipped): neither kept silently nor trained over. An interrupted step is redone, and the
+launchers resume from their own checkpoints (under the recorded config only); the
+evaluation writes into ``eval.partial`` and is renamed to ``eval`` when complete. SIGTERM / SIGINT are passed on to the running step (the launchers save a
 checkpoint) and the sweep then exits; if the sweep itself is killed, its step receives
 SIGTERM too (``PR_SET_PDEATHSIG``). One sweep at a time per ROOT (``ROOT/.sweep.lock``). A
 failed step is reported and its dependents skipped; the others go on (exit status 1 at the end).
@@ -88,7 +92,10 @@ STAGE1_PREFIX = "stage1_"
 EXPORT_SUBDIR = "export"
 # The launcher module of each step (a sweep file may replace them with ``LAUNCHERS``).
 LAUNCHERS = {"pretrain": "launch.pretrain", "train": "launch.monitor", "calibrate": "launch.calibrate",
-             "evaluate": "launch.evaluate"}
+             "evaluate": "launch.evaluate", "check_config": "launch.check_config"}
+# Steps whose launcher records its config in the run (launch.check_config compares a finished one).
+CONFIG_STEPS = ("train", "pretrain")
+SHOWN_CHANGES = 3  # config changes a STALE progress line names (all of them go to the job's sweep.log)
 # Small files ``--collect`` copies (relative to a job's directory).
 COLLECT_FILES = ("eval/report.json", "eval/predictions.csv", "eval/detection_curve.png", "operating_point.json",
                  "config.json", "metrics.jsonl")
@@ -522,10 +529,54 @@ def write_table(executor: Executor, all_jobs: Sequence[Job], root: str, python: 
     return os.path.join(root, TABLE_FILE) if code == 0 else None
 
 
+def launcher_arguments(command: Sequence[str]) -> list[str]:
+    """The arguments after ``python -m MODULE`` of a step's command."""
+    return list(command[list(command).index("-m") + 2:])
+
+
+def check_finished_configs(all_jobs: Sequence[Job], check_command: Sequence[str], env: Mapping[str, str]
+                           ) -> dict[str, dict[str, Any]]:
+    """``launch.check_config``'s verdict (``{"record", "changes", "error"}``) on every job whose
+    first step (``CONFIG_STEPS``) finished before: whether its recorded config is the one its
+    command resolves to now. One subprocess for all of them; {} when none finished."""
+    finished = [job for job in all_jobs if job.steps[0][0] in CONFIG_STEPS and job.finished(job.steps[0][0])]
+    if not finished:
+        return {}
+    with tempfile.TemporaryDirectory() as scratch:
+        jobs_path, out_path = os.path.join(scratch, "jobs.json"), os.path.join(scratch, "result.json")
+        with open(jobs_path, "w") as f:
+            json.dump([{"name": job.name, "step": job.steps[0][0], "workdir": job.workdir,
+                        "argv": launcher_arguments(job.steps[0][1])} for job in finished], f)
+        result = subprocess.run([*check_command, f"--jobs={jobs_path}", f"--out={out_path}"], env=dict(env),
+                                capture_output=True, text=True)
+        if result.returncode != 0:
+            raise RuntimeError(f"{shlex.join(check_command)} (checking the configs of {len(finished)} finished "
+                               f"jobs) exited with {result.returncode}:\n{result.stderr[-2000:]}")
+        with open(out_path) as f:
+            return json.load(f)
+
+
+def stale_reason(verdict: Mapping[str, Any] | None) -> str | None:
+    """Why a finished job is not the run its command makes now (None: it is, or was not checked)."""
+    if not verdict:
+        return None
+    if verdict.get("error"):
+        return f"its command's config no longer resolves ({verdict['error']})"
+    changes = list(verdict.get("changes") or [])
+    if not changes:
+        return None
+    shown = "; ".join(changes[:SHOWN_CHANGES])
+    more = f"; and {len(changes) - SHOWN_CHANGES} more" if len(changes) > SHOWN_CHANGES else ""
+    return f"trained under another config than its command gives now ({shown}{more})"
+
+
 def run_all(all_jobs: Sequence[Job], root: str, python: str = sys.executable, out=None,
-            argv: Sequence[str] = ()) -> int:
+            argv: Sequence[str] = (), check_command: Sequence[str] | None = None) -> int:
     """Runs every unfinished step here (see the module docstring); 0 when all finished, 1 when
-    some failed, 143 when stopped by a signal."""
+    some failed or are stale, 143 when stopped by a signal. ``check_command`` (``launch.check_config``):
+    a job finished before whose recorded config differs from its command's now is STALE: reported
+    with the changes (all of them in its ``sweep.log``), counted as failed, its dependents skipped;
+    it is neither skipped silently nor retrained over (its results stay until it is moved away)."""
     out = out or sys.stdout
     os.makedirs(root, exist_ok=True)
     lock = open(os.path.join(root, LOCK_FILE), "w")
@@ -542,6 +593,7 @@ def run_all(all_jobs: Sequence[Job], root: str, python: str = sys.executable, ou
     write_commands(all_jobs, root, python, argv or sys.argv)
     failed: set[str] = set()
     try:
+        verdicts = check_finished_configs(all_jobs, check_command, env) if check_command else {}
         for index, job in enumerate(all_jobs, start=1):
             prefix = f"[{index}/{len(all_jobs)}] {job.name}:"
             blocked = [need for need in job.needs if need in failed]
@@ -549,10 +601,20 @@ def run_all(all_jobs: Sequence[Job], root: str, python: str = sys.executable, ou
                 failed.add(job.name)
                 print(f"{prefix} skipped, needs {', '.join(blocked)} (failed)", file=out, flush=True)
                 continue
+            verdict = verdicts.get(job.name)
+            stale = stale_reason(verdict)
+            if stale:
+                failed.add(job.name)
+                with open(os.path.join(job.workdir, LOG_FILE), "a") as log:
+                    log.write(f"\n# STALE: {stale}\n" + "".join(f"#   {c}\n" for c in verdict.get("changes") or []))
+                print(f"{prefix} STALE: {stale}; move {job.workdir} away to run it again (or leave it out with "
+                      "--only)", file=out, flush=True)
+                continue
             parts = []
             for step, _ in job.steps:
                 if job.finished(step):
-                    parts.append(f"{step} done before")
+                    unchecked = verdict is not None and verdict.get("record") is None and step == job.steps[0][0]
+                    parts.append(f"{step} done before{' (no recorded config to check)' if unchecked else ''}")
                     continue
                 code, seconds = run_step(executor, job, step)
                 if code != 0:
@@ -675,7 +737,8 @@ def main(argv):
         copied = collect(all_jobs, root, os.path.abspath(FLAGS.collect), FLAGS.python or sys.executable)
         print(f"copied {len(copied)} files to {FLAGS.collect}")
     elif execute:
-        sys.exit(run_all(all_jobs, root, python, argv=sys.argv))
+        check = _launch(module, python, "check_config")
+        sys.exit(run_all(all_jobs, root, python, argv=sys.argv, check_command=check))
     else:
         print("\n".join(command_lines(all_jobs, root, python)))
 

@@ -92,6 +92,16 @@ def config_changes(recorded: Mapping[str, Any], current: Mapping[str, Any],
             if key.split(".")[0] not in free and old.get(key, missing) != new.get(key, missing)]
 
 
+def recorded_config_changes(workdir: str | os.PathLike, config: ml_collections.ConfigDict,
+                            file_name: str) -> list[str] | None:
+    """``config_changes`` from ``WORKDIR/file_name`` (the config a run's start recorded) to
+    ``config``; None when the workdir records none (a run of an older rmjax, or none yet)."""
+    recorded_path = paths.as_path(workdir, "workdir") / file_name
+    if not recorded_path.is_file():
+        return None
+    return config_changes(_read_json(recorded_path), json.loads(config.to_json()))
+
+
 def check_resume_config(workdir: str | os.PathLike, config: ml_collections.ConfigDict, file_name: str, *,
                         allow_change: bool = False) -> None:
     """Before a run (re)starts in ``workdir``: when it holds a checkpoint and ``file_name`` (the
@@ -100,14 +110,14 @@ def check_resume_config(workdir: str | os.PathLike, config: ml_collections.Confi
     flag) would silently train the rest of the run otherwise. A ValueError lists the changes;
     ``allow_change`` logs them as a warning instead."""
     workdir = paths.as_path(workdir, "workdir")
-    recorded_path, checkpoints = workdir / file_name, workdir / checkpoint.CHECKPOINTS_DIR
-    if not (recorded_path.is_file() and checkpoints.is_dir()
-            and any(path.name.isdigit() for path in checkpoints.iterdir())):
+    checkpoints = workdir / checkpoint.CHECKPOINTS_DIR
+    if not (checkpoints.is_dir() and any(path.name.isdigit() for path in checkpoints.iterdir())):
         return
-    changes = config_changes(_read_json(recorded_path), json.loads(config.to_json()))
+    changes = recorded_config_changes(workdir, config, file_name)
     if not changes:
         return
     listed = "\n  ".join(changes)
+    recorded_path = workdir / file_name
     if allow_change:
         logging.warning("resuming %s with a config that differs from %s:\n  %s", workdir, recorded_path, listed)
         return

@@ -5,6 +5,8 @@ import logging
 import ml_collections
 import pytest
 
+from configs import common
+from launch import check_config
 from rmjax import runs
 
 
@@ -62,3 +64,25 @@ def test_allow_change_warns_and_a_fresh_workdir_is_not_checked(tmp_path, caplog)
 def test_config_changes_compares_nested_values_and_tuples_as_lists():
     assert runs.config_changes({"a": {"b": [1, 2]}, "c": 1}, {"a": {"b": (1, 2)}, "c": 1}) == []
     assert runs.config_changes({"a": {"b": 1}}, {"a": {"b": 2}, "log_every": 5}) == ["a.b: 1 -> 2"]
+
+
+def test_check_config_resolves_a_launcher_command_and_compares_it_with_the_recorded_config(tmp_path):
+    """``launch.check_config`` (what ``launch.sweep`` asks before skipping a finished run): the
+    command's config file, variant and overrides resolve as the launcher would; the same command
+    gives no change, a changed override or default names its key, a run that recorded nothing
+    gives ``record`` None, a command whose config does not resolve an error."""
+    argv = ["--config=configs/monitor.py:tiny", f"--workdir={tmp_path}", "--config.seed=2",
+            "--config.data.cameras=corner4,behindGripper"]
+    config = common.resolve_config(argv)
+    assert config.seed == 2 and list(config.data.cameras) == ["corner4", "behindGripper"]
+    runs.write_run_config(tmp_path, config, runs.CONFIG_FILE)
+    job = {"name": "run", "step": "train", "workdir": str(tmp_path), "argv": argv}
+    assert check_config.check_job(job) == {"record": str(tmp_path / runs.CONFIG_FILE), "changes": [], "error": None}
+    changed = check_config.check_job(dict(job, argv=[*argv, "--config.model.fusion_dropout=0.25",
+                                                     "--config.progress=False"]))
+    assert changed["changes"] == ["model.fusion_dropout: 0.0 -> 0.25"]      # progress: free to change
+    assert check_config.check_job(dict(job, step="pretrain"))["record"] is None   # no pretrain_config.json
+    broken = check_config.check_job(dict(job, argv=[*argv, "--config.model.no_such_key=1"]))
+    assert broken["error"] and "no_such_key" in broken["error"]
+    with pytest.raises(ValueError, match="records no config"):
+        check_config.check_job(dict(job, step="evaluate"))

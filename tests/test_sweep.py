@@ -156,6 +156,15 @@ FAKE_LAUNCHER = textwrap.dedent('''
         with open(os.path.join(args["out"], "table1.md"), "w") as f:
             f.write("".join(f"| {path} |\\n" for path in sys.argv[3:]))
         sys.exit(0)
+    if "jobs" in args:  # launch.check_config: a job is stale when its arguments changed since it ran
+        verdicts = {}
+        for job in json.load(open(args["jobs"])):
+            recorded = os.path.join(job["workdir"], "fake_argv.json")
+            before = json.load(open(recorded)) if os.path.exists(recorded) else None
+            verdicts[job["name"]] = {"record": recorded if before is not None else None, "error": None,
+                                     "changes": [f"argv: {before} -> {job['argv']}"] if before not in (None, job["argv"]) else []}
+        json.dump(verdicts, open(args["out"], "w"))
+        sys.exit(0)
     if "data" in args:
         step, out, name = "evaluate", args["out"], os.path.basename(args["checkpoint"])
     elif "workdir" in args:
@@ -165,6 +174,8 @@ FAKE_LAUNCHER = textwrap.dedent('''
         step, out = "calibrate", args["checkpoint"]
         name = os.path.basename(out)
     os.makedirs(out, exist_ok=True)
+    if step in ("pretrain", "train"):
+        json.dump(sys.argv[1:], open(os.path.join(out, "fake_argv.json"), "w"))
     open(os.path.join(out, "compilation_cache"), "w").write(os.environ.get("JAX_COMPILATION_CACHE_DIR", ""))
     with open(os.environ["FAKE_CALLS"], "a") as f:
         f.write(f"{step} {name}\\n")
@@ -191,7 +202,7 @@ def _fake_sweep_module(tmp_path, points=(("a", "{stage1_s}"), ("b", "{stage1_s}"
         MONITOR_CONFIG = "configs/monitor.py:tiny"
         EVAL_DATA = "/test"
         LAUNCHERS = {{"pretrain": "fake_launch", "train": "fake_launch", "calibrate": "fake_launch",
-                      "evaluate": "fake_launch"}}
+                      "evaluate": "fake_launch", "check_config": "fake_launch"}}
         STAGE1_RUNS = {{"s": {{"config": "configs/pretrain.py:tiny"}}}}
 
         def get_hyper(hyper):
@@ -205,11 +216,11 @@ def _fake_sweep_module(tmp_path, points=(("a", "{stage1_s}"), ("b", "{stage1_s}"
     return str(path)
 
 
-def _sweep(tmp_path, root, slow=""):
+def _sweep(tmp_path, root, slow="", points=(("a", "{stage1_s}"), ("b", "{stage1_s}"))):
     env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{REPO}", FAKE_CALLS=str(tmp_path / "calls"),
                FAKE_TERMINATED=str(tmp_path / "terminated"), FAKE_SLOW_STEP=slow, OMP_NUM_THREADS="1")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)  # tests/conftest.py's: the sweep then picks ROOT/jax_cache
-    return subprocess.Popen([sys.executable, "-m", "launch.sweep", f"--sweep={_fake_sweep_module(tmp_path)}",
+    return subprocess.Popen([sys.executable, "-m", "launch.sweep", f"--sweep={_fake_sweep_module(tmp_path, points)}",
                              f"--workdir={root}", "--run"], cwd=REPO, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
@@ -262,6 +273,26 @@ def test_run_resumes_after_being_stopped_mid_step(tmp_path, kill):
     process = _sweep(tmp_path, root)  # all done: nothing runs again
     out, _ = process.communicate(timeout=120)
     assert process.returncode == 0 and len(_calls(tmp_path)) == 8
+
+
+def test_a_finished_run_whose_command_now_gives_another_config_is_reported_stale(tmp_path):
+    """A finished job is skipped only while its command still makes the run it recorded: one
+    whose config changed since (here its init export) is reported STALE, counted as failed and
+    neither kept silently nor trained over; the unchanged one is skipped as before."""
+    root = tmp_path / "root"
+    out, err = _sweep(tmp_path, root).communicate(timeout=120)
+    assert "STALE" not in out, out + err
+    calls = len(_calls(tmp_path))
+    process = _sweep(tmp_path, root, points=(("a", "{stage1_s}/elsewhere"), ("b", "{stage1_s}")))
+    out, err = process.communicate(timeout=120)
+    lines = out.strip().splitlines()
+    assert process.returncode == 1, out + err
+    assert lines[0].startswith("[1/3] stage1_s: pretrain done before")
+    assert lines[1].startswith("[2/3] a_b13_s0: STALE: trained under another config than its command gives now (argv:")
+    assert "elsewhere" in lines[1] and f"move {root / 'a_b13_s0'} away" in lines[1]
+    assert lines[2].startswith("[3/3] b_b13_s0: train done before, calibrate done before, evaluate done before")
+    assert lines[-1] == "failed: a_b13_s0" and len(_calls(tmp_path)) == calls   # nothing ran again
+    assert "# STALE:" in (root / "a_b13_s0" / "sweep.log").read_text()
 
 
 def test_collect_merges_runs_and_sessions_of_earlier_machines(tmp_path, monkeypatch):
