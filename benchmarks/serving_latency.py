@@ -2,7 +2,8 @@
 
 ``StreamingMonitor`` runs one ``stream_step`` per step: both towers on the new frame, C_phi on
 its pair (j - delta, j), the cached window shifted on the device and the decoder over the
-cached tokens for the final readout (its last layer computes that one row);
+cached tokens for the final readout (its last layer computes that one row; the instruction
+block's keys and values are cached per session, so it runs over the positions after it);
 ``WindowMonitor`` runs the monitor's one-shot forward over all H + delta frames every step
 (``window_step``). Both are fed the same random episode, interleaved step by step after a
 warm-up (compilation excluded), and every step's outputs are compared (max abs difference
@@ -14,14 +15,15 @@ timed (the bundle's jitted call, blocked until ready), the host overhead of each
 the answer dict), ``stream_step``'s floating-point operations (XLA's cost analysis) and the rate
 the device call reaches (what bounds the latency on a given machine: the step at its peak
 rate), and the pieces of ``stream_step`` jitted alone (new-frame encoding, C_phi,
-decoder pass for the final readout and for all H readouts), timed round-robin with the whole
+decoder pass for the final readout with the instruction block cached, as ``stream_step`` runs
+it, and recomputed, with their ratio, and for all H readouts), timed round-robin with the whole
 ``stream_step`` and ``window_step`` so that one load hits them all (jitted alone they cost more
 than fused in the one step: attribution, not a bound). Then the bound on the ratio this design
 allows with zero host overhead (window time over the device call), the number of XLA
 compilations during the timed steps (must be 0) and the float types in the exported
 ``stream_step`` (the bundle's dtype).
 
-  OMP_NUM_THREADS=1 python benchmarks/serving_latency.py [--bundle BUNDLE] [--steps 100]
+  OMP_NUM_THREADS=1 python benchmarks/serving_latency.py [--bundle BUNDLE [--reference_bundle OLD]] [--steps 100]
       [--image_size 128] [--window 8] [--delta 4]
 
 Without ``--bundle`` it exports the ``configs/monitor.py:tiny`` monitor with random params and a random
@@ -84,6 +86,8 @@ def parse_args():
     parser.add_argument("--max_wait_ms", type=float, default=2.0, help="concurrency: longest batching wait")
     parser.add_argument("--soak", type=float, default=0.0, help="concurrency: then soak this many seconds")
     parser.add_argument("--bundle", default="", help="bundle to time (default: export the tiny random monitor)")
+    parser.add_argument("--reference_bundle", default="", help="streaming: also time this bundle's streaming step, "
+                        "interleaved (e.g. the same run exported by an earlier rmjax), and compare its outputs")
     parser.add_argument("--steps", type=int, default=100, help="timed steps per monitor (>= 20; the p95 of 100 "
                         "steps lies between the 5th and 6th slowest)")
     parser.add_argument("--warmup_steps", type=int, default=5, help="untimed steps first (both monitors)")
@@ -122,6 +126,10 @@ def interleaved_ms(functions: dict, count: int) -> dict[str, np.ndarray]:
     return {name: np.asarray(values) for name, values in times.items()}
 
 
+CACHED_DECODER = "decoder pass (final readout; stream_step's)"   # the instruction block's KV cached
+UNCACHED_DECODER = "  the same, instruction block recomputed"
+
+
 def breakdown(bundle, untrained, monitor) -> dict[str, np.ndarray]:
     """The pieces of one ``stream_step`` (ms per round), each jitted alone on the shapes of one
     step (from the training model), with the bundle's whole ``stream_step`` and ``window_step``,
@@ -135,12 +143,15 @@ def breakdown(bundle, untrained, monitor) -> dict[str, np.ndarray]:
     tokens = jax.tree.map(lambda x: x[None], state)
     encode, pair, decode = apply("encode_frame"), apply("encode_pair"), apply("readouts_from_tokens", final_only=True)
     decode_all = apply("readouts_from_tokens")
+    decode_cached = jax.jit(lambda p, cache, *x: model.apply({"params": p}, *x, method="readouts_from_tokens",
+                                                             final_only=True, instruction_cache=cache))
     readouts = [tokens["vlm_tokens"], tokens["vlm_deepstack"], *prompt]
     pieces = {"new-frame encoding (both towers)": lambda: encode(params, frame)}
     if bundle.use_branch:
         branch = tokens["branch_history"][:, 0]
         pieces["C_phi pair"] = lambda: pair(params, branch, branch)
-    pieces["decoder pass (final readout)"] = lambda: decode(params, *readouts)
+    pieces[CACHED_DECODER] = lambda: decode_cached(params, tokens["instruction_kv"], *readouts)
+    pieces[UNCACHED_DECODER] = lambda: decode(params, *readouts)
     pieces["decoder pass (all H readouts)"] = lambda: decode_all(params, *readouts)
     pieces["whole stream_step (same loop)"] = lambda: bundle.step_batch([state], frame, np.zeros(1, bool), prompt)
     window = np.zeros((1, bundle.window + bundle.context_delta, *frame.shape[1:]), np.uint8)
@@ -307,6 +318,8 @@ def main():
         bundle = load_bundle(path, batch_sizes=(1,))
         start = time.perf_counter()
         monitors = {"streaming": StreamingMonitor(bundle), "window": WindowMonitor(bundle)}
+        if args.reference_bundle:
+            monitors["reference"] = StreamingMonitor(load_bundle(args.reference_bundle, batch_sizes=(1,)))
         compile_s = time.perf_counter() - start
         rng = np.random.default_rng(0)
         total = args.warmup_steps + args.steps
@@ -329,9 +342,10 @@ def main():
                     latencies[name].append(outputs[name]["latency_ms"])
             if t >= args.warmup_steps:
                 host.append(outputs["streaming"]["latency_ms"] - device.ms[-1])
-            stream, window = outputs["streaming"], outputs["window"]
-            max_diff = max(max_diff, float(np.max(np.abs(np.subtract(stream["phase_probs"], window["phase_probs"])))),
-                           abs(stream["p_fail"] - window["p_fail"]), abs(stream["p_comp"] - window["p_comp"]))
+            stream = outputs["streaming"]
+            for other in (outputs[name] for name in outputs if name != "streaming"):
+                max_diff = max(max_diff, float(np.max(np.abs(np.subtract(stream["phase_probs"], other["phase_probs"])))),
+                               abs(stream["p_fail"] - other["p_fail"]), abs(stream["p_comp"] - other["p_comp"]))
         compiles.counting = False
         bundle._stream = device.function
         device_ms = device.ms[-args.steps:]
@@ -348,14 +362,16 @@ def main():
     stats = {name: percentiles(values) for name, values in latencies.items()}
     for name, (p50, p95) in stats.items():
         print(f"  {name:<10} p50 {p50:8.2f} ms   p95 {p95:8.2f} ms")
-    print(f"ratio window / streaming: p50 {stats['window'][0] / stats['streaming'][0]:.2f}x   "
-          f"p95 {stats['window'][1] / stats['streaming'][1]:.2f}x")
+    for name in [name for name in stats if name != "streaming"]:
+        print(f"ratio {name} / streaming: p50 {stats[name][0] / stats['streaming'][0]:.2f}x   "
+              f"p95 {stats[name][1] / stats['streaming'][1]:.2f}x")
     cpu = {name: percentiles(values) for name, values in cpu_ms.items()}
     print(f"CPU time per step (this process, all threads; what other processes' load does not lengthen): "
           f"streaming p50 {cpu['streaming'][0]:.2f} / p95 {cpu['streaming'][1]:.2f} ms, window p50 "
           f"{cpu['window'][0]:.2f} / p95 {cpu['window'][1]:.2f} ms, ratio p50 "
           f"{cpu['window'][0] / cpu['streaming'][0]:.2f}x   p95 {cpu['window'][1] / cpu['streaming'][1]:.2f}x")
-    print(f"max |streaming - window| over all outputs and steps: {max_diff:.2e}")
+    print(f"max |streaming - {' or '.join(name for name in monitors if name != 'streaming')}| over all outputs "
+          f"and steps: {max_diff:.2e}")
     print("per-step cost breakdown of the streaming step (p50 / p95 ms):")
     call, overhead = percentiles(device_ms), percentiles(host)
     print(f"  {'stream_step device call, in the timed steps':<50} {call[0]:8.2f}   {call[1]:8.2f}")
@@ -365,16 +381,20 @@ def main():
     if pieces:
         print(f"  its pieces, each jitted alone, round-robin with the whole steps ({PIECE_ROUNDS} rounds; "
               "share of encoding + C_phi + final-readout decoder at p50):")
-        parts = [name for name in pieces if name.startswith(("new-frame", "C_phi", "decoder pass (final"))]
+        parts = [name for name in pieces if name.startswith(("new-frame", "C_phi")) or name == CACHED_DECODER]
         total = sum(np.percentile(pieces[name], 50) for name in parts)
         for name, values in pieces.items():
             share = f"  {100 * np.percentile(values, 50) / total:3.0f}%" if name in parts else ""
             print(f"    {name:<48} {np.percentile(values, 50):8.2f}   {np.percentile(values, 95):8.2f}{share}")
+        cached, uncached = (np.percentile(pieces[name], 50) for name in (CACHED_DECODER, UNCACHED_DECODER))
+        print(f"  instruction-block cache: the final-readout decoder pass {uncached / cached:.2f}x as fast at p50 "
+              f"({cached:.2f} vs {uncached:.2f} ms)")
     window = stats["window"]
     print(f"bound of this design with zero host overhead (window / device call): p50 {window[0] / call[0]:.2f}x   "
           f"p95 {window[1] / call[1]:.2f}x; the decoder re-reads the whole window every step (a sliding window "
           "shifts every position and, under causal attention, every retained token attended to the dropped "
-          "frame: only the frames' encodings are cacheable, not the decoder's KV of the image tokens)")
+          "frame: only the frames' encodings and the instruction block's keys and values, which precede every "
+          "image, are cacheable, not the decoder's KV of the image tokens)")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,10 @@ right padding, the monitor's left padding with padded timesteps inside the seque
 serving path's query rows; and a whole Qwen3-VL forward with ``attention_impl="cudnn"`` hands
 ``cudnn`` to every attention call and (run as XLA) computes the same logits. The XLA path's
 ``blocked_causal_attention`` (query blocks against their causal keys only) equals the dense mask
-to 1e-6 at every query that attends a key, for a block that does not divide L and one block.
+to 1e-6 at every query that attends a key, for a block that does not divide L and one block,
+and with its queries after a cached prefix of keys (``query_offset``). The decoder over a
+sequence's positions after a cached prefix (``Qwen3TextModel.prefix_cache``, what a streaming
+monitor keeps of its instruction) equals the whole sequence's at those positions, to 1e-5.
 """
 
 import jax
@@ -16,7 +19,8 @@ import pytest
 
 from data_pipelines import synthetic_hf
 from rmjax.models.qwen3_vl import Qwen3VL, Qwen3VLConfig, dummy_inputs, init_variables
-from rmjax.models.qwen3_vl.text import attention_arguments, attention_mask_4d, blocked_causal_attention
+from rmjax.models.qwen3_vl.text import Qwen3TextModel, attention_arguments, attention_mask_4d, \
+    blocked_causal_attention
 
 B, L, HEADS, KV_HEADS, HEAD_DIM = 3, 12, 4, 2, 8
 MASKS = {
@@ -71,6 +75,53 @@ def test_blocked_causal_attention_equals_the_dense_mask(name, block):
     attends = np.asarray(dense).any(axis=-1)[:, 0]               # [B, L]: the query sees some key
     assert attends.sum() > B * L // 2
     np.testing.assert_allclose(got[attends], expected[attends], rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", sorted(MASKS))
+@pytest.mark.parametrize("offset", [4, 7])
+def test_blocked_attention_after_a_prefix_equals_the_dense_mask_rows(name, offset):
+    qkv, mask, dense = _attention_inputs(3, name)
+    query, key, value = qkv
+    expected = np.asarray(jax.nn.dot_product_attention(query[:, offset:], key, value, mask=dense[:, :, offset:]))
+    got = np.asarray(blocked_causal_attention(query[:, offset:], key, value, mask, 3, query_offset=offset))
+    attends = np.asarray(dense).any(axis=-1)[:, 0, offset:]
+    np.testing.assert_allclose(got[attends], expected[attends], rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("implementation", ["xla", "cudnn"])
+@pytest.mark.parametrize("output_positions", [None, (13, 17)])
+@pytest.mark.parametrize("variant", ["mha_untied", "gqa_tied"])
+def test_decoder_after_a_cached_prefix_equals_the_whole_sequence(monkeypatch, implementation, output_positions,
+                                                                 variant):
+    """A left-padded prefix of P = 6 text tokens, then image tokens (with deepstack) and text; a
+    padded span after the prefix. cudnn's arguments run as XLA (no GPU here); the GQA variant's
+    layers are rematerialised (as in the 4B training config)."""
+    original = jax.nn.dot_product_attention
+    monkeypatch.setattr(jax.nn, "dot_product_attention", lambda *a, **k: original(*a, **_as_xla(k)))
+    config = Qwen3VLConfig.from_hf_dict(synthetic_hf.tiny_hf_config_dict(variant)).text
+    decoder = Qwen3TextModel(config, attention_impl=implementation, remat=variant == "gqa_tied")
+    batch, length, prefix = 2, 18, 6
+    rng = np.random.default_rng(0)
+    input_ids = rng.integers(1, 50, (batch, length)).astype(np.int32)
+    visual_mask = np.zeros((batch, length), bool)
+    visual_mask[:, [7, 8, 9, 12, 13]] = True
+    attention_mask = np.ones((batch, length), np.int32)
+    attention_mask[0, :2] = 0          # the prefix left-padded
+    attention_mask[1, 10:12] = 0       # a padded span after it
+    position_ids = np.cumsum(attention_mask, -1)[None].repeat(3, 0).astype(np.int32)
+    visual_embeds = rng.normal(size=(int(visual_mask.sum()), config.hidden_size)).astype(np.float32)
+    deepstack = tuple(rng.normal(size=visual_embeds.shape).astype(np.float32) for _ in range(2))
+    inputs = dict(input_ids=input_ids, position_ids=position_ids, attention_mask=attention_mask,
+                  visual_mask=visual_mask, visual_embeds=visual_embeds, deepstack_embeds=deepstack,
+                  output_positions=output_positions)
+    variables = decoder.init(jax.random.key(0), **inputs)
+    whole = np.asarray(decoder.apply(variables, **inputs))
+    cache = decoder.apply(variables, input_ids, position_ids, attention_mask, prefix, method="prefix_cache")
+    assert len(cache) == config.num_hidden_layers and cache[0][0].shape[:2] == (batch, prefix)
+    after = np.asarray(decoder.apply(variables, **inputs, prefix=cache))
+    expected = whole if output_positions is not None else whole[:, prefix:]
+    assert after.shape == expected.shape
+    np.testing.assert_allclose(after, expected, rtol=1e-5, atol=1e-5)
 
 
 def test_unknown_implementation_is_refused():

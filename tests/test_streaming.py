@@ -238,3 +238,46 @@ def test_baseline_bundle_without_branch(tmp_path):
         np.testing.assert_allclose([got["p_fail"], got["p_comp"]], [expected["p_fail"], expected["p_comp"]],
                                    atol=ATOL, rtol=0)
         assert got["phase"] == expected["phase"]
+
+
+def test_instruction_cache_follows_the_prompt_and_each_session_of_a_batch(tiny_and_bundle):
+    """``stream_step`` keeps the instruction's decoder keys and values in the state: a session
+    whose instruction changes without a new start gets the new instruction's outputs (those of a
+    session that had it from the start: the frames' caches do not depend on it), and in one batch
+    a starting session and a running one each get what they get alone. Tolerance 1e-6."""
+    from rmjax.serve.streaming import Prompts
+
+    _, bundle = tiny_and_bundle
+    prompts = Prompts(bundle)
+    first_words, other_words = prompts.get("open the drawer"), prompts.get("press the red button")
+    frames = [np.stack([frame[camera] for camera in bundle.cameras]) for frame in _random_frames(bundle, 6, seed=5)]
+
+    def run(instruction_of_step):
+        state, outputs = bundle.initial_state, []
+        for t in range(len(frames)):
+            prompt = instruction_of_step(t)[min(t + 1, bundle.window)]
+            out, (state,) = bundle.step_batch([state], frames[t][None], np.asarray([t == 0]),
+                                              tuple(x[None] for x in prompt))
+            outputs.append(out)
+        return outputs
+
+    switched = run(lambda t: first_words if t < 4 else other_words)
+    other, same = run(lambda t: other_words), run(lambda t: first_words)
+    for t in (4, 5):
+        for key in ("phase_probs", "p_fail", "p_comp"):
+            np.testing.assert_allclose(switched[t][key], other[t][key], atol=1e-6, rtol=0)
+    assert np.abs(same[5]["phase_probs"] - other[5]["phase_probs"]).max() > 1e-4   # the instruction matters
+
+    state = bundle.initial_state
+    for t in range(3):                                # session A: three steps of its own
+        prompt = first_words[min(t + 1, bundle.window)]
+        _, (state,) = bundle.step_batch([state], frames[t][None], np.asarray([t == 0]), tuple(x[None] for x in prompt))
+    prompt_a, prompt_b = first_words[4], other_words[1]
+    both, _ = bundle.step_batch([state, bundle.initial_state], np.stack([frames[3], frames[0]]),
+                                np.asarray([False, True]), tuple(np.stack(pair) for pair in zip(prompt_a, prompt_b)))
+    alone_a, _ = bundle.step_batch([state], frames[3][None], np.asarray([False]), tuple(x[None] for x in prompt_a))
+    alone_b, _ = bundle.step_batch([bundle.initial_state], frames[0][None], np.asarray([True]),
+                                   tuple(x[None] for x in prompt_b))
+    for key in ("phase_probs", "p_fail", "p_comp"):
+        np.testing.assert_allclose(both[key][0], alone_a[key][0], atol=1e-6, rtol=0)
+        np.testing.assert_allclose(both[key][1], alone_b[key][0], atol=1e-6, rtol=0)

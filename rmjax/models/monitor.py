@@ -287,8 +287,16 @@ class MonitorModel(nn.Module):
 
     # -- per window -----------------------------------------------------------------------------
 
+    def instruction_cache(self, input_ids, attention_mask, position_ids):
+        """Per decoder layer ``(key, value) [B, P, K, hd]`` of the instruction block (the first P =
+        ``max_instruction_tokens`` positions, no image among them): causal attention makes them a
+        function of the instruction alone, so a session computes them once
+        (``readouts_from_tokens(..., instruction_cache=...)``). Prompt arrays as there."""
+        return self.vlm.language_model.prefix_cache(input_ids, jnp.swapaxes(position_ids, 0, 1), attention_mask,
+                                                    self.layout.max_instruction_tokens)
+
     def readouts_from_tokens(self, vlm_tokens, vlm_deepstack, input_ids, attention_mask, position_ids,
-                             final_only: bool = False):
+                             final_only: bool = False, instruction_cache=None):
         """The LLM pass over cached image tokens -> readouts ``r [B, H, D]`` float32.
 
         Args:
@@ -297,6 +305,8 @@ class MonitorModel(nn.Module):
           input_ids, attention_mask: ``[B, L]``; position_ids: ``[B, 3, L]`` (``PromptEncoder``).
           final_only: only the final readout ``r_{H-1}`` (``[B, 1, D]``; the decoder's last layer
             then computes that one row: what a deployed monitor reads).
+          instruction_cache: ``instruction_cache`` of the same prompt, or None: the decoder then
+            runs over the positions after the instruction block only (the same readouts).
         """
         config, layout, qwen = self.config, self.layout, self.qwen_config
         batch, width = input_ids.shape[0], vlm_tokens.shape[-1]
@@ -312,6 +322,7 @@ class MonitorModel(nn.Module):
             deepstack_embeds=tuple(level.reshape(-1, width) for level in vlm_deepstack),
             token_embedding_overrides={layout.readout_token_id: self.readout_embedding},
             output_positions=layout.readout_positions[-1:] if final_only else layout.readout_positions,
+            prefix=instruction_cache,
         )
         readout = hidden.astype(jnp.float32)
         # Ids with another image-token count than the layout's would misplace the image tokens

@@ -419,7 +419,9 @@ class Bundle:
         pad = lambda x: np.concatenate([x, np.repeat(x[:1], size - count, 0)]) if size > count else x  # noqa: E731
         inputs = (pad(np.asarray(frames, np.uint8)), pad(np.asarray(first, bool)),
                   *(pad(np.asarray(x, np.int32)) for x in prompts))
-        outputs, new = self._stream(self.params, tuple(states) + (self.initial_state,) * (size - count), *inputs)
+        # Padding rows copy row 0 (state and inputs alike): they then never make stream_step
+        # recompute an instruction cache that no real row needs.
+        outputs, new = self._stream(self.params, tuple(states) + (states[0],) * (size - count), *inputs)
         return {key: np.asarray(value)[:count] for key, value in outputs.items()}, list(new[:count])
 
     def window_batch(self, frames: np.ndarray, prompts) -> dict:

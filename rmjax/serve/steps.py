@@ -7,8 +7,13 @@ C_phi's outputs for the pair (j - delta, j). ``stream_step`` therefore keeps, pe
 ``state`` of the cached encodings of the window's timesteps on the device and per step runs
 the two towers on the new frame, C_phi on its pair, shifts the caches by one timestep and
 runs the decoder over the cached tokens for the final readout only (the decoder's last layer
-computes that one row). It calls the training code's own methods (``model.apply(...,
-method=name)``: ``encode_frame``, ``encode_pair``, ``readouts_from_tokens``, ``heads``).
+computes that one row). The instruction block precedes every image, so under causal attention
+its keys and values in each decoder layer depend on the instruction alone: the state keeps them
+too (``instruction_cache``), recomputed only on a session's first step or when its
+instruction's ids or mask change, and the decoder runs over the positions after the
+P = ``max_instruction_tokens`` of the instruction only. It calls the training code's own
+methods (``model.apply(..., method=name)``: ``encode_frame``, ``encode_pair``,
+``instruction_cache``, ``readouts_from_tokens``, ``heads``).
 
 Both functions take a leading batch of B sessions (symbolic in the export: any B, compiled
 per size at serving time)::
@@ -17,6 +22,8 @@ per size at serving time)::
               input_ids [B, L], attention_mask [B, L], position_ids [B, 3, L])
       -> ({"phase_probs" [B, K], "p_fail" [B], "p_comp" [B]}, new state)
   state = {"vlm_tokens" [B, H, C, N, D], "vlm_deepstack" (k x [B, H, C, N, D]),
+           "instruction_ids" [B, P], "instruction_mask" [B, P]   the prompt's first P ids and mask
+           "instruction_kv" (layers x (key, value) [B, P, K, hd])  their decoder keys and values
            # with the branch only:
            "branch_history" [B, delta, C, N, Do]   E_theta tokens of timesteps t - delta .. t - 1
            "context_tokens" [B, H, 2CN, d], "summary" [B, H, d]}   H_j, z_j of the window
@@ -61,19 +68,38 @@ def _shift(cache, new, first):
     return jnp.where(first.reshape(-1, *([1] * (cache.ndim - 1))), filled, shifted)
 
 
+def _rows_where(select, new, old):
+    """Per row b of ``select [B]``: the leaves of ``new`` where it is set, else those of ``old``."""
+    return jax.tree.map(lambda n, o: jnp.where(select.reshape(-1, *([1] * (n.ndim - 1))), n, o), new, old)
+
+
 def step_functions(model: MonitorModel) -> dict[str, Any]:
     """``{"stream_step": fn, "window_step": fn}`` of the module docstring."""
+    instruction_length = model.layout.max_instruction_tokens
 
     def bound(method: str):
         return lambda params, *inputs, **kwargs: model.apply({"params": params}, *inputs, method=method, **kwargs)
+
+    def instruction(params, state, first, input_ids, attention_mask, position_ids):
+        """The state's instruction entries for this step: kept, or (for a row whose session starts or
+        whose instruction ids / mask changed) recomputed; the decoder runs only when a row needs it."""
+        ids, mask = input_ids[:, :instruction_length], attention_mask[:, :instruction_length]
+        fresh = first | jnp.any(ids != state["instruction_ids"], -1) | jnp.any(mask != state["instruction_mask"], -1)
+        computed = jax.lax.cond(jnp.any(fresh),
+                                lambda: bound("instruction_cache")(params, input_ids, attention_mask, position_ids),
+                                lambda: state["instruction_kv"])
+        return {"instruction_ids": ids, "instruction_mask": mask,
+                "instruction_kv": _rows_where(fresh, computed, state["instruction_kv"])}
 
     def stream_step(params, state, frames, first, input_ids, attention_mask, position_ids):
         encoded = bound("encode_frame")(params, frames)                               # [B, C, N, .]
         new_state = {"vlm_tokens": _shift(state["vlm_tokens"], encoded["vlm_tokens"], first),
                      "vlm_deepstack": tuple(_shift(cache, level, first) for cache, level in
-                                            zip(state["vlm_deepstack"], encoded["vlm_deepstack"]))}
+                                            zip(state["vlm_deepstack"], encoded["vlm_deepstack"])),
+                     **instruction(params, state, first, input_ids, attention_mask, position_ids)}
         readout = bound("readouts_from_tokens")(params, new_state["vlm_tokens"], new_state["vlm_deepstack"],
-                                                input_ids, attention_mask, position_ids, final_only=True)
+                                                input_ids, attention_mask, position_ids, final_only=True,
+                                                instruction_cache=new_state["instruction_kv"])
         context = ()
         if model.config.use_branch:
             tokens = encoded["branch_tokens"]
@@ -106,8 +132,14 @@ def input_signatures(model: MonitorModel, params, image_hw: tuple[int, int],
     encoded = jax.eval_shape(lambda p, f: model.apply({"params": p}, f, method="encode_frame"), params_avals, frame)
     (b,) = jax.export.symbolic_shape(batch) if isinstance(batch, str) else (batch,)
     per_session = lambda x, steps: spec((b, steps, *x.shape[1:]), x.dtype)  # noqa: E731
+    prompt_1 = (spec((1, layout.length), jnp.int32),) * 2 + (spec((1, 3, layout.length), jnp.int32),)
+    cache = jax.eval_shape(lambda p, *prompt: model.apply({"params": p}, *prompt, method="instruction_cache"),
+                           params_avals, *prompt_1)
     state = {"vlm_tokens": per_session(encoded["vlm_tokens"], window),
-             "vlm_deepstack": tuple(per_session(level, window) for level in encoded["vlm_deepstack"])}
+             "vlm_deepstack": tuple(per_session(level, window) for level in encoded["vlm_deepstack"]),
+             "instruction_ids": spec((b, layout.max_instruction_tokens), jnp.int32),
+             "instruction_mask": spec((b, layout.max_instruction_tokens), jnp.int32),
+             "instruction_kv": jax.tree.map(lambda x: spec((b, *x.shape[1:]), x.dtype), cache)}
     if config.use_branch:
         tokens = encoded["branch_tokens"]
         pair = jax.eval_shape(lambda p, x: model.apply({"params": p}, x, x, method="encode_pair"), params_avals,

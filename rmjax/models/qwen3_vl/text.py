@@ -71,9 +71,14 @@ class TextAttention(nn.Module):
     attention_impl: str = "xla"
 
     @nn.compact
-    def __call__(self, x, cos, sin, attention_mask, rows=None):
-        """``attention_mask``: ``[B, L]`` (1 = token) or None; ``rows``: None, or the sequence indices
-        whose outputs alone are computed (``[B, len(rows), D]``; every position is still a key)."""
+    def __call__(self, x, cos, sin, attention_mask, rows=None, prefix=None, return_kv: bool = False):
+        """``attention_mask``: ``[B, L]`` (1 = token) or None; ``rows``: None, or the indices of ``x``
+        whose outputs alone are computed (``[B, len(rows), D]``; every position is still a key).
+
+        ``prefix``: None, or ``(key, value) [B, P, K, hd]`` (normed and rotated) of the P positions
+        before ``x``'s (``Qwen3TextModel.prefix_cache``): ``x``, ``cos``, ``sin`` are then positions
+        P.. only, attending the prefix's keys and their own causally, and ``attention_mask`` covers
+        all of them. ``return_kv``: also return this call's own ``(key, value)``."""
         cfg = self.config
         dense = functools.partial(Dense, use_bias=False, lora=self.lora, dtype=self.dtype,
                                   param_dtype=self.param_dtype)
@@ -96,13 +101,21 @@ class TextAttention(nn.Module):
         query = nn.with_logical_constraint(query, ("act_batch", "act_length", "act_heads", None))
         key = nn.with_logical_constraint(key, ("act_batch", "act_length", "act_kv_heads", None))
         value = nn.with_logical_constraint(value, ("act_batch", "act_length", "act_kv_heads", None))
+        own = (key, value)
+        offset = 0
+        if prefix is not None:
+            offset = prefix[0].shape[1]
+            key = jnp.concatenate([prefix[0].astype(key.dtype), key], axis=1)
+            value = jnp.concatenate([prefix[1].astype(value.dtype), value], axis=1)
         if self.attention_impl == "xla" and rows is None:
-            out = blocked_causal_attention(query, key, value, attention_mask)
+            out = blocked_causal_attention(query, key, value, attention_mask, query_offset=offset)
         else:
-            arguments = attention_arguments(attention_mask, b, length, self.attention_impl, rows)
+            absolute = None if rows is None and not offset else offset + (np.arange(length) if rows is None else rows)
+            arguments = attention_arguments(attention_mask, b, offset + length, self.attention_impl, absolute)
             out = jax.nn.dot_product_attention(query, key, value, **arguments)
         out = out.reshape(b, queries.shape[1], cfg.num_attention_heads * hd)
-        return dense(cfg.hidden_size, ("heads", "embed"), name="o_proj")(out)
+        out = dense(cfg.hidden_size, ("heads", "embed"), name="o_proj")(out)
+        return (out, own) if return_kv else out
 
 
 class TextMLP(nn.Module):
@@ -132,17 +145,21 @@ class DecoderLayer(nn.Module):
     attention_impl: str = "xla"
 
     @nn.compact
-    def __call__(self, x, cos, sin, attention_mask, rows=None):
-        """``rows``: None or the positions whose outputs alone are computed (``TextAttention``)."""
+    def __call__(self, x, cos, sin, attention_mask, rows=None, prefix=None, return_kv: bool = False):
+        """``rows``: None or the positions whose outputs alone are computed; ``prefix``, ``return_kv``
+        (then ``(x, (key, value))``): ``TextAttention``'s."""
         cfg = self.config
         kwargs = dict(config=cfg, dtype=self.dtype, param_dtype=self.param_dtype, lora=self.lora)
         normed = rms_norm("input_layernorm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(x)
         residual = x if rows is None else x[:, rows]
-        x = residual + TextAttention(**kwargs, attention_impl=self.attention_impl, name="self_attn")(
-            normed, cos, sin, attention_mask, rows)
+        attended = TextAttention(**kwargs, attention_impl=self.attention_impl, name="self_attn")(
+            normed, cos, sin, attention_mask, rows, prefix, return_kv)
+        attended, own = attended if return_kv else (attended, None)
+        x = residual + attended
         normed = rms_norm("post_attention_layernorm", cfg.rms_norm_eps, self.dtype, self.param_dtype)(x)
         x = x + TextMLP(**kwargs, name="mlp")(normed)
-        return nn.with_logical_constraint(x, ("act_batch", "act_length", "act_embed"))
+        x = nn.with_logical_constraint(x, ("act_batch", "act_length", "act_embed"))
+        return (x, own) if return_kv else x
 
 
 def attention_mask_4d(attention_mask: jax.Array | None, batch: int, length: int) -> jax.Array:
@@ -156,10 +173,12 @@ def attention_mask_4d(attention_mask: jax.Array | None, batch: int, length: int)
 QUERY_BLOCK = 128   # queries per block of ``blocked_causal_attention``
 
 
-def blocked_causal_attention(query, key, value, attention_mask: jax.Array | None, block: int = QUERY_BLOCK):
-    """Causal & key-padding attention, ``query [B, L, N, hd]``, ``key`` / ``value [B, L, K, hd]``
+def blocked_causal_attention(query, key, value, attention_mask: jax.Array | None, block: int = QUERY_BLOCK,
+                             query_offset: int = 0):
+    """Causal & key-padding attention, ``query [B, L, N, hd]``, ``key`` / ``value [B, O + L, K, hd]``
     -> ``[B, L, N, hd]``, in blocks of ``block`` queries, each against the keys up to its last
-    query only.
+    query only. Query i sits at position ``query_offset`` (O) + i: the keys of the O positions
+    before it (a cached prefix) come first; ``attention_mask [B, O + L]``.
 
     Equal to ``jax.nn.dot_product_attention`` with ``attention_mask_4d`` up to float summation
     order at every query that attends a key (a key past a block's last query has weight exactly
@@ -172,10 +191,11 @@ def blocked_causal_attention(query, key, value, attention_mask: jax.Array | None
     outputs = []
     for start in range(0, length, block):
         stop = min(start + block, length)
-        causal = (np.arange(stop)[None, :] <= np.arange(start, stop)[:, None])[None, None]   # [1, 1, q, stop]
-        mask = (jnp.broadcast_to(causal, (batch, 1, stop - start, stop)) if attention_mask is None
-                else causal & attention_mask[:, None, None, :stop].astype(bool))
-        outputs.append(jax.nn.dot_product_attention(query[:, start:stop], key[:, :stop], value[:, :stop],
+        last = query_offset + stop   # keys up to the block's last query
+        causal = (np.arange(last)[None, :] <= np.arange(query_offset + start, last)[:, None])[None, None]
+        mask = (jnp.broadcast_to(causal, (batch, 1, stop - start, last)) if attention_mask is None
+                else causal & attention_mask[:, None, None, :last].astype(bool))
+        outputs.append(jax.nn.dot_product_attention(query[:, start:stop], key[:, :last], value[:, :last],
                                                     mask=mask, implementation="xla"))
     return outputs[0] if len(outputs) == 1 else jnp.concatenate(outputs, axis=1)
 
@@ -183,7 +203,8 @@ def blocked_causal_attention(query, key, value, attention_mask: jax.Array | None
 def attention_arguments(attention_mask: jax.Array | None, batch: int, length: int, implementation: str,
                         rows: np.ndarray | None = None) -> dict:
     """Keyword arguments of ``jax.nn.dot_product_attention`` for causal attention over the tokens
-    of ``attention_mask [B, L]`` (1 = token; None: no padding), queries at ``rows`` (None: all).
+    of ``attention_mask [B, L]`` (1 = token; None: no padding), queries at positions ``rows``
+    (None: all).
 
     ``"xla"``: the dense causal & key-padding ``mask [B, 1, L, L]`` (``TextAttention`` attends a
     full sequence with ``blocked_causal_attention`` instead: the same keys). ``"cudnn"``:
@@ -223,7 +244,8 @@ class Qwen3TextModel(nn.Module):
             cfg.vocab_size, cfg.hidden_size, dtype=dtype, param_dtype=param_dtype,
             embedding_init=nn.with_logical_partitioning(nn.initializers.normal(0.02), ("vocab", "embed")),
         )
-        layer_cls = nn.remat(DecoderLayer) if self.remat else DecoderLayer
+        # return_kv (argument 7, counting self) selects the outputs: static under remat.
+        layer_cls = nn.remat(DecoderLayer, static_argnums=(7,)) if self.remat else DecoderLayer
         self.layers = [layer_cls(cfg, dtype, param_dtype, self.lora, self.attention_impl)
                        for _ in range(cfg.num_hidden_layers)]
         self.norm = rms_norm(None, cfg.rms_norm_eps, dtype, param_dtype)
@@ -238,6 +260,7 @@ class Qwen3TextModel(nn.Module):
         deepstack_embeds: tuple[jax.Array, ...] = (),
         token_embedding_overrides: Mapping[int, jax.Array] | None = None,
         output_positions: tuple[int, ...] | None = None,
+        prefix: tuple[tuple[jax.Array, jax.Array], ...] | None = None,
     ) -> jax.Array:
         """Runs the decoder.
 
@@ -251,6 +274,12 @@ class Qwen3TextModel(nn.Module):
             decoder layer k.
           token_embedding_overrides: ``{token_id: [D] row}`` replacing the embedding-table row
             of that id (e.g. a learned readout-token embedding).
+          output_positions: only these positions' hidden states (the last layer computes those
+            rows alone): ``[B, len(output_positions), D]``.
+          prefix: ``prefix_cache`` of the same sequence's first P positions (no image token
+            among them), one ``(key, value)`` per layer: only positions P.. are computed, and the
+            result is ``[B, L - P, D]`` (or the ``output_positions`` rows), the same numbers as
+            without it up to float summation order.
 
         Returns:
           ``[B, L, D]`` final hidden states after the last RMSNorm.
@@ -274,14 +303,37 @@ class Qwen3TextModel(nn.Module):
             x = at_visual_positions(visual_embeds, x)
         x = nn.with_logical_constraint(x.astype(dtype), ("act_batch", "act_length", "act_embed"))
         cos, sin = text_rotary(position_ids, self.config)
-        rows = None
+        start = 0 if prefix is None else prefix[0][0].shape[1]     # positions computed: start..
+        if prefix is not None:
+            if len(prefix) != len(self.layers):
+                raise ValueError(f"prefix holds {len(prefix)} layers' keys and values, the decoder has {len(self.layers)}")
+            x, cos, sin = x[:, start:], cos[:, start:], sin[:, start:]
+        rows = None                                                 # indices into x
         for index, layer in enumerate(self.layers):
             if output_positions is not None and index == len(self.layers) - 1:
-                rows = np.asarray(output_positions)
-            x = layer(x, cos, sin, attention_mask, rows)
+                rows = np.asarray(output_positions) - start
+            x = layer(x, cos, sin, attention_mask, rows, None if prefix is None else prefix[index], False)
             if visual_embeds is not None and index < len(deepstack_embeds):
-                x = x + at_visual_positions(deepstack_embeds[index], jnp.zeros((), dtype), rows)
+                positions = None if not start and rows is None else start + (
+                    np.arange(length - start) if rows is None else rows)
+                x = x + at_visual_positions(deepstack_embeds[index], jnp.zeros((), dtype), positions)
         return self.norm(x)
+
+    def prefix_cache(self, input_ids: jax.Array, position_ids: jax.Array, attention_mask: jax.Array | None,
+                     length: int) -> tuple[tuple[jax.Array, jax.Array], ...]:
+        """Per layer ``(key, value) [B, P, K, hd]`` (normed and rotated) of the first ``length`` = P
+        positions of a sequence that holds no image token there (the monitor's instruction
+        block): under causal attention they depend on those positions alone, so ``__call__(...,
+        prefix=...)`` over the same sequence reuses them. Inputs as ``__call__``'s, the whole sequence."""
+        ids = input_ids[:, :length]
+        x = self.embed_tokens(ids).astype(jnp.dtype(self.dtype))
+        cos, sin = text_rotary(position_ids[:, :, :length], self.config)
+        mask = None if attention_mask is None else attention_mask[:, :length]
+        cache = []
+        for layer in self.layers:
+            x, own = layer(x, cos, sin, mask, None, None, True)
+            cache.append(own)
+        return tuple(cache)
 
     def attend(self, hidden: jax.Array) -> jax.Array:
         """Tied LM head: ``hidden [B, L, D] @ embed_tokens.T`` -> ``[B, L, V]``."""
