@@ -322,8 +322,8 @@ class Qwen3TextModel(nn.Module):
     def prefix_cache(self, input_ids: jax.Array, position_ids: jax.Array, attention_mask: jax.Array | None,
                      length: int) -> tuple[tuple[jax.Array, jax.Array], ...]:
         """Per layer ``(key, value) [B, P, K, hd]`` (normed and rotated) of the first ``length`` = P
-        positions of a sequence that holds no image token there (the monitor's instruction
-        block): under causal attention they depend on those positions alone, so ``__call__(...,
+        positions of a sequence that holds no image token and no token of
+        ``token_embedding_overrides`` there (the monitor's instruction block): under causal attention they depend on those positions alone, so ``__call__(...,
         prefix=...)`` over the same sequence reuses them. Inputs as ``__call__``'s, the whole sequence."""
         ids = input_ids[:, :length]
         x = self.embed_tokens(ids).astype(jnp.dtype(self.dtype))
