@@ -155,7 +155,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # alarms per nominal episode 75 -> 85 % and 40 -> 70 %; 0.8 at seed 1: 0.847, 65 %;
     # docs/results/study/fusion_dropout_2026-12-24/). tiny (the demo) and the 4B release keep 0.
     config.model = ml_collections.ConfigDict({"fusion_heads": pick(2, 4, 8), "adapter_hidden": 0,
-                                               "detach_fail": False, "fusion_dropout": pick(0.0, 0.5, 0.0)})
+                                               "detach_fail": False, "fusion_dropout": pick(0.0, 0.5, 0.0),
+                                               "fuse_fail": True})
     # tokenizer: "byte" (tiny/small: random decoders, no tokenizer files) or "hf" (the 4B release's
     # tokenizer, from init.tokenizer_dir / hf_dir / orbax_path: rmjax.models.monitor.tokenizer_source;
     # none of them is an error naming the flag to set).

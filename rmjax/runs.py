@@ -80,12 +80,21 @@ RESUME_FREE_KEYS = ("progress", "tensorboard", "log_every", "checkpoint_every", 
                     "on_non_finite", "num_devices")
 
 
+# Config keys added after runs had recorded their configs, each with what a config recorded
+# before it trained with (the code then): such a config is read as holding that value, so a key
+# added with the old behaviour as its value changes nothing, and one added with another (small's
+# fusion_dropout 0.5) is a change.
+KEYS_ADDED_LATER = {"model.detach_fail": False, "model.fusion_dropout": 0.0, "model.fuse_fail": True}
+
+
 def config_changes(recorded: Mapping[str, Any], current: Mapping[str, Any],
                    free: tuple[str, ...] = RESUME_FREE_KEYS) -> list[str]:
     """``"key: recorded -> current"`` for every dotted key whose value differs (or exists in one
     of the two only), but for those under a top-level key in ``free``; sorted by key. Both go
-    through JSON first, so tuples and lists compare alike."""
+    through JSON first, so tuples and lists compare alike; a key of ``KEYS_ADDED_LATER`` absent
+    from ``recorded`` holds its value there."""
     old, new = (traverse_util.flatten_dict(json.loads(json.dumps(tree)), sep=".") for tree in (recorded, current))
+    old = {**{key: value for key, value in KEYS_ADDED_LATER.items() if key in new}, **old}
     missing = object()
     return [f"{key}: {old.get(key, '(absent)')!r} -> {new.get(key, '(absent)')!r}"
             for key in sorted(set(old) | set(new))

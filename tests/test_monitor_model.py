@@ -320,6 +320,27 @@ def test_detach_fail_keeps_the_failure_terms_off_the_vlm(setup):
         assert not np.any(np.asarray(grads["phase_head/kernel"]))
 
 
+def test_unfused_failure_path_reads_the_readout(setup):
+    """``fuse_fail=False``: no fusion_fail params; F_fail reads r itself while phase and
+    completion keep the fused r~^prog (the same numbers as the fused model with the same
+    params); with fusion_fail's residual non-zero the fused model's failure logits differ."""
+    unfused = dataclasses.replace(setup.model, config=dataclasses.replace(setup.model.config, fuse_fail=False))
+    params = _perturbed(setup.params)
+    inputs = monitor.model_inputs(setup.batch)
+    own = jax.eval_shape(lambda: unfused.init(jax.random.PRNGKey(0), *inputs))["params"]
+    assert "fusion_fail" not in own and "fusion_prog" in own
+    without = {key: value for key, value in params.items() if key != "fusion_fail"}
+    got = jax.jit(lambda p: unfused.apply({"params": p}, *inputs))(without)
+    fused = setup.forward(params, setup.batch)
+    np.testing.assert_array_equal(got["fused_fail"], got["readout"])
+    head = params["fail_head"]
+    np.testing.assert_allclose(got["fail_logits"], (got["readout"] @ head["kernel"] + head["bias"])[..., 0],
+                               rtol=1e-5, atol=1e-5)
+    for key in ("phase_logits", "comp_logits", "fused_prog"):
+        np.testing.assert_array_equal(got[key], fused[key])
+    assert np.abs(got["fail_logits"] - fused["fail_logits"]).max() > 1e-3
+
+
 def test_fusion_dropout_drops_the_residual_in_training_only(setup):
     """``fusion_dropout`` = 0.5: inference (and a loss with ``train=False``) equals the model
     without it exactly; a ``train`` loss drops each element of the residual A(z) + R(r, H) or

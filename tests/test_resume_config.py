@@ -1,5 +1,6 @@
 """A resumed run must keep its config (``rmjax.runs.check_resume_config``): what changed is listed."""
 
+import json
 import logging
 
 import ml_collections
@@ -43,9 +44,26 @@ def test_a_resumed_run_with_another_config_is_refused_naming_every_change(tmp_pa
     assert "data.cameras: ['corner4', 'behindGripper'] -> ['corner4']" in message
     assert "--allow_config_change" in message and "total_steps" not in message
     added = _config()
-    added.model.detach_fail = True
-    with pytest.raises(ValueError, match=r"model.detach_fail: '\(absent\)' -> True"):
+    added.model.new_key = True
+    with pytest.raises(ValueError, match=r"model.new_key: '\(absent\)' -> True"):
         runs.check_resume_config(workdir, added, runs.CONFIG_FILE)
+
+
+def test_a_key_added_later_reads_as_the_value_older_runs_trained_with(tmp_path):
+    """A config recorded before ``model.fuse_fail`` existed trained with the failure path fused:
+    the current default (True) is no change, False is one; ``model.fusion_dropout`` recorded
+    absent reads as 0.0, so small's 0.5 is a change."""
+    workdir = _resumable(tmp_path, _config())
+    recorded = runs._read_json(workdir / runs.CONFIG_FILE)
+    del recorded["model"]["fusion_dropout"]
+    (workdir / runs.CONFIG_FILE).write_text(json.dumps(recorded))
+    later = _config(**{"model.fusion_dropout": 0.0})
+    later.model.fuse_fail = True
+    runs.check_resume_config(workdir, later, runs.CONFIG_FILE)
+    later.model.fuse_fail = False
+    with pytest.raises(ValueError, match=r"model.fuse_fail: True -> False"):
+        runs.check_resume_config(workdir, later, runs.CONFIG_FILE)
+    assert runs.config_changes(recorded, _config().to_dict()) == ["model.fusion_dropout: 0.0 -> 0.5"]
 
 
 def test_allow_change_warns_and_a_fresh_workdir_is_not_checked(tmp_path, caplog):

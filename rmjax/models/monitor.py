@@ -113,6 +113,9 @@ class MonitorConfig(DictConfig):
       fusion_dropout: in training (``train=True``), dropout at this rate on each fusion's
         residual A(z) + R(r, H) (elementwise, rescaled by 1 / (1 - rate)), so the heads cannot
         lean on the branch's per-frame features alone; 0: none. Inference never drops.
+      fuse_fail: the failure path fuses the branch too (``fusion_fail``: r~^fail = r + A_fail(z) +
+        R_fail(r, H), the paper's separate adapters); False: F_fail reads the readout r itself
+        (no ``fusion_fail`` params) while phase and completion read the fused r~^prog.
     """
 
     num_cameras: int
@@ -124,6 +127,7 @@ class MonitorConfig(DictConfig):
     adapter_hidden: int = 0
     detach_fail: bool = False
     fusion_dropout: float = 0.0
+    fuse_fail: bool = True
 
     def __post_init__(self):
         for name in ("num_cameras", "window", "context_delta", "num_phases", "fusion_heads"):
@@ -243,8 +247,9 @@ class MonitorModel(nn.Module):
                                  f"{config.num_cameras}")
             self.branch_visual, self.context_encoder = _frozen_branch_modules(self.branch_vision, self.branch_pretrain,
                                                                               qwen)
+            targets = FUSION_TARGETS if config.fuse_fail else ("prog",)
             self.fusion = {target: ContextFusion(config.fusion_heads, config.adapter_hidden, config.fusion_dropout)
-                           for target in FUSION_TARGETS}  # params fusion_prog / fusion_fail
+                           for target in targets}  # params fusion_prog / fusion_fail
         self.phase_head = _dense(config.num_phases, ("embed", None), "phase_head")
         self.comp_head = _dense(1, ("embed", None), "comp_head")
         self.fail_head = _dense(1, ("embed", None), "fail_head")
@@ -354,8 +359,8 @@ class MonitorModel(nn.Module):
             if summary is None or context_tokens is None:
                 raise ValueError("MonitorModel.heads: a monitor with the stage-1 branch needs summary and "
                                  "context_tokens (encode_pair)")
-            fused = {target: self.fusion[target](inputs[target], summary, context_tokens, train)
-                     for target in FUSION_TARGETS}
+            fused = {**inputs, **{target: self.fusion[target](inputs[target], summary, context_tokens, train)
+                                  for target in self.fusion}}
         return {
             "phase_logits": self.phase_head(fused["prog"]),
             "comp_logits": self.comp_head(fused["prog"])[..., 0],
