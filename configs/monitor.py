@@ -154,14 +154,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # episodes per task (phase accuracy 0.828 -> 0.841 and 0.821 -> 0.854, detection at 0.1 false
     # alarms per nominal episode 75 -> 85 % and 40 -> 70 %; 0.8 at seed 1: 0.847, 65 %;
     # docs/results/study/fusion_dropout_2026-12-24/). tiny (the demo) and the 4B release keep 0.
-    # fuse_fail (RoboMonitor only): small False (F_fail reads the readout r; phase and completion the
-    # fused r~^prog), chosen on the validation split of both seeds at 25 episodes per task, with the
-    # dropout: failure AP 42.6 -> 48.7 and 32.8 -> 44.7, detection at 0.1 false alarms per nominal
-    # episode 85 -> 90 % and 70 -> 75 %, phase accuracy 0.841 -> 0.849 and 0.854 -> 0.848
-    # (docs/results/study/fail_unfused_2026-12-24/). tiny and the 4B release keep the paper's True.
+    # fuse_fail (RoboMonitor only): True everywhere (the paper's fused failure path). False (F_fail
+    # reads the readout r) validated better at 25 episodes per task on both seeds (failure AP 42.6 ->
+    # 48.7 and 32.8 -> 44.7, detection at 0.1 false alarms per nominal episode 85 -> 90 % and 70 -> 75 %)
+    # and worse at 13 on both (detection 50 -> 40 % and 75 -> 55 %, failure AP 32.0 -> 31.8 and
+    # 29.1 -> 27.3): not adopted (docs/results/study/fail_unfused_2026-12-24/).
     config.model = ml_collections.ConfigDict({"fusion_heads": pick(2, 4, 8), "adapter_hidden": 0,
                                                "detach_fail": False, "fusion_dropout": pick(0.0, 0.5, 0.0),
-                                               "fuse_fail": pick(True, False, True)})
+                                               "fuse_fail": True})
     # tokenizer: "byte" (tiny/small: random decoders, no tokenizer files) or "hf" (the 4B release's
     # tokenizer, from init.tokenizer_dir / hf_dir / orbax_path: rmjax.models.monitor.tokenizer_source;
     # none of them is an error naming the flag to set).

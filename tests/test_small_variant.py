@@ -43,6 +43,5 @@ def test_small_stage1_and_monitor_build():
     batch = monitor.example_batch(monitor_model, (size, size))
     params = jax.eval_shape(lambda rng: unboxed(monitor.init_monitor_params(monitor_model, rng, batch)),
                             jax.random.PRNGKey(0))
-    assert {"vlm", "branch_visual", "context_encoder", "fusion_prog"} <= set(params)
-    assert "fusion_fail" not in params   # small: F_fail reads the readout (model.fuse_fail=False)
+    assert {"vlm", "branch_visual", "context_encoder", "fusion_prog", "fusion_fail"} <= set(params)
     assert monitor_model.layout.tokens_per_image == 16
