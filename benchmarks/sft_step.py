@@ -14,7 +14,9 @@ With a RoboMonitor ``--run`` (a frozen branch) next: the train step with the bra
 batch's distinct frames vs its context gathered from a table built once over the training
 split (``rmjax.models.branch_context``, what ``launch.monitor`` does with ``precompute_branch``),
 interleaved on the same batches: s/step of each, their ratio, the table's build time and the
-steps after which it has paid for itself, and the largest difference of the loss.
+steps after which it has paid for itself, and the largest difference of the loss; and the
+table's build from the training windows (H + D frames a row) vs from windows of one frame
+(``launch.monitor``'s pass: the table reads each row's newest frame), alternated twice.
 
 Then the malloc comparison: the distinct-frame train step under the malloc settings ``import
 rmjax`` makes (``rmjax.host_memory``: on a CPU host one heap that keeps freed memory, so XLA's
@@ -182,13 +184,31 @@ def compare_branch_table(run_dir: str, steps: int) -> None:
     with tempfile.TemporaryDirectory() as directory:
         config, model, train_config, batches, hosts = sft_batches(run_dir, steps, directory)
     mesh, run, train_step, initial = train_step_and_state(config, model, batches[0])
-    start = time.perf_counter()
-    ordered_pass = make_eval_iterator(train_config.held_out(train_config.split, label_budget=train_config.label_budget))
-    table = branch_context.build_branch_context(
-        model, monitor.frozen_branch_leaves(initial.params), ordered_pass,
-        name="training split", progress=False)
-    ordered_pass.close()
-    build = time.perf_counter() - start
+    branch = monitor.frozen_branch_leaves(initial.params)
+
+    def build_table(**window):
+        start = time.perf_counter()
+        ordered_pass = make_eval_iterator(train_config.held_out(train_config.split, label_budget=train_config.label_budget,
+                                                                **window))
+        built = branch_context.build_branch_context(model, branch, ordered_pass, name="training split", progress=False)
+        ordered_pass.close()
+        return built, time.perf_counter() - start
+
+    # The table from the training windows' own frames (H + D per row) vs from windows of one frame
+    # (launch.monitor's: the table reads each row's newest frame only), alternated, the least of two.
+    windows = {"H + D frames per row": {}, "1 + 1 frames per row": branch_context.TABLE_PASS_WINDOW}
+    builds = {kind: [] for kind in windows}
+    for _ in range(2):
+        for kind, window in windows.items():
+            table, seconds_taken = build_table(**window)
+            builds[kind].append((seconds_taken, table))
+    reference, table = (min(builds[kind], key=lambda pair: pair[0]) for kind in windows)
+    build = table[0]
+    same = max(float(np.max(np.abs(a - b))) for a, b in ((reference[1].context_tokens, table[1].context_tokens),
+                                                          (reference[1].summary, table[1].summary)))
+    print(f"branch table of {len(table[1].summary)} timesteps: {reference[0]:.1f} s from the training windows, "
+          f"{build:.1f} s from windows of one frame ({reference[0] / build:.2f}x; max abs difference {same:.1e})")
+    table = table[1]
     delta = model.config.context_delta
     kinds = {"branch on frames": [with_distinct_frames(batch, delta, True, ordered=False) for batch in batches],
              "branch table": [{**with_distinct_frames(batch, delta, False, ordered=False), **table.batch_entries(host)}

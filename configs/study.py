@@ -32,8 +32,9 @@ this order so that partial results answer the main questions first:
   per seed in (0, 1), at 13: robomonitor_nofusion (tower of ``full``, no frozen branch /
     fusion), robomonitor_noinv (branch of ``noinv``), robomonitor_nomask (branch of ``nomask``)
 
-Each run trains (``launch.monitor``), calibrates its alarm on the validation split
-(``launch.calibrate``) and is evaluated on the test split (``launch.evaluate``); Table I goes
+Each run trains (``launch.monitor``), calibrates its alarm on the validation split with the
+thresholds set on the held-out calibration corpus (``launch.calibrate --conformal_data``) and
+is evaluated on the test split (``launch.evaluate``); Table I goes
 to ``ROOT/table1.md``. Nothing here is tuned on the test split.
 """
 
@@ -48,6 +49,9 @@ DEFAULT_VARS = {"variant": "small"}  # --var defaults
 # Each run's alarm is calibrated on the validation split (launch.calibrate -> operating_point.json)
 # before its evaluation; a checkout without that launcher evaluates at the fixed threshold.
 CALIBRATE = importlib.util.find_spec("launch.calibrate") is not None
+# The candidate alarms' thresholds are set on the benchmark's held-out nominal runs (generate's
+# calibration corpus: 80, against the validation split's 20), validation chooses among them.
+CONFORMAL_DATA = "{data}/calibration/1.0.0"
 
 # The Meta-World benchmark's cameras and robot state (hand xyz + gripper), for every variant.
 CAMERAS = ["corner4", "behindGripper"]

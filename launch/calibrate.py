@@ -2,7 +2,7 @@ r"""Chooses a stage-2 run's operating point (alarm and completion rules) on the 
 
     OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 python -m launch.calibrate --checkpoint=RUN \
         [--target_false_alarms=0.1] [--target_premature=0.05] [--max_n=4] [--batch_size=N] \
-        [--nophase_progress] [--nostillness]
+        [--nophase_progress] [--nostillness] [--conformal_data=DATA/calibration/1.0.0]
 
 Runs RUN's best-by-validation monitor over every step of the validation split its
 ``config.json`` names (``config.data.dataset_dir`` + ``config.eval_split``; never the test
@@ -19,6 +19,12 @@ steps in a row" for the budget of premature completions (``calibrate_completion`
 closed-loop orchestrator ends a task on), and writes ``RUN/operating_point.json``, which
 ``launch.evaluate``, ``launch.export`` (the serving bundle) and the streaming monitor use.
 Prints the point.
+
+With ``--conformal_data`` (the benchmark's ``calibration`` corpus: nominal runs no choice has
+seen, ``data_pipelines.metaworld.generate``) those held-out runs set every candidate alarm's
+threshold, on four times the nominal runs of the validation split, which then chooses among the
+candidates by recall (``rmjax.evaluation.calibration``); the completion rule stays the
+validation split's.
 """
 
 from __future__ import annotations
@@ -48,6 +54,11 @@ def define_flags():
     flags.DEFINE_integer("batch_size", 0, "Evaluation batch size (0: the run's).")
     flags.DEFINE_bool("phase_progress", True, "Try the phase-progress alarm (OR'ed with the p_fail rule) too.")
     flags.DEFINE_bool("stillness", True, "Try the stillness alarm (frames unchanged for m steps, OR'ed) too.")
+    flags.DEFINE_string("conformal_data", None, "Dataset directory of held-out nominal runs whose split "
+                        "--conformal_split sets the candidate alarms' thresholds, the validation split "
+                        "choosing among them (e.g. <generate --out>/calibration/1.0.0); default: the "
+                        "validation split sets them.")
+    flags.DEFINE_string("conformal_split", "calibration", "Split of --conformal_data.")
 
 
 def main(argv):
@@ -63,7 +74,8 @@ def main(argv):
     point = runs.calibrate_run(FLAGS.checkpoint, target_false_alarms_per_episode=FLAGS.target_false_alarms,
                                grid=grid, batch_size=FLAGS.batch_size or None, progress=True,
                                target_premature_per_episode=FLAGS.target_premature,
-                               phase_progress=FLAGS.phase_progress, stillness=FLAGS.stillness)
+                               phase_progress=FLAGS.phase_progress, stillness=FLAGS.stillness,
+                               conformal_data=FLAGS.conformal_data, conformal_split=FLAGS.conformal_split)
     print(calibration.summary(point))
     print(json.dumps({key: point[key] for key in ("threshold", "k", "n", "conformal_bound")}))
     print(f"operating point: {paths.as_path(runs.resolve(FLAGS.checkpoint).workdir) / runs.OPERATING_POINT_FILE}")

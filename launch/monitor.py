@@ -107,7 +107,9 @@ def branch_context_tables(config, model: monitor.MonitorModel, branch, train_con
                           val_config: DataConfig, val_data) -> dict[str, branch_context.BranchContextTable]:
     """``{"train": table, "validation": table}`` of the frozen branch's context (``config.precompute_branch``
     on a RoboMonitor run), else ``{}``. The training table covers the label budget's episodes of
-    the training split, built by one ordered pass of its own; the validation one reads ``val_data``
+    the training split, built by one ordered pass of its own over windows of one frame (the table
+    reads each row's newest frame only: H + D frames per row would be decoded and resized for
+    nothing); the validation one reads ``val_data``
     (``val_config``'s iterator: its frames then stay decoded for the validation passes) on one
     process, a pass of its own over every validation episode on several."""
     if branch is None or not config.get("precompute_branch", False):
@@ -115,8 +117,8 @@ def branch_context_tables(config, model: monitor.MonitorModel, branch, train_con
     branch_context.check_usable(train_config.augment, "config.precompute_branch")
     params = jax.device_put(monitor.branch_params(branch), jax.local_devices()[0])
     whole = {"process_index": 0, "process_count": 1}  # every episode: a batch of this process may read any
-    train_pass = make_eval_iterator(train_config.held_out(train_config.split, label_budget=train_config.label_budget),
-                                    **whole)
+    train_pass = make_eval_iterator(train_config.held_out(train_config.split, label_budget=train_config.label_budget,
+                                                          **branch_context.TABLE_PASS_WINDOW), **whole)
     own_val = jax.process_count() > 1
     val_pass = make_eval_iterator(val_config, **whole) if own_val else val_data
     val_pass.set_state({"batches_consumed": 0})  # from its first batch (validate() rewinds it again)

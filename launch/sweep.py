@@ -9,8 +9,9 @@ A sweep file defines ``get_hyper(hyper)``, returning a list of points (dicts) bu
 big_vision's sweeps), ``run_labels(point) -> {"method", "budget", "seed"}``, ``MONITOR_CONFIG``
 (the ``--config`` of ``launch.monitor``) and ``EVAL_DATA`` (the held-out RLDS directory); it
 may define ``STAGE1_RUNS`` (``{name: {"config": PRETRAIN_CONFIG, "config.KEY": value, ...}}``,
-the stage-1 runs the points start from), ``DEFAULT_VARS`` and ``CALIBRATE`` (False: no
-``launch.calibrate`` step). Keys of a point that start with ``config.`` become
+the stage-1 runs the points start from), ``DEFAULT_VARS``, ``CALIBRATE`` (False: no
+``launch.calibrate`` step) and ``CONFORMAL_DATA`` (the held-out nominal runs that set the
+alarm's thresholds: ``launch.calibrate --conformal_data``; absent: the validation split). Keys of a point that start with ``config.`` become
 ``--config.KEY=VALUE`` overrides; other keys are labels (e.g. ``method``). String values may
 hold ``{name}`` placeholders filled from ``--var name=value``, ``{root}`` (ROOT), ``{workdir}``
 (the run's directory) and ``{stage1_NAME}`` (``ROOT/stage1_NAME/export``, the export of the
@@ -311,7 +312,10 @@ def expand(module, root: str, variables: Mapping[str, str] | None = None, python
                     f"--budget={labels['budget']}", f"--seed={labels['seed']}"]
         steps = [("train", tuple(train))]
         if calibrate:
-            steps.append(("calibrate", (*_launch(module, python, "calibrate"), f"--checkpoint={workdir}")))
+            conformal = getattr(module, "CONFORMAL_DATA", None)
+            steps.append(("calibrate", (*_launch(module, python, "calibrate"), f"--checkpoint={workdir}",
+                                        *([f"--conformal_data={fill(conformal, run_variables, 'CONFORMAL_DATA')}"]
+                                          if conformal else []))))
         steps.append(("evaluate", tuple(evaluate)))
         runs.append(Job(name, "monitor", workdir, dict(labels), overrides, tuple(steps),
                         tuple(STAGE1_PREFIX + n for n in needs)))

@@ -18,6 +18,7 @@ Kept apart from the pure model modules (as Octo's ``OctoModel.save_pretrained`` 
     WORKDIR/best/<step>/          params of the best validation score (Checkpointer)
     WORKDIR/operating_point.json  the calibrated alarm rule (``write_operating_point``)
     WORKDIR/calibration_predictions.csv  the validation predictions it was chosen on (``calibrate_run``)
+    WORKDIR/held_out_predictions.csv     the held-out nominal runs that set its thresholds, where given
 
 ``resolve(path)`` turns "a run folder or one of its step directories" into a ``RunRef``;
 ``load_monitor(path)`` loads a stage-2 run (best-by-validation or a step) for evaluation,
@@ -348,20 +349,29 @@ def calibrate_run(path: str, *, target_false_alarms_per_episode: float = calibra
                   grid=calibration.DEFAULT_GRID, data_config=None, batch_size: int | None = None,
                   progress: bool = False,
                   target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE,
-                  phase_progress: bool = True, stillness: bool = True) -> dict[str, Any]:
+                  phase_progress: bool = True, stillness: bool = True,
+                  conformal_data: str | None = None, conformal_split: str = "calibration") -> dict[str, Any]:
     """Chooses the operating point (alarm and completion rules) of the stage-2 run at ``path`` on its validation
     split (``offline.calibrate_monitor``; ``data_config`` default: the run's ``eval_split``; ``phase_progress``,
     ``stillness``: those alarms are candidates) with its best-by-validation params, writes
     ``WORKDIR/operating_point.json`` and the validation predictions it was chosen on
-    (``WORKDIR/calibration_predictions.csv``); returns the point."""
+    (``WORKDIR/calibration_predictions.csv``); returns the point. ``conformal_data``: a dataset
+    directory whose split ``conformal_split`` (held-out nominal runs, read with the run's
+    window, cameras and image size) sets the candidate alarms' thresholds
+    (``WORKDIR/held_out_predictions.csv``)."""
     loaded = load_monitor(path)
     data_config = data_config or offline.run_validation_data_config(loaded.config, batch_size=batch_size)
+    workdir = paths.as_path(loaded.workdir, "workdir")
+    conformal_config = None
+    if conformal_data:
+        conformal_config = dataclasses.replace(data_config, dataset_dir=conformal_data, split=conformal_split)
     point = offline.calibrate_monitor(loaded.predict_fn, data_config, grid=grid, progress=progress,
                                       target_false_alarms_per_episode=target_false_alarms_per_episode,
                                       target_premature_per_episode=target_premature_per_episode,
                                       phase_progress=phase_progress, stillness=stillness,
-                                      predictions_path=paths.as_path(loaded.workdir, "workdir")
-                                      / offline.CALIBRATION_PREDICTIONS_FILE)
+                                      predictions_path=workdir / offline.CALIBRATION_PREDICTIONS_FILE,
+                                      conformal_config=conformal_config,
+                                      conformal_predictions_path=workdir / offline.HELD_OUT_PREDICTIONS_FILE)
     point["provenance"].update(checkpoint=loaded.workdir, step=loaded.step)
     write_operating_point(loaded.workdir, point)
     return point

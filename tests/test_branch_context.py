@@ -69,6 +69,16 @@ def test_table_covers_every_timestep(tiny, tables):
     assert len(table.spans) == 4 and sum(lengths) == len(table.summary) and all(9 <= n <= 13 for n in lengths)
     tokens = tiny.model.layout.tokens_per_image
     assert table.context_tokens.shape[1:] == (2 * 2 * tokens, 32) and table.summary.dtype == np.float32
+    # The table reads each row's newest frame only: a pass over windows of one frame (what
+    # launch.monitor builds the training table from) gives the same table, bit for bit.
+    train_config, _ = launch.data_configs(tiny.config)
+    newest_only = branch_context.build_branch_context(
+        tiny.model, monitor.frozen_branch_leaves(tiny.params),
+        make_eval_iterator(train_config.held_out("train", **branch_context.TABLE_PASS_WINDOW)), name="train",
+        pair_chunk=8, progress=False)
+    assert newest_only.spans == table.spans
+    np.testing.assert_array_equal(newest_only.context_tokens, table.context_tokens)
+    np.testing.assert_array_equal(newest_only.summary, table.summary)
 
 
 def test_ordered_windows_give_the_outputs_of_the_branch(tiny, tables):

@@ -17,6 +17,7 @@ import pytest
 
 from data_pipelines.synthetic import make_synthetic_episodes, write_synthetic_dataset
 from rmjax import metrics, runs
+from rmjax.data import schema
 from rmjax.data.config import DataConfig
 from rmjax.evaluation import calibration, offline, report
 from rmjax.serve import StreamingMonitor
@@ -86,13 +87,16 @@ def loop_threshold(episodes, k, n, target):
     raise AssertionError("unreachable: above every nominal score there is no false alarm")
 
 
-def loop_calibrate(episodes, target, grid):
+def loop_calibrate(episodes, target, grid, held_out=None):
+    """Every (k, n)'s threshold on ``held_out``'s nominal episodes (default: ``episodes``'), the
+    best recall on ``episodes`` among those within the budget there."""
     best = None
     for k, n in grid:
-        threshold, bound = loop_threshold(episodes, k, n, target)
+        threshold, bound = loop_threshold(episodes if held_out is None else held_out, k, n, target)
         recall, delay, false_alarms = loop_detection(episodes, [loop_alarms(e.p_fail, threshold, k, n)
                                                                 for e in episodes])
-        key = (-(0 if math.isnan(recall) else recall), math.inf if math.isnan(delay) else delay, false_alarms, n, k)
+        key = (false_alarms > target, -(0 if math.isnan(recall) else recall), math.inf if math.isnan(delay) else delay,
+               false_alarms, n, k)
         if best is None or key < best[0]:
             best = (key, {"threshold": threshold, "k": k, "n": n, "conformal_bound": bound})
     return best[1]
@@ -295,6 +299,63 @@ def test_threshold_for_budget_and_calibrate_match_plain_loops(seed, target):
     json.dumps(point, allow_nan=False)  # NaN metrics are null
 
 
+@pytest.mark.parametrize("seed,target", [(3, 0.1), (9, 0.2)])
+def test_held_out_nominal_episodes_set_the_thresholds_and_validation_chooses(seed, target):
+    """Every (k, n)'s threshold and bound come from the held-out nominal episodes, the choice from
+    the validation recall at those thresholds (plain loops); the validation and held-out metrics
+    are those at the chosen threshold."""
+    validation = validation_set(seed, nominal=12, failures=6, spikes=2)
+    held_out = validation_set(seed + 100, nominal=40, failures=0, spikes=2)
+    point = calibration.calibrate(validation, target_false_alarms_per_episode=target, conformal_episodes=held_out,
+                                  threshold_on="calibration split")
+    expected = loop_calibrate(validation, target, GRID, held_out=held_out)
+    assert {key: point[key] for key in expected} == pytest.approx(expected, abs=1e-12)
+    assert point["conformal_bound_over_grid"] == pytest.approx(min(1.0, len(GRID) * expected["conformal_bound"]))
+    assert (point["num_nominal_episodes"], point["num_failure_episodes"]) == (40, 6)
+    assert point["threshold_on"] == "calibration split" and point["chosen_on"] == "validation"
+    assert point["meets_target"] == (expected["conformal_bound"] <= target)
+    k, n, threshold = point["k"], point["n"], point["threshold"]
+    recall, delay, false_alarms = loop_detection(validation, [loop_alarms(e.p_fail, threshold, k, n)
+                                                              for e in validation])
+    assert point["validation"]["failure_detection_recall"] == pytest.approx(recall)
+    assert point["validation"]["false_alarms_per_nominal_episode"] == pytest.approx(false_alarms)
+    held_out_alarms = loop_detection(held_out, [loop_alarms(e.p_fail, threshold, k, n) for e in held_out])[2]
+    assert point["held_out"]["false_alarms_per_nominal_episode"] == pytest.approx(held_out_alarms)
+    assert held_out_alarms <= target
+    assert point["held_out"]["failure_detection_recall"] is None  # no failure held out
+    own = calibration.calibrate(validation, target_false_alarms_per_episode=target)
+    assert own["threshold_on"] == "validation" and "held_out" not in own
+    summary = calibration.summary(point).splitlines()
+    assert "40 nominal episodes of the calibration split" in summary[1]
+    assert summary[3].startswith("calibration split (held out): false_alarms_per_nominal_episode ")
+    json.dumps(point, allow_nan=False)
+
+
+def test_an_alarm_that_floods_the_held_out_runs_is_infeasible():
+    """The phase-progress alarm wins on validation (it alone sees the drop) but fires on half the
+    held-out nominal runs (their predicted phase goes back): infeasible with held-out thresholds,
+    so the p_fail rule alone is chosen."""
+    def phased(p_fail, phases, onset=None, episode_id=""):
+        return dataclasses.replace(episode(p_fail, onset, episode_id), pred_phase=np.asarray(phases, np.int64),
+                                   true_phase=np.asarray(phases, np.int64), instruction="task")
+    forward = [1] * 5 + [2] * 5
+    regress = [1] * 3 + [2] * 3 + [1] * 4
+    validation = ([phased([0.1] * 10, forward, episode_id=f"nom{i}") for i in range(19)]
+                  + [phased([0.1] * 10, regress, onset=5, episode_id="drop")]  # seen by the phase alone
+                  + [phased([0.1] * 5 + [0.9] * 5, forward, onset=5, episode_id="stall")])
+    held_out = [phased([0.1] * 10, regress if i % 2 else forward, episode_id=f"held{i}") for i in range(20)]
+    ranks = {"task": {schema.PHASES[1]: 0.0, schema.PHASES[2]: 0.5}}
+    alone = calibration.calibrate(validation, grid=[(1, 1)], phase_ranks=ranks, regress_grid=(2,), still_grid=())
+    assert alone["progress"]["regress_steps"] == 2 and alone["validation"]["failure_detection_recall"] == 100.0
+    point = calibration.calibrate(validation, grid=[(1, 1)], phase_ranks=ranks, regress_grid=(2,), still_grid=(),
+                                  conformal_episodes=held_out)
+    assert "progress" not in point and point["threshold"] == np.nextafter(0.1, 1.0)
+    assert point["validation"]["failure_detection_recall"] == 50.0  # the p_fail rule alone misses the drop
+    assert point["held_out"]["false_alarms_per_nominal_episode"] == 0.0
+    flooded = next(c for c in point["candidates"] if c["regress_steps"] == 2)
+    assert not flooded["feasible"]
+
+
 def test_debounce_wins_when_nominal_runs_have_one_step_spikes():
     """Isolated spikes on good runs force the plain threshold above the failures' level; a
     2-of-n rule ignores them and detects every sustained failure."""
@@ -359,6 +420,32 @@ def test_calibrate_monitor_runs_a_predictor_over_the_validation_split(tmp_path):
                                         "premature_per_episode": 0.0, "premature_episode_rate": 0.0}
     with pytest.raises(ValueError, match="never the test split"):
         offline.calibrate_monitor(labels_as_p_fail, dataclasses.replace(config, split="test"))
+
+    # Held-out nominal runs (another dataset, split "calibration") on which the monitor is less
+    # sure (p_fail 0.35): the thresholds chosen on validation are set there, above their scores.
+    nominal = [e for e in make_synthetic_episodes(12, T=(10, 14), image_size=16, seed=5, id_prefix="cal")
+               if e.failure_type == "none"]
+    held_out_dir = write_synthetic_dataset(tmp_path / "held_out", splits={"calibration": nominal}, image_size=16)
+
+    def less_sure_on_held_out(batch):
+        outputs = labels_as_p_fail(batch)
+        held_out = np.array([bytes(i).startswith(b"cal") for i in batch["episode_id"]])[:, None]
+        return dict(outputs, p_fail=np.where(held_out, outputs["p_fail"] + 0.3, outputs["p_fail"]))
+
+    held_out_csv = tmp_path / "run" / offline.HELD_OUT_PREDICTIONS_FILE
+    point = offline.calibrate_monitor(less_sure_on_held_out, config, grid=[(1, 1), (2, 2)], predictions_path=written,
+                                      conformal_config=dataclasses.replace(config, dataset_dir=held_out_dir,
+                                                                           split="calibration"),
+                                      conformal_predictions_path=held_out_csv)
+    assert len(report.read_predictions_csv(held_out_csv)) == len(nominal) >= 3
+    assert 0.35 < point["threshold"] < 0.36 and point["num_nominal_episodes"] == len(nominal)
+    assert point["threshold_on"] == "calibration split" and point["held_out"]["false_alarms_per_nominal_episode"] == 0
+    assert point["validation"]["failure_detection_recall"] == 100.0
+    assert point["provenance"]["threshold_on"] == {"data": held_out_dir, "split": "calibration"}
+    assert "threshold_on" not in point["completion"]  # premature "done" happens on failures too: validation's
+    with pytest.raises(ValueError, match="never the test split"):
+        offline.calibrate_monitor(labels_as_p_fail, config,
+                                  conformal_config=dataclasses.replace(config, split="test"))
 
 
 def test_operating_point_file_round_trip_through_the_run_directory(tmp_path):

@@ -220,6 +220,12 @@ def test_plans_are_nested_and_sized_like_the_paper():
         assert (kinds["none"], kinds["transient"], sum(kinds.values())) == (4, 1, 10), (task, kinds)
     small = [s for s in train if s.episode_id in budgets["13"]]
     assert {s.failure_type for s in small} - {"none"}, "the small budget holds failures too"
+    held_out = plans["calibration"][generate.CALIBRATION_SPLIT]  # the conformal threshold's nominal runs
+    for task in MONITOR_TASKS:
+        kinds = collections.Counter(s.failure_type for s in held_out if s.task == task)
+        assert kinds == {"none": 15, "transient": 5}, (task, kinds)
+    assert {s.action_repeat for s in held_out} == {1, 2, 3}
+    assert not {s.seed for s in held_out} & {s.seed for c in ("monitor", "test") for v in plans[c].values() for s in v}
     ids = [s.episode_id for c in plans.values() for v in c.values() for s in v]
     assert len(ids) == len(set(ids))
     assert generate.plan_corpora("paper", seed=0) == plans
@@ -242,6 +248,7 @@ def test_demo_plan_gives_every_task_its_failure_types_to_learn_and_to_be_tested_
         assert checks["none"] == 2 and sum(checks.values()) - checks["none"] - checks["transient"] == 3, (task, checks)
     assert {s.failure_type for s in test} == set(schema.FAILURE_TYPES) - {"transient"}
     assert sum(s.failure_type == "none" for s in test) == 12
+    assert not any(plans["calibration"].values()), "the demo keeps its figures: no calibration corpus"
 
 
 def test_reduced_tiny_corpus_is_readable_rlds(tmp_path):
@@ -259,6 +266,20 @@ def test_reduced_tiny_corpus_is_readable_rlds(tmp_path):
     assert report["frames"] > 0 and report["steps_per_second"] > 0
     with open(tmp_path / generate.REPORT_FILE) as f:
         assert json.load(f)["datasets"].keys() == {"pretrain", "monitor", "test"}
+    # A later build of the calibration corpus into the same directory adds to the report; one
+    # of another build (image size) is refused before simulating anything.
+    calibration = {"calibration": {generate.CALIBRATION_SPLIT: full["calibration"][generate.CALIBRATION_SPLIT][:1]}}
+    added = generate.generate_corpus(str(tmp_path), "tiny", image_size=32, cameras=CAMERAS, workers=1,
+                                     corpora=("calibration",), plans=calibration)
+    assert added["datasets"].keys() == {"pretrain", "monitor", "test", "calibration"}
+    assert added["episodes"]["monitor"] == report["episodes"]["monitor"] and added["corpora_built"] == ["calibration"]
+    with open(tmp_path / generate.REPORT_FILE) as f:
+        assert json.load(f) == added
+    with pytest.raises(ValueError, match="image_size: 32 there, 48 here"):
+        generate.generate_corpus(str(tmp_path), "tiny", image_size=48, cameras=CAMERAS, workers=1,
+                                 corpora=("calibration",), plans=calibration)
+    held_out = tfds.builder_from_directory(added["datasets"]["calibration"])
+    assert set(held_out.info.splits) == {generate.CALIBRATION_SPLIT}
 
     pretrain = tfds.builder_from_directory(report["datasets"]["pretrain"])
     episode = next(iter(tfds.as_numpy(pretrain.as_dataset(split="train"))))

@@ -71,7 +71,8 @@ def test_study_expands_into_its_stage1_and_monitor_runs(tmp_path):
     assert "--config.data.label_budget=25" in ours.train_command and "--config.seed=1" in ours.train_command
     assert "--config.data.cameras=corner4,behindGripper" in ours.train_command
     assert f"--config.init.pretrained_branch={tmp_path}/stage1_full/export" in ours.train_command
-    assert ours.command("calibrate") == ["python", "-m", "launch.calibrate", f"--checkpoint={ours.workdir}"]
+    assert ours.command("calibrate") == ["python", "-m", "launch.calibrate", f"--checkpoint={ours.workdir}",
+                                         "--conformal_data=/bench/calibration/1.0.0"]
     assert ours.eval_command[-4:] == [f"--out={ours.workdir}/eval", "--method=robomonitor", "--budget=25", "--seed=1"]
     lines = sweep.command_lines(jobs, str(tmp_path), "python")
     assert len(lines) == 23 and lines[-1].startswith(f"python -m launch.evaluate --table --out={tmp_path} ")
@@ -245,7 +246,8 @@ def test_run_resumes_after_being_stopped_mid_step(tmp_path, kill):
     process.send_signal(kill)
     out, _ = process.communicate(timeout=60)
     deadline = time.monotonic() + 30  # the running step got SIGTERM (forwarded, or PR_SET_PDEATHSIG)
-    while not (tmp_path / "terminated").exists():
+    # The step's SIGTERM handler creates the file, then writes its name: wait for the name.
+    while not ((tmp_path / "terminated").exists() and (tmp_path / "terminated").read_text()):
         assert time.monotonic() < deadline, "the running step outlived the sweep"
         time.sleep(0.2)
     assert (tmp_path / "terminated").read_text().split() == ["calibrate"]

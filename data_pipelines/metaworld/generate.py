@@ -11,11 +11,16 @@ with `dataset_statistics.json` beside the data):
                   (checkpoint selection).
   test/1.0.0      labelled held-out benchmark: nominal runs, every failure type, transient
                   faults, control rates 80/40/26.7 Hz (action repeat 1-3).
+  calibration/1.0.0  labelled nominal runs (and transient faults) of the 4 monitor tasks, split
+                  `calibration`: held out from every other choice, they set the candidate
+                  alarms' split-conformal thresholds (`launch.calibrate --conformal_data`).
 
-and `generation_report.json` (counts, steps/s, phase agreement with the expert's branches).
+and `generation_report.json` (counts, steps/s, phase agreement with the expert's branches; a
+later build of other corpora into the same directory, e.g. `--corpora calibration`, adds to it).
 Episodes are a pure function of (preset, --seed): the same seed gives identical arrays with
 any number of workers. Presets: `tiny` (64 px, ~1,000 frames, under 2 minutes on 2 cores) and
-`paper` (128 px, 100 labelled + 40 validation + 66 test episodes, 240 pre-training episodes).
+`paper` (128 px, 100 labelled + 40 validation + 66 test + 80 calibration episodes, 240
+pre-training episodes).
 """
 
 from __future__ import annotations
@@ -42,7 +47,8 @@ from rmjax.data import schema
 
 render.ensure_headless_gl()
 
-CORPORA = ("pretrain", "monitor", "test")
+CORPORA = ("pretrain", "monitor", "test", "calibration")
+CALIBRATION_SPLIT = "calibration"
 REPORT_FILE = "generation_report.json"
 
 
@@ -58,6 +64,8 @@ class Preset:
       budgets: nested per-task label budgets of the monitor train split (small to large).
       validation_per_task: monitor validation episodes per task (``_validation_mix``).
       test_per_task: held-out test episodes per monitor task.
+      calibration_per_task: nominal (and transient-fault) episodes per monitor task of the
+        calibration corpus (``_calibration_mix``; 0: no calibration corpus).
       post_success_steps: recorded steps kept after the first success.
       post_failure_steps: recorded steps kept after a failure onset.
       pretrain_action_repeats: control rates cycled through in pre-training.
@@ -72,6 +80,7 @@ class Preset:
     test_per_task: dict[str, int]
     post_success_steps: int
     post_failure_steps: int
+    calibration_per_task: int = 0
     pretrain_validation_tasks: int = 2
     pretrain_action_repeats: tuple[int, ...] = (1, 2, 3)
     labelled_action_repeats: tuple[int, ...] = (1, 2, 3)
@@ -80,8 +89,8 @@ class Preset:
 PRESETS = {
     "tiny": Preset(image_size=64, pretrain_tasks=PRETRAIN_TASKS[:10], pretrain_per_task=1,
                    budgets=(1, 2), validation_per_task=3,
-                   test_per_task={t: 3 for t in MONITOR_TASKS}, post_success_steps=4,
-                   post_failure_steps=12, pretrain_action_repeats=(3,),
+                   test_per_task={t: 3 for t in MONITOR_TASKS}, calibration_per_task=2,
+                   post_success_steps=4, post_failure_steps=12, pretrain_action_repeats=(3,),
                    labelled_action_repeats=(2, 3)),
     # ./demo.sh: the tiny image size and control rates with enough labelled episodes per task
     # (12; tiny has 2) for the monitor to learn phases and failures within its ~20 min.
@@ -94,11 +103,12 @@ PRESETS = {
                     budgets=(13, 25), validation_per_task=10,
                     test_per_task={"pick-place": 17, "peg-insert-side": 17, "push": 16,
                                    "button-press-topdown": 16},
-                    post_success_steps=8, post_failure_steps=24,
+                    calibration_per_task=20, post_success_steps=8, post_failure_steps=24,
                     pretrain_validation_tasks=len(PRETRAIN_TASKS)),
 }
 
-_CORPUS_CODES = {"pretrain": 0, "monitor": 1, "validation": 2, "test": 3, "pretrain_validation": 4}
+_CORPUS_CODES = {"pretrain": 0, "monitor": 1, "validation": 2, "test": 3, "pretrain_validation": 4,
+                 "calibration": 5}
 _TASK_CODES = {name: i for i, name in enumerate(sorted(TASKS))}
 
 
@@ -138,6 +148,14 @@ def _validation_mix(index: int, failures: Sequence[str]) -> str:
     if index % 2 == 1:
         return failures[(index // 2) % len(failures)]
     return "none"
+
+
+def _calibration_mix(index: int) -> str:
+    """Failure type of the index-th calibration episode of a task: nominal runs, every 4th a
+    transient fault the expert absorbs (nominal too: no failure label), as a deployed robot's
+    good runs include them. Only nominal episodes: the split bounds false alarms, it does not
+    measure recall."""
+    return "transient" if index % 4 == 3 else "none"
 
 
 def _test_mix(task_index: int, count: int, failures: Sequence[str]) -> list[str]:
@@ -184,7 +202,7 @@ def plan_corpora(preset: str | Preset,
                                    post_success_steps=post,
                                    post_failure_steps=cfg.post_failure_steps)
 
-    train, validation, test = [], [], []
+    train, validation, test, held_out_nominal = [], [], [], []
     for task_index, task in enumerate(MONITOR_TASKS):
         failures = get_task(task).failures
         for i in range(cfg.budgets[-1]):
@@ -193,8 +211,11 @@ def plan_corpora(preset: str | Preset,
             validation.append(labelled("validation", task, i, _validation_mix(i, failures)))
         for i, failure in enumerate(_test_mix(task_index, cfg.test_per_task[task], failures)):
             test.append(labelled("test", task, i, failure))
+        for i in range(cfg.calibration_per_task):
+            held_out_nominal.append(labelled("calibration", task, i, _calibration_mix(i)))
     plans["monitor"] = {"train": train, "validation": validation}
     plans["test"] = {"test": test}
+    plans["calibration"] = {CALIBRATION_SPLIT: held_out_nominal}
     return plans
 
 
@@ -297,7 +318,8 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
       cameras: camera names (render.KNOWN_CAMERAS).
       workers: processes (spawn); 1 runs in this process.
       seed: base seed; the arrays are a pure function of (preset, seed).
-      corpora: subset of CORPORA to build.
+      corpora: subset of CORPORA to build (one whose plan holds no episode, e.g. the
+        calibration corpus of a preset without one, is skipped).
       write: False only simulates and renders (benchmarks).
       plans: override `plan_corpora(preset, seed)` (e.g. a slice of it).
 
@@ -308,6 +330,9 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
       The report (also written to `out_dir/generation_report.json` when writing): dataset
       paths, counts per corpus, frames, seconds, steps/s (frames with all cameras rendered),
       and the agreement of state-derived phases with the expert's branches on nominal runs.
+      Writing into a directory whose report names other corpora of the same build (preset,
+      seed, image size, cameras) keeps their paths and counts (``merge_report``); one of
+      another build is a ValueError (its corpora would not be one benchmark).
     """
     # Lazy: TensorFlow (datasets) is only needed to write, and every spawned worker imports this module.
     from data_pipelines.rlds_writer import write_rlds_dataset
@@ -319,10 +344,15 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
         raise ValueError(f"unknown corpora {sorted(unknown)}; choose from {CORPORA}")
     image_size = image_size or PRESETS[preset].image_size
     plans = plans or plan_corpora(preset, seed)
+    empty = [c for c in corpora if not any(plans.get(c, {}).values())]
+    if empty:
+        logging.info("corpora %s: no episodes in preset %r, not built", empty, preset)
+    corpora = [c for c in corpora if c not in empty]
     total = sum(len(specs) for c in corpora for specs in plans[c].values())
     progress = _Progress(total)
     report = {"preset": preset, "seed": seed, "image_size": image_size, "cameras": list(cameras),
-              "workers": workers, "datasets": {}}
+              "workers": workers, "corpora_built": list(corpora), "datasets": {}}
+    earlier = _earlier_report(out_dir, report) if write else None
 
     pool = None
     if workers > 1:
@@ -368,11 +398,37 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
                                  if progress.agree[1] else None),
         phase_agreement_steps=int(progress.agree[1]))
     if write:
+        report = merge_report(earlier, report) if earlier else report
         os.makedirs(out_dir, exist_ok=True)
         with open(os.path.join(out_dir, REPORT_FILE), "w") as f:
             json.dump(report, f, indent=1)
     logging.info("generation report: %s", json.dumps(report))
     return report
+
+
+BUILD_KEYS = ("preset", "seed", "image_size", "cameras")
+
+
+def _earlier_report(out_dir: str, report: dict) -> dict | None:
+    """The report of an earlier build into ``out_dir`` (None without one); a ValueError naming
+    the differing keys when it was another build (``BUILD_KEYS``)."""
+    path = os.path.join(out_dir, REPORT_FILE)
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        earlier = json.load(f)
+    differ = {key: (earlier.get(key), report[key]) for key in BUILD_KEYS if earlier.get(key) != report[key]}
+    if differ:
+        shown = ", ".join(f"{key}: {there!r} there, {here!r} here" for key, (there, here) in differ.items())
+        raise ValueError(f"{path} is of another build ({shown}): its corpora and these would not be one "
+                         "benchmark; choose another --out")
+    return earlier
+
+
+def merge_report(earlier: dict, report: dict) -> dict:
+    """``report`` with the dataset paths and episode counts of ``earlier``'s other corpora; its
+    timing and agreement fields stay this build's (of ``corpora_built``)."""
+    return dict(report, **{key: {**earlier.get(key, {}), **report[key]} for key in ("datasets", "episodes")})
 
 
 def main(argv: Sequence[str] | None = None) -> dict:

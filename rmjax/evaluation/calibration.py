@@ -32,6 +32,18 @@ the choice looks at the same validation set, the bound for the chosen one is (un
 ``conformal_bound_over_grid`` = min(1, number of candidates x bound) (the (k, n) grid, times the
 regress_steps options of the phase-progress alarm and the options of the stillness alarm below).
 
+A held-out calibration split (``conformal_episodes``: nominal runs no choice has seen, e.g. the
+benchmark's ``calibration`` corpus) takes over the thresholds: every candidate's conformal
+threshold (and the raise to the budget) comes from its nominal episodes instead, and the
+validation split measures each candidate's recall, delay and false alarms at that threshold; a
+candidate is feasible where its false alarms are within the budget on both. The choice among the
+candidates is as above, so the bounds are as above too (each candidate's; the union over the
+grid for the chosen one), but on more nominal runs than a validation split holds (80 against 20
+in the study, where on 80 new nominal runs the points chosen on validation alone raised 0.175
+false alarms per episode on average for a budget of 0.1, and these 0.10 by construction;
+``docs/results/study/held_out_calibration_2026-12-24``). ``num_nominal_episodes`` then counts the held-out episodes,
+``threshold_on`` names them and ``held_out`` holds the chosen point's false alarms there.
+
 The phase-progress alarm (``rmjax.evaluation.progress``). With ``phase_ranks`` (instruction ->
 phase order, from the same validation split's nominal labels), every candidate of the grid is
 tried alone and OR'ed with "the predicted phase ranked below the highest phase reached for
@@ -392,7 +404,8 @@ def _scores(episodes: Sequence[metrics.EpisodePredictions], k: int, n: int, forc
 
 def threshold_for_budget(episodes: Sequence[metrics.EpisodePredictions], k: int, n: int,
                          target_false_alarms_per_episode: float = DEFAULT_TARGET_FALSE_ALARMS,
-                         forced: Sequence[np.ndarray] | None = None) -> dict[str, Any]:
+                         forced: Sequence[np.ndarray] | None = None, where: str = "the validation split"
+                         ) -> dict[str, Any]:
     """The lowest threshold of the (k, n) rule within the budget (module docstring), OR'ed with
     the ``forced`` alarms (one bool [T] per episode) where given.
 
@@ -404,8 +417,8 @@ def threshold_for_budget(episodes: Sequence[metrics.EpisodePredictions], k: int,
     scores = _scores(episodes, k, n, forced)
     nominal_max = np.sort([s.max() for s, e in zip(scores, episodes) if e.is_nominal])
     if nominal_max.size == 0:
-        raise ValueError("calibration: the validation split holds no nominal episode; the false-alarm budget "
-                         "cannot be calibrated")
+        raise ValueError(f"calibration: {where} holds no nominal episode; the false-alarm budget cannot be "
+                         "calibrated")
     conformal, bound = conformal_threshold(nominal_max, target_false_alarms_per_episode)
     higher = [_above(value) for value in nominal_max if _above(value) > conformal and np.isfinite(value)]
     never = _above(1.0)  # no p_fail reaches it: only the forced alarms remain
@@ -475,14 +488,43 @@ def _rule_options(episodes: Sequence[metrics.EpisodePredictions], phase_ranks, r
     return options
 
 
+def _option_sections(candidate: Mapping[str, Any], phase_ranks, hold_steps: int) -> dict[str, Any]:
+    """The ``progress`` / ``stillness`` sections of an operating point for a candidate's options."""
+    sections = {}
+    if candidate["regress_steps"] is not None:
+        sections["progress"] = {"regress_steps": candidate["regress_steps"], "hold_steps": int(hold_steps),
+                                "phase_ranks": {key: dict(value) for key, value in phase_ranks.items()}}
+    if candidate["still_steps"] is not None:
+        sections["stillness"] = {"still_steps": candidate["still_steps"], "tolerance": candidate["still_tolerance"]}
+    return sections
+
+
+def _held_out_candidate(episodes: Sequence[metrics.EpisodePredictions], held_out: Sequence[metrics.EpisodePredictions],
+                        k: int, n: int, target: float, forced, held_out_forced) -> dict[str, Any]:
+    """``threshold_for_budget``'s fields for one candidate whose threshold is set on the held-out
+    nominal episodes (``held_out_forced``: its other alarms there), with the validation metrics
+    at that threshold (``forced``: its other alarms on ``episodes``) and ``held_out``'s
+    DETECTION_KEYS."""
+    measured = threshold_for_budget(held_out, k, n, target, held_out_forced, where="the held-out calibration split")
+    detection = _detection(episodes, _scores(episodes, k, n, forced), measured["threshold"])
+    feasible = measured["feasible"] and detection["false_alarms_per_nominal_episode"] <= target
+    return {**detection, "threshold": measured["threshold"], "conformal_bound": measured["conformal_bound"],
+            "meets_target": measured["meets_target"], "feasible": bool(feasible),
+            "num_nominal_episodes": measured["num_nominal_episodes"],
+            "held_out": {key: _finite_or_none(measured[key]) for key in DETECTION_KEYS}}
+
+
 def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]], *,
               target_false_alarms_per_episode: float = DEFAULT_TARGET_FALSE_ALARMS,
               grid: Sequence[tuple[int, int]] = DEFAULT_GRID, chosen_on: str = "validation",
               phase_ranks: Mapping[str, Mapping[str, float]] | None = None,
               regress_grid: Sequence[int] = DEFAULT_REGRESS_GRID,
               hold_steps: int = progress_lib.HOLD_STEPS,
-              still_grid: Sequence[tuple[float, int]] = DEFAULT_STILL_GRID) -> dict[str, Any]:
-    """The operating point chosen on the validation split's per-episode predictions.
+              still_grid: Sequence[tuple[float, int]] = DEFAULT_STILL_GRID,
+              conformal_episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]] | None = None,
+              threshold_on: str = "calibration") -> dict[str, Any]:
+    """The operating point chosen on the validation split's per-episode predictions (the
+    thresholds set on held-out nominal episodes where ``conformal_episodes`` are given).
 
     Args:
       episodes: the validation episodes (``EpisodePredictions``: p_fail [T], labels, is_nominal;
@@ -496,14 +538,19 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
       hold_steps: the progress alarm's steps for a phase to count as reached.
       still_grid: (tolerance, still_steps) of the stillness alarm, each tried with every other
         option where every episode carries ``frame_change`` (empty: no stillness alarm).
+      conformal_episodes: held-out episodes whose nominal ones set every candidate's threshold
+        (module docstring; with ``pred_phase``, ``instruction`` and ``frame_change`` as
+        ``episodes``); None: the validation split sets them.
+      threshold_on: what ``conformal_episodes`` are, recorded in the point.
 
     Returns the ``operating_point.json`` dict: threshold, k, n, target_false_alarms_per_episode,
-    conformal_bound, conformal_bound_over_grid, meets_target, chosen_on, rule,
-    num_nominal_episodes, num_failure_episodes, validation (the chosen point's
-    DETECTION_KEYS there), candidates (every (k, n) [and regress_steps, still_tolerance,
-    still_steps] with its threshold and metrics) and, where the chosen one has them, progress
-    (regress_steps, hold_steps, phase_ranks) and stillness (still_steps, tolerance). NaN metrics
-    are None (JSON null).
+    conformal_bound, conformal_bound_over_grid, meets_target, chosen_on, threshold_on (``chosen_on``
+    without held-out episodes), rule, num_nominal_episodes (those the thresholds were set on),
+    num_failure_episodes (the validation's), validation (the chosen point's DETECTION_KEYS
+    there), held_out (the same on the held-out episodes, where given), candidates (every (k, n)
+    [and regress_steps, still_tolerance, still_steps] with its threshold and validation metrics)
+    and, where the chosen one has them, progress (regress_steps, hold_steps, phase_ranks) and
+    stillness (still_steps, tolerance). NaN metrics are None (JSON null).
     """
     episodes = [metrics.as_episode(e) for e in episodes]
     if not episodes:
@@ -512,40 +559,47 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
     if not grid:
         raise ValueError("calibrate: empty (k, n) grid")
     options = _rule_options(episodes, phase_ranks, regress_grid, hold_steps, still_grid)
+    held_out = None if conformal_episodes is None else [metrics.as_episode(e) for e in conformal_episodes]
+    target = target_false_alarms_per_episode
     candidates = []
     for option in options:
         parts = {key: value for key, value in option.items() if key != "forced"}
+        if held_out is None:
+            candidates += [{"k": k, "n": n, **parts, **threshold_for_budget(episodes, k, n, target, option["forced"])}
+                           for k, n in grid]
+            continue
+        shape = {"threshold": 0.0, "k": 1, "n": 1, **_option_sections(parts, phase_ranks, hold_steps)}
+        held_out_forced = forced_alarms(held_out, shape)
         candidates += [{"k": k, "n": n, **parts,
-                        **threshold_for_budget(episodes, k, n, target_false_alarms_per_episode, option["forced"])}
+                        **_held_out_candidate(episodes, held_out, k, n, target, option["forced"], held_out_forced)}
                        for k, n in grid]
     best = min(candidates, key=candidate_ranking)
     if not best["num_failure_episodes"]:
         logging.warning("calibration: the validation split holds no failure episode; (k, n) is chosen by false "
                         "alarms alone")
+    threshold_on = chosen_on if held_out is None else threshold_on
     if not best["meets_target"]:
-        logging.warning("calibration: %d nominal validation episodes cannot bound P(false alarm) by %g; the bound "
-                        "is %.3f (no validation false alarm)", best["num_nominal_episodes"],
-                        target_false_alarms_per_episode, best["conformal_bound"])
+        logging.warning("calibration: %d nominal episodes of the %s cannot bound P(false alarm) by %g; the bound "
+                        "is %.3f (no false alarm there)", best["num_nominal_episodes"], threshold_on, target,
+                        best["conformal_bound"])
     option_keys = [key for key in ("regress_steps", "still_tolerance", "still_steps")
                    if any(option[key] is not None for option in options)]
     point = {
         "threshold": best["threshold"], "k": best["k"], "n": best["n"],
-        "target_false_alarms_per_episode": float(target_false_alarms_per_episode),
+        "target_false_alarms_per_episode": float(target),
         "conformal_bound": best["conformal_bound"],
         "conformal_bound_over_grid": min(1.0, len(candidates) * best["conformal_bound"]),
-        "meets_target": bool(best["meets_target"]), "chosen_on": chosen_on, "rule": RULE_TEXT,
-        "num_nominal_episodes": best["num_nominal_episodes"], "num_failure_episodes": best["num_failure_episodes"],
+        "meets_target": bool(best["meets_target"]), "chosen_on": chosen_on, "threshold_on": threshold_on,
+        "rule": RULE_TEXT, "num_nominal_episodes": best["num_nominal_episodes"],
+        "num_failure_episodes": best["num_failure_episodes"],
         "validation": {key: _finite_or_none(best[key]) for key in DETECTION_KEYS},
+        **({"held_out": best["held_out"]} if held_out is not None else {}),
         "candidates": [{"k": c["k"], "n": c["n"], **{key: c[key] for key in option_keys},
                         **({"feasible": c["feasible"]} if option_keys else {}),
                         "threshold": c["threshold"], **{key: _finite_or_none(c[key]) for key in DETECTION_KEYS}}
                        for c in candidates],
     }
-    if best["regress_steps"] is not None:
-        point["progress"] = {"regress_steps": best["regress_steps"], "hold_steps": int(hold_steps),
-                             "phase_ranks": {key: dict(value) for key, value in phase_ranks.items()}}
-    if best["still_steps"] is not None:
-        point["stillness"] = {"still_steps": best["still_steps"], "tolerance": best["still_tolerance"]}
+    point.update(_option_sections(best, phase_ranks, hold_steps))
     logging.info("operating point: %s; validation recall %s%%, delay %s, %s false alarms per nominal episode; "
                  "conformal bound %.3f", describe_alarm(point),
                  point["validation"]["failure_detection_recall"], point["validation"]["failure_detection_delay"],
@@ -628,6 +682,12 @@ def calibrate_completion(episodes: Iterable[metrics.EpisodePredictions | Mapping
     ``steps`` in 1..max_steps the split-conformal p_comp threshold for the premature budget,
     then the one that declares the most completed episodes done, soonest (``calibrate``).
 
+    Its "nominal" pieces are every episode before it completes, failures included (which never
+    complete, and whose p_comp creeps up as the task is half done): a held-out split of nominal
+    runs is no sample of those, so, unlike the alarm's, this threshold is always the validation
+    split's (set on the calibration corpus, the test split's premature "done" rose 0.045 -> 0.182
+    per episode for ``robomonitor_b25_s1``, 2026-12-24).
+
     Returns threshold, steps, target_premature_per_episode, conformal_bound, meets_target,
     chosen_on, rule and validation: completion_recall (% of completed episodes declared done
     after completing), completion_delay (steps), premature_per_episode, premature_episode_rate
@@ -674,16 +734,20 @@ def describe_alarm(point: Mapping[str, Any]) -> str:
 
 
 def summary(point: Mapping[str, Any]) -> str:
-    """An operating point of ``calibrate`` in three lines (rule, guarantee, calibration metrics)."""
+    """An operating point of ``calibrate`` in a few lines (rule, guarantee, calibration metrics, the
+    held-out false alarms where its thresholds were set on held-out runs, the completion rule)."""
     chosen_on, measured = point.get("chosen_on", "validation"), point["validation"]
+    threshold_on = point.get("threshold_on", chosen_on)
+    held_out = ([f"{threshold_on} (held out): " + ", ".join(f"{key} {point['held_out'][key]}" for key in DETECTION_KEYS[2:])]
+                if "held_out" in point else [])
     return "\n".join([
         f"alarm: {describe_alarm(point)}",
         f"P(false alarm on a new nominal episode) <= {point['conformal_bound']:.3f} (target "
         f"{point['target_false_alarms_per_episode']:g}, {point['num_nominal_episodes']} nominal episodes of the "
-        f"{chosen_on}{'' if point['meets_target'] else ': too few for the target'}; over the grid "
+        f"{threshold_on}{'' if point['meets_target'] else ': too few for the target'}; over the grid "
         f"<= {point['conformal_bound_over_grid']:.3f})",
         f"{chosen_on}: " + ", ".join(f"{key} {measured[key]}" for key in DETECTION_KEYS),
-    ] + ([f"done: p_comp >= {completion['threshold']:.4f} for {completion['steps']} steps in a row ("
+    ] + held_out + ([f"done: p_comp >= {completion['threshold']:.4f} for {completion['steps']} steps in a row ("
           f"{completion['chosen_on']}: " + ", ".join(f"{key} {value}" for key, value in completion["validation"].items())
           + ")"] if (completion := point.get("completion")) else []))
 

@@ -51,6 +51,7 @@ ONSET_PROFILE_FILE = "failure_onset.png"
 # What diagnose_run reads in a run directory besides its test predictions: the validation
 # predictions its operating point was chosen on (rmjax.runs.calibrate_run writes them).
 CALIBRATION_PREDICTIONS_FILE = "calibration_predictions.csv"
+HELD_OUT_PREDICTIONS_FILE = "held_out_predictions.csv"  # the held-out nominal runs that set the thresholds
 
 
 def eval_data_config(base: DataConfig, *, dataset_dir: str, split: str, batch_size: int | None = None,
@@ -92,7 +93,9 @@ def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *,
                       grid=calibration.DEFAULT_GRID, progress: bool = False,
                       target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE,
                       phase_progress: bool = True, stillness: bool = True,
-                      predictions_path: str | os.PathLike | None = None) -> dict[str, Any]:
+                      predictions_path: str | os.PathLike | None = None,
+                      conformal_config: DataConfig | None = None,
+                      conformal_predictions_path: str | os.PathLike | None = None) -> dict[str, Any]:
     """The operating point (``calibration.calibrate``) of a monitor on the validation split
     ``data_config`` (never ``test``), with its completion rule under ``completion``
     (``calibration.calibrate_completion``); its ``provenance`` names the data and split.
@@ -100,19 +103,34 @@ def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *,
     (``report.write_predictions_csv``).
     ``phase_progress``: the phase-progress alarm is a candidate too, over the phase order of the
     split's own nominal labels (``rmjax.evaluation.progress``); ``stillness``: the stillness
-    alarm over the frames' changes (``rmjax.evaluation.motion``); ``progress``: a progress bar."""
-    if data_config.split == "test":
-        raise ValueError("calibration reads the validation split, never the test split (got split 'test')")
+    alarm over the frames' changes (``rmjax.evaluation.motion``); ``progress``: a progress bar.
+    ``conformal_config``: a held-out split of nominal runs (e.g. the benchmark's ``calibration``
+    corpus) on which the alarm's threshold is set (``calibration.calibrate``, module docstring;
+    the completion rule stays the validation split's: ``calibrate_completion``); its predictions
+    go to ``conformal_predictions_path`` and ``provenance.threshold_on`` names it."""
+    held_out_splits = [config for config in (data_config, conformal_config) if config is not None]
+    if any(config.split == "test" for config in held_out_splits):
+        raise ValueError("calibration reads the validation and calibration splits, never the test split "
+                         "(got split 'test')")
     results, _ = collect_split(predict_fn, data_config, strip_frames=0, progress=progress)
     if predictions_path is not None:
         report.write_predictions_csv(predictions_path, results)
     episodes = [result.predictions for result in results]
+    held_out = {}  # calibrate's arguments for the held-out runs, where given
+    if conformal_config is not None:
+        held_out_results, _ = collect_split(predict_fn, conformal_config, strip_frames=0, progress=progress)
+        if conformal_predictions_path is not None:
+            report.write_predictions_csv(conformal_predictions_path, held_out_results)
+        held_out = {"conformal_episodes": [result.predictions for result in held_out_results],
+                    "threshold_on": f"{conformal_config.split} split"}
     point = calibration.calibrate(episodes, grid=grid, target_false_alarms_per_episode=target_false_alarms_per_episode,
                                   phase_ranks=progress_lib.phase_ranks(episodes) if phase_progress else None,
-                                  still_grid=calibration.DEFAULT_STILL_GRID if stillness else ())
+                                  still_grid=calibration.DEFAULT_STILL_GRID if stillness else (), **held_out)
     point["completion"] = calibration.calibrate_completion(episodes,
                                                            target_premature_per_episode=target_premature_per_episode)
     point["provenance"] = {"data": data_config.dataset_dir, "split": data_config.split}
+    if conformal_config is not None:
+        point["provenance"]["threshold_on"] = {"data": conformal_config.dataset_dir, "split": conformal_config.split}
     return point
 
 

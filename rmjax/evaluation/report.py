@@ -183,6 +183,13 @@ COMPLETION_SUMMARY = (("completion_recall", "%"), ("completion_delay", "steps"),
                       ("premature_per_episode", "per episode"), ("premature_episode_rate", "%"))
 
 
+def _chosen(rule: Mapping[str, Any]) -> str:
+    """Where a calibrated rule was chosen, and its threshold set where that was elsewhere."""
+    chosen_on, threshold_on = rule.get("chosen_on", "?"), rule.get("threshold_on")
+    return f"chosen on {chosen_on}" + (f", threshold set on the {threshold_on}"
+                                       if threshold_on and threshold_on != chosen_on else "")
+
+
 def summary_markdown(report_values: Mapping[str, Any]) -> str:
     """One run's metrics as a two-column Markdown table (NaN / missing as "--")."""
     lines = ["| metric | value |", "| --- | ---: |"]
@@ -194,11 +201,10 @@ def summary_markdown(report_values: Mapping[str, Any]) -> str:
     counts = ", ".join(f"{key[4:]}={report_values[key]}" for key in report_values if key.startswith("num_"))
     point = report_values.get("operating_point")
     if point:
-        lines += ["", f"alarm (operating point, chosen on {point.get('chosen_on', '?')}): "
-                  f"{calibration.describe_alarm(point)}"]
+        lines += ["", f"alarm (operating point, {_chosen(point)}): {calibration.describe_alarm(point)}"]
         if point.get("completion"):
             completion = point["completion"]
-            lines.append(f"done (completion rule, chosen on {completion.get('chosen_on', '?')}): p_comp >= "
+            lines.append(f"done (completion rule, {_chosen(completion)}): p_comp >= "
                          f"{completion['threshold']:.4f} for {completion['steps']} steps in a row")
     return "\n".join(lines) + (f"\n\n{counts}\n" if counts else "\n")
 

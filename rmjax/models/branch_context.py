@@ -37,6 +37,11 @@ from tqdm import tqdm
 from rmjax.models.monitor import FrozenBranch
 
 
+# The pass a table is built from needs each timestep's newest frame only: ``DataConfig`` fields
+# for its smallest window (frames t - 1 and t), so it decodes and resizes 2 frames a row, not H + D.
+TABLE_PASS_WINDOW = {"window": 1, "context_delta": 1}
+
+
 @dataclasses.dataclass(frozen=True)
 class BranchContextTable:
     """H_j, z_j of every timestep of a split's episodes.
