@@ -196,19 +196,17 @@ def compare_branch_table(run_dir: str, steps: int) -> None:
 
     # The table from the training windows' own frames (H + D per row) vs from windows of one frame
     # (launch.monitor's: the table reads each row's newest frame only), alternated, the least of two.
-    windows = {"H + D frames per row": {}, "1 + 1 frames per row": branch_context.TABLE_PASS_WINDOW}
+    windows = {"training windows": {}, "windows of one frame": branch_context.TABLE_PASS_WINDOW}
     builds = {kind: [] for kind in windows}
     for _ in range(2):
         for kind, window in windows.items():
             table, seconds_taken = build_table(**window)
             builds[kind].append((seconds_taken, table))
-    reference, table = (min(builds[kind], key=lambda pair: pair[0]) for kind in windows)
-    build = table[0]
-    same = max(float(np.max(np.abs(a - b))) for a, b in ((reference[1].context_tokens, table[1].context_tokens),
-                                                          (reference[1].summary, table[1].summary)))
-    print(f"branch table of {len(table[1].summary)} timesteps: {reference[0]:.1f} s from the training windows, "
-          f"{build:.1f} s from windows of one frame ({reference[0] / build:.2f}x; max abs difference {same:.1e})")
-    table = table[1]
+    (reference_seconds, reference), (build, table) = (min(builds[kind], key=lambda pair: pair[0]) for kind in windows)
+    same = max(float(np.max(np.abs(a - b))) for a, b in ((reference.context_tokens, table.context_tokens),
+                                                          (reference.summary, table.summary)))
+    print(f"branch table of {len(table.summary)} timesteps: {reference_seconds:.1f} s from the training windows, "
+          f"{build:.1f} s from windows of one frame ({reference_seconds / build:.2f}x; max abs difference {same:.1e})")
     delta = model.config.context_delta
     kinds = {"branch on frames": [with_distinct_frames(batch, delta, True, ordered=False) for batch in batches],
              "branch table": [{**with_distinct_frames(batch, delta, False, ordered=False), **table.batch_entries(host)}

@@ -11,8 +11,8 @@ big_vision's sweeps), ``run_labels(point) -> {"method", "budget", "seed"}``, ``M
 may define ``STAGE1_RUNS`` (``{name: {"config": PRETRAIN_CONFIG, "config.KEY": value, ...}}``,
 the stage-1 runs the points start from), ``DEFAULT_VARS``, ``CALIBRATE`` (False: no
 ``launch.calibrate`` step) and ``CONFORMAL_DATA`` (the held-out nominal runs that set the
-alarm's thresholds: ``launch.calibrate --conformal_data``; absent: the validation split). Keys of a point that start with ``config.`` become
-``--config.KEY=VALUE`` overrides; other keys are labels (e.g. ``method``). String values may
+alarm's thresholds: ``launch.calibrate --conformal_data``; absent: the validation split). Keys
+of a point that start with ``config.`` become ``--config.KEY=VALUE`` overrides; other keys are labels (e.g. ``method``). String values may
 hold ``{name}`` placeholders filled from ``--var name=value``, ``{root}`` (ROOT), ``{workdir}``
 (the run's directory) and ``{stage1_NAME}`` (``ROOT/stage1_NAME/export``, the export of the
 stage-1 run NAME; using it makes the run depend on NAME).
@@ -312,10 +312,11 @@ def expand(module, root: str, variables: Mapping[str, str] | None = None, python
                     f"--budget={labels['budget']}", f"--seed={labels['seed']}"]
         steps = [("train", tuple(train))]
         if calibrate:
-            conformal = getattr(module, "CONFORMAL_DATA", None)
-            steps.append(("calibrate", (*_launch(module, python, "calibrate"), f"--checkpoint={workdir}",
-                                        *([f"--conformal_data={fill(conformal, run_variables, 'CONFORMAL_DATA')}"]
-                                          if conformal else []))))
+            calibrate_command = [*_launch(module, python, "calibrate"), f"--checkpoint={workdir}"]
+            if getattr(module, "CONFORMAL_DATA", None):
+                conformal = fill(module.CONFORMAL_DATA, run_variables, "CONFORMAL_DATA")
+                calibrate_command.append(f"--conformal_data={conformal}")
+            steps.append(("calibrate", tuple(calibrate_command)))
         steps.append(("evaluate", tuple(evaluate)))
         runs.append(Job(name, "monitor", workdir, dict(labels), overrides, tuple(steps),
                         tuple(STAGE1_PREFIX + n for n in needs)))

@@ -108,24 +108,24 @@ def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *,
     corpus) on which the alarm's threshold is set (``calibration.calibrate``, module docstring;
     the completion rule stays the validation split's: ``calibrate_completion``); its predictions
     go to ``conformal_predictions_path`` and ``provenance.threshold_on`` names it."""
-    held_out_splits = [config for config in (data_config, conformal_config) if config is not None]
-    if any(config.split == "test" for config in held_out_splits):
+    if "test" in (data_config.split, conformal_config and conformal_config.split):
         raise ValueError("calibration reads the validation and calibration splits, never the test split "
                          "(got split 'test')")
     results, _ = collect_split(predict_fn, data_config, strip_frames=0, progress=progress)
     if predictions_path is not None:
         report.write_predictions_csv(predictions_path, results)
     episodes = [result.predictions for result in results]
-    held_out = {}  # calibrate's arguments for the held-out runs, where given
+    held_out_arguments = {}  # calibrate's arguments for the held-out runs, where given
     if conformal_config is not None:
         held_out_results, _ = collect_split(predict_fn, conformal_config, strip_frames=0, progress=progress)
         if conformal_predictions_path is not None:
             report.write_predictions_csv(conformal_predictions_path, held_out_results)
-        held_out = {"conformal_episodes": [result.predictions for result in held_out_results],
-                    "threshold_on": f"{conformal_config.split} split"}
+        held_out_arguments = {"conformal_episodes": [result.predictions for result in held_out_results],
+                              "threshold_on": f"{conformal_config.split} split"}
     point = calibration.calibrate(episodes, grid=grid, target_false_alarms_per_episode=target_false_alarms_per_episode,
                                   phase_ranks=progress_lib.phase_ranks(episodes) if phase_progress else None,
-                                  still_grid=calibration.DEFAULT_STILL_GRID if stillness else (), **held_out)
+                                  still_grid=calibration.DEFAULT_STILL_GRID if stillness else (),
+                                  **held_out_arguments)
     point["completion"] = calibration.calibrate_completion(episodes,
                                                            target_premature_per_episode=target_premature_per_episode)
     point["provenance"] = {"data": data_config.dataset_dir, "split": data_config.split}
