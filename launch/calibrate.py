@@ -25,6 +25,13 @@ seen, ``data_pipelines.metaworld.generate``) those held-out runs set every candi
 threshold, on four times the nominal runs of the validation split, which then chooses among the
 candidates by recall (``rmjax.evaluation.calibration``); the completion rule stays the
 validation split's.
+
+With ``--from_predictions`` the monitor does not run: the point is chosen again from the
+predictions RUN's last calibration wrote (``calibration_predictions.csv``, and
+``held_out_predictions.csv`` where that point's thresholds were set on held-out runs;
+``rmjax.runs.recalibrate_run``), in seconds, e.g. for another ``--target_false_alarms``; then
+``python -m launch.evaluate --rescore`` gives the test metrics at it from an evaluation's
+predictions.
 """
 
 from __future__ import annotations
@@ -59,6 +66,8 @@ def define_flags():
                         "choosing among them (e.g. <generate --out>/calibration/1.0.0); default: the "
                         "validation split sets them.")
     flags.DEFINE_string("conformal_split", "calibration", "Split of --conformal_data.")
+    flags.DEFINE_bool("from_predictions", False, "Choose again from the predictions RUN's last calibration wrote, "
+                      "without running the monitor (the held-out runs too, where they set its thresholds).")
 
 
 def main(argv):
@@ -70,12 +79,19 @@ def main(argv):
         raise app.UsageError(f"--max_n must be >= 1, got {FLAGS.max_n}")
     paths.exit_unless_writable(FLAGS.checkpoint, "--checkpoint")
     logs.setup(FLAGS.checkpoint)
-    grid = tuple((k, n) for n in range(1, FLAGS.max_n + 1) for k in range(1, n + 1))
-    point = runs.calibrate_run(FLAGS.checkpoint, target_false_alarms_per_episode=FLAGS.target_false_alarms,
-                               grid=grid, batch_size=FLAGS.batch_size or None, progress=True,
-                               target_premature_per_episode=FLAGS.target_premature,
-                               phase_progress=FLAGS.phase_progress, stillness=FLAGS.stillness,
-                               conformal_data=FLAGS.conformal_data, conformal_split=FLAGS.conformal_split)
+    choice = {"grid": tuple((k, n) for n in range(1, FLAGS.max_n + 1) for k in range(1, n + 1)),
+              "target_false_alarms_per_episode": FLAGS.target_false_alarms,
+              "target_premature_per_episode": FLAGS.target_premature,
+              "phase_progress": FLAGS.phase_progress, "stillness": FLAGS.stillness}
+    if FLAGS.from_predictions:
+        if FLAGS.conformal_data or FLAGS.batch_size:
+            raise app.UsageError("--from_predictions reads the predictions the last calibration wrote (its held-out "
+                                 "runs' too): it takes neither --conformal_data nor --batch_size")
+        point = runs.recalibrate_run(FLAGS.checkpoint, **choice)
+    else:
+        point = runs.calibrate_run(FLAGS.checkpoint, batch_size=FLAGS.batch_size or None, progress=True,
+                                   conformal_data=FLAGS.conformal_data, conformal_split=FLAGS.conformal_split,
+                                   **choice)
     print(calibration.summary(point))
     print(json.dumps({key: point[key] for key in ("threshold", "k", "n", "conformal_bound")}))
     print(f"operating point: {paths.as_path(runs.resolve(FLAGS.checkpoint).workdir) / runs.OPERATING_POINT_FILE}")

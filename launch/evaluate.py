@@ -21,6 +21,16 @@ Table I over runs (rows: budget x method, mean +- std over seeds, best mean in b
 
 reads each ``RUN_EVAL_DIR/report.json`` and writes ``DIR/table1.md`` (also printed).
 
+An evaluated run scored again at its run's operating point as it is now (after ``launch.calibrate
+--from_predictions``, e.g. for another false-alarm budget), from its files alone, in seconds::
+
+  python -m launch.evaluate --rescore --out=DIR RUN_EVAL_DIR [--checkpoint=RUN]
+
+reads ``RUN_EVAL_DIR/report.json`` and ``predictions.csv`` and the ``operating_point.json`` of
+``--checkpoint`` (default: the run the report names) and writes ``DIR/report.json``,
+``predictions.csv``, ``detection_curve.png`` and ``confusion_matrix.png`` (``DIR`` may be
+``RUN_EVAL_DIR``; ``offline.rescore_evaluation``).
+
 Where the errors are, from evaluated runs' files alone (``predictions.csv``, ``metrics.jsonl``;
 e.g. the runs collected under ``docs/results/study``)::
 
@@ -68,6 +78,8 @@ def define_flags():
     flags.DEFINE_string("seed", None, "Table I seed label (default: the training config's seed).")
     flags.DEFINE_bool("plots", True, "Write one timeline PNG per episode (with --diagnose: the figures).")
     flags.DEFINE_bool("table", False, "Build Table I from the report.json of the run directories given as arguments.")
+    flags.DEFINE_bool("rescore", False, "Score the evaluated run directory given as argument again at the operating "
+                      "point of --checkpoint (default: its own run), into --out, without running the monitor.")
     flags.DEFINE_bool("diagnose", False, "Confusion matrix, learning curves and phase accuracy by part of the run "
                       "directories given as arguments (predictions.csv, metrics.jsonl), into --out.")
 
@@ -107,6 +119,27 @@ def diagnose(run_dirs, out_dir: str) -> str:
         print(table)
         print(f"{what}: {path}")
     return str(paths.as_path(out_dir) / ACCURACY_BY_PART_FILE)
+
+
+def rescore(eval_dirs, out_dir: str, checkpoint: str | None):
+    """``offline.rescore_evaluation`` of the one evaluated run directory in ``eval_dirs`` at the
+    operating point of ``checkpoint`` (default: the run its report names), into ``out_dir``."""
+    if len(eval_dirs) != 1:
+        raise app.UsageError(f"--rescore takes one evaluated run directory (holding report.json and "
+                             f"predictions.csv), got {len(eval_dirs)}")
+    eval_dir = eval_dirs[0]
+    run_dir = checkpoint or report.load_report(eval_dir)["provenance"].get("checkpoint")
+    if not run_dir:
+        raise app.UsageError(f"{eval_dir}/report.json names no checkpoint: give --checkpoint=RUN")
+    workdir = runs.resolve(run_dir).workdir
+    point = runs.read_operating_point(workdir)
+    if point is None:
+        sys.exit(f"{workdir} has no {runs.OPERATING_POINT_FILE} (python -m launch.calibrate --checkpoint={workdir})")
+    output = offline.rescore_evaluation(eval_dir, out_dir, point, plot=FLAGS.plots,
+                                        operating_point_source=str(paths.as_path(workdir) / runs.OPERATING_POINT_FILE))
+    print(report.summary_markdown(output.report))
+    print(f"report: {output.report_path}")
+    return output
 
 
 def evaluate_checkpoint(checkpoint: str, data: str, out_dir: str):
@@ -152,8 +185,8 @@ def main(argv):
     if not FLAGS.out:
         raise app.UsageError("--out is required")
     paths.exit_unless_writable(FLAGS.out, "--out")
-    if FLAGS.table and FLAGS.diagnose:
-        raise app.UsageError("--table and --diagnose are two modes: give one")
+    if FLAGS.table + FLAGS.diagnose + FLAGS.rescore > 1:
+        raise app.UsageError("--table, --diagnose and --rescore are three modes: give one")
     # A summary over runs writes no log.txt into --out (often a results folder under docs/).
     logs.setup(None if FLAGS.table or FLAGS.diagnose else FLAGS.out)
     paths.as_path(FLAGS.out).mkdir(parents=True, exist_ok=True)
@@ -163,8 +196,12 @@ def main(argv):
     if FLAGS.diagnose:
         diagnose(argv[1:], FLAGS.out)
         return
+    if FLAGS.rescore:
+        rescore(argv[1:], FLAGS.out, FLAGS.checkpoint)
+        return
     if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments {argv[1:]} (run directories go with --table or --diagnose)")
+        raise app.UsageError(f"unexpected arguments {argv[1:]} (run directories go with --table, --diagnose "
+                             "or --rescore)")
     if not FLAGS.checkpoint or not FLAGS.data:
         raise app.UsageError("--checkpoint and --data are required (or --table RUN_DIRS...)")
     if not paths.as_path(paths.exit_unless_supported(FLAGS.checkpoint, "--checkpoint")).exists():

@@ -32,7 +32,10 @@ finished step leaves ``<job>/.sweep/<step>.done`` (written only after the step e
 (one process) first compares the config each finished run recorded with the one its command
 resolves to now, and a job that differs (a default changed in the config file, another
 ``--var``) is reported STALE with the changed keys and counted as failed (its dependents are
-skipped): neither kept silently nor trained over. An interrupted step is redone, and the
+skipped): neither kept silently nor trained over. The later steps only read the trained run,
+so one whose command changed since it finished (its marker records the command; e.g.
+``CONFORMAL_DATA`` added to the sweep file) runs again, and with it every step after it, the
+progress line naming the arguments that changed. An interrupted step is redone, and the
 launchers resume from their own checkpoints (under the recorded config only); the
 evaluation writes into ``eval.partial`` and is renamed to ``eval`` when complete. SIGTERM / SIGINT are passed on to the running step (the launchers save a
 checkpoint) and the sweep then exits; if the sweep itself is killed, its step receives
@@ -45,8 +48,8 @@ program, flags and JAX version: a stale entry is never read).
 
 ``--only=PATTERN,...`` keeps the jobs whose names match (``fnmatch``) and the stage-1 jobs they
 need, e.g. ``--only='random_*'`` (no stage-1 data needed). ``--collect=DEST`` copies the small files of every finished job (``report.json``,
-``predictions.csv``, ``operating_point.json``, ``config.json``, ``metrics.jsonl``, the
-detection curve; stage-1: ``metrics.jsonl``) to ``DEST/<job>/``, merges ``commands.md`` into
+``predictions.csv``, ``operating_point.json`` and the predictions it was chosen on, ``config.json``,
+``metrics.jsonl``, the detection curve; stage-1: ``metrics.jsonl``) to ``DEST/<job>/``, merges ``commands.md`` into
 ``DEST``'s and rewrites ``DEST/table1.md`` over every run in ``DEST``: a study spread over
 sessions on machines whose disks do not last collects into one Table I (a file that would
 replace another run's, e.g. a stage-1 run redone in a later session, goes beside it, dated).
@@ -98,8 +101,10 @@ LAUNCHERS = {"pretrain": "launch.pretrain", "train": "launch.monitor", "calibrat
 CONFIG_STEPS = ("train", "pretrain")
 SHOWN_CHANGES = 3  # config changes a STALE progress line names (all of them go to the job's sweep.log)
 # Small files ``--collect`` copies (relative to a job's directory).
+# The calibration's predictions make a collected run's operating point choosable again from its
+# files (``launch.calibrate --from_predictions``, then ``launch.evaluate --rescore``).
 COLLECT_FILES = ("eval/report.json", "eval/predictions.csv", "eval/detection_curve.png", "operating_point.json",
-                 "config.json", "metrics.jsonl")
+                 "calibration_predictions.csv", "held_out_predictions.csv", "config.json", "metrics.jsonl")
 PROGRESS_METRICS = (("phase_accuracy", "phase acc"), ("phase_macro_recall", "macro recall"),
                     ("completion_ap", "comp AP"), ("failure_ap", "fail AP"), ("spurious_switch_rate", "switch"))
 
@@ -452,6 +457,25 @@ def _write_marker(job: Job, step: str, seconds: float, command: Sequence[str]) -
     os.replace(path + ".tmp", path)
 
 
+def command_change(job: Job, step: str) -> str | None:
+    """How the command of ``job``'s finished ``step`` differs from the one it ran with (its
+    marker's), as ``-ARG, +ARG`` over the launcher and its arguments (the interpreter's path is
+    not compared); None when they match or the marker recorded none."""
+    try:
+        with open(job.marker(step)) as f:
+            before = json.load(f).get("command")
+    except (OSError, ValueError, AttributeError):
+        return None
+    if not before:
+        return None
+    before, now = list(before[1:]), job.command(step)[1:]
+    if before == now:
+        return None
+    removed = [arg for arg in before if arg not in now]
+    added = [arg for arg in now if arg not in before]
+    return ", ".join([*(f"-{arg}" for arg in removed), *(f"+{arg}" for arg in added)]) or "its arguments' order"
+
+
 def trained_to_the_end(workdir: str) -> bool:
     """Whether a ``launch.monitor`` run logged its last step (``config.json``'s total_steps in
     ``metrics.jsonl``): a run stopped by a preemption request exits with 0 too."""
@@ -581,7 +605,10 @@ def run_all(all_jobs: Sequence[Job], root: str, python: str = sys.executable, ou
     some failed or are stale, 143 when stopped by a signal. ``check_command`` (``launch.check_config``):
     a job finished before whose recorded config differs from its command's now is STALE: reported
     with the changes (all of them in its ``sweep.log``), counted as failed, its dependents skipped;
-    it is neither skipped silently nor retrained over (its results stay until it is moved away)."""
+    it is neither skipped silently nor retrained over (its results stay until it is moved away).
+    A later step (calibrate, evaluate) whose command changed since it finished (``command_change``:
+    e.g. the sweep file now gives ``--conformal_data``) runs again, and so does every step after
+    a step that ran."""
     out = out or sys.stdout
     os.makedirs(root, exist_ok=True)
     lock = open(os.path.join(root, LOCK_FILE), "w")
@@ -615,18 +642,22 @@ def run_all(all_jobs: Sequence[Job], root: str, python: str = sys.executable, ou
                 print(f"{prefix} STALE: {stale}; move {job.workdir} away to run it again (or leave it out with "
                       "--only)", file=out, flush=True)
                 continue
-            parts = []
+            parts, ran = [], False
             for step, _ in job.steps:
-                if job.finished(step):
-                    unchecked = verdict is not None and verdict.get("record") is None and step == job.steps[0][0]
+                first = step == job.steps[0][0]
+                changed = None if first or not job.finished(step) else command_change(job, step)
+                if job.finished(step) and not ran and changed is None:
+                    unchecked = verdict is not None and verdict.get("record") is None and first
                     parts.append(f"{step} done before{' (no recorded config to check)' if unchecked else ''}")
                     continue
                 code, seconds = run_step(executor, job, step)
+                ran = True  # the steps after it read what it wrote: they run again too
+                redone = f" (redone: its command changed, {changed})" if changed else ""
                 if code != 0:
                     failed.add(job.name)
-                    parts.append(f"{step} FAILED (exit {code}, see {os.path.join(job.workdir, LOG_FILE)})")
+                    parts.append(f"{step} FAILED (exit {code}, see {os.path.join(job.workdir, LOG_FILE)}){redone}")
                     break
-                parts.append(f"{step} {seconds:.0f} s")
+                parts.append(f"{step} {seconds:.0f} s{redone}")
             print(f"{prefix} {', '.join(parts)}{progress_metrics(job)}", file=out, flush=True)
             if job.kind == "monitor" and job.name not in failed and any("done before" not in p for p in parts):
                 write_table(executor, all_jobs, root, python)

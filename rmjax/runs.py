@@ -19,6 +19,7 @@ Kept apart from the pure model modules (as Octo's ``OctoModel.save_pretrained`` 
     WORKDIR/operating_point.json  the calibrated alarm rule (``write_operating_point``)
     WORKDIR/calibration_predictions.csv  the validation predictions it was chosen on (``calibrate_run``)
     WORKDIR/held_out_predictions.csv     the held-out nominal runs that set its thresholds, where given
+                                         (``recalibrate_run`` chooses again from these two files)
 
 ``resolve(path)`` turns "a run folder or one of its step directories" into a ``RunRef``;
 ``load_monitor(path)`` loads a stage-2 run (best-by-validation or a step) for evaluation,
@@ -345,35 +346,63 @@ def load_monitor(path: str, step: int | None = None) -> LoadedMonitor:
                          ref.workdir)
 
 
-def calibrate_run(path: str, *, target_false_alarms_per_episode: float = calibration.DEFAULT_TARGET_FALSE_ALARMS,
-                  grid=calibration.DEFAULT_GRID, data_config=None, batch_size: int | None = None,
-                  progress: bool = False,
-                  target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE,
-                  phase_progress: bool = True, stillness: bool = True,
-                  conformal_data: str | None = None, conformal_split: str = "calibration") -> dict[str, Any]:
-    """Chooses the operating point (alarm and completion rules) of the stage-2 run at ``path`` on its validation
-    split (``offline.calibrate_monitor``; ``data_config`` default: the run's ``eval_split``; ``phase_progress``,
-    ``stillness``: those alarms are candidates) with its best-by-validation params, writes
-    ``WORKDIR/operating_point.json`` and the validation predictions it was chosen on
-    (``WORKDIR/calibration_predictions.csv``); returns the point. ``conformal_data``: a dataset
-    directory whose split ``conformal_split`` (held-out nominal runs, read with the run's
-    window, cameras and image size) sets the candidate alarms' thresholds
-    (``WORKDIR/held_out_predictions.csv``)."""
+def calibrate_run(path: str, *, data_config=None, batch_size: int | None = None, progress: bool = False,
+                  conformal_data: str | None = None, conformal_split: str = "calibration", **choice) -> dict[str, Any]:
+    """Chooses the operating point (alarm and completion rules; ``choice``: the keyword arguments of
+    ``offline.choose_operating_point``) of the stage-2 run at ``path`` on its validation split
+    (``offline.calibrate_monitor``; ``data_config`` default: the run's ``eval_split``) with its
+    best-by-validation params, writes ``WORKDIR/operating_point.json`` and the validation
+    predictions it was chosen on (``WORKDIR/calibration_predictions.csv``); returns the point.
+    ``conformal_data``: a dataset directory whose split ``conformal_split`` (held-out nominal
+    runs, read with the run's window, cameras and image size) sets the candidate alarms'
+    thresholds (``WORKDIR/held_out_predictions.csv``; without it an earlier calibration's file is
+    removed: the files are those of the point)."""
     loaded = load_monitor(path)
     data_config = data_config or offline.run_validation_data_config(loaded.config, batch_size=batch_size)
     workdir = paths.as_path(loaded.workdir, "workdir")
     conformal_config = None
     if conformal_data:
         conformal_config = dataclasses.replace(data_config, dataset_dir=conformal_data, split=conformal_split)
-    point = offline.calibrate_monitor(loaded.predict_fn, data_config, grid=grid, progress=progress,
-                                      target_false_alarms_per_episode=target_false_alarms_per_episode,
-                                      target_premature_per_episode=target_premature_per_episode,
-                                      phase_progress=phase_progress, stillness=stillness,
+    elif (workdir / offline.HELD_OUT_PREDICTIONS_FILE).exists():
+        (workdir / offline.HELD_OUT_PREDICTIONS_FILE).unlink()
+    point = offline.calibrate_monitor(loaded.predict_fn, data_config, progress=progress,
                                       predictions_path=workdir / offline.CALIBRATION_PREDICTIONS_FILE,
                                       conformal_config=conformal_config,
-                                      conformal_predictions_path=workdir / offline.HELD_OUT_PREDICTIONS_FILE)
+                                      conformal_predictions_path=workdir / offline.HELD_OUT_PREDICTIONS_FILE, **choice)
     point["provenance"].update(checkpoint=loaded.workdir, step=loaded.step)
     write_operating_point(loaded.workdir, point)
+    return point
+
+
+def recalibrate_run(path: str, **choice) -> dict[str, Any]:
+    """``calibrate_run``'s choice again (``choice``: e.g. another ``target_false_alarms_per_episode``)
+    from the predictions the run's last calibration wrote (``offline.calibrate_from_predictions``:
+    ``calibration_predictions.csv``, and ``held_out_predictions.csv`` where that point's thresholds
+    were set on held-out runs), without loading the monitor; rewrites ``operating_point.json``,
+    keeping the last point's provenance (data, checkpoint, step). Refused when the run's best
+    params are no longer those of the step the predictions came from. Returns the point."""
+    workdir = paths.as_path(resolve(path).workdir, "workdir")
+    previous = read_operating_point(workdir)
+    predictions = workdir / offline.CALIBRATION_PREDICTIONS_FILE
+    if previous is None or not predictions.exists():
+        raise FileNotFoundError(f"{workdir} holds no {OPERATING_POINT_FILE} with its {offline.CALIBRATION_PREDICTIONS_FILE}: "
+                                "calibrate it first (python -m launch.calibrate --checkpoint=RUN)")
+    best = workdir / checkpoint.BEST_DIR   # a collected run folder has none
+    best_steps = sorted(int(p.name) for p in best.iterdir() if p.name.isdigit()) if best.exists() else []
+    chosen_at = previous.get("provenance", {}).get("step")
+    if best_steps and chosen_at is not None and best_steps[-1] != chosen_at:
+        raise ValueError(f"{workdir}: its predictions are of step {chosen_at}, its best params now of step "
+                         f"{best_steps[-1]}: calibrate it with the monitor (launch.calibrate without --from_predictions)")
+    held_out = None
+    if "threshold_on" in previous.get("provenance", {}):
+        held_out = workdir / offline.HELD_OUT_PREDICTIONS_FILE
+        if not held_out.exists():
+            raise FileNotFoundError(f"{workdir}/{OPERATING_POINT_FILE} had its thresholds set on "
+                                    f"{previous['provenance']['threshold_on']}, but {held_out} is missing")
+    point = offline.calibrate_from_predictions(predictions, held_out_predictions_path=held_out,
+                                               threshold_on=previous.get("threshold_on"), **choice)
+    point["provenance"] = {**previous.get("provenance", {}), **point["provenance"]}
+    write_operating_point(workdir, point)
     return point
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -446,6 +447,79 @@ def test_calibrate_monitor_runs_a_predictor_over_the_validation_split(tmp_path):
     with pytest.raises(ValueError, match="never the test split"):
         offline.calibrate_monitor(labels_as_p_fail, config,
                                   conformal_config=dataclasses.replace(config, split="test"))
+
+
+def assert_same_point(got, expected, where="point"):
+    """Equal but for provenance, floats within the predictions CSV's rounding (6 decimals)."""
+    if isinstance(expected, dict):
+        assert set(got) == set(expected), where
+        for key in expected:
+            if key != "provenance":
+                assert_same_point(got[key], expected[key], f"{where}.{key}")
+    elif isinstance(expected, list):
+        assert len(got) == len(expected), where
+        for index, (a, b) in enumerate(zip(got, expected)):
+            assert_same_point(a, b, f"{where}[{index}]")
+    elif isinstance(expected, float):
+        assert got == pytest.approx(expected, abs=1e-6, nan_ok=True), where
+    else:
+        assert got == expected, where
+
+
+def test_recalibrate_run_chooses_again_from_the_predictions_a_calibration_wrote(tmp_path):
+    """``runs.recalibrate_run`` (``launch.calibrate --from_predictions``), from the two CSVs of a
+    calibration on held-out runs, gives the point ``calibrate_monitor`` chooses with the
+    predictor, at the budget it was chosen for and at another one, without the predictor."""
+    validation = make_synthetic_episodes(8, T=(10, 14), image_size=16, seed=4, id_prefix="val")
+    config = DataConfig(dataset_dir=write_synthetic_dataset(tmp_path / "val", splits={"validation": validation},
+                                                            image_size=16),
+                        split="validation", cameras=("front", "wrist"), image_size=16, window=3, context_delta=1,
+                        batch_size=4, shuffle=False, pairs=False)
+    nominal = [e for e in make_synthetic_episodes(12, T=(10, 14), image_size=16, seed=6, id_prefix="cal")
+               if e.failure_type == "none"]
+    held_out = dataclasses.replace(config, split="calibration",
+                                   dataset_dir=write_synthetic_dataset(tmp_path / "cal", splits={"calibration": nominal},
+                                                                       image_size=16))
+
+    def noisy_labels(batch):  # p_fail near the failure labels, p_comp near the completion ones
+        wobble = 0.2 * np.sin(1.7 * batch["timestep"] + 0.3 * np.arange(batch["timestep"].shape[0])[:, None])
+        return {"phase_probs": np.ones(batch["phase"].shape + (4,), np.float32) / 4,
+                "p_fail": (0.3 + 0.4 * batch["failure"] + wobble).astype(np.float32),
+                "p_comp": (0.1 + 0.8 * batch["completion"] + 0.5 * wobble).astype(np.float32)}
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    files = {"predictions_path": run / offline.CALIBRATION_PREDICTIONS_FILE,
+             "conformal_predictions_path": run / offline.HELD_OUT_PREDICTIONS_FILE}
+    chosen = {}
+    for budget in (0.1, 0.3):
+        with_predictor = offline.calibrate_monitor(noisy_labels, config, conformal_config=held_out, grid=[(1, 1), (2, 3)],
+                                                   target_false_alarms_per_episode=budget, **files)
+        with_predictor["provenance"].update(checkpoint=str(run), step=7)
+        if budget == 0.1:
+            runs.write_operating_point(run, with_predictor)
+        again = runs.recalibrate_run(str(run), grid=[(1, 1), (2, 3)], target_false_alarms_per_episode=budget)
+        assert_same_point(again, with_predictor)
+        assert again["provenance"] == {**with_predictor["provenance"], "predictions": str(files["predictions_path"]),
+                                       "held_out_predictions": str(files["conformal_predictions_path"])}
+        assert runs.read_operating_point(run) == again
+        chosen[budget] = (again["k"], again["n"], again["threshold"], again["validation"]["failure_detection_recall"])
+    assert chosen[0.1] != chosen[0.3], chosen   # the budget changes the point
+    assert again["threshold_on"] == "calibration split" and again["num_nominal_episodes"] == len(nominal)
+    (run / "best" / "7").mkdir(parents=True)
+    runs.recalibrate_run(str(run))                # the best params are still step 7's
+    (run / "best" / "9").mkdir()
+    with pytest.raises(ValueError, match="its predictions are of step 7, its best params now of step 9"):
+        runs.recalibrate_run(str(run))
+    shutil.rmtree(run / "best")
+    files["conformal_predictions_path"].unlink()
+    with pytest.raises(FileNotFoundError, match="held_out_predictions.csv is missing"):
+        runs.recalibrate_run(str(run))
+    (tmp_path / "bare").mkdir()
+    (tmp_path / "bare" / "config.json").write_text("{}")
+    with pytest.raises(FileNotFoundError, match="calibrate it first"):
+        runs.recalibrate_run(str(tmp_path / "bare"))
 
 
 def test_operating_point_file_round_trip_through_the_run_directory(tmp_path):

@@ -317,6 +317,63 @@ def test_diagnose_cli_draws_confusion_curves_and_accuracy_by_part_from_run_files
     assert failed.returncode != 0 and "holds neither predictions.csv nor metrics.jsonl" in failed.stderr
 
 
+def test_rescore_at_another_operating_point_equals_evaluating_there(dataset, tmp_path):
+    """Scoring an evaluation's files again at point B (the CLI, from the run's operating_point.json)
+    gives the report an evaluation at B writes, metric for metric (the CSV keeps 6 decimals of
+    p_fail = t / 100: exact here), with the first report's provenance and counts; in place too."""
+    import os
+    import subprocess
+    import sys
+
+    from rmjax import runs
+
+    _, config = dataset
+    point_a = {"threshold": 0.05, "k": 1, "n": 1, "chosen_on": "validation"}
+    point_b = {"threshold": 0.07, "k": 2, "n": 3, "chosen_on": "validation", "completion": {"threshold": 0.2, "steps": 2}}
+    provenance = {"method": "robomonitor", "budget": "13", "seed": 0}
+    first = offline.evaluate_split(final_readout_probe, config, tmp_path / "eval_a", operating_point=point_a,
+                                   provenance=provenance, plot=False, progress=False)
+    at_b = offline.evaluate_split(final_readout_probe, config, tmp_path / "eval_b", operating_point=point_b,
+                                  provenance=provenance, plot=False, progress=False).report
+    assert at_b["failure_detection_delay"] != first.report["failure_detection_delay"]   # the points differ
+    rescored = offline.rescore_evaluation(tmp_path / "eval_a", tmp_path / "rescored", point_b,
+                                          operating_point_source="B").report
+
+    def assert_same_metrics(got, expected):
+        assert set(got) == set(expected)
+        for key, value in expected.items():
+            if key != "provenance":
+                assert got[key] == (pytest.approx(value, nan_ok=True) if isinstance(value, float) else value), key
+
+    assert_same_metrics(rescored, at_b)
+    assert rescored["provenance"] == {**first.report["provenance"], "rescored_from": str(tmp_path / "eval_a"),
+                                      "operating_point_source": "B"}
+    assert (tmp_path / "rescored" / report.PREDICTIONS_FILE).read_bytes() == open(first.predictions_path, "rb").read()
+
+    # The CLI: the run the report names, its operating point now B; in place.
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text("{}")
+    runs.write_operating_point(run_dir, point_b)
+    saved = json.loads((tmp_path / "eval_a" / report.REPORT_FILE).read_text())
+    saved["provenance"]["checkpoint"] = str(run_dir)
+    (tmp_path / "eval_a" / report.REPORT_FILE).write_text(json.dumps(saved))
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    done = subprocess.run([sys.executable, "-m", "launch.evaluate", "--rescore", f"--out={tmp_path / 'eval_a'}",
+                           str(tmp_path / "eval_a")], cwd=repo, capture_output=True, text=True,
+                          env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert done.returncode == 0, done.stderr
+    in_place = json.loads((tmp_path / "eval_a" / report.REPORT_FILE).read_text())
+    assert_same_metrics(report.load_report(tmp_path / "eval_a"), report.load_report(tmp_path / "eval_b"))
+    assert in_place["provenance"]["operating_point_source"] == str(run_dir / runs.OPERATING_POINT_FILE)
+    assert (tmp_path / "eval_a" / offline.CURVE_FILE).exists() and (tmp_path / "eval_a" / offline.CONFUSION_FILE).exists()
+    (run_dir / runs.OPERATING_POINT_FILE).unlink()
+    failed = subprocess.run([sys.executable, "-m", "launch.evaluate", "--rescore", f"--out={tmp_path / 'c'}",
+                             str(tmp_path / "eval_a")], cwd=repo, capture_output=True, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert failed.returncode != 0 and f"{run_dir} has no operating_point.json" in failed.stderr
+
+
 def test_plot_confusion_rejects_a_mismatched_matrix(tmp_path):
     with pytest.raises(ValueError, match=r"counts must be \[K, K\] with K = 3 labels, got \(2, 2\)"):
         plots.plot_confusion(np.ones((2, 2), int), ["a", "b", "c"], str(tmp_path / "c.png"))

@@ -304,8 +304,14 @@ def test_pretrain_sft_calibrate_evaluate_export_under_the_scheme(mapped, local_d
     workdir = PREFIX + "monitor"
     trained = launch_monitor.train(_monitor_config(data), workdir)
     assert trained.finished and os.listdir(root / "monitor" / "best")
+    (root / "monitor" / offline.HELD_OUT_PREDICTIONS_FILE).write_text("an earlier calibration's")
     point = runs.calibrate_run(workdir)
     assert runs.read_operating_point(workdir) == json.loads((root / "monitor" / "operating_point.json").read_text())
+    assert not (root / "monitor" / offline.HELD_OUT_PREDICTIONS_FILE).exists()  # not this point's: removed
+    again = runs.recalibrate_run(workdir)   # from the predictions it wrote, through the same filesystem layer
+    assert (again["k"], again["n"]) == (point["k"], point["n"])
+    assert again["threshold"] == pytest.approx(point["threshold"], abs=1e-6)
+    assert again["provenance"]["predictions"] == PREFIX + "monitor/" + offline.CALIBRATION_PREDICTIONS_FILE
 
     loaded = runs.load_monitor(workdir)
     data_config = offline.eval_data_config(DataConfig.from_dict(loaded.config.data), dataset_dir=data, split="test")
@@ -318,6 +324,6 @@ def test_pretrain_sft_calibrate_evaluate_export_under_the_scheme(mapped, local_d
     bundle_path = launch_export.export_checkpoint(workdir, PREFIX + "bundle")
     assert bundle_path == PREFIX + "bundle"
     bundle = load_bundle(bundle_path, batch_sizes=(1,))
-    assert bundle.operating_point == point and bundle.path == PREFIX + "bundle"
+    assert bundle.operating_point == again and bundle.path == PREFIX + "bundle"   # the run's point now
     assert not (root / "bundle" / ".verified.json").exists()  # remote bundles are hashed at every load
     assert jax.tree.leaves(bundle.params)

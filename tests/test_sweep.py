@@ -193,13 +193,15 @@ FAKE_LAUNCHER = textwrap.dedent('''
         open(os.path.join(out, "metrics.jsonl"), "w").write('{"step": 1}\\n{"step": 2}\\n')
     elif step == "calibrate":
         json.dump({"threshold": 0.5, "k": 1, "n": 1}, open(os.path.join(out, "operating_point.json"), "w"))
+        open(os.path.join(out, "calibration_predictions.csv"), "w").write("episode,t\\n")
 ''')
 
 
-def _fake_sweep_module(tmp_path, points=(("a", "{stage1_s}"), ("b", "{stage1_s}"))) -> str:
+def _fake_sweep_module(tmp_path, points=(("a", "{stage1_s}"), ("b", "{stage1_s}")), conformal=None) -> str:
     (tmp_path / "fake_launch.py").write_text(FAKE_LAUNCHER)
     path = tmp_path / "fake_study.py"
     path.write_text(textwrap.dedent(f'''
+        CONFORMAL_DATA = {conformal!r}
         MONITOR_CONFIG = "configs/monitor.py:tiny"
         EVAL_DATA = "/test"
         LAUNCHERS = {{"pretrain": "fake_launch", "train": "fake_launch", "calibrate": "fake_launch",
@@ -217,11 +219,11 @@ def _fake_sweep_module(tmp_path, points=(("a", "{stage1_s}"), ("b", "{stage1_s}"
     return str(path)
 
 
-def _sweep(tmp_path, root, slow="", points=(("a", "{stage1_s}"), ("b", "{stage1_s}"))):
+def _sweep(tmp_path, root, slow="", points=(("a", "{stage1_s}"), ("b", "{stage1_s}")), conformal=None):
     env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{REPO}", FAKE_CALLS=str(tmp_path / "calls"),
                FAKE_TERMINATED=str(tmp_path / "terminated"), FAKE_SLOW_STEP=slow, OMP_NUM_THREADS="1")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)  # tests/conftest.py's: the sweep then picks ROOT/jax_cache
-    return subprocess.Popen([sys.executable, "-m", "launch.sweep", f"--sweep={_fake_sweep_module(tmp_path, points)}",
+    return subprocess.Popen([sys.executable, "-m", "launch.sweep", f"--sweep={_fake_sweep_module(tmp_path, points, conformal)}",
                              f"--workdir={root}", "--run"], cwd=REPO, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
@@ -297,6 +299,32 @@ def test_a_finished_run_whose_command_now_gives_another_config_is_reported_stale
     assert "# STALE:" in (root / "a_b13_s0" / "sweep.log").read_text()
 
 
+def test_a_later_step_whose_command_changed_runs_again_with_the_steps_after_it(tmp_path):
+    """A finished run whose calibration command changed since (the sweep file now names held-out
+    nominal runs) is calibrated again with the new command and then evaluated again (the
+    evaluation reads the operating point); its training is kept. Once redone, nothing runs again."""
+    root = tmp_path / "root"
+    out, err = _sweep(tmp_path, root).communicate(timeout=120)
+    assert "redone" not in out, out + err
+    calls = len(_calls(tmp_path))
+    process = _sweep(tmp_path, root, conformal="/held_out")
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 0, out + err
+    lines = out.strip().splitlines()
+    assert lines[0].startswith("[1/3] stage1_s: pretrain done before")
+    for line, name in zip(lines[1:3], ("[2/3] a_b13_s0", "[3/3] b_b13_s0")):
+        assert line.startswith(f"{name}: train done before, calibrate "), line
+        assert "s (redone: its command changed, +--conformal_data=/held_out), evaluate " in line, line
+    assert _calls(tmp_path)[calls:] == ["calibrate a_b13_s0", "evaluate a_b13_s0",
+                                        "calibrate b_b13_s0", "evaluate b_b13_s0"]
+    marker = json.loads((root / "a_b13_s0" / ".sweep" / "calibrate.done").read_text())
+    assert marker["command"][-1] == "--conformal_data=/held_out"
+    calls = len(_calls(tmp_path))
+    out, err = _sweep(tmp_path, root, conformal="/held_out").communicate(timeout=120)
+    assert "redone" not in out and len(_calls(tmp_path)) == calls, out + err
+    assert "calibrate done before, evaluate done before" in out.splitlines()[1]
+
+
 def test_collect_merges_runs_and_sessions_of_earlier_machines(tmp_path, monkeypatch):
     """A study spread over sessions whose disks do not last: a run collected before (its run
     directory gone) stays in Table I, and commands.md keeps the earlier machine's session."""
@@ -317,6 +345,7 @@ def test_collect_merges_runs_and_sessions_of_earlier_machines(tmp_path, monkeypa
     for _ in range(2):  # collecting twice changes nothing
         copied = sweep.collect(sweep.jobs(module, str(root), {}), str(root), str(dest))
     assert (dest / "a_b13_s0" / "report.json").exists() and (dest / "a_b13_s0" / "operating_point.json").exists()
+    assert (dest / "a_b13_s0" / "calibration_predictions.csv").exists()   # the point can be chosen again
     assert all(path.startswith(str(dest)) for path in copied)
     table = (dest / "table1.md").read_text().splitlines()
     assert table == [f"| {dest / name} |" for name in ("a_b13_s0", "b_b13_s0", "old_b13_s1")]

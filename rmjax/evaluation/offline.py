@@ -4,7 +4,9 @@
 validation split (what ``python -m launch.calibrate`` stores in the run).
 ``evaluate_split(predict_fn, data_config, out_dir)`` is what ``python -m launch.evaluate``
 runs once it has built the monitor's ``predict_fn`` from a checkpoint; tests call it with a
-fake predictor. It writes into ``out_dir``::
+fake predictor. ``rescore_evaluation(eval_dir, out_dir, operating_point)`` scores its files
+again at another operating point without the monitor (``launch.evaluate --rescore``). It writes
+into ``out_dir``::
 
   report.json       the paper's metrics (percent), counts, the operating point, provenance and
                     the phase confusion counts (``phase_confusion``: ``phases``, ``counts``
@@ -34,6 +36,8 @@ import logging
 import os
 from collections.abc import Mapping
 from typing import Any
+
+import numpy as np
 
 from rmjax import metrics, paths
 from rmjax.data.config import DataConfig
@@ -88,49 +92,78 @@ def collect_split(predict_fn: runner.PredictFn, data_config: DataConfig, *, stri
     return results, iterator.report.num_skipped
 
 
-def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *,
-                      target_false_alarms_per_episode: float = calibration.DEFAULT_TARGET_FALSE_ALARMS,
-                      grid=calibration.DEFAULT_GRID, progress: bool = False,
-                      target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE,
-                      phase_progress: bool = True, stillness: bool = True,
-                      predictions_path: str | os.PathLike | None = None,
-                      conformal_config: DataConfig | None = None,
-                      conformal_predictions_path: str | os.PathLike | None = None) -> dict[str, Any]:
-    """The operating point (``calibration.calibrate``) of a monitor on the validation split
-    ``data_config`` (never ``test``), with its completion rule under ``completion``
-    (``calibration.calibrate_completion``); its ``provenance`` names the data and split.
-    ``predictions_path``: the validation predictions it was chosen on are written there too
-    (``report.write_predictions_csv``).
-    ``phase_progress``: the phase-progress alarm is a candidate too, over the phase order of the
-    split's own nominal labels (``rmjax.evaluation.progress``); ``stillness``: the stillness
-    alarm over the frames' changes (``rmjax.evaluation.motion``); ``progress``: a progress bar.
-    ``conformal_config``: a held-out split of nominal runs (e.g. the benchmark's ``calibration``
-    corpus) on which the alarm's threshold is set (``calibration.calibrate``, module docstring;
-    the completion rule stays the validation split's: ``calibrate_completion``); its predictions
-    go to ``conformal_predictions_path`` and ``provenance.threshold_on`` names it."""
-    if "test" in (data_config.split, conformal_config and conformal_config.split):
-        raise ValueError("calibration reads the validation and calibration splits, never the test split "
-                         "(got split 'test')")
-    results, _ = collect_split(predict_fn, data_config, strip_frames=0, progress=progress)
-    if predictions_path is not None:
-        report.write_predictions_csv(predictions_path, results)
-    episodes = [result.predictions for result in results]
-    held_out_arguments = {}  # calibrate's arguments for the held-out runs, where given
-    if conformal_config is not None:
-        held_out_results, _ = collect_split(predict_fn, conformal_config, strip_frames=0, progress=progress)
-        if conformal_predictions_path is not None:
-            report.write_predictions_csv(conformal_predictions_path, held_out_results)
-        held_out_arguments = {"conformal_episodes": [result.predictions for result in held_out_results],
-                              "threshold_on": f"{conformal_config.split} split"}
+def choose_operating_point(episodes, *, held_out_episodes=None, threshold_on: str | None = None,
+                           target_false_alarms_per_episode: float = calibration.DEFAULT_TARGET_FALSE_ALARMS,
+                           grid=calibration.DEFAULT_GRID,
+                           target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE,
+                           phase_progress: bool = True, stillness: bool = True) -> dict[str, Any]:
+    """The operating point of a monitor's validation predictions ``episodes`` (``calibration.calibrate``),
+    with its completion rule under ``completion`` (``calibration.calibrate_completion``).
+    ``held_out_episodes``: held-out nominal runs that set the alarm's thresholds (``threshold_on``
+    names them; the completion rule stays the validation split's). ``phase_progress``: the
+    phase-progress alarm is a candidate too, over the phase order of the episodes' own nominal
+    labels (``rmjax.evaluation.progress``); ``stillness``: the stillness alarm over the frames'
+    changes (``rmjax.evaluation.motion``)."""
+    held_out_arguments = {}
+    if held_out_episodes is not None:
+        held_out_arguments = {"conformal_episodes": list(held_out_episodes),
+                              **({"threshold_on": threshold_on} if threshold_on else {})}
     point = calibration.calibrate(episodes, grid=grid, target_false_alarms_per_episode=target_false_alarms_per_episode,
                                   phase_ranks=progress_lib.phase_ranks(episodes) if phase_progress else None,
                                   still_grid=calibration.DEFAULT_STILL_GRID if stillness else (),
                                   **held_out_arguments)
     point["completion"] = calibration.calibrate_completion(episodes,
                                                            target_premature_per_episode=target_premature_per_episode)
+    return point
+
+
+def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *, progress: bool = False,
+                      predictions_path: str | os.PathLike | None = None,
+                      conformal_config: DataConfig | None = None,
+                      conformal_predictions_path: str | os.PathLike | None = None, **choice) -> dict[str, Any]:
+    """The operating point (``choose_operating_point``, whose keyword arguments ``choice`` takes)
+    of a monitor on the validation split ``data_config`` (never ``test``); its ``provenance``
+    names the data and split. ``predictions_path``: the validation predictions it was chosen on
+    are written there too (``report.write_predictions_csv``; ``calibrate_from_predictions``
+    chooses again from them). ``conformal_config``: a held-out split of nominal runs (e.g. the
+    benchmark's ``calibration`` corpus) on which the alarm's threshold is set
+    (``calibration.calibrate``, module docstring); its predictions go to
+    ``conformal_predictions_path`` and ``provenance.threshold_on`` names it. ``progress``: a
+    progress bar."""
+    if "test" in (data_config.split, conformal_config and conformal_config.split):
+        raise ValueError("calibration reads the validation and calibration splits, never the test split "
+                         "(got split 'test')")
+    results, _ = collect_split(predict_fn, data_config, strip_frames=0, progress=progress)
+    if predictions_path is not None:
+        report.write_predictions_csv(predictions_path, results)
+    held_out = None
+    if conformal_config is not None:
+        held_out_results, _ = collect_split(predict_fn, conformal_config, strip_frames=0, progress=progress)
+        if conformal_predictions_path is not None:
+            report.write_predictions_csv(conformal_predictions_path, held_out_results)
+        held_out = [result.predictions for result in held_out_results]
+    point = choose_operating_point([result.predictions for result in results], held_out_episodes=held_out,
+                                   threshold_on=conformal_config and f"{conformal_config.split} split", **choice)
     point["provenance"] = {"data": data_config.dataset_dir, "split": data_config.split}
     if conformal_config is not None:
         point["provenance"]["threshold_on"] = {"data": conformal_config.dataset_dir, "split": conformal_config.split}
+    return point
+
+
+def calibrate_from_predictions(predictions_path: str | os.PathLike, *,
+                               held_out_predictions_path: str | os.PathLike | None = None,
+                               threshold_on: str | None = None, **choice) -> dict[str, Any]:
+    """``calibrate_monitor``'s choice again from the predictions it wrote (``predictions_path``,
+    and ``held_out_predictions_path`` where held-out runs set the thresholds), without running
+    the monitor: seconds instead of a pass over the splits, e.g. for another false-alarm budget.
+    The CSV keeps 6 decimals, so thresholds may move by up to 5e-7. ``provenance.predictions``
+    names the files."""
+    held_out = report.read_predictions_csv(held_out_predictions_path) if held_out_predictions_path else None
+    point = choose_operating_point(report.read_predictions_csv(predictions_path), held_out_episodes=held_out,
+                                   threshold_on=threshold_on, **choice)
+    point["provenance"] = {"predictions": os.fspath(predictions_path)}
+    if held_out_predictions_path:
+        point["provenance"]["held_out_predictions"] = os.fspath(held_out_predictions_path)
     return point
 
 
@@ -172,21 +205,13 @@ def evaluate_split(
     """
     if operating_point is None:
         operating_point = {"threshold": float(threshold), "k": 1, "n": 1, "chosen_on": "threshold argument"}
-    rule = calibration.as_rule(operating_point)
     results, num_skipped = collect_split(predict_fn, data_config, progress=progress)
     episodes = [result.predictions for result in results]
-    values = metrics.compute_report(episodes, alarms=[calibration.episode_alarms(e, operating_point) for e in episodes])
-    if operating_point.get("completion"):
-        values.update(calibration.completion_metrics(episodes, operating_point["completion"]))
-    values["num_windows"] = sum(result.num_steps for result in results)
-    values["num_skipped_episodes"] = num_skipped
     full_provenance = {"data": data_config.dataset_dir, "split": data_config.split, "window": data_config.window,
                        **(provenance or {})}
-    built = report.build_report(values, threshold=rule.threshold, provenance=full_provenance,
-                                operating_point=operating_point)
-    confusion = metrics.phase_confusion(episodes, len(PHASES))
-    built["phase_confusion"] = {"phases": list(PHASES), "counts": confusion.tolist()}
-    built["phase_accuracy_by_part"] = metrics.phase_accuracy_by_part(episodes)
+    built = score_episodes(episodes, operating_point, full_provenance,
+                           counts={"num_windows": sum(result.num_steps for result in results),
+                                   "num_skipped_episodes": num_skipped})
     out_dir = paths.as_path(out_dir, "out_dir")
     out_dir.mkdir(parents=True, exist_ok=True)
     report_path = report.write_report(str(out_dir / report.REPORT_FILE), built)
@@ -194,15 +219,72 @@ def evaluate_split(
     curve_path = confusion_path = None
     timeline_paths = []
     if plot:
-        curve = calibration.detection_curve(episodes, rule.k, rule.n,
-                                            forced=calibration.forced_alarms(episodes, operating_point))
-        curve_path = plots.plot_detection_curve(curve, values, operating_point, str(out_dir / CURVE_FILE))
-        confusion_path = plots.plot_confusion(confusion, PHASES, str(out_dir / CONFUSION_FILE),
-                                              title=str(full_provenance.get("method", "")))
-        timeline_paths = plots.plot_timelines(results, out_dir / TIMELINES_DIR, threshold=rule.threshold,
+        curve_path, confusion_path = write_report_plots(episodes, built, operating_point, out_dir)
+        timeline_paths = plots.plot_timelines(results, out_dir / TIMELINES_DIR,
+                                              threshold=calibration.as_rule(operating_point).threshold,
                                               cameras=data_config.camera_names)
     logging.info("wrote %s, %s and %d timelines", report_path, predictions_path, len(timeline_paths))
     return EvaluationOutput(built, report_path, predictions_path, timeline_paths, curve_path, confusion_path)
+
+
+def score_episodes(episodes, operating_point: Mapping[str, Any], provenance: Mapping[str, Any], *,
+                   counts: Mapping[str, int]) -> dict[str, Any]:
+    """The report of an evaluated split's predictions ``episodes``: ``metrics.compute_report`` with
+    the alarms of ``operating_point``'s rule (and its completion rule's metrics, where it has
+    one), ``counts`` (num_windows, num_skipped_episodes), the phase confusion counts
+    (``phases``, ``counts`` [true][predicted] over labelled steps), the phase accuracy by part
+    and ``provenance``."""
+    values = metrics.compute_report(episodes, alarms=[calibration.episode_alarms(e, operating_point) for e in episodes])
+    if operating_point.get("completion"):
+        values.update(calibration.completion_metrics(episodes, operating_point["completion"]))
+    values.update(counts)
+    built = report.build_report(values, threshold=calibration.as_rule(operating_point).threshold,
+                                provenance=provenance, operating_point=operating_point)
+    built["phase_confusion"] = {"phases": list(PHASES), "counts": metrics.phase_confusion(episodes, len(PHASES)).tolist()}
+    built["phase_accuracy_by_part"] = metrics.phase_accuracy_by_part(episodes)
+    return built
+
+
+def write_report_plots(episodes, built: Mapping[str, Any], point: Mapping[str, Any], out_dir) -> tuple[str, str]:
+    """``(detection_curve.png, confusion_matrix.png)`` of a report ``built`` by ``score_episodes``
+    from ``episodes`` at the operating point ``point``, in ``out_dir``: recall vs false alarms as
+    the threshold of its k-of-n rule sweeps (its other alarm parts held), the point marked; the
+    phase confusion."""
+    rule = calibration.as_rule(point)
+    curve = calibration.detection_curve(episodes, rule.k, rule.n, forced=calibration.forced_alarms(episodes, point))
+    curve_path = plots.plot_detection_curve(curve, built, point, str(paths.as_path(out_dir) / CURVE_FILE))
+    confusion_path = plots.plot_confusion(np.asarray(built["phase_confusion"]["counts"]), PHASES,
+                                          str(paths.as_path(out_dir) / CONFUSION_FILE),
+                                          title=str(built["provenance"].get("method", "")))
+    return curve_path, confusion_path
+
+
+def rescore_evaluation(eval_dir: str | os.PathLike, out_dir: str | os.PathLike, operating_point: Mapping[str, Any], *,
+                       operating_point_source: str, plot: bool = True) -> EvaluationOutput:
+    """An evaluated split (``eval_dir``: ``evaluate_split``'s report.json and predictions.csv) scored
+    again at another ``operating_point`` (e.g. the run's, chosen again by ``launch.calibrate
+    --from_predictions``) without running the monitor: ``out_dir`` gets report.json (the first
+    report's counts and provenance, with ``rescored_from`` and ``operating_point_source``),
+    predictions.csv and, with ``plot``, the detection curve and confusion matrix (no timelines:
+    the CSV holds no frames). ``out_dir`` may be ``eval_dir``."""
+    eval_dir, out_dir = paths.as_path(eval_dir, "eval_dir"), paths.as_path(out_dir, "out_dir")
+    first = report.load_report(eval_dir)
+    episodes = report.read_predictions_csv(eval_dir / report.PREDICTIONS_FILE)
+    missing = [key for key in ("num_windows", "num_skipped_episodes") if key not in first]
+    if missing:
+        raise ValueError(f"{eval_dir / report.REPORT_FILE}: lacks {missing} (not written by launch.evaluate)")
+    provenance = {**{key: value for key, value in first["provenance"].items() if key != "path"},  # load_report's
+                  "rescored_from": os.fspath(eval_dir),
+                  "operating_point_source": operating_point_source}
+    built = score_episodes(episodes, operating_point, provenance,
+                           counts={key: int(first[key]) for key in ("num_windows", "num_skipped_episodes")})
+    out_dir.mkdir(parents=True, exist_ok=True)
+    predictions_path = out_dir / report.PREDICTIONS_FILE
+    if predictions_path != eval_dir / report.PREDICTIONS_FILE:
+        predictions_path.write_bytes((eval_dir / report.PREDICTIONS_FILE).read_bytes())
+    report_path = report.write_report(str(out_dir / report.REPORT_FILE), built)
+    curve_path, confusion_path = write_report_plots(episodes, built, operating_point, out_dir) if plot else (None, None)
+    return EvaluationOutput(built, report_path, os.fspath(predictions_path), [], curve_path, confusion_path)
 
 
 def write_learning_curves(metrics_path: str | os.PathLike, out_path: str | os.PathLike, *, title: str = "") -> str:
