@@ -73,6 +73,9 @@ class EpisodePredictions:
     # float [T] or None: mean |frame t - frame t-1| of the monitor's input frames in intensity
     # levels, +inf at t = 0 (rmjax.evaluation.motion; the stillness alarm's input)
     frame_change: np.ndarray | None = None
+    # float [T] or None: |the arm's command| behind frame t (the previous step's action, every dim
+    # but the gripper), +inf at t = 0 (the stillness alarm's motion gate)
+    arm_command: np.ndarray | None = None
 
     def __post_init__(self):
         where = f"episode {self.episode_id!r}" if self.episode_id else "episode"
@@ -103,13 +106,14 @@ class EpisodePredictions:
             arrays[name] = arrays[name].astype(np.int64)
         for name, value in arrays.items():
             setattr(self, name, value)
-        if self.frame_change is not None:
-            change = np.asarray(self.frame_change, np.float64)
-            if change.shape != arrays["p_fail"].shape:
-                raise ValueError(f"{where}: frame_change must be [T={len(arrays['p_fail'])}], got shape {change.shape}")
-            if np.any(np.isnan(change)) or np.any(change < 0):
-                raise ValueError(f"{where}: frame_change must hold changes >= 0 (+inf at the first step), no NaN")
-            self.frame_change = change
+        for name in ("frame_change", "arm_command"):
+            if getattr(self, name) is not None:
+                value = np.asarray(getattr(self, name), np.float64)
+                if value.shape != arrays["p_fail"].shape:
+                    raise ValueError(f"{where}: {name} must be [T={len(arrays['p_fail'])}], got shape {value.shape}")
+                if np.any(np.isnan(value)) or np.any(value < 0):
+                    raise ValueError(f"{where}: {name} must hold values >= 0 (+inf at the first step), no NaN")
+                setattr(self, name, value)
         self.is_nominal = bool(self.is_nominal)
         if self.is_nominal and np.any(self.true_fail[labelled] == 1):
             raise ValueError(f"{where}: is_nominal but true_fail is 1 at a labelled step")

@@ -138,6 +138,23 @@ def test_eval_covers_every_timestep_in_order(dataset):
     assert iterator.num_batches == -(-len(seen) // 3)
 
 
+def test_eval_windows_carry_the_arm_command_behind_each_frame(dataset):
+    """``arm_command`` at window position j is |a_{j-1}| over every action dim but the last (raw,
+    not normalised), +inf at j <= 0 (exact: float32 norms of the stored float32 actions)."""
+    path, splits, by_id = dataset
+    checked = 0
+    for batch in make_eval_iterator(_config(path, split="test", batch_size=3)):
+        assert batch["arm_command"].shape == batch["timestep"].shape and batch["arm_command"].dtype == np.float32
+        for row in np.nonzero(batch["valid"])[0]:
+            episode = by_id[batch["episode_id"][row].decode()]
+            for j, got in zip(batch["timestep"][row], batch["arm_command"][row]):
+                expected = np.inf if j <= 0 else np.linalg.norm(episode.action[j - 1, :-1].astype(np.float32))
+                np.testing.assert_allclose(got, expected, rtol=1e-6)
+                checked += 1
+    assert checked == H * sum(e.num_steps for e in splits["test"])      # every window position of every row
+    assert "arm_command" not in next(make_sft_iterator(_config(path)))   # training batches do not read it
+
+
 def _assert_same_batches(expected, got):
     assert len(expected) == len(got)
     for a, b in zip(expected, got):

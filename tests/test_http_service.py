@@ -243,6 +243,34 @@ def test_session_lifecycle_formats_and_schema(service):
     assert answer == {"deleted": sid} and request(server, "GET", f"/sessions/{sid}")[0] == 404
 
 
+def test_the_arm_command_query_applies_the_alarms_motion_gate(bundle):
+    """``?arm_command=X`` reaches the streaming alarm: with a gated stillness alarm, a frame sent
+    again and again alarms from its third still step when the arm was asked to move (or nothing
+    is said), never when it was not; a bad value is a 400 naming it, the session untouched."""
+    point = {"threshold": 1.0000001, "k": 1, "n": 1, "stillness": {"still_steps": 3, "tolerance": 1.0, "min_command": 0.2}}
+    server, thread = _start(dataclasses.replace(bundle, operating_point=point))
+    try:
+        body = {"frames": {camera: raw(value) for camera, value in episode(bundle, 1, seed=3)[0].items()}}
+        alarms = {}
+        for command in (None, "0.0", "1.0"):
+            sid = request(server, "POST", "/sessions", {"instruction": "close the drawer"})[1]["session_id"]
+            query = "" if command is None else f"?arm_command={command}"
+            answers = [request(server, "POST", f"/sessions/{sid}/frames{query}", body) for _ in range(6)]
+            assert all(status == 200 for status, _ in answers), answers
+            alarms[command] = [answer["alarm"] for _, answer in answers]
+        assert alarms[None] == alarms["1.0"] == [False] * 3 + [True] * 3
+        assert alarms["0.0"] == [False] * 6
+        for bad in ("-1", "nan", "x"):
+            status, answer = request(server, "POST", f"/sessions/{sid}/frames?arm_command={bad}", body)
+            assert status == 400 and "query parameter 'arm_command'" in answer["error"], answer
+        assert request(server, "GET", f"/sessions/{sid}")[1]["num_steps"] == 6
+        document = request(server, "GET", "/openapi.json")[1]
+        parameters = document["paths"]["/sessions/{session_id}/frames"]["parameters"]
+        assert [parameter["name"] for parameter in parameters] == ["session_id", "arm_command"]
+    finally:
+        _stop(server, thread)
+
+
 def test_any_frame_size_over_http(service):
     """480x640 frames (PNG and raw) answer as the in-process monitor on the same frames (which
     resizes them with the training pipeline's resize: tests/test_streaming.py)."""

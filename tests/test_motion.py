@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from rmjax import metrics
-from rmjax.evaluation import calibration, motion, report, runner
+from rmjax.evaluation import calibration, motion, offline, report, runner
 from rmjax.serve import StreamingMonitor
+from rmjax.serve.streaming import FrameError
 from rmjax.serve.bundle import load_bundle
 from tiny_monitor import export_tiny_bundle, tiny_monitor
 
@@ -157,19 +158,28 @@ def test_frame_changes_come_from_the_eval_windows_and_round_trip_through_the_csv
              "instruction": np.asarray([b"task"] * steps)}
     batch.update({key: np.zeros((steps, window), np.int64) for key in ("phase", "failure", "completion")})
     batch["label_mask"] = np.ones((steps, window), bool)
+    commands = np.r_[math.inf, rng.uniform(0, 1, steps - 1)].astype(np.float32)   # the final readout's at t
+    batch["arm_command"] = np.stack([np.r_[np.zeros(window - 1, np.float32), commands[t]] for t in range(steps)])
     outputs = {"phase_probs": np.full((steps, window, 7), 1 / 7), "p_fail": np.zeros((steps, window)),
                "p_comp": np.zeros((steps, window))}
     (result,) = runner.collect_episodes([batch], lambda b: outputs, progress=False)
     expected = [math.inf] + [motion.frame_change(frames[t - 1], frames[t]) for t in range(1, steps)]
     np.testing.assert_allclose(result.predictions.frame_change, expected, rtol=0, atol=0)
     assert result.predictions.frame_change[3] == 0.0
+    np.testing.assert_array_equal(result.predictions.arm_command, commands)
     path = report.write_predictions_csv(tmp_path / "predictions.csv", [result])
     (back,) = report.read_predictions_csv(path)
     np.testing.assert_array_equal(back.frame_change, expected)   # written exactly (repr)
-    # A file of before the column: no frame changes.
+    np.testing.assert_array_equal(back.arm_command, commands)
+    # Files of before the columns: no arm commands; neither those nor frame changes.
     lines = open(path).read().splitlines()
-    (tmp_path / "old.csv").write_text("\n".join(line.rsplit(",", 1)[0] for line in lines) + "\n")
-    assert report.read_predictions_csv(tmp_path / "old.csv")[0].frame_change is None
+    for cut, names in ((1, ("arm_command",)), (2, ("arm_command", "frame_change"))):
+        (tmp_path / "old.csv").write_text("\n".join(line.rsplit(",", cut)[0] for line in lines) + "\n")
+        (old,) = report.read_predictions_csv(tmp_path / "old.csv")
+        assert {name for name in ("frame_change", "arm_command") if getattr(old, name) is None} == set(names)
+    del batch["arm_command"]                                    # batches without it: none in the episode
+    (result,) = runner.collect_episodes([batch], lambda b: outputs, progress=False)
+    assert result.predictions.arm_command is None
 
 
 def test_streaming_alarm_with_stillness_fires_on_repeated_frames(tmp_path):
@@ -196,20 +206,81 @@ def test_streaming_alarm_with_stillness_fires_on_repeated_frames(tmp_path):
     assert monitor.step({camera: frames[7] for camera in bundle.cameras})["frame_change"] is None
 
 
-def test_a_point_with_the_orchestrators_motion_gate_is_checked_and_kept_out_of_bundles(tmp_path):
-    """``stillness.min_command`` (chosen on closed-loop trials) is validated with the point; a
-    monitor that sees only frames cannot apply it, so the bundle export refuses it."""
-    point = {"threshold": 0.9, "k": 1, "n": 1, "stillness": {"still_steps": 3, "tolerance": 1.0, "min_command": 0.2}}
+def test_a_motion_gated_point_is_checked_and_the_streaming_alarm_applies_its_gate(tmp_path):
+    """``stillness.min_command`` is validated with the point and goes into the bundle; the streaming
+    ``alarm`` applies it where ``step`` is given the arm's command behind the frames (the offline
+    ``episode_alarms`` over an episode with that ``arm_command``), and counts every still frame
+    without it."""
+    point = {"threshold": 1.0000001, "k": 1, "n": 1, "stillness": {"still_steps": 3, "tolerance": 1.0, "min_command": 0.2}}
     assert calibration.stillness_rule(point) == {"still_steps": 3, "tolerance": 1.0, "min_command": 0.2}
-    calibration.check_operating_point(point)
     with pytest.raises(ValueError, match=r"stillness.min_command must be a finite number >= 0, got -1"):
         calibration.check_operating_point({**point, "stillness": {**point["stillness"], "min_command": -1}})
-    with pytest.raises(ValueError, match=r"P: its stillness alarm counts only steps the orchestrator commanded"):
-        calibration.check_operating_point(point, "P", frames_only=True)
-    ungated = {**point, "stillness": {**point["stillness"], "min_command": 0.0}}
-    calibration.check_operating_point(ungated, frames_only=True)
-    with pytest.raises(ValueError, match="min_command 0.2"):
-        export_tiny_bundle(str(tmp_path / "refused"), tiny_monitor(), operating_point=point)
+    bundle = load_bundle(export_tiny_bundle(str(tmp_path / "bundle"), tiny_monitor(), operating_point=point))
+    assert bundle.operating_point == point
+    monitor = StreamingMonitor(bundle, warm_up=False)
+    frames = np.random.default_rng(6).integers(0, 256, (9, *bundle.image_hw, 3), dtype=np.uint8)
+    frames[2:9] = frames[1]                                    # still from step 2 on
+    commands = [math.inf, 1.0, 1.0, 0.0, 0.0, 0.5, 0.5, 0.5, 0.1]   # a grasp closing at 3-4 and 8: not asked to move
+    runs = {}
+    for name, given in (("gated", commands), ("ungated", [None] * 9)):
+        monitor.reset("pick up the block")
+        outputs = [monitor.step({camera: frames[t] for camera in bundle.cameras}, arm_command)
+                   for t, arm_command in enumerate(given)]
+        runs[name] = [out["alarm"] for out in outputs]
+        changes = [math.inf] + [out["frame_change"] for out in outputs[1:]]
+    e = episode(changes, [0.0] * 9)
+    assert runs["ungated"] == calibration.episode_alarms(e, point).tolist() == [False] * 4 + [True] * 5
+    gated = metrics.EpisodePredictions(**{**vars(e), "arm_command": np.asarray(commands)})
+    assert runs["gated"] == calibration.episode_alarms(gated, point).tolist() == [False] * 7 + [True, False]
+    with pytest.raises(FrameError, match="arm_command must be a number >= 0"):
+        monitor.step({camera: frames[0] for camera in bundle.cameras}, -1.0)
+
+
+def test_the_motion_gate_withholds_frames_the_arm_was_not_asked_to_move_in():
+    """``motion.gate`` against a loop: +inf where the command behind the frame is below the gate."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        steps = int(rng.integers(1, 20))
+        change = np.r_[math.inf, rng.choice([0.0, 0.3, 2.0], size=steps - 1)]
+        command = np.r_[math.inf, rng.choice([0.0, 0.05, 0.2, 1.0], size=steps - 1)]
+        for min_command in (0.0, 0.1, 0.3):
+            expected = [math.inf if command[t] < min_command else change[t] for t in range(steps)]
+            assert motion.gate(change, command, min_command).tolist() == expected
+    with pytest.raises(ValueError, match=r"arm_command \(2,\) and change \(3,\)"):
+        motion.gate([math.inf, 0, 0], [math.inf, 0], 0.1)
+
+
+def test_offline_calibration_chooses_the_motion_gate_that_keeps_grasp_pauses_out():
+    """Nominal runs hold still for 4 steps while the gripper closes (no arm command); stalls hold
+    still while the arm is commanded: without the arm's commands the stillness alarm must wait
+    longer than the pauses (6 steps), with them the gate that withholds the pauses lets it fire
+    at the stall's third still step. The point records the gate, and the alarms equal
+    ``episode_alarms`` on the episodes with their commands."""
+    rng = np.random.default_rng(8)
+    episodes = []
+    for i in range(24):
+        steps, stall = 30, i >= 16
+        change = np.r_[math.inf, rng.uniform(2, 6, steps - 1)]
+        command = np.r_[math.inf, rng.uniform(0.4, 1.0, steps - 1)]
+        if stall:
+            change[12:] = 0.0                                    # jammed from 12 on, the arm still commanded
+        else:
+            change[10:14], command[10:14] = 0.0, 0.0             # the grasp: no arm command
+        base = episode(change, rng.uniform(0.0, 0.3, steps), 12 if stall else None, f"e{i}")
+        episodes.append(metrics.EpisodePredictions(**{**vars(base), "arm_command": command}))
+    without = offline.choose_operating_point([metrics.EpisodePredictions(**{**vars(e), "arm_command": None})
+                                              for e in episodes], phase_progress=False)
+    assert "motion_gates" not in without and without["stillness"]["still_steps"] == 6
+    point = offline.choose_operating_point(episodes, phase_progress=False)
+    assert point["stillness"] == {"still_steps": 3, "tolerance": 0.5, "min_command": 0.1}
+    assert [gate["min_command"] for gate in point["motion_gates"]] == list(calibration.DEFAULT_COMMAND_GRID)
+    assert point["validation"]["failure_detection_delay"] == 2.0 < without["validation"]["failure_detection_delay"]
+    alarms = [calibration.episode_alarms(e, point) for e in episodes]
+    assert metrics.failure_detection(episodes, alarms)["failure_detection_recall"] == 100.0
+    assert metrics.failure_detection(episodes, alarms)["false_alarms_per_nominal_episode"] == 0.0
+    with pytest.raises(ValueError, match="carry no arm_command"):
+        calibration.check_gate_inputs([metrics.EpisodePredictions(**{**vars(episodes[0]), "arm_command": None})],
+                                      point, "rescore")
 
 
 def test_compare_alarms_script_scores_the_point_with_and_without_stillness(tmp_path):

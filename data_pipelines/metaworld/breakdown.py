@@ -43,6 +43,7 @@ def detection_by_type(episodes: Sequence[metrics.EpisodePredictions], operating_
     unknown = sorted({e.episode_id for e in episodes} - set(types))
     if unknown:
         raise ValueError(f"episodes {unknown[:3]} are not in the benchmark plan (another preset or seed?)")
+    calibration.check_gate_inputs(episodes, operating_point, "detection_by_type")
     grouped = collections.defaultdict(list)
     for episode in episodes:
         grouped[types[episode.episode_id]].append(episode)

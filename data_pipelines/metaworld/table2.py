@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
@@ -272,7 +271,7 @@ def _markdown(table: Mapping) -> str:
 SHADOW_TRIALS = "closed-loop shadow trials"     # operating_point.json's chosen_on
 # min_command candidates of the orchestrator's motion gate (|xyz| of a command in [-1, 1]^3;
 # graph.motion_gate), tried by the shadow calibration with every other option; 0: no gate.
-COMMAND_GRID = (0.0, 0.1, 0.2, 0.3, 0.5)
+COMMAND_GRID = calibration.DEFAULT_COMMAND_GRID
 SHADOW_SETTINGS = ("bundle", "tasks", "trials_per_task", "seed", "cameras", "image_size", "action_repeat")
 
 
@@ -316,16 +315,6 @@ def graph_phase_ranks(tasks: Sequence[str]) -> dict[str, dict[str, float]]:
     return ranks
 
 
-def _gate_ranking(point: Mapping) -> tuple:
-    """Sort key of the points of the motion gates, best first: within the budget, then the highest
-    recall, the smallest delay, the fewest false alarms (ties: the first, smallest gate)."""
-    scores = point["validation"]
-    recall, delay = scores["failure_detection_recall"], scores["failure_detection_delay"]
-    false_alarms = scores["false_alarms_per_nominal_episode"]
-    return (false_alarms > point["target_false_alarms_per_episode"], -(recall or 0.0),
-            math.inf if delay is None else delay, false_alarms)
-
-
 def shadow_operating_point(records: Sequence[Mapping], target_false_alarms_per_episode: float,
                            settings: Mapping, command_grid: Sequence[float] = COMMAND_GRID) -> dict:
     """The operating point chosen on shadow-row records as on a validation split
@@ -347,12 +336,7 @@ def shadow_operating_point(records: Sequence[Mapping], target_false_alarms_per_e
     if not (command_grid and records and all("commanded" in record for record in records)):
         point = choose(strictest)
     else:
-        gates = {gate: choose(gate) for gate in sorted({float(g) for g in command_grid if g >= strictest} | {strictest})}
-        gate, point = min(gates.items(), key=lambda item: _gate_ranking(item[1]))
-        if "stillness" in point:
-            point["stillness"]["min_command"] = gate
-        point["motion_gates"] = [{"min_command": value, "stillness": chosen.get("stillness"), **chosen["validation"]}
-                                 for value, chosen in gates.items()]
+        point = calibration.choose_motion_gate(choose, [g for g in command_grid if g >= strictest] + [strictest])
     point["closed_loop"] = {"trials": len(records), **{key: settings.get(key) for key in SHADOW_SETTINGS}}
     return point
 

@@ -27,6 +27,12 @@ every episode, in order, one pass)::
   instruction, episode_id  bytes [B]
   valid           bool  [B]         False for evaluation padding rows (always True in training)
 
+and in evaluation batches only::
+
+  arm_command     f32   [B, H]      |a_{j-1}| over the arm's action dims (every dim but the last,
+                        the gripper), raw: the command behind frame j (``rmjax.evaluation.motion``'s
+                        motion gate); +inf at j = 0 and padded steps (no command behind the frame)
+
 With ``config.pairs`` (training only) rows come in pairs of overlapping windows of one
 episode: row 2k is window a (ending at t_a), row 2k+1 window b (ending at t_a + s,
 1 <= s < H), both with the same augmentation. For ``rmjax.losses.monitor``::
@@ -461,7 +467,15 @@ def _host(process_index, process_count):
 # Stage 2 and evaluation: causal windows.
 
 
-def _window_example_fn(context: _Context, member: _Member, *, augment: bool, pairs: bool):
+def arm_command(actions: tf.Tensor, times: tf.Tensor) -> tf.Tensor:
+    """f32 [H]: |a_{j-1}| over every action dim but the last (the gripper) for each timestep j of
+    ``times`` [H] (int64) of an episode's raw ``actions`` [T, A]; +inf at j <= 0."""
+    arm = tf.cast(actions[:, :-1], tf.float32)
+    previous = tf.gather(arm, tf.clip_by_value(times - 1, 0, tf.shape(arm, out_type=tf.int64)[0] - 1))
+    return tf.where(times > 0, tf.norm(previous, axis=-1), tf.constant(np.inf, tf.float32))
+
+
+def _window_example_fn(context: _Context, member: _Member, *, augment: bool, pairs: bool, evaluation: bool):
     config, spec = context.config, member.spec
     window, delta = config.window, config.context_delta
     column = {name: index for index, name in enumerate(SFT_COLUMNS)}
@@ -492,6 +506,8 @@ def _window_example_fn(context: _Context, member: _Member, *, augment: bool, pai
             out[name] = tf.where(pad_mask, values, 0)
         labelled = tf.cast(labels.get(schema.LABEL_MASK_KEY, tf.ones_like(window_times)), tf.bool)
         out["label_mask"] = labelled & pad_mask & out["valid"]
+        if evaluation:
+            out["arm_command"] = arm_command(parsed[spec.action_key], window_times)
         if pairs:
             shift = tf.abs(row[column["partner_end"]] - end)           # s
             k = tf.range(num_overlap, dtype=tf.int64)
@@ -532,7 +548,7 @@ def _window_iterator(config: DataConfig, *, evaluation: bool, start_batch: int, 
     plan = ExamplePlan(epoch_fn, batch_size=config.batch_size, process_index=process_index,
                        process_count=process_count, repeat=not evaluation, pair_rows=pairs)
     example_fn = context.per_member(functools.partial(_window_example_fn, context, augment=config.augment
-                                                      and not evaluation, pairs=pairs))
+                                                      and not evaluation, pairs=pairs, evaluation=evaluation))
     row_offset = process_index * plan.local_batch_size
 
     def postprocess(batch):

@@ -59,6 +59,10 @@ The stillness alarm (``rmjax.evaluation.motion``) enters the same way where the 
 their frame changes: "the input frames changed by <= tolerance for ``still_steps`` steps in a
 row", for each (tolerance, still_steps) of ``DEFAULT_STILL_GRID`` and none, crossed with the
 progress options; the chosen point then holds ``stillness`` = {still_steps, tolerance}.
+``choose_motion_gate`` repeats the choice under each motion gate of ``DEFAULT_COMMAND_GRID``
+(``motion.gate``: a frame whose command behind it was below ``min_command`` is never still; the
+episodes' ``arm_command``, or the orchestrator's own commands) and keeps the best, whose gate is
+``stillness.min_command``.
 
 The same machinery chooses two more rules. ``calibrate_completion``: when a task is declared
 done (p_comp >= threshold for ``steps`` steps in a row, the k = n rule over p_comp), with
@@ -93,6 +97,9 @@ DEFAULT_GRID = tuple((k, n) for n in range(1, 5) for k in range(1, n + 1))
 DEFAULT_REGRESS_GRID = (2, 3, 4, 6, 8)
 # (tolerance, still_steps) candidates of the stillness alarm (episodes with frame changes), besides none.
 DEFAULT_STILL_GRID = tuple((tolerance, steps) for tolerance in (0.5, 1.0) for steps in (3, 4, 6, 8))
+# min_command candidates of the stillness alarm's motion gate (|the arm's command|, each dim in
+# [-1, 1]; motion.gate, choose_motion_gate); 0: no gate.
+DEFAULT_COMMAND_GRID = (0.0, 0.1, 0.2, 0.3, 0.5)
 RULE_TEXT = ("alarm at step t when at least k of the last n steps have p_fail >= threshold; before step n - 1 "
              "the window is the steps seen so far")
 PROGRESS_KEYS = ("regress_steps", "hold_steps", "phase_ranks")
@@ -137,21 +144,14 @@ def as_rule(point: AlarmRule | Mapping[str, Any], where: str = "operating point"
         raise ValueError(f"{where}: {error}") from None
 
 
-def check_operating_point(point: Mapping[str, Any], where: str = "operating point", *,
-                          frames_only: bool = False) -> AlarmRule:
-    """``as_rule(point)``, and its completion rule (``completion``: threshold, steps) where it has
-    one; a ValueError naming ``where`` and the field otherwise. ``frames_only``: the point is for
-    a monitor that sees only frames (a serving bundle), so a stillness alarm gated on the robot's
-    commands (``stillness.min_command`` > 0, chosen on closed-loop trials) is refused."""
+def check_operating_point(point: Mapping[str, Any], where: str = "operating point") -> AlarmRule:
+    """``as_rule(point)``, and its completion rule (``completion``: threshold, steps), phase-progress
+    and stillness alarms where it has them; a ValueError naming ``where`` and the field otherwise."""
     rule = as_rule(point, where)
     if point.get("completion") is not None:
         completion_rule(point["completion"], f"{where}: completion")
     progress_rule(point, where)
-    stillness = stillness_rule(point, where)
-    if frames_only and motion_gate(point) > 0:
-        raise ValueError(f"{where}: its stillness alarm counts only steps the orchestrator commanded to move "
-                         f"(stillness.min_command {stillness['min_command']}, chosen on closed-loop trials); a "
-                         "monitor that sees only frames cannot apply it: use the validation split's point")
+    stillness_rule(point, where)
     return rule
 
 
@@ -172,9 +172,10 @@ def progress_rule(point: Mapping[str, Any], where: str = "operating point") -> d
 
 
 def stillness_rule(point: Mapping[str, Any], where: str = "operating point") -> dict[str, Any] | None:
-    """The point's stillness alarm (``stillness``: still_steps, tolerance and, for a point chosen
-    on closed-loop trials, min_command: the orchestrator's motion gate, ``rmjax.orchestrator.graph``),
-    or None without one; a ValueError naming ``where`` and the field when it is malformed."""
+    """The point's stillness alarm (``stillness``: still_steps, tolerance and, where one was chosen,
+    min_command: its motion gate, ``motion.gate``, applied by the orchestrator to its own commands,
+    ``rmjax.orchestrator.graph``), or None without one; a ValueError naming ``where`` and the
+    field when it is malformed."""
     section = point.get("stillness") if isinstance(point, Mapping) else None
     if section is None:
         return None
@@ -194,8 +195,8 @@ def stillness_rule(point: Mapping[str, Any], where: str = "operating point") -> 
 
 
 def motion_gate(point: Mapping[str, Any]) -> float:
-    """The orchestrator's motion gate of the point's stillness alarm (``stillness.min_command``;
-    0.0 without a stillness alarm or a gate)."""
+    """The motion gate of the point's stillness alarm (``stillness.min_command``; 0.0 without a
+    stillness alarm or a gate)."""
     return float((stillness_rule(point) or {}).get("min_command", 0.0))
 
 
@@ -268,14 +269,18 @@ def progress_alarms(pred_phase, instruction: str | None, point: AlarmRule | Mapp
     return progress_lib.regression_runs(pred_phase, ranks, section["hold_steps"]) >= section["regress_steps"]
 
 
-def stillness_alarms(frame_change, point: AlarmRule | Mapping[str, Any]) -> np.ndarray | None:
+def stillness_alarms(frame_change, point: AlarmRule | Mapping[str, Any], arm_command=None) -> np.ndarray | None:
     """bool [T]: the point's stillness alarm over ``frame_change`` [T], or None where the point has
-    none; a ValueError when it has one and ``frame_change`` is None."""
+    none; a ValueError when it has one and ``frame_change`` is None. With ``arm_command`` [T] the
+    point's motion gate (``stillness.min_command``) applies first (``motion.gate``); frame changes
+    without it are taken as gated already (the orchestrator's trial records)."""
     section = stillness_rule(point) if isinstance(point, Mapping) else None
     if section is None:
         return None
     if frame_change is None:
         raise ValueError("the operating point has a stillness alarm: it needs the episode's frame changes")
+    if arm_command is not None:
+        frame_change = motion.gate(frame_change, arm_command, section.get("min_command", 0.0))
     return motion.still_runs(frame_change, section["tolerance"]) >= section["still_steps"]
 
 
@@ -283,7 +288,7 @@ def rule_alarms(episode: metrics.EpisodePredictions, point: AlarmRule | Mapping[
     """bool [T]: the point's alarms besides its p_fail rule (phase progress, stillness) OR'ed, or
     None where it has neither."""
     parts = [part for part in (progress_alarms(episode.pred_phase, episode.instruction, point),
-                               stillness_alarms(episode.frame_change, point)) if part is not None]
+                               stillness_alarms(episode.frame_change, point, episode.arm_command)) if part is not None]
     return np.logical_or.reduce(parts) if parts else None
 
 
@@ -306,8 +311,9 @@ def episode_alarms(episode: metrics.EpisodePredictions, point: AlarmRule | Mappi
 
 
 class AlarmState:
-    """``episode_alarms`` one step at a time: ``update(p_fail_t, phase_t, frame_change_t) -> bool``
-    (the alarm at t).
+    """``episode_alarms`` one step at a time: ``update(p_fail_t, phase_t, frame_change_t,
+    arm_command_t) -> bool`` (the alarm at t; ``arm_command_t``, the command behind the frame,
+    applies the point's motion gate where given).
 
     ``reset(instruction)`` starts a new episode (the instruction picks the task's phase order of
     a point with a progress alarm; ``phase`` is then required at every update). A point with a
@@ -341,7 +347,8 @@ class AlarmState:
         if self._progress is not None:
             self._progress.rebase()
 
-    def update(self, p_fail: float, phase: str | None = None, frame_change: float | None = None) -> bool:
+    def update(self, p_fail: float, phase: str | None = None, frame_change: float | None = None,
+               arm_command: float | None = None) -> bool:
         value = float(p_fail)
         if not math.isfinite(value):
             raise ValueError(f"AlarmState.update: p_fail must be finite, got {p_fail!r}")
@@ -354,6 +361,8 @@ class AlarmState:
                 raise ValueError("AlarmState.update: this point's phase-progress alarm needs the predicted phase")
             if self._progress.update(phase) >= self._progress_section["regress_steps"]:
                 parts.append("progress")
+        if self._still is not None and arm_command is not None and arm_command < self._stillness.get("min_command", 0.0):
+            frame_change = None   # the motion gate: the arm was not asked to move (motion.gate)
         if self._still is not None and self._still.update(frame_change) >= self._stillness["still_steps"]:
             parts.append("stillness")
         self.parts = tuple(parts)
@@ -607,6 +616,54 @@ def calibrate(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
     return point
 
 
+def gate_ranking(point: Mapping[str, Any]) -> tuple:
+    """Sort key of the points of the motion gates, best first: within the budget, then the highest
+    recall, the smallest delay, the fewest false alarms (ties: the first, smallest gate)."""
+    scores = point["validation"]
+    recall, delay = scores["failure_detection_recall"], scores["failure_detection_delay"]
+    false_alarms = scores["false_alarms_per_nominal_episode"]
+    return (false_alarms > point["target_false_alarms_per_episode"], -(recall or 0.0),
+            math.inf if delay is None else delay, false_alarms)
+
+
+def choose_motion_gate(choose, gates: Iterable[float]) -> dict[str, Any]:
+    """The best of ``choose(min_command)`` (an operating point chosen with the frame changes under
+    that motion gate) over ``gates`` (``gate_ranking``; ties: the smallest gate); its
+    ``stillness.min_command`` is the gate where it has a stillness alarm, ``motion_gates`` lists
+    every gate's choice."""
+    chosen = {gate: choose(gate) for gate in sorted({float(gate) for gate in gates})}
+    if not chosen:
+        raise ValueError("choose_motion_gate: no gate to try")
+    gate, point = min(chosen.items(), key=lambda item: gate_ranking(item[1]))
+    if "stillness" in point:
+        point["stillness"]["min_command"] = gate
+    point["motion_gates"] = [{"min_command": value, "stillness": option.get("stillness"), **option["validation"]}
+                             for value, option in chosen.items()]
+    return point
+
+
+def check_gate_inputs(episodes: Sequence[metrics.EpisodePredictions], point: Mapping[str, Any], where: str) -> None:
+    """A ValueError naming ``where`` when ``point``'s stillness alarm has a motion gate and an
+    episode does not carry the arm's commands it needs (predictions written before them)."""
+    gate = motion_gate(point) if isinstance(point, Mapping) else 0.0
+    missing = [e.episode_id for e in episodes if e.arm_command is None]
+    if gate > 0 and missing:
+        raise ValueError(f"{where}: the operating point's stillness alarm has a motion gate (min_command {gate}), "
+                         f"but the episodes {missing[:3]} carry no arm_command (predictions written before it)")
+
+
+def gated_episodes(episodes: Sequence[metrics.EpisodePredictions], min_command: float) -> list[metrics.EpisodePredictions]:
+    """The episodes with their frame changes under the motion gate ``min_command`` (``motion.gate``
+    over each one's ``arm_command``; a ValueError naming an episode without it when > 0)."""
+    if min_command <= 0:
+        return list(episodes)
+    missing = [e.episode_id for e in episodes if e.arm_command is None or e.frame_change is None]
+    if missing:
+        raise ValueError(f"motion gate {min_command}: the episodes {missing[:3]} carry no arm_command / frame_change")
+    return [dataclasses.replace(e, frame_change=motion.gate(e.frame_change, e.arm_command, min_command))
+            for e in episodes]
+
+
 def episodes_cut_at_events(scores, events: Sequence[tuple[int, int]], episode_id: str = "", *,
                            early_tolerance: int = 0, pred_phase=None, frame_change=None,
                            instruction: str = "") -> list[metrics.EpisodePredictions]:
@@ -730,7 +787,9 @@ def describe_alarm(point: Mapping[str, Any]) -> str:
             + (f", or the predicted phase back below the one reached for {progress['regress_steps']} steps in a row"
                if progress else "")
             + (f", or the frames changing by <= {stillness['tolerance']:g} levels for {stillness['still_steps']} "
-               "steps in a row" if stillness else ""))
+               "steps in a row" if stillness else "")
+            + (f" while the arm is commanded (|command| >= {stillness['min_command']:g})"
+               if stillness and stillness.get("min_command") else ""))
 
 
 def summary(point: Mapping[str, Any]) -> str:

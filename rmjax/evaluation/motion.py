@@ -16,6 +16,11 @@ stalls detected across the study's runs), yet it needs no label and no model at 
   steps after success) longer than the candidate makes it infeasible rather than a false alarm.
   ``StillCount`` is the same count one step at a time (``AlarmState``: the streaming monitor,
   the orchestrator).
+* The motion gate: still frames are evidence of a jam only where the arm was asked to move.
+  ``gate(change, arm_command, min_command)`` withholds (+inf: never still, the count restarts)
+  the change of every frame whose command behind it (|the previous action| over the arm's dims)
+  was below ``min_command`` (a grasp closing, a controller that has converged), as the
+  orchestrator does with its own commands (``rmjax.orchestrator.graph.motion_gate``).
 
 Pure NumPy.
 """
@@ -77,3 +82,13 @@ def still_runs(change, tolerance: float = TOLERANCE) -> np.ndarray:
     """int64 [T]: at every step, how many steps in a row ``change`` [T] has been <= ``tolerance``."""
     count = StillCount(tolerance)
     return np.array([count.update(value) for value in check_change(change)], np.int64)
+
+
+def gate(change, arm_command, min_command: float) -> np.ndarray:
+    """float64 [T]: ``change`` [T] with +inf where ``arm_command`` [T] (the command behind each
+    frame, +inf at the first) is below ``min_command`` (module docstring; 0: unchanged)."""
+    values = check_change(change)
+    commands = np.asarray(arm_command, np.float64)
+    if commands.shape != values.shape:
+        raise ValueError(f"motion.gate: arm_command {commands.shape} and change {values.shape} must both be [T]")
+    return np.where(commands < float(min_command), FIRST_CHANGE, values)

@@ -96,22 +96,34 @@ def choose_operating_point(episodes, *, held_out_episodes=None, threshold_on: st
                            target_false_alarms_per_episode: float = calibration.DEFAULT_TARGET_FALSE_ALARMS,
                            grid=calibration.DEFAULT_GRID,
                            target_premature_per_episode: float = calibration.DEFAULT_TARGET_PREMATURE,
-                           phase_progress: bool = True, stillness: bool = True) -> dict[str, Any]:
+                           phase_progress: bool = True, stillness: bool = True,
+                           command_grid=calibration.DEFAULT_COMMAND_GRID) -> dict[str, Any]:
     """The operating point of a monitor's validation predictions ``episodes`` (``calibration.calibrate``),
     with its completion rule under ``completion`` (``calibration.calibrate_completion``).
     ``held_out_episodes``: held-out nominal runs that set the alarm's thresholds (``threshold_on``
     names them; the completion rule stays the validation split's). ``phase_progress``: the
     phase-progress alarm is a candidate too, over the phase order of the episodes' own nominal
     labels (``rmjax.evaluation.progress``); ``stillness``: the stillness alarm over the frames'
-    changes (``rmjax.evaluation.motion``)."""
-    held_out_arguments = {}
-    if held_out_episodes is not None:
-        held_out_arguments = {"conformal_episodes": list(held_out_episodes),
-                              **({"threshold_on": threshold_on} if threshold_on else {})}
-    point = calibration.calibrate(episodes, grid=grid, target_false_alarms_per_episode=target_false_alarms_per_episode,
-                                  phase_ranks=progress_lib.phase_ranks(episodes) if phase_progress else None,
-                                  still_grid=calibration.DEFAULT_STILL_GRID if stillness else (),
-                                  **held_out_arguments)
+    changes (``rmjax.evaluation.motion``), under each motion gate of ``command_grid`` where every
+    episode carries the arm's commands (``calibration.choose_motion_gate``)."""
+    episodes = list(episodes)
+    held_out_episodes = None if held_out_episodes is None else list(held_out_episodes)
+    phase_ranks = progress_lib.phase_ranks(episodes) if phase_progress else None
+
+    def choose(min_command: float) -> dict[str, Any]:
+        held_out_arguments = {}
+        if held_out_episodes is not None:
+            held_out_arguments = {"conformal_episodes": calibration.gated_episodes(held_out_episodes, min_command),
+                                  **({"threshold_on": threshold_on} if threshold_on else {})}
+        return calibration.calibrate(calibration.gated_episodes(episodes, min_command), grid=grid,
+                                     target_false_alarms_per_episode=target_false_alarms_per_episode,
+                                     phase_ranks=phase_ranks,
+                                     still_grid=calibration.DEFAULT_STILL_GRID if stillness else (),
+                                     **held_out_arguments)
+
+    with_commands = all(e.arm_command is not None for e in episodes + (held_out_episodes or []))
+    gated = stillness and with_commands and len(command_grid) > 1
+    point = calibration.choose_motion_gate(choose, command_grid) if gated else choose(0.0)
     point["completion"] = calibration.calibrate_completion(episodes,
                                                            target_premature_per_episode=target_premature_per_episode)
     return point
@@ -234,6 +246,7 @@ def score_episodes(episodes, operating_point: Mapping[str, Any], provenance: Map
     one), ``counts`` (num_windows, num_skipped_episodes), the phase confusion counts
     (``phases``, ``counts`` [true][predicted] over labelled steps), the phase accuracy by part
     and ``provenance``."""
+    calibration.check_gate_inputs(episodes, operating_point, "score_episodes")
     values = metrics.compute_report(episodes, alarms=[calibration.episode_alarms(e, operating_point) for e in episodes])
     if operating_point.get("completion"):
         values.update(calibration.completion_metrics(episodes, operating_point["completion"]))

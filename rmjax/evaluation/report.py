@@ -38,9 +38,10 @@ from rmjax.metrics import ACCURACY_PARTS, EpisodePredictions, failure_onset
 REPORT_FILE = "report.json"
 PREDICTIONS_FILE = "predictions.csv"
 PREDICTION_COLUMNS = ("episode", "t", "true_phase", "pred_phase", "p_fail", "true_fail", "p_comp", "true_comp",
-                      "label_mask", "instruction", "frame_change")
-# Absent from files written before they existed: instruction read as "", frame_change as None.
-OPTIONAL_COLUMNS = ("instruction", "frame_change")
+                      "label_mask", "instruction", "frame_change", "arm_command")
+# Absent from files written before they existed: instruction read as "", frame_change and
+# arm_command as None.
+OPTIONAL_COLUMNS = ("instruction", "frame_change", "arm_command")
 TABLE_FILE = "table1.md"
 
 # (report key, Table I column header); the switch rate is the one where lower is better.
@@ -123,7 +124,8 @@ def load_report(path: str | os.PathLike) -> dict[str, Any]:
 
 def write_predictions_csv(path: str | os.PathLike, results: Iterable[EpisodeResult]) -> str:
     """One row per (episode, t): true/predicted phase (names), labels, p_fail, p_comp, the
-    instruction and the frame change (exact, ``inf`` at t = 0; empty where the episode has none)."""
+    instruction, the frame change and the arm's command behind the frame (exact, ``inf`` at t = 0;
+    empty where the episode has none)."""
     target = paths.as_path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     with target.open("w") as f:  # csv's "\r\n" rows pass through (no newline translation on POSIX)
@@ -131,11 +133,13 @@ def write_predictions_csv(path: str | os.PathLike, results: Iterable[EpisodeResu
         writer.writerow(PREDICTION_COLUMNS)
         for result in results:
             e = result.predictions
+            exact = {name: [""] * result.num_steps if getattr(e, name) is None else
+                     [repr(float(value)) for value in getattr(e, name)] for name in ("frame_change", "arm_command")}
             for t in range(result.num_steps):
-                change = "" if e.frame_change is None else repr(float(e.frame_change[t]))   # exact
                 writer.writerow([result.episode_id, t, PHASES[e.true_phase[t]], PHASES[e.pred_phase[t]],
                                  f"{e.p_fail[t]:.6f}", int(e.true_fail[t]), f"{e.p_comp[t]:.6f}",
-                                 int(e.true_comp[t]), int(e.label_mask[t]), result.instruction, change])
+                                 int(e.true_comp[t]), int(e.label_mask[t]), result.instruction,
+                                 exact["frame_change"][t], exact["arm_command"][t]])
     return os.fspath(path)
 
 
@@ -167,7 +171,8 @@ def read_predictions_csv(path: str | os.PathLike) -> list[EpisodePredictions]:
             true_fail=true_fail, p_comp=column("p_comp", np.float64), true_comp=column("true_comp", np.int64),
             label_mask=label_mask, is_nominal=failure_onset(true_fail, label_mask) is None, episode_id=episode_id,
             instruction=rows[0].get("instruction") or "",
-            frame_change=column("frame_change", np.float64) if all(row.get("frame_change") for row in rows) else None))
+            **{name: column(name, np.float64) if all(row.get(name) for row in rows) else None
+               for name in ("frame_change", "arm_command")}))
     return episodes
 
 

@@ -95,7 +95,7 @@ class _EpisodeAccumulator:
         self.strip_at = set() if strip_at is None else {int(t) for t in strip_at}
         self.columns: dict[str, list] = {name: [] for name in
                                          ("phase_probs", "p_fail", "p_comp", "phase", "failure", "completion",
-                                          "label_mask", "frame_change")}
+                                          "label_mask", "frame_change", "arm_command")}
         self.strip: dict[int, np.ndarray] = {}
 
     def add(self, timestep: int, row: dict, frame: np.ndarray) -> None:
@@ -125,6 +125,8 @@ class _EpisodeAccumulator:
             episode_id=self.episode_id,
             instruction=self.instruction,
             frame_change=np.asarray(self.columns["frame_change"], np.float64),
+            arm_command=None if None in self.columns["arm_command"] else np.asarray(self.columns["arm_command"],
+                                                                                   np.float64),
         )
         return EpisodeResult(self.episode_id, self.instruction, predictions, phase_probs, self.strip)
 
@@ -187,6 +189,7 @@ def collect_episodes(
             timestep = int(np.asarray(batch["timestep"])[row_index, -1])
             frames = np.asarray(batch["frames"][row_index])                 # [H + D, C, h, w, 3], t last
             row["frame_change"] = motion.frame_change(frames[-2] if timestep else None, frames[-1])
+            row["arm_command"] = float(batch["arm_command"][row_index, -1]) if "arm_command" in batch else None
             current.add(timestep, row, frames[-1])
             num_windows += 1
         bar.update(int(valid.sum()))

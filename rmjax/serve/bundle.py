@@ -213,7 +213,7 @@ def export_bundle(out_dir: str, *, model, encoder: PromptEncoder, params, config
                 paths.copy_file(path, staging / TOKENIZER_DIR / path.name)
         _write_json(staging / PROMPT_FILE, {"layout": layout, "tokenizer": tokenizer_kind})
         if operating_point is not None:
-            calibration.check_operating_point(operating_point, frames_only=True)
+            calibration.check_operating_point(operating_point)
             _write_json(staging / OPERATING_POINT_FILE, dict(operating_point))
         if hf:
             save_hf_qwen3_vl(qwen, merged_params["vlm"], staging / HF_DIR)

@@ -6,7 +6,8 @@ Endpoints (answers JSON; the schema is served at ``GET /openapi.json``, ``rmjax.
                                      "max_sessions", "session_idle_s", "batching", "limits", ...}
   GET    /openapi.json              the OpenAPI 3.0 document of every request and answer
   POST   /sessions                  {"instruction": "..."}  -> 201 {"session_id": "..."}
-  POST   /sessions/<id>/frames      one frame per camera -> the prediction
+  POST   /sessions/<id>/frames      one frame per camera -> the prediction (``?arm_command=X``:
+                                    |the arm's command| behind the frames, the alarm's motion gate)
                                     {"session_id", "timestep", "phase", "phase_probs" {name: p},
                                      "p_fail", "p_comp", "frame_change", "latency_ms"}
   GET    /sessions/<id>             {"session_id", "instruction", "num_steps", "last_prediction"}
@@ -43,11 +44,13 @@ import binascii
 import dataclasses
 import json
 import logging
+import math
 import queue
 import re
 import socket
 import threading
 import time
+import urllib.parse
 import uuid
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, HTTPServer
@@ -291,13 +294,14 @@ class MonitorService:
             self.sessions[session_id] = [monitor, time.monotonic()]
         return {"session_id": session_id}
 
-    def frames(self, session_id: str, frames: dict[str, np.ndarray]) -> dict:
-        """A step of ``session_id`` on decoded frames (``decode_frames``)."""
+    def frames(self, session_id: str, frames: dict[str, np.ndarray], arm_command: float | None = None) -> dict:
+        """A step of ``session_id`` on decoded frames (``decode_frames``; ``arm_command``: the
+        command behind them, ``StreamingMonitor.step``)."""
         if self.draining:
             raise RequestError(HTTPStatus.SERVICE_UNAVAILABLE, "the service is shutting down")
         monitor = self.session(session_id)
         try:
-            prediction = monitor.step(frames)
+            prediction = monitor.step(frames, arm_command)
         except FrameError as error:
             raise _bad(str(error)) from None
         return {"session_id": session_id, **self._named(prediction)}
@@ -411,6 +415,19 @@ class _Handler(BaseHTTPRequestHandler):
         return decode_frames(bundle.cameras, entries, lambda camera, payload: parse_json_frame(camera, payload, limits),
                              limits)
 
+    def _arm_command(self) -> float | None:
+        """The frames request's ``?arm_command=X`` (None without it); a 400 naming it otherwise."""
+        query = urllib.parse.parse_qs(urllib.parse.urlsplit(self.path).query)
+        if "arm_command" not in query:
+            return None
+        try:
+            value = float(query["arm_command"][-1])
+        except ValueError:
+            value = math.nan
+        if not value >= 0:   # NaN fails too
+            raise _bad(f"query parameter 'arm_command' must be a number >= 0, got {query['arm_command'][-1]!r}")
+        return value
+
     def _route(self, method: str) -> None:
         service = self.server.service
         path = self.path.split("?")[0]
@@ -425,7 +442,8 @@ class _Handler(BaseHTTPRequestHandler):
                 result, status = service.create(_json_object(self._body())), HTTPStatus.CREATED
             elif session_path and len(parts) == 3 and parts[2] == "frames" and method == "POST":
                 service.session(parts[1])                   # 404 before reading a large body
-                result, status = service.frames(parts[1], self._frames()), HTTPStatus.OK
+                arm_command = self._arm_command()
+                result, status = service.frames(parts[1], self._frames(), arm_command), HTTPStatus.OK
             elif session_path and len(parts) == 2 and method in ("GET", "DELETE"):
                 result = service.get(parts[1]) if method == "GET" else service.delete(parts[1])
                 status = HTTPStatus.OK

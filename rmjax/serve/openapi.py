@@ -85,6 +85,10 @@ def schemas(cameras, phases) -> dict[str, Any]:
 def document(bundle, limits) -> dict[str, Any]:
     """The OpenAPI document of a service over ``bundle`` with ``limits`` (``ServiceLimits``)."""
     session = {"name": "session_id", "in": "path", "required": True, "schema": _STRING}
+    arm_command = {"name": "arm_command", "in": "query", "required": False,
+                   "description": "|the arm's command| behind these frames: the stillness alarm's motion gate "
+                                  "(a frame the arm was not asked to move in is never still)",
+                   "schema": {"type": "number", "minimum": 0}}
     multipart = {"multipart/form-data": {"schema": {
         "type": "object", "properties": {camera: {"type": "string", "format": "binary"} for camera in bundle.cameras},
         "description": "one part per camera, named by it (Content-Disposition name), with Content-Type image/png, "
@@ -108,7 +112,7 @@ def document(bundle, limits) -> dict[str, Any]:
                                       **_errors(404)}},
                 "delete": {"responses": {"200": {"description": "deleted", **_json(_ref("Deleted"))},
                                          **_errors(404)}}},
-            "/sessions/{session_id}/frames": {"parameters": [session], "post": {
+            "/sessions/{session_id}/frames": {"parameters": [session, arm_command], "post": {
                 "requestBody": {"required": True, "content": {**_json(_ref("Frames"))["content"], **multipart}},
                 "responses": {"200": {"description": "the monitor's prediction at the new timestep",
                                       **_json(_ref("Prediction"))}, **_errors(400, 404, 411, 413, 503)}}},

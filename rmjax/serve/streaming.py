@@ -16,7 +16,9 @@ cached tokens for the final readout, in one device call::
   #   over this episode's p_fail so far, OR'ed with its phase-progress alarm (the predicted phase
   #   back below the one reached, for the instruction's phase order) and its stillness alarm
   #   (the frames unchanged for a number of steps) where the point has them
-  #   (rmjax.evaluation.calibration.AlarmState)
+  #   (rmjax.evaluation.calibration.AlarmState); step(frames, arm_command=|the arm's command
+  #   behind these frames|) applies the stillness alarm's motion gate (a frame the arm was not
+  #   asked to move in is never still), without it every frame counts
   # + "done": bool when that operating point has a completion rule: p_comp >= its threshold at
   #   each of the last `steps` steps (calibration.calibrate_completion)
 
@@ -279,8 +281,11 @@ class _Session(abc.ABC):
             if self._done is not None:
                 self._done.reset()
 
-    def step(self, frames: Mapping[str, np.ndarray]) -> dict:
-        """One frame per camera at the next timestep -> the monitor's prediction (module docstring)."""
+    def step(self, frames: Mapping[str, np.ndarray], arm_command: float | None = None) -> dict:
+        """One frame per camera at the next timestep -> the monitor's prediction (module docstring);
+        ``arm_command``: |the arm's command| behind these frames (the alarm's motion gate)."""
+        if arm_command is not None and not float(arm_command) >= 0:   # NaN fails too; +inf: no command behind
+            raise FrameError(f"arm_command must be a number >= 0, got {arm_command!r}")
         start = time.perf_counter()
         stacked = check_frames(frames, self.bundle.cameras, self.bundle.image_hw)
         with self._lock:
@@ -305,7 +310,7 @@ class _Session(abc.ABC):
             }
             if self._alarm is not None:
                 self.last_prediction["alarm"] = self._alarm.update(
-                    self.last_prediction["p_fail"], self.last_prediction["phase"], change)
+                    self.last_prediction["p_fail"], self.last_prediction["phase"], change, arm_command)
             if self._done is not None:
                 self.last_prediction["done"] = self._done.update(self.last_prediction["p_comp"])
             return dict(self.last_prediction)
