@@ -237,25 +237,27 @@ def test_a_motion_gated_point_is_checked_and_the_streaming_alarm_applies_its_gat
 
 
 def test_the_motion_gate_withholds_frames_the_arm_was_not_asked_to_move_in():
-    """``motion.gate`` against a loop: +inf where the command behind the frame is below the gate."""
+    """``motion.gate`` against a loop: +inf where there was no command behind the frame (0) or one
+    below the gate."""
     rng = np.random.default_rng(7)
     for _ in range(20):
         steps = int(rng.integers(1, 20))
         change = np.r_[math.inf, rng.choice([0.0, 0.3, 2.0], size=steps - 1)]
         command = np.r_[math.inf, rng.choice([0.0, 0.05, 0.2, 1.0], size=steps - 1)]
         for min_command in (0.0, 0.1, 0.3):
-            expected = [math.inf if command[t] < min_command else change[t] for t in range(steps)]
+            expected = [math.inf if command[t] == 0 or command[t] < min_command else change[t] for t in range(steps)]
             assert motion.gate(change, command, min_command).tolist() == expected
     with pytest.raises(ValueError, match=r"arm_command \(2,\) and change \(3,\)"):
         motion.gate([math.inf, 0, 0], [math.inf, 0], 0.1)
 
 
 def test_offline_calibration_chooses_the_motion_gate_that_keeps_grasp_pauses_out():
-    """Nominal runs hold still for 4 steps while the gripper closes (no arm command); stalls hold
-    still while the arm is commanded: without the arm's commands the stillness alarm must wait
-    longer than the pauses (6 steps), with them the gate that withholds the pauses lets it fire
-    at the stall's third still step. The point records the gate, and the alarms equal
-    ``episode_alarms`` on the episodes with their commands."""
+    """Nominal runs hold still for 4 steps while the gripper closes (no arm command) or a
+    controller converges (commands of 0.05); stalls hold still while the arm is commanded:
+    without the arm's commands the stillness alarm must wait longer than the pauses (6 steps),
+    and so it must with the commands at gate 0 (which withholds the grasps only); gate 0.1
+    withholds both pauses and lets it fire at the stall's third still step. The point records
+    the gate, and the alarms equal ``episode_alarms`` on the episodes with their commands."""
     rng = np.random.default_rng(8)
     episodes = []
     for i in range(24):
@@ -265,7 +267,7 @@ def test_offline_calibration_chooses_the_motion_gate_that_keeps_grasp_pauses_out
         if stall:
             change[12:] = 0.0                                    # jammed from 12 on, the arm still commanded
         else:
-            change[10:14], command[10:14] = 0.0, 0.0             # the grasp: no arm command
+            change[10:14], command[10:14] = 0.0, 0.05 * (i % 2)   # a grasp (no command) or a converged controller
         base = episode(change, rng.uniform(0.0, 0.3, steps), 12 if stall else None, f"e{i}")
         episodes.append(metrics.EpisodePredictions(**{**vars(base), "arm_command": command}))
     without = offline.choose_operating_point([metrics.EpisodePredictions(**{**vars(e), "arm_command": None})
@@ -274,6 +276,7 @@ def test_offline_calibration_chooses_the_motion_gate_that_keeps_grasp_pauses_out
     point = offline.choose_operating_point(episodes, phase_progress=False)
     assert point["stillness"] == {"still_steps": 3, "tolerance": 0.5, "min_command": 0.1}
     assert [gate["min_command"] for gate in point["motion_gates"]] == list(calibration.DEFAULT_COMMAND_GRID)
+    assert point["motion_gates"][0]["stillness"]["still_steps"] == 6     # gate 0: the converged pauses count
     assert point["validation"]["failure_detection_delay"] == 2.0 < without["validation"]["failure_detection_delay"]
     alarms = [calibration.episode_alarms(e, point) for e in episodes]
     assert metrics.failure_detection(episodes, alarms)["failure_detection_recall"] == 100.0

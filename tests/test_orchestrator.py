@@ -285,7 +285,8 @@ def test_the_motion_gate_passes_still_frames_only_where_the_arm_was_asked_to_mov
     assert graph_lib.motion_gate(0.0, False, 0.2, 0.2) == 0.0           # at the gate: asked to move
     assert graph_lib.motion_gate(0.0, True, 0.9, 0.2) is None            # the skill holds the arm
     assert graph_lib.motion_gate(3.0, False, None, 0.2) == 3.0
-    assert graph_lib.motion_gate(0.0, False, 0.0, 0.0) == 0.0            # no gate
+    assert graph_lib.motion_gate(0.0, False, 0.0, 0.0) is None           # no command at all: not asked
+    assert graph_lib.motion_gate(0.0, False, 0.01, 0.0) == 0.0           # gate 0: any command counts
     point = {"threshold": 0.99, "k": 1, "n": 1, "stillness": {"still_steps": 3, "tolerance": 0.5}}
     graph = dataclasses.replace(GRAPH, still_min_command=0.2)
     runs = {}

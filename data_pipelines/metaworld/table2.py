@@ -279,10 +279,11 @@ def shadow_calibration_episodes(records: Sequence[Mapping], min_command: float =
     """Shadow-row records (trials.jsonl) -> their nominal and failure episodes
     (``scoring.shadow_episodes``), in trial order, with their predicted phases, frame changes
     and instruction where the records hold them (records of before those fields: p_fail only).
-    ``min_command`` > 0: the frame changes as the orchestrator's motion gate would have passed
-    them to the alarm (``graph.motion_gate``; the recorded ones already withhold the steps of a
-    finished skill), from the records' commands; a record of a run with a stricter gate
-    (``still_gate``, ``acting_records``) is refused."""
+    The frame changes as the orchestrator's motion gate ``min_command`` would have passed them to
+    the alarm (``graph.motion_gate``; the recorded ones already withhold the steps of a finished
+    skill), from the records' commands (at 0 the frames behind no command at all; above 0 the
+    commands are required); a record of a run with a stricter gate (``still_gate``,
+    ``acting_records``) is refused."""
     if not records:
         raise ValueError("no shadow trials played")
     episodes = []
@@ -293,7 +294,7 @@ def shadow_calibration_episodes(records: Sequence[Mapping], min_command: float =
             if record.get("still_gate", 0.0) > min_command:
                 raise ValueError(f"trial {record['trial']} ran with motion gate {record['still_gate']}: its frame "
                                  f"changes cannot be scored under the weaker gate {min_command}")
-            if min_command > 0:
+            if min_command > 0 or "commanded" in record:   # at 0 the frames behind no command at all
                 if len(record.get("commanded", ())) != len(change):
                     raise ValueError(f"shadow trial {record['trial']} has no command per step (of its {len(change)}): "
                                      f"no motion gate (min_command {min_command}) can be applied")

@@ -272,8 +272,9 @@ def progress_alarms(pred_phase, instruction: str | None, point: AlarmRule | Mapp
 def stillness_alarms(frame_change, point: AlarmRule | Mapping[str, Any], arm_command=None) -> np.ndarray | None:
     """bool [T]: the point's stillness alarm over ``frame_change`` [T], or None where the point has
     none; a ValueError when it has one and ``frame_change`` is None. With ``arm_command`` [T] the
-    point's motion gate (``stillness.min_command``) applies first (``motion.gate``); frame changes
-    without it are taken as gated already (the orchestrator's trial records)."""
+    point's motion gate (``stillness.min_command``, 0: frames behind no command at all) applies
+    first (``motion.gate``); frame changes without it are taken as gated already (the
+    orchestrator's trial records)."""
     section = stillness_rule(point) if isinstance(point, Mapping) else None
     if section is None:
         return None
@@ -361,7 +362,8 @@ class AlarmState:
                 raise ValueError("AlarmState.update: this point's phase-progress alarm needs the predicted phase")
             if self._progress.update(phase) >= self._progress_section["regress_steps"]:
                 parts.append("progress")
-        if self._still is not None and arm_command is not None and arm_command < self._stillness.get("min_command", 0.0):
+        if (self._still is not None and arm_command is not None
+                and motion.idle(arm_command, self._stillness.get("min_command", 0.0))):
             frame_change = None   # the motion gate: the arm was not asked to move (motion.gate)
         if self._still is not None and self._still.update(frame_change) >= self._stillness["still_steps"]:
             parts.append("stillness")
@@ -654,13 +656,13 @@ def check_gate_inputs(episodes: Sequence[metrics.EpisodePredictions], point: Map
 
 def gated_episodes(episodes: Sequence[metrics.EpisodePredictions], min_command: float) -> list[metrics.EpisodePredictions]:
     """The episodes with their frame changes under the motion gate ``min_command`` (``motion.gate``
-    over each one's ``arm_command``; a ValueError naming an episode without it when > 0)."""
-    if min_command <= 0:
-        return list(episodes)
+    over each one's ``arm_command``; at 0 those without one stay as they are, above 0 they are a
+    ValueError naming them)."""
     missing = [e.episode_id for e in episodes if e.arm_command is None or e.frame_change is None]
-    if missing:
+    if missing and min_command > 0:
         raise ValueError(f"motion gate {min_command}: the episodes {missing[:3]} carry no arm_command / frame_change")
-    return [dataclasses.replace(e, frame_change=motion.gate(e.frame_change, e.arm_command, min_command))
+    return [e if e.arm_command is None or e.frame_change is None else
+            dataclasses.replace(e, frame_change=motion.gate(e.frame_change, e.arm_command, min_command))
             for e in episodes]
 
 

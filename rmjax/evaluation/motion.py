@@ -19,8 +19,9 @@ stalls detected across the study's runs), yet it needs no label and no model at 
 * The motion gate: still frames are evidence of a jam only where the arm was asked to move.
   ``gate(change, arm_command, min_command)`` withholds (+inf: never still, the count restarts)
   the change of every frame whose command behind it (|the previous action| over the arm's dims)
-  was below ``min_command`` (a grasp closing, a controller that has converged), as the
-  orchestrator does with its own commands (``rmjax.orchestrator.graph.motion_gate``).
+  was no command at all (0: a grasp closing) or below ``min_command`` (a controller that has
+  converged; ``idle``), as the orchestrator does with its own commands
+  (``rmjax.orchestrator.graph.motion_gate``).
 
 Pure NumPy.
 """
@@ -84,11 +85,18 @@ def still_runs(change, tolerance: float = TOLERANCE) -> np.ndarray:
     return np.array([count.update(value) for value in check_change(change)], np.int64)
 
 
+def idle(arm_command, min_command: float):
+    """Whether the arm was not asked to move: no command at all (0) or one below ``min_command``
+    (elementwise over an array; +inf, the first frame's, is never idle)."""
+    command = np.asarray(arm_command, np.float64)
+    return (command == 0) | (command < float(min_command))
+
+
 def gate(change, arm_command, min_command: float) -> np.ndarray:
-    """float64 [T]: ``change`` [T] with +inf where ``arm_command`` [T] (the command behind each
-    frame, +inf at the first) is below ``min_command`` (module docstring; 0: unchanged)."""
+    """float64 [T]: ``change`` [T] with +inf where the command behind the frame, ``arm_command``
+    [T] (+inf at the first), was ``idle`` (module docstring; 0: only where there was none)."""
     values = check_change(change)
     commands = np.asarray(arm_command, np.float64)
     if commands.shape != values.shape:
         raise ValueError(f"motion.gate: arm_command {commands.shape} and change {values.shape} must both be [T]")
-    return np.where(commands < float(min_command), FIRST_CHANGE, values)
+    return np.where(idle(commands, min_command), FIRST_CHANGE, values)

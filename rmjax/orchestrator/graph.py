@@ -24,7 +24,8 @@ it decides which skill runs next:
     if the arm was asked to move. The frame change is withheld (None: the still count restarts)
     while the running skill reports itself finished (it holds the arm on purpose) and where the
     command behind the frame (the previous step's, ``commanded``: |xyz| of the skill's action)
-    was below ``still_min_command`` (a controller that has converged, a grasp closing);
+    was none (0: a grasp closing) or below ``still_min_command`` (a controller that has converged;
+    ``rmjax.evaluation.motion.idle``);
   * skill time-out (``skill_timeout_steps`` > 0): when the running skill has reported itself
     finished for that many steps in a row and the monitor has confirmed neither the next
     phase nor completion, the orchestrator falls back on the skill as open loop would: the
@@ -45,6 +46,7 @@ import dataclasses
 from typing import Protocol
 
 from rmjax.data import schema
+from rmjax.evaluation import motion
 
 RUN, RECOVER, DONE, ABORTED = "run", "recover", "done", "aborted"
 
@@ -143,10 +145,11 @@ class TaskGraph:
 def motion_gate(frame_change: float | None, skill_done: bool, commanded: float | None,
                 min_command: float) -> float | None:
     """The frame change the alarm gets (module docstring): None (withheld) while the skill
-    reports itself finished or where the command behind the frame was below ``min_command``
-    (still frames of an arm not asked to move are no evidence of a jam), else ``frame_change``."""
-    idle = commanded is not None and commanded < min_command
-    return None if (skill_done or idle) else frame_change
+    reports itself finished or where the command behind the frame was none or below
+    ``min_command`` (still frames of an arm not asked to move are no evidence of a jam), else
+    ``frame_change``."""
+    not_asked = commanded is not None and bool(motion.idle(commanded, min_command))
+    return None if (skill_done or not_asked) else frame_change
 
 
 class Alarm(Protocol):
