@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -87,7 +88,10 @@ def main(argv):
         if FLAGS.conformal_data or FLAGS.batch_size:
             raise app.UsageError("--from_predictions reads the predictions the last calibration wrote (its held-out "
                                  "runs' too): it takes neither --conformal_data nor --batch_size")
-        point = runs.recalibrate_run(FLAGS.checkpoint, **choice)
+        try:
+            point = runs.recalibrate_run(FLAGS.checkpoint, **choice)
+        except (FileNotFoundError, ValueError) as error:   # no files of a calibration, or stale ones
+            sys.exit(f"FATAL: --checkpoint={FLAGS.checkpoint} --from_predictions: {error}")
     else:
         point = runs.calibrate_run(FLAGS.checkpoint, batch_size=FLAGS.batch_size or None, progress=True,
                                    conformal_data=FLAGS.conformal_data, conformal_split=FLAGS.conformal_split,

@@ -18,8 +18,9 @@ success and failure truth as the monitor). Alarms follow the run's calibrated op
 offline validation split), and so does the monitor's completion: the operating point's
 completion rule (p_comp >= threshold for ``steps`` steps in a row, chosen on the validation split
 by ``launch.calibrate``) where it has one, else the task graph's; and so does the orchestrator's
-motion gate of the stillness alarm (``stillness.min_command`` of a point chosen by ``--calibrate``;
-``rmjax.orchestrator.graph``). The bundle is
+motion gate of the stillness alarm (``stillness.min_command``, chosen by ``launch.calibrate`` on
+the recorded commands or by ``--calibrate`` on shadow trials; at every gate the frames behind no
+arm command at all are withheld, ``rmjax.orchestrator.graph``). The bundle is
 refused before the first trial when its cameras, frame size or phase vocabulary do not match
 the simulator and the task graphs. The simulator renders the bundle's cameras at the bundle's
 frame size unless ``--cameras`` / ``--image_size`` say otherwise (then a mismatch is refused);

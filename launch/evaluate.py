@@ -128,15 +128,19 @@ def rescore(eval_dirs, out_dir: str, checkpoint: str | None):
         raise app.UsageError(f"--rescore takes one evaluated run directory (holding report.json and "
                              f"predictions.csv), got {len(eval_dirs)}")
     eval_dir = eval_dirs[0]
-    run_dir = checkpoint or report.load_report(eval_dir)["provenance"].get("checkpoint")
-    if not run_dir:
-        raise app.UsageError(f"{eval_dir}/report.json names no checkpoint: give --checkpoint=RUN")
-    workdir = runs.resolve(run_dir).workdir
-    point = runs.read_operating_point(workdir)
-    if point is None:
-        sys.exit(f"{workdir} has no {runs.OPERATING_POINT_FILE} (python -m launch.calibrate --checkpoint={workdir})")
-    output = offline.rescore_evaluation(eval_dir, out_dir, point, plot=FLAGS.plots,
-                                        operating_point_source=str(paths.as_path(workdir) / runs.OPERATING_POINT_FILE))
+    try:
+        run_dir = checkpoint or report.load_report(eval_dir)["provenance"].get("checkpoint")
+        if not run_dir:
+            raise app.UsageError(f"{eval_dir}/report.json names no checkpoint: give --checkpoint=RUN")
+        workdir = runs.resolve(run_dir).workdir
+        point = runs.read_operating_point(workdir)
+        if point is None:
+            raise FileNotFoundError(f"{workdir} has no {runs.OPERATING_POINT_FILE} "
+                                    f"(python -m launch.calibrate --checkpoint={workdir})")
+        output = offline.rescore_evaluation(eval_dir, out_dir, point, plot=FLAGS.plots,
+                                            operating_point_source=str(paths.as_path(workdir) / runs.OPERATING_POINT_FILE))
+    except (FileNotFoundError, ValueError) as error:   # missing or mismatched files: no traceback
+        sys.exit(f"FATAL: --rescore {eval_dir}: {error}")
     print(report.summary_markdown(output.report))
     print(f"report: {output.report_path}")
     return output

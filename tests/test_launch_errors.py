@@ -102,6 +102,17 @@ def test_launchers_check_their_outputs_first(tmp_path):
         assert ("cannot write there" in last) or ("already exists" in last), (module, last)
 
 
+def test_calibrate_from_predictions_takes_no_data_and_names_what_is_missing(tmp_path):
+    """``launch.calibrate --from_predictions`` reads the files of the last calibration: a data flag
+    with it is a usage error, a run without those files an error saying to calibrate first."""
+    (tmp_path / "config.json").write_text("{}")
+    both = _launch("launch.calibrate", f"--checkpoint={tmp_path}", "--from_predictions", f"--conformal_data={tmp_path}")
+    assert both.returncode != 0 and "it takes neither --conformal_data nor --batch_size" in both.stderr
+    bare = _launch("launch.calibrate", f"--checkpoint={tmp_path}", "--from_predictions")
+    last = bare.stderr.strip().splitlines()[-1]
+    assert bare.returncode != 0 and last.startswith("FATAL: --checkpoint=") and "calibrate it first" in last, last
+
+
 def test_serve_checks_its_port_before_loading_the_bundle(tmp_path):
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
