@@ -186,7 +186,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
       settings: recorded in table2.json; must hold ``control_period_ms``.
       completion, fresh_window_on_resume: how the monitor rows run (``closed_loop.run_trial``).
       still_min_command: task -> the orchestrator's motion gate in the monitor rows (its operating
-        point's ``stillness.min_command``; a task not in it, or None: no gate).
+        point's ``stillness.min_command``; a task not in it, or None: gate 0, the frames behind
+        no command at all).
     """
     unknown = [row for row in rows if row not in KNOWN_ROWS]
     if unknown or (set(rows) & set(MONITOR_ROWS) and monitor is None):
@@ -270,7 +271,8 @@ def _markdown(table: Mapping) -> str:
 
 SHADOW_TRIALS = "closed-loop shadow trials"     # operating_point.json's chosen_on
 # min_command candidates of the orchestrator's motion gate (|xyz| of a command in [-1, 1]^3;
-# graph.motion_gate), tried by the shadow calibration with every other option; 0: no gate.
+# graph.motion_gate), tried by the shadow calibration with every other option; 0: only the
+# frames behind no command at all.
 COMMAND_GRID = calibration.DEFAULT_COMMAND_GRID
 SHADOW_SETTINGS = ("bundle", "tasks", "trials_per_task", "seed", "cameras", "image_size", "action_repeat")
 

@@ -60,9 +60,9 @@ their frame changes: "the input frames changed by <= tolerance for ``still_steps
 row", for each (tolerance, still_steps) of ``DEFAULT_STILL_GRID`` and none, crossed with the
 progress options; the chosen point then holds ``stillness`` = {still_steps, tolerance}.
 ``choose_motion_gate`` repeats the choice under each motion gate of ``DEFAULT_COMMAND_GRID``
-(``motion.gate``: a frame whose command behind it was below ``min_command`` is never still; the
-episodes' ``arm_command``, or the orchestrator's own commands) and keeps the best, whose gate is
-``stillness.min_command``.
+(``motion.gate``: a frame behind no arm command at all, or one below ``min_command``, is never
+still; the episodes' ``arm_command``, or the orchestrator's own commands) and keeps the best,
+whose gate is ``stillness.min_command``.
 
 The same machinery chooses two more rules. ``calibrate_completion``: when a task is declared
 done (p_comp >= threshold for ``steps`` steps in a row, the k = n rule over p_comp), with
@@ -98,7 +98,7 @@ DEFAULT_REGRESS_GRID = (2, 3, 4, 6, 8)
 # (tolerance, still_steps) candidates of the stillness alarm (episodes with frame changes), besides none.
 DEFAULT_STILL_GRID = tuple((tolerance, steps) for tolerance in (0.5, 1.0) for steps in (3, 4, 6, 8))
 # min_command candidates of the stillness alarm's motion gate (|the arm's command|, each dim in
-# [-1, 1]; motion.gate, choose_motion_gate); 0: no gate.
+# [-1, 1]; motion.gate, choose_motion_gate); 0: only the frames behind no command at all.
 DEFAULT_COMMAND_GRID = (0.0, 0.1, 0.2, 0.3, 0.5)
 RULE_TEXT = ("alarm at step t when at least k of the last n steps have p_fail >= threshold; before step n - 1 "
              "the window is the steps seen so far")

@@ -99,7 +99,8 @@ class TaskGraph:
       skill_timeout_steps: steps a finished skill waits for the monitor's edge before the
         graph moves on without it (module docstring; 0: wait for the monitor forever).
       still_min_command: the motion gate (module docstring): the smallest |xyz| command behind a
-        frame for its frame change to reach the alarm (0: every step of a running skill).
+        frame for its frame change to reach the alarm (0: every step of a running skill whose
+        command was not 0).
     """
 
     task: str
