@@ -121,8 +121,7 @@ def check_resume_config(workdir: str | os.PathLike, config: ml_collections.Confi
     flag) would silently train the rest of the run otherwise. A ValueError lists the changes;
     ``allow_change`` logs them as a warning instead."""
     workdir = paths.as_path(workdir, "workdir")
-    checkpoints = workdir / checkpoint.CHECKPOINTS_DIR
-    if not (checkpoints.is_dir() and any(path.name.isdigit() for path in checkpoints.iterdir())):
+    if not checkpoint.stored_steps(workdir, checkpoint.CHECKPOINTS_DIR):
         return
     changes = recorded_config_changes(workdir, config, file_name)
     if not changes:
@@ -387,8 +386,7 @@ def recalibrate_run(path: str, **choice) -> dict[str, Any]:
     if previous is None or not predictions.exists():
         raise FileNotFoundError(f"{workdir} holds no {OPERATING_POINT_FILE} with its {offline.CALIBRATION_PREDICTIONS_FILE}: "
                                 "calibrate it first (python -m launch.calibrate --checkpoint=RUN)")
-    best = workdir / checkpoint.BEST_DIR   # a collected run folder has none
-    best_steps = sorted(int(p.name) for p in best.iterdir() if p.name.isdigit()) if best.exists() else []
+    best_steps = checkpoint.stored_steps(workdir)   # none in a collected run folder
     chosen_at = previous.get("provenance", {}).get("step")
     if best_steps and chosen_at is not None and best_steps[-1] != chosen_at:
         raise ValueError(f"{workdir}: its predictions are of step {chosen_at}, its best params now of step "

@@ -81,6 +81,15 @@ def parse_step_dir(path: str | os.PathLike) -> tuple[str, str, int] | None:
     return None
 
 
+def stored_steps(workdir: str | os.PathLike, kind: str = BEST_DIR) -> list[int]:
+    """The steps stored under ``WORKDIR/<kind>/`` (``parse_step_dir``), sorted; [] without that
+    directory. Only the paths are read."""
+    directory = paths.as_path(workdir) / kind
+    if not directory.is_dir():
+        return []
+    return sorted(parsed[2] for parsed in map(parse_step_dir, directory.iterdir()) if parsed is not None)
+
+
 class Checkpointer:
     """Save / resume / best-tracking for one run directory.
 
