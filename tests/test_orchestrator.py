@@ -51,7 +51,9 @@ def test_the_calibrated_completion_rule_ends_the_trial_only_after_its_steps_in_a
     graph = dataclasses.replace(GRAPH, completion_threshold=0.8, completion_steps=3)
     script = [("reach", 0, 0.9, False), ("reach", 0, 0.9, False), ("reach", 0, 0.7, False),   # 0.7 < 0.8
               ("reach", 0, 0.85, False), ("reach", 0, 0.95, False), ("reach", 0, 0.81, False)]
-    assert _play(_orchestrator(graph), script) == ["reach"] * 5 + [graph_lib.DONE]
+    declared = _orchestrator(graph)
+    assert _play(declared, script) == ["reach"] * 5 + [graph_lib.DONE]
+    assert declared.declared_complete
     assert _play(_orchestrator(), script[:2]) == ["reach", graph_lib.DONE]   # the graph's own: 0.5, twice
     with pytest.raises(ValueError, match="completion_steps 0 must be >= 1"):
         dataclasses.replace(GRAPH, completion_steps=0)
@@ -76,6 +78,7 @@ def test_a_finished_skill_the_monitor_never_confirms_times_out_to_the_next_node(
     assert ran == ["reach"] * 5 + ["push"] * 3 + [graph_lib.DONE]
     assert [(e.step, e.kind) for e in orchestrator.events] == [(5, "timeout"), (8, "done")]
     assert "did not confirm completion" in orchestrator.events[-1].detail
+    assert not orchestrator.declared_complete   # DONE by the time-out: the monitor declared nothing
 
     confirmed = _orchestrator(graph)  # the monitor's edge comes first: no time-out
     assert _play(confirmed, [("reach", 0, 0, True), ("push", 0, 0, True), ("push", 0, 0, True)]) == [
@@ -192,13 +195,18 @@ def test_scoring_events_detection_false_triggers_recovery():
     assert score.false_alarms == (9,)
     recovered = scoring.score_trial([0, 1, 1, 0, 0], alarms=[2], success=True)
     assert recovered.events[0].recovered and recovered.false_alarms == ()
-    row = scoring.table_row([score, recovered, scoring.score_trial([0, 0], [], True)])
+    row = scoring.table_row([score, recovered, scoring.score_trial([0, 0], [], True, declared_complete=True)])
     assert row == {"failure_events": 3, "failures_detected": 3, "false_recovery_triggers": 1, "recovery_success": 2,
-                   "task_completion": 2, "trials": 3}
+                   "task_completion": 2, "false_completions": 0, "trials": 3}
+    # The monitor declared done where the simulator says not: a false completion (a time-out's DONE is none).
+    unseen = scoring.score_trial([0, 1, 1], [], False, declared_complete=True)
+    timed_out = scoring.score_trial([0, 1, 1], [], False)
+    assert scoring.table_row([unseen, timed_out, score])["false_completions"] == 1
     summary = scoring.latency_summary([1.0, 2.0, 3.0, 5.0], 25.0)
     assert summary == {"latency_p50_ms": 2.5, "latency_p95_ms": 4.7, "control_period_ms": 25.0}
     text = scoring.table_markdown({"open_loop": row, "rmjax": {**row, **summary}})
     assert "3/3 (100.0%)" in text and "2.5 / 4.7 ms" in text and "| Task completion | 2/3 (66.7%) |" in text
+    assert "| False completions (declared done by the monitor, not completed) | 0 | 0 |" in text
 
 
 def test_shadow_trials_are_cut_into_calibration_episodes_at_their_events():
@@ -607,7 +615,8 @@ def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, co
     predictions = [Prediction("reach", 0.0, 0.0, latency_ms=10.0 + step) if row == "rmjax" else None for step in range(6)]
     return closed_loop.Trial(setup, row, 6, truth, np.zeros(6, int), predictions, ["reach"] * 6, events,
                              success=not faulted or row != "open_loop", fault_onset=2 if faulted else None,
-                             outcome="done", seconds=0.0, frame_changes_seen=[None] * 6 if row == "rmjax" else [])
+                             outcome="done", seconds=0.0, frame_changes_seen=[None] * 6 if row == "rmjax" else [],
+                             declared_complete=row == "rmjax" and faulted)
 
 
 def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, monkeypatch):
@@ -630,7 +639,17 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
 
     whole = run(tmp_path / "whole")
     assert whole["rows"]["open_loop"] == {"failure_events": 2, "failures_detected": 0, "false_recovery_triggers": 0,
-                                          "recovery_success": 0, "task_completion": 2, "trials": 4}
+                                          "recovery_success": 0, "task_completion": 2, "false_completions": 0,
+                                          "trials": 4}
+    assert whole["rows"]["rmjax"]["false_completions"] == 0          # declared done, and completed
+    journal = table2.read_journal(tmp_path / "whole" / table2.TRIALS_FILE, settings)
+    assert {r["trial"]: r["declared_complete"] for r in journal.values() if r["row"] == "rmjax"} == {
+        "pick-place/00": False, "pick-place/01": True, "push/00": False, "push/01": True}
+    # A record of before the field: the completion rule's "done" (its detail gives p_comp) says it.
+    old = {"events": [], "false_alarms": [], "success": False, "orchestrator": [[5, "done", "p_comp 0.98"]]}
+    assert table2.record_score(old).declared_complete
+    assert not table2.record_score(dict(old, orchestrator=[[5, "done", "place finished 16 steps ago; the monitor "
+                                                               "did not confirm completion (time-out)"]])).declared_complete
     assert whole["rows"]["oracle"]["failures_detected"] == 2 and whole["rows"]["oracle"]["recovery_success"] == 2
     assert whole["rows"]["rmjax"]["false_recovery_triggers"] == 2 and whole["rows"]["rmjax"]["latency_p50_ms"] == 12.5
     assert [i["trial"] for i in whole["incidents"]["rmjax"]] == ["pick-place/00", "push/00"]

@@ -398,6 +398,7 @@ class Trial:
     frame_changes_seen: list[float | None] = dataclasses.field(default_factory=list)
     # [T] |xyz| of the skill's command behind each step's frame (the previous step's; None at 0)
     commanded: list[float | None] = dataclasses.field(default_factory=list)
+    declared_complete: bool = False   # the monitor's completion rule ended it (graph.Orchestrator)
 
     @property
     def alarms(self) -> list[int]:
@@ -516,4 +517,5 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     values = truth.refined()
     return Trial(setup, row, len(values), values, np.asarray(phases, np.int32), predictions,
                  ran, list(orchestrator.events), success, fault_onset, outcome,
-                 time.perf_counter() - start_time, frames, list(orchestrator.frame_changes_seen), commanded)
+                 time.perf_counter() - start_time, frames, list(orchestrator.frame_changes_seen), commanded,
+                 orchestrator.declared_complete)

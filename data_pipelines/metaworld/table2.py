@@ -6,16 +6,16 @@ an operating point on trials), prints one progress line per trial, scores them
 (`rmjax.orchestrator.scoring`) and writes::
 
   OUT/table2.json   {"rows": {row: {failure_events, failures_detected, false_recovery_triggers,
-                    recovery_success, task_completion, trials[, latency_p50_ms, latency_p95_ms,
+                    recovery_success, task_completion, false_completions, trials[, latency_p50_ms, latency_p95_ms,
                     control_period_ms]}}, "per_task": {task: {row: counts}},
                     "incidents": {row: [{trial, failure_type, kind: missed | false_trigger, step, sim_phase[, raised_by]}]},
                     "trials": [one summary per trial and row], "planned_trials": N, "settings": {...}}
   OUT/table2.md     the table, the per-task counts and every incident
   OUT/filmstrips/<row>_<task>_<index>.jpg   the filmed trials (`film_trials`)
   OUT/trials.jsonl  the settings, then one record per played trial and row (with the monitor
-                    rows' p_fail, predicted phase, frame change as the alarm got it and the
-                    command behind the frame per control step), appended
-                    as each ends: a run that is cut
+                    rows' p_fail, p_comp, predicted phase, frame change as the alarm got it and
+                    the command behind the frame per control step), appended as each ends: a
+                    run that is cut
                     resumes there with the same command (the trials played before are not
                     played again; other settings are refused); `read_journal` reads it
 """
@@ -41,7 +41,7 @@ KNOWN_ROWS = ROWS + ("shadow",)           # and the calibration row (module docs
 MONITOR_ROWS = ("rmjax", "shadow")        # rows that watch the bundle
 TRIALS_FILE = "trials.jsonl"
 # Per-step fields of a trial's record kept in trials.jsonl only (table2.json holds the summaries).
-JOURNAL_ONLY = ("latencies_ms", "p_fail", "phase", "frame_change", "commanded", "incidents")
+JOURNAL_ONLY = ("latencies_ms", "p_fail", "p_comp", "phase", "frame_change", "commanded", "incidents")
 
 
 def film_trials(setups: Sequence[closed_loop.TrialSetup], per_task: int) -> set[str]:
@@ -66,7 +66,7 @@ def _record(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
                    **({"raised_by": raised[step]} if step in raised else {})} for step in score.false_alarms]
     return {"trial": trial.setup.trial_id, "task": trial.setup.task, "row": trial.row, "seed": trial.setup.seed,
             "failure_type": trial.setup.failure_type, "fault_onset": trial.fault_onset, "steps": trial.steps,
-            "outcome": trial.outcome, "success": trial.success,
+            "outcome": trial.outcome, "success": trial.success, "declared_complete": trial.declared_complete,
             "events": [dataclasses.asdict(event) for event in score.events],
             "false_alarms": list(score.false_alarms),
             "orchestrator": [[event.step, event.kind, event.detail] for event in trial.events
@@ -74,6 +74,7 @@ def _record(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
             "seconds": round(trial.seconds, 2),
             "latencies_ms": [p.latency_ms for p in trial.predictions if p is not None],
             "p_fail": [round(p.p_fail, 5) for p in trial.predictions] if trial.row in MONITOR_ROWS else [],
+            "p_comp": [round(p.p_comp, 5) for p in trial.predictions] if trial.row in MONITOR_ROWS else [],
             **({"phase": [p.phase for p in trial.predictions],
                 "frame_change": [None if change is None else round(change, 5) for change in trial.frame_changes_seen],
                 "commanded": [None if command is None else round(command, 5) for command in trial.commanded]}
@@ -82,9 +83,15 @@ def _record(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
 
 
 def record_score(record: Mapping) -> scoring.TrialScore:
-    """The score of a trials.jsonl record."""
+    """The score of a trials.jsonl record. A record written before ``declared_complete`` was
+    kept (2026-12-24) tells it by its last orchestrator event: the completion rule's "done" is
+    the one whose detail gives the p_comp that ended the trial."""
+    declared = record.get("declared_complete")
+    if declared is None:
+        events = record.get("orchestrator") or []
+        declared = bool(events) and events[-1][1] == "done" and events[-1][2].startswith("p_comp ")
     return scoring.TrialScore(tuple(scoring.FailureEvent(**event) for event in record["events"]),
-                              tuple(record["false_alarms"]), record["success"])
+                              tuple(record["false_alarms"]), record["success"], bool(declared))
 
 
 def _journal(path, settings: Mapping | None = None) -> tuple[dict, dict[tuple[str, str, int], dict]]:
@@ -218,7 +225,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
                                           film=setup.trial_id in films, truth_stride=truth_stride,
                                           completion=completion, fresh_window_on_resume=fresh_window_on_resume,
                                           still_min_command=(still_min_command or {}).get(setup.task, 0.0))
-            score = scoring.score_trial(trial.truth, trial.alarms, trial.success)
+            score = scoring.score_trial(trial.truth, trial.alarms, trial.success,
+                                        declared_complete=trial.declared_complete)
             records[row].append(_record(trial, score))
             with journal.open("a") as f:
                 f.write(json.dumps(records[row][-1]) + "\n")

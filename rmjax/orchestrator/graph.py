@@ -8,7 +8,9 @@ it decides which skill runs next:
 
   * edges: node i -> node j > i once the predicted phase is node j's for ``confirm_steps``
     consecutive steps; DONE once ``p_comp >= completion_threshold`` for ``completion_steps``
-    steps (the run's calibrated completion rule, ``calibration.calibrate_completion``, where given).
+    steps (the run's calibrated completion rule, ``calibration.calibrate_completion``, where given;
+    ``declared_complete`` then says the monitor ended the trial, which Table II checks against the
+    simulator's success: ``scoring.table_row``'s false completions).
     Only the monitor's answer is read, never the simulator's state;
   * recovery: on a raised alarm (``alarm.update(p_fail, phase, frame_change)``, the run's calibrated
     rule) the node's
@@ -208,6 +210,7 @@ class Orchestrator:
         self._finished_run = 0       # consecutive steps the running skill has reported finished
         self._since_resume = 0
         self.frame_changes_seen: list[float | None] = []   # per monitored step, as the alarm got it
+        self.declared_complete = False   # DONE on the monitor's completion rule (not a time-out or open loop)
 
     @property
     def finished(self) -> bool:
@@ -284,6 +287,7 @@ class Orchestrator:
         graph = self.graph
         self._complete_run = self._complete_run + 1 if prediction.p_comp >= graph.completion_threshold else 0
         if self._complete_run >= graph.completion_steps:
+            self.declared_complete = True
             self._finish(step, DONE, f"p_comp {prediction.p_comp:.2f}")
             return
         target = graph.node_of_phase(prediction.phase)

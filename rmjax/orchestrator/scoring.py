@@ -11,7 +11,10 @@ raised an alarm, and whether the task was completed. Definitions:
   * false recovery trigger: an alarm outside every event's detection window;
   * recovery success: a detected event that was cleared (and, for the trial's last event, the
     task was completed);
-  * task completion: the simulator's success at the end of the trial.
+  * task completion: the simulator's success at the end of the trial;
+  * false completion: a trial the monitor's completion rule ended (``graph.Orchestrator.declared_complete``)
+    that the simulator does not call a success: the failure went unseen and the monitor stopped the
+    graph before any later alarm could catch it.
 
 A shadow trial (``graph.ShadowAlarm``: the monitor drives the edges, its alarms are never acted
 on) becomes calibration episodes with ``shadow_episodes``, so that an operating point can be
@@ -31,7 +34,7 @@ from rmjax import metrics
 from rmjax.evaluation import calibration
 
 ROW_COUNTS = ("failure_events", "failures_detected", "false_recovery_triggers", "recovery_success",
-              "task_completion", "trials")
+              "task_completion", "false_completions", "trials")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,9 +49,12 @@ class FailureEvent:
 
 @dataclasses.dataclass(frozen=True)
 class TrialScore:
+    """``declared_complete``: the monitor's completion rule ended the trial (module docstring)."""
+
     events: tuple[FailureEvent, ...]
     false_alarms: tuple[int, ...]
     success: bool
+    declared_complete: bool = False
 
 
 def failure_runs(truth: Sequence[int], merge_gap: int = 2) -> list[tuple[int, int]]:
@@ -66,8 +72,8 @@ def failure_runs(truth: Sequence[int], merge_gap: int = 2) -> list[tuple[int, in
     return runs
 
 
-def score_trial(truth: Sequence[int], alarms: Iterable[int], success: bool, *, merge_gap: int = 2,
-                early_tolerance: int = 2) -> TrialScore:
+def score_trial(truth: Sequence[int], alarms: Iterable[int], success: bool, *, declared_complete: bool = False,
+                merge_gap: int = 2, early_tolerance: int = 2) -> TrialScore:
     """One trial's events, detections and false alarms (module docstring)."""
     truth = np.asarray(truth)
     alarms = sorted(int(a) for a in alarms)
@@ -80,7 +86,8 @@ def score_trial(truth: Sequence[int], alarms: Iterable[int], success: bool, *, m
         last = index == len(runs) - 1
         events.append(FailureEvent(start, end, hits[0] if hits else None,
                                    bool(hits) and cleared and (success or not last)))
-    return TrialScore(tuple(events), tuple(a for a in alarms if a not in matched), bool(success))
+    return TrialScore(tuple(events), tuple(a for a in alarms if a not in matched), bool(success),
+                      bool(declared_complete))
 
 
 def shadow_episodes(p_fail: Sequence[float], score: TrialScore, trial_id: str = "", *,
@@ -107,6 +114,7 @@ def table_row(scores: Sequence[TrialScore]) -> dict[str, int]:
             "false_recovery_triggers": sum(len(score.false_alarms) for score in scores),
             "recovery_success": sum(event.recovered for event in events),
             "task_completion": sum(score.success for score in scores),
+            "false_completions": sum(score.declared_complete and not score.success for score in scores),
             "trials": len(scores)}
 
 
@@ -143,6 +151,8 @@ def table_markdown(rows: Mapping[str, Mapping[str, float]]) -> str:
     line("False recovery triggers", lambda r: str(r["false_recovery_triggers"]))
     line("Recovery success", lambda r: _fraction(r["recovery_success"], r["failure_events"]))
     line("Task completion", lambda r: _fraction(r["task_completion"], r["trials"]))
+    line("False completions (declared done by the monitor, not completed)",
+         lambda r: str(r["false_completions"]) if "false_completions" in r else "-")
     line("Monitor latency p50 / p95", lambda r: (f"{r['latency_p50_ms']:.1f} / {r['latency_p95_ms']:.1f} ms"
                                                  if "latency_p50_ms" in r else "-"))
     line("Control period", lambda r: f"{r['control_period_ms']:.1f} ms" if "control_period_ms" in r else "-")
