@@ -4,7 +4,7 @@ r"""Closed-loop Meta-World trials with the skill-graph orchestrator: Table II an
         --bundle=BUNDLE --trials=40 --out=DIR [--http] [--tasks=pick-place,push] \
         [--cameras=corner4,behindGripper] [--image_size=128] [--operating_point=FILE] \
         [--rows=open_loop,rmjax,oracle] [--action_repeat=2] [--films=1] [--seed=0] \
-        [--completion_rule=calibrated|graph] [--fresh_window_on_resume]
+        [--completion_rule=calibrated|graph|never] [--completion_alarm] [--fresh_window_on_resume]
 
     # An operating point calibrated on shadow trials of the loop itself (other seeds):
     python -m launch.closed_loop --bundle=BUNDLE --calibrate --seed=1 --trials=40 --out=CAL \
@@ -20,7 +20,9 @@ completion rule (p_comp >= threshold for ``steps`` steps in a row, chosen on the
 by ``launch.calibrate``) where it has one, else the task graph's; and so does the orchestrator's
 motion gate of the stillness alarm (``stillness.min_command``, chosen by ``launch.calibrate`` on
 the recorded commands or by ``--calibrate`` on shadow trials; at every gate the frames behind no
-arm command at all are withheld, ``rmjax.orchestrator.graph``). The bundle is
+arm command at all are withheld, ``rmjax.orchestrator.graph``). ``--completion_alarm``: a chain that
+is through while the monitor does not confirm completion raises an alarm (recovery) instead of
+ending the trial. The bundle is
 refused before the first trial when its cameras, frame size or phase vocabulary do not match
 the simulator and the task graphs. The simulator renders the bundle's cameras at the bundle's
 frame size unless ``--cameras`` / ``--image_size`` say otherwise (then a mismatch is refused);
@@ -56,6 +58,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import threading
 
@@ -99,10 +102,14 @@ def define_flags():
     flags.DEFINE_integer("films", 1, "Filmstrips: the first N faulted trials of each task, in every row.")
     flags.DEFINE_integer("truth_stride", 3, "Ground truth evaluated every N control steps (changes bisected).")
     flags.DEFINE_integer("seed", 0, "Base seed of the trials.")
-    flags.DEFINE_enum("completion_rule", "calibrated", ["calibrated", "graph"],
+    flags.DEFINE_enum("completion_rule", "calibrated", ["calibrated", "graph", "never"],
                       "When the monitor declares the task done: the run's completion rule (chosen on validation, "
-                      "in the operating point; the graph's own where it has none) or the graph's own "
-                      "(p_comp >= 0.5 twice).")
+                      "in the operating point; the graph's own where it has none), the graph's own "
+                      "(p_comp >= 0.5 twice), or never (each trial runs its chain to the last time-out; with "
+                      "--calibrate the completion rule is then chosen on the shadow trials too).")
+    flags.DEFINE_bool("completion_alarm", False, "rmjax row: when the skill chain is through and the monitor does not "
+                      "confirm completion within the skill time-out, raise an alarm (recovery) instead of ending the "
+                      "trial (graph.TaskGraph.alarm_unconfirmed_completion).")
     flags.DEFINE_bool("fresh_window_on_resume", False, "When the graph resumes after a recovery, the monitor starts a "
                       "new window (it does not see the recovery's frames).")
     flags.DEFINE_bool("calibrate", False, "Play the shadow row (alarms not acted on) and choose the operating point on "
@@ -113,6 +120,9 @@ def define_flags():
                       "shadow trials for the budget (the monitor knows the instruction).")
     flags.DEFINE_float("target_false_alarms", calibration.DEFAULT_TARGET_FALSE_ALARMS,
                        "--calibrate: false-alarm budget per nominal episode (alpha of the conformal bound).")
+    flags.DEFINE_float("target_premature", calibration.DEFAULT_TARGET_PREMATURE,
+                       "--calibrate --completion_rule=never: premature-completion budget per trial of the "
+                       "completion rule chosen on the shadow trials.")
 
 
 def _bundle_point(bundle: str | None) -> dict:
@@ -132,6 +142,9 @@ def _operating_point(path: str | None, bundle_point: dict, bundle: str | None) -
         raise app.UsageError(f"no operating point: bundle {bundle} has no {OPERATING_POINT_FILE}; pass "
                              "--operating_point=operating_point.json")
     return bundle_point
+
+
+NEVER_COMPLETE = (math.inf, 1)   # --completion_rule=never: p_comp never reaches it
 
 
 def completion_rule(points: list[dict]) -> tuple[float, int] | None:
@@ -212,7 +225,8 @@ def main(argv):
         check_not_calibrated_on(point, FLAGS.seed, source)
         by_task = table2.task_points(point, tasks, source)
         points.insert(0, point)
-    completion = completion_rule(points) if FLAGS.completion_rule == "calibrated" else None
+    completion = {"calibrated": completion_rule(points) if FLAGS.completion_rule == "calibrated" else None,
+                  "graph": None, "never": NEVER_COMPLETE}[FLAGS.completion_rule]
     monitor, server = None, None
     if set(rows) & set(table2.MONITOR_ROWS):
         bundle = load_bundle(FLAGS.bundle)
@@ -243,8 +257,10 @@ def main(argv):
                 "trials_per_task": FLAGS.trials, "seed": FLAGS.seed, "cameras": list(cameras), "image_size": size,
                 "action_repeat": FLAGS.action_repeat, "control_period_ms": period, "truth_stride": FLAGS.truth_stride,
                 "operating_point": alarm_settings(point, by_task) if by_task else None,
-                "completion": None if completion is None else {"threshold": completion[0], "steps": completion[1]},
-                "fresh_window_on_resume": FLAGS.fresh_window_on_resume}
+                "completion": ("never" if completion == NEVER_COMPLETE else None if completion is None
+                               else {"threshold": completion[0], "steps": completion[1]}),
+                "fresh_window_on_resume": FLAGS.fresh_window_on_resume,
+                **({"completion_alarm": True} if FLAGS.completion_alarm else {})}
     try:
         table = table2.run_table(setups, rows, make_world, monitor=monitor,
                                  make_alarm=lambda task, row: calibration.AlarmState(
@@ -254,6 +270,7 @@ def main(argv):
                                  settings=settings, truth_stride=FLAGS.truth_stride, completion=completion,
                                  fresh_window_on_resume=FLAGS.fresh_window_on_resume,
                                  still_min_command={task: calibration.motion_gate(p) for task, p in by_task.items()},
+                                 completion_alarm=FLAGS.completion_alarm,
                                  log=lambda line: print(line, flush=True))
     finally:
         if monitor is not None:
@@ -282,7 +299,9 @@ def main(argv):
         if acting:
             for block in [point] + list(point.get("per_task", {}).values()):
                 block["closed_loop"]["acting_trials"] = acting
-        if bundle_point.get("completion"):
+        if completion == NEVER_COMPLETE:
+            point["completion"] = table2.shadow_completion_rule(shadow, FLAGS.target_premature, settings)
+        elif bundle_point.get("completion"):
             point["completion"] = bundle_point["completion"]    # the rule the shadow trials ran with
         (out / OPERATING_POINT_FILE).write_text(json.dumps(point, indent=1))
         if FLAGS.per_task:

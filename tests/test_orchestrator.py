@@ -88,6 +88,29 @@ def test_a_finished_skill_the_monitor_never_confirms_times_out_to_the_next_node(
         TaskGraph("push", graph.nodes, skill_timeout_steps=-1)
 
 
+def test_a_chain_through_without_confirmed_completion_raises_the_completion_alarm():
+    import dataclasses
+
+    graph = TaskGraph("push", (Node("reach", "reach", "back_off"), Node("push", "push", "back_off")),
+                      confirm_steps=1, skill_timeout_steps=2, alarm_unconfirmed_completion=True, max_recoveries=1)
+    orchestrator = _orchestrator(graph)
+    ran = _play(orchestrator, [
+        ("reach", 0, 0, False), ("push", 0, 0, False), ("push", 0, 0, True),
+        ("push", 0, 0.1, True),                       # the last skill finished 2 steps ago: alarm, back off
+        ("reach", 0, 0.1, True),                      # back-off done, the monitor reports reach: resume there
+        ("push", 0, 0, False), ("push", 0, 0, True), ("push", 0, 0, True)])   # again: retries spent
+    assert ran == ["reach", "push", "push", "back_off", "reach", "push", "push", graph_lib.ABORTED]
+    assert [(e.step, e.kind, e.raised_by) for e in orchestrator.events if e.kind in ("alarm", "give_up")] == [
+        (3, "alarm", "completion"), (7, "alarm", "completion"), (7, "give_up", "")]
+    assert not orchestrator.declared_complete
+    confirmed = _orchestrator(graph)   # the monitor confirms in time: DONE, no alarm
+    assert _play(confirmed, [("push", 0, 0, True), ("push", 0, 0.9, True), ("push", 0, 0.9, True)])[-1] == \
+        graph_lib.DONE
+    assert confirmed.declared_complete and not [e for e in confirmed.events if e.kind == "alarm"]
+    with pytest.raises(ValueError, match="alarm_unconfirmed_completion needs skill_timeout_steps > 0"):
+        dataclasses.replace(graph, skill_timeout_steps=0)
+
+
 def test_drop_backs_off_then_regrasps_and_resumes_where_the_monitor_says():
     orchestrator = _orchestrator()
     ran = _play(orchestrator, [
@@ -403,6 +426,25 @@ def _p_fail_records(task: str, nominal_peak: float, failure_level: float) -> lis
     return records
 
 
+def test_the_completion_rule_is_chosen_on_shadow_trials_that_never_declared_completion():
+    from data_pipelines.metaworld import table2
+
+    def record(index, failed):
+        # Completed trials: p_comp 0.3 until the success at step 6, then 0.95. Failed ones never
+        # complete, and their p_comp reaches 0.8 at the end of the chain (the loop's false completion).
+        p_comp = [0.3] * 6 + ([0.8] * 4 if failed else [0.95] * 4)
+        return {"trial": f"push/{index:02d}", "task": "push", "failure_type": "drop" if failed else "none",
+                "p_comp": p_comp, "completed": [0] * 10 if failed else [0] * 6 + [1] * 4}
+
+    records = [record(i, failed=i % 3 == 0) for i in range(30)]
+    rule = table2.shadow_completion_rule(records, 0.05, {"seed": 1, "tasks": ["push"]})
+    assert 0.8 < rule["threshold"] <= 0.95 and rule["chosen_on"] == table2.SHADOW_TRIALS
+    assert rule["validation"]["completion_recall"] == 100.0 and rule["validation"]["premature_per_episode"] == 0.0
+    assert rule["closed_loop"]["trials"] == 30 and rule["closed_loop"]["seed"] == 1
+    with pytest.raises(ValueError, match="missing in push/00"):
+        table2.shadow_completion_rule([dict(records[0], completed=[])] + records[1:], 0.05, {})
+
+
 def test_per_task_shadow_calibration_gives_each_task_its_own_threshold():
     """push's nominal trials spike to 0.6 and its failures reach 0.7; pick-place's failures reach
     only 0.4 with nominal trials at 0.1. One point for both must sit above 0.6 and misses every
@@ -455,7 +497,7 @@ def test_a_per_task_point_gives_each_task_its_alarm_and_motion_gate(tmp_path, mo
     seen = []
 
     def trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
-              fresh_window_on_resume=False, still_min_command=0.0):
+              fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False):
         seen.append((setup.task, alarm.rule.threshold, still_min_command))
         return closed_loop.Trial(setup, row, 2, np.zeros(2, int), np.zeros(2, int),
                                  [Prediction("reach", 0.0, 0.0, latency_ms=1.0)] * 2, ["reach"] * 2, [],
@@ -600,13 +642,14 @@ def test_http_client_checks_its_url():
 
 
 def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
-                    fresh_window_on_resume=False, still_min_command=0.0):
+                    fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False):
     """Stands in for closed_loop.run_trial: a faulted trial fails at step 2 of 6, the monitor
     rows alarm at step 3 and recover; a nominal one completes (the rmjax row raises a false alarm)."""
     import numpy as np
 
     from data_pipelines.metaworld import closed_loop
 
+    assert completion_alarm == (row == "rmjax")   # run_table: only the row that acts on alarms
     faulted = setup.failure_type != "none"
     truth = np.array([0, 0, 1, 1, 0, 0] if faulted and row != "open_loop" else [0, 0, 1, 1, 1, 1] if faulted
                      else [0] * 6)
@@ -635,7 +678,8 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
             if stop_after is not None and len(played) == stop_after:
                 raise KeyboardInterrupt  # the run is cut here
         return table2.run_table(setups, table2.ROWS, lambda task, cameras: None, monitor=object(),
-                                make_alarm=lambda task, row: None, out_dir=str(out), settings=settings, log=log)
+                                make_alarm=lambda task, row: None, out_dir=str(out), settings=settings,
+                                completion_alarm=True, log=log)
 
     whole = run(tmp_path / "whole")
     assert whole["rows"]["open_loop"] == {"failure_events": 2, "failures_detected": 0, "false_recovery_triggers": 0,
@@ -669,7 +713,7 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
 
 
 def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
-                  fresh_window_on_resume=False, still_min_command=0.0):
+                  fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False):
     """Stands in for closed_loop.run_trial in the shadow row: the alarm never fires; a faulted
     trial fails from step 4 of 8 (p_fail 0.9 there, 0.1 before), a nominal one has p_fail 0.2
     with one spike to 0.6."""
@@ -678,6 +722,7 @@ def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride, comp
     from data_pipelines.metaworld import closed_loop
 
     assert row == "shadow" and isinstance(alarm, graph_lib.ShadowAlarm) and alarm.update(1.0) is False
+    assert not completion_alarm    # a shadow row's alarms are never acted on
     faulted = setup.failure_type != "none"
     truth = np.array([0, 0, 0, 0, 1, 1, 1, 1] if faulted else [0] * 8)
     p_fail = [0.9 if value else 0.1 for value in truth] if faulted else [0.2, 0.2, 0.6, 0.2, 0.2, 0.2, 0.2, 0.2]

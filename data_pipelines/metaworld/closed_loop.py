@@ -399,6 +399,8 @@ class Trial:
     # [T] |xyz| of the skill's command behind each step's frame (the previous step's; None at 0)
     commanded: list[float | None] = dataclasses.field(default_factory=list)
     declared_complete: bool = False   # the monitor's completion rule ended it (graph.Orchestrator)
+    # [T] the simulator's success flag at each step (what a completion rule should declare)
+    completed: list[bool] = dataclasses.field(default_factory=list)
 
     @property
     def alarms(self) -> list[int]:
@@ -432,7 +434,8 @@ def nominal_layout(world: World, setup: TrialSetup) -> int:
 def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None = None,
               alarm: graph_lib.Alarm | None = None, *, film: bool = False, truth_stride: int = 3,
               max_steps: int | None = None, completion: tuple[float, int] | None = None,
-              fresh_window_on_resume: bool = False, still_min_command: float = 0.0) -> Trial:
+              fresh_window_on_resume: bool = False, still_min_command: float = 0.0,
+              completion_alarm: bool = False) -> Trial:
     """Plays one trial (module docstring).
 
     Args:
@@ -454,11 +457,14 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
         was trained on holds.
       still_min_command: the orchestrator's motion gate in the monitor rows
         (``graph.TaskGraph.still_min_command``; the point's ``stillness.min_command``).
+      completion_alarm: the graph's last time-out is an alarm, not DONE
+        (``graph.TaskGraph.alarm_unconfirmed_completion``; a monitor row that acts on alarms).
     """
     start_time = time.perf_counter()
     task, graph = world.task, skills.GRAPHS[setup.task]
     if row not in ("open_loop", "oracle"):
-        graph = dataclasses.replace(graph, still_min_command=float(still_min_command))
+        graph = dataclasses.replace(graph, still_min_command=float(still_min_command),
+                                    alarm_unconfirmed_completion=bool(completion_alarm))
         if completion is not None:
             graph = dataclasses.replace(graph, completion_threshold=float(completion[0]),
                                         completion_steps=int(completion[1]))
@@ -477,7 +483,7 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     epoch = orchestrator.epoch
     budget = int(BUDGET_FACTOR * task.max_steps) // world.action_repeat if max_steps is None else max_steps
     truth = _Truth(world, truth_stride)
-    phases, predictions, ran, frames, commanded = [], [], [], [], []
+    phases, predictions, ran, frames, commanded, completed = [], [], [], [], [], []
     fault_onset, restarted = None, True
     command = None          # |xyz| of the command behind the current frame (None before the first)
     for step in range(budget):
@@ -485,6 +491,7 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
         restarted = False
         phase = world.phase()
         phases.append(phase)
+        completed.append(bool(world.success))
         if fault_onset is None and world.faults.onset is not None and world.faults.onset <= world.sim_step:
             fault_onset = step
         if film:
@@ -492,7 +499,7 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
         if row == "open_loop":
             prediction = None
         elif row == "oracle":
-            prediction = graph_lib.Prediction(schema.PHASES[phase], float(failed), float(world.success))
+            prediction = graph_lib.Prediction(schema.PHASES[phase], float(failed), float(completed[-1]))
         else:
             prediction = monitor.step(world.frames())
         predictions.append(prediction)
@@ -518,4 +525,4 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     return Trial(setup, row, len(values), values, np.asarray(phases, np.int32), predictions,
                  ran, list(orchestrator.events), success, fault_onset, outcome,
                  time.perf_counter() - start_time, frames, list(orchestrator.frame_changes_seen), commanded,
-                 orchestrator.declared_complete)
+                 orchestrator.declared_complete, completed)

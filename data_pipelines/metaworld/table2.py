@@ -13,8 +13,9 @@ an operating point on trials), prints one progress line per trial, scores them
   OUT/table2.md     the table, the per-task counts and every incident
   OUT/filmstrips/<row>_<task>_<index>.jpg   the filmed trials (`film_trials`)
   OUT/trials.jsonl  the settings, then one record per played trial and row (with the monitor
-                    rows' p_fail, p_comp, predicted phase, frame change as the alarm got it and
-                    the command behind the frame per control step), appended as each ends: a
+                    rows' p_fail, p_comp, predicted phase, frame change as the alarm got it, the
+                    command behind the frame and the simulator's success flag per control
+                    step), appended as each ends: a
                     run that is cut
                     resumes there with the same command (the trials played before are not
                     played again; other settings are refused); `read_journal` reads it
@@ -41,7 +42,7 @@ KNOWN_ROWS = ROWS + ("shadow",)           # and the calibration row (module docs
 MONITOR_ROWS = ("rmjax", "shadow")        # rows that watch the bundle
 TRIALS_FILE = "trials.jsonl"
 # Per-step fields of a trial's record kept in trials.jsonl only (table2.json holds the summaries).
-JOURNAL_ONLY = ("latencies_ms", "p_fail", "p_comp", "phase", "frame_change", "commanded", "incidents")
+JOURNAL_ONLY = ("latencies_ms", "p_fail", "p_comp", "phase", "frame_change", "commanded", "completed", "incidents")
 
 
 def film_trials(setups: Sequence[closed_loop.TrialSetup], per_task: int) -> set[str]:
@@ -77,7 +78,8 @@ def _record(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
             "p_comp": [round(p.p_comp, 5) for p in trial.predictions] if trial.row in MONITOR_ROWS else [],
             **({"phase": [p.phase for p in trial.predictions],
                 "frame_change": [None if change is None else round(change, 5) for change in trial.frame_changes_seen],
-                "commanded": [None if command is None else round(command, 5) for command in trial.commanded]}
+                "commanded": [None if command is None else round(command, 5) for command in trial.commanded],
+                "completed": [int(value) for value in trial.completed]}
                if trial.row in MONITOR_ROWS else {}),
             "incidents": incidents}
 
@@ -181,7 +183,7 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
               make_alarm: Callable[[str, str], object], out_dir: str, films: set[str] = frozenset(),
               settings: Mapping, truth_stride: int = 3, completion: tuple[float, int] | None = None,
               fresh_window_on_resume: bool = False, still_min_command: Mapping[str, float] | None = None,
-              log=print) -> dict:
+              completion_alarm: bool = False, log=print) -> dict:
     """Plays ``setups`` in every row, writes OUT (module docstring; after each trial) and returns
     table2.json's dict.
 
@@ -195,6 +197,9 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
       still_min_command: task -> the orchestrator's motion gate in the monitor rows (its operating
         point's ``stillness.min_command``; a task not in it, or None: gate 0, the frames behind
         no command at all).
+      completion_alarm: the rmjax row's graphs raise an alarm when their chain is through and the
+        monitor does not confirm completion (``graph.TaskGraph.alarm_unconfirmed_completion``);
+        never in the shadow row, whose alarms are not acted on.
     """
     unknown = [row for row in rows if row not in KNOWN_ROWS]
     if unknown or (set(rows) & set(MONITOR_ROWS) and monitor is None):
@@ -224,7 +229,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
             trial = closed_loop.run_trial(world, setup, row, monitor if row in MONITOR_ROWS else None, alarm,
                                           film=setup.trial_id in films, truth_stride=truth_stride,
                                           completion=completion, fresh_window_on_resume=fresh_window_on_resume,
-                                          still_min_command=(still_min_command or {}).get(setup.task, 0.0))
+                                          still_min_command=(still_min_command or {}).get(setup.task, 0.0),
+                                          completion_alarm=completion_alarm and row == "rmjax")
             score = scoring.score_trial(trial.truth, trial.alarms, trial.success,
                                         declared_complete=trial.declared_complete)
             records[row].append(_record(trial, score))
@@ -314,6 +320,32 @@ def shadow_calibration_episodes(records: Sequence[Mapping], min_command: float =
                      "frame_change": change, "instruction": get_task(record["task"]).instruction}
         episodes += scoring.shadow_episodes(record["p_fail"], record_score(record), record["trial"], **extra)
     return episodes
+
+
+def shadow_completion_rule(records: Sequence[Mapping], target_premature_per_episode: float,
+                           settings: Mapping) -> dict:
+    """The completion rule chosen on shadow trials in which the monitor never declared the task
+    done (``launch.closed_loop --calibrate --completion_rule=never``: each trial runs its chain to
+    the last node's time-out, so its p_comp is seen over the whole trial). Each trial is one
+    episode of ``calibration.calibrate_completion`` whose completed steps are the simulator's
+    success flag (``completed``): a failed trial never completes, so a declaration in it is
+    premature, the loop's false completion. ``closed_loop`` records which trials."""
+    missing = [record["trial"] for record in records if not record.get("completed") or not record.get("p_comp")]
+    if not records or missing:
+        raise ValueError("shadow_completion_rule: needs shadow trials with the monitor's p_comp and the simulator's "
+                         f"success per step ({'none given' if not records else 'missing in ' + ', '.join(missing[:5])})")
+    episodes = []
+    for record in records:
+        steps = len(record["p_comp"])
+        zeros = np.zeros(steps, np.int32)
+        episodes.append({"true_phase": zeros, "pred_phase": zeros, "p_fail": np.zeros(steps), "true_fail": zeros,
+                         "p_comp": np.asarray(record["p_comp"]), "true_comp": np.asarray(record["completed"]),
+                         "label_mask": np.ones(steps, bool), "is_nominal": record["failure_type"] == "none",
+                         "episode_id": record["trial"]})
+    rule = calibration.calibrate_completion(episodes, target_premature_per_episode=target_premature_per_episode)
+    rule["chosen_on"] = SHADOW_TRIALS
+    rule["closed_loop"] = {"trials": len(records), **{key: settings.get(key) for key in SHADOW_SETTINGS}}
+    return rule
 
 
 def graph_phase_ranks(tasks: Sequence[str]) -> dict[str, dict[str, float]]:

@@ -34,7 +34,9 @@ it decides which skill runs next:
     next node starts (a ``timeout`` event), or after the last node the trial is DONE (the
     task's own success flag then says whether it was). Without it, a monitor that never
     reports the next phase (a reach that stopped beside the object) stalls the graph until
-    the trial's step budget runs out;
+    the trial's step budget runs out. With ``alarm_unconfirmed_completion`` the last node's
+    time-out is an alarm instead (raised by "completion": the chain is through, the monitor
+    does not see the task done), handled as any alarm (recovery, retry limit);
   * open loop (``prediction is None``): the next node starts when the running skill finishes,
     DONE after the last one; no alarm, no recovery.
 
@@ -103,6 +105,8 @@ class TaskGraph:
       still_min_command: the motion gate (module docstring): the smallest |xyz| command behind a
         frame for its frame change to reach the alarm (0: every step of a running skill whose
         command was not 0).
+      alarm_unconfirmed_completion: the last node's skill time-out raises an alarm instead of
+        ending the trial DONE (module docstring; needs ``skill_timeout_steps`` > 0).
     """
 
     task: str
@@ -114,6 +118,7 @@ class TaskGraph:
     rearm_steps: int = 8
     skill_timeout_steps: int = 0
     still_min_command: float = 0.0
+    alarm_unconfirmed_completion: bool = False
 
     def __post_init__(self):
         if not self.nodes:
@@ -126,6 +131,8 @@ class TaskGraph:
         bad = [f"{name} {getattr(self, name)} must be >= {low}" for name, low in (
             ("max_recoveries", 0), ("skill_timeout_steps", 0), ("still_min_command", 0),
             ("confirm_steps", 1), ("completion_steps", 1)) if not getattr(self, name) >= low]
+        if self.alarm_unconfirmed_completion and not self.skill_timeout_steps:
+            bad.append("alarm_unconfirmed_completion needs skill_timeout_steps > 0")
         if bad:
             raise ValueError(f"task graph {self.task!r}: " + "; ".join(bad))
 
@@ -248,22 +255,26 @@ class Orchestrator:
             self._armed = True
         if alarm and self._armed:
             self._armed = False
-            shown = "" if prediction.frame_change is None else f", frame change {prediction.frame_change:.2f}"
-            raised = "+".join(self._alarm.parts)
-            self.events.append(Event(step, "alarm", f"{raised}: p_fail {prediction.p_fail:.2f}, phase "
-                                                    f"{prediction.phase!r}{shown} at {self.skill}", raised))
-            if self.recoveries >= self.graph.max_recoveries:
-                self._finish(step, ABORTED, f"alarm after {self.recoveries} recoveries")
-                return
-            self.recoveries += 1
-            self.mode = RECOVER
-            recovery = self.graph.recovery_for(self.node, prediction.phase)
-            self._start(step, "recovery", recovery, f"{recovery} (monitor reports {prediction.phase!r})")
+            self._raise(step, prediction, "+".join(self._alarm.parts))
             return
         epoch = self.epoch
         self._follow(step, prediction)
         if self.epoch == epoch and not self.finished:
-            self._time_out(step, skill_done)
+            self._time_out(step, skill_done, prediction)
+
+    def _raise(self, step: int, prediction: Prediction, raised: str) -> None:
+        """An alarm (raised by the alarm's ``raised`` parts, or "completion"): the node's recovery,
+        or the end of the trial after ``max_recoveries``."""
+        shown = "" if prediction.frame_change is None else f", frame change {prediction.frame_change:.2f}"
+        self.events.append(Event(step, "alarm", f"{raised}: p_fail {prediction.p_fail:.2f}, phase "
+                                                f"{prediction.phase!r}{shown} at {self.skill}", raised))
+        if self.recoveries >= self.graph.max_recoveries:
+            self._finish(step, ABORTED, f"alarm after {self.recoveries} recoveries")
+            return
+        self.recoveries += 1
+        self.mode = RECOVER
+        recovery = self.graph.recovery_for(self.node, prediction.phase)
+        self._start(step, "recovery", recovery, f"{recovery} (monitor reports {prediction.phase!r})")
 
     def _after_recovery(self, step: int, prediction: Prediction) -> None:
         """A recovery finished: chain the node's lost-object recovery if the monitor now reports
@@ -301,14 +312,18 @@ class Orchestrator:
             self._start(step, "edge", graph.nodes[target].skill,
                         f"monitor reports {prediction.phase!r}: {graph.nodes[target].skill}")
 
-    def _time_out(self, step: int, skill_done: bool) -> None:
-        """The skill time-out (module docstring): the next node, or DONE after the last."""
+    def _time_out(self, step: int, skill_done: bool, prediction: Prediction) -> None:
+        """The skill time-out (module docstring): the next node, or after the last DONE (or the
+        completion alarm)."""
         timeout = self.graph.skill_timeout_steps
         self._finished_run = self._finished_run + 1 if skill_done else 0
         if not timeout or self._finished_run < timeout:
             return
         waited = f"{self.skill} finished {timeout} steps ago"
         if self.node + 1 == len(self.graph.nodes):
+            if self.graph.alarm_unconfirmed_completion:
+                self._raise(step, prediction, "completion")
+                return
             self._finish(step, DONE, f"{waited}; the monitor did not confirm completion (time-out)")
             return
         self.node += 1

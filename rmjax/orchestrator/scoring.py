@@ -13,8 +13,8 @@ raised an alarm, and whether the task was completed. Definitions:
     task was completed);
   * task completion: the simulator's success at the end of the trial;
   * false completion: a trial the monitor's completion rule ended (``graph.Orchestrator.declared_complete``)
-    that the simulator does not call a success: the failure went unseen and the monitor stopped the
-    graph before any later alarm could catch it.
+    that the simulator does not call a success: the monitor stopped the graph on a task not done
+    (a failure it did not see, or a recovery that did not work) before any later alarm could act.
 
 A shadow trial (``graph.ShadowAlarm``: the monitor drives the edges, its alarms are never acted
 on) becomes calibration episodes with ``shadow_episodes``, so that an operating point can be
