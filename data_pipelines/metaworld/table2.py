@@ -342,8 +342,8 @@ def shadow_completion_rule(records: Sequence[Mapping], target_premature_per_epis
                          "p_comp": np.asarray(record["p_comp"]), "true_comp": np.asarray(record["completed"]),
                          "label_mask": np.ones(steps, bool), "is_nominal": record["failure_type"] == "none",
                          "episode_id": record["trial"]})
-    rule = calibration.calibrate_completion(episodes, target_premature_per_episode=target_premature_per_episode)
-    rule["chosen_on"] = SHADOW_TRIALS
+    rule = calibration.calibrate_completion(episodes, target_premature_per_episode=target_premature_per_episode,
+                                            chosen_on=SHADOW_TRIALS)
     rule["closed_loop"] = {"trials": len(records), **{key: settings.get(key) for key in SHADOW_SETTINGS}}
     return rule
 

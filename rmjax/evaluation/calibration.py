@@ -719,7 +719,7 @@ def episodes_cut_at_events(scores, events: Sequence[tuple[int, int]], episode_id
 # trial that is not finished), declaring it after is the detection.
 DEFAULT_TARGET_PREMATURE = 0.05
 COMPLETION_RULE_TEXT = ("done at step t when p_comp >= threshold at each of the last `steps` steps; chosen on the "
-                        "validation split so that P(done before the task is complete) <= the target")
+                        "episodes of `chosen_on` so that P(done before the task is complete) <= the target")
 
 
 def completion_episodes(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]]
@@ -736,7 +736,7 @@ def completion_episodes(episodes: Iterable[metrics.EpisodePredictions | Mapping[
 
 def calibrate_completion(episodes: Iterable[metrics.EpisodePredictions | Mapping[str, Any]], *,
                          target_premature_per_episode: float = DEFAULT_TARGET_PREMATURE,
-                         max_steps: int = 4) -> dict[str, Any]:
+                         max_steps: int = 4, chosen_on: str = "validation") -> dict[str, Any]:
     """The completion rule (threshold, steps) chosen on the validation episodes: for every
     ``steps`` in 1..max_steps the split-conformal p_comp threshold for the premature budget,
     then the one that declares the most completed episodes done, soonest (``calibrate``).
@@ -747,6 +747,8 @@ def calibrate_completion(episodes: Iterable[metrics.EpisodePredictions | Mapping
     split's (set on the calibration corpus, the test split's premature "done" rose 0.045 -> 0.182
     per episode for ``robomonitor_b25_s1``, 2026-12-24).
 
+    ``chosen_on`` names the episodes (e.g. the loop's shadow trials, ``table2.shadow_completion_rule``).
+
     Returns threshold, steps, target_premature_per_episode, conformal_bound, meets_target,
     chosen_on, rule and validation: completion_recall (% of completed episodes declared done
     after completing), completion_delay (steps), premature_per_episode, premature_episode_rate
@@ -754,7 +756,7 @@ def calibrate_completion(episodes: Iterable[metrics.EpisodePredictions | Mapping
     if max_steps < 1:
         raise ValueError(f"calibrate_completion: max_steps must be >= 1, got {max_steps}")
     point = calibrate(completion_episodes(episodes), target_false_alarms_per_episode=target_premature_per_episode,
-                      grid=[(steps, steps) for steps in range(1, max_steps + 1)])
+                      grid=[(steps, steps) for steps in range(1, max_steps + 1)], chosen_on=chosen_on)
     return {"threshold": point["threshold"], "steps": point["k"],
             "target_premature_per_episode": float(target_premature_per_episode),
             "conformal_bound": point["conformal_bound"], "meets_target": point["meets_target"],
