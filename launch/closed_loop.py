@@ -225,8 +225,8 @@ def main(argv):
         check_not_calibrated_on(point, FLAGS.seed, source)
         by_task = table2.task_points(point, tasks, source)
         points.insert(0, point)
-    completion = {"calibrated": completion_rule(points) if FLAGS.completion_rule == "calibrated" else None,
-                  "graph": None, "never": NEVER_COMPLETE}[FLAGS.completion_rule]
+    completion = (completion_rule(points) if FLAGS.completion_rule == "calibrated"
+                  else NEVER_COMPLETE if FLAGS.completion_rule == "never" else None)
     monitor, server = None, None
     if set(rows) & set(table2.MONITOR_ROWS):
         bundle = load_bundle(FLAGS.bundle)

@@ -219,8 +219,10 @@ def test_scoring_events_detection_false_triggers_recovery():
     recovered = scoring.score_trial([0, 1, 1, 0, 0], alarms=[2], success=True)
     assert recovered.events[0].recovered and recovered.false_alarms == ()
     row = scoring.table_row([score, recovered, scoring.score_trial([0, 0], [], True, declared_complete=True)])
+    # delays: event (2, 8) alarmed at 1, early: 0; (11, 13) at 12: 1; the recovered trial's (1, 3) at 2: 1
     assert row == {"failure_events": 3, "failures_detected": 3, "false_recovery_triggers": 1, "recovery_success": 2,
-                   "task_completion": 2, "false_completions": 0, "trials": 3}
+                   "task_completion": 2, "false_completions": 0, "trials": 3, "median_detection_delay": 1.0}
+    assert scoring.table_row([scoring.score_trial([0, 1], [], False)])["median_detection_delay"] is None
     # The monitor declared done where the simulator says not: a false completion (a time-out's DONE is none).
     unseen = scoring.score_trial([0, 1, 1], [], False, declared_complete=True)
     timed_out = scoring.score_trial([0, 1, 1], [], False)
@@ -230,6 +232,7 @@ def test_scoring_events_detection_false_triggers_recovery():
     text = scoring.table_markdown({"open_loop": row, "rmjax": {**row, **summary}})
     assert "3/3 (100.0%)" in text and "2.5 / 4.7 ms" in text and "| Task completion | 2/3 (66.7%) |" in text
     assert "| False completions (declared done by the monitor, not completed) | 0 | 0 |" in text
+    assert "| Detection delay, median (control steps) | 1 | 1 |" in text
 
 
 def test_shadow_trials_are_cut_into_calibration_episodes_at_their_events():
@@ -684,7 +687,7 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
     whole = run(tmp_path / "whole")
     assert whole["rows"]["open_loop"] == {"failure_events": 2, "failures_detected": 0, "false_recovery_triggers": 0,
                                           "recovery_success": 0, "task_completion": 2, "false_completions": 0,
-                                          "trials": 4}
+                                          "trials": 4, "median_detection_delay": None}
     assert whole["rows"]["rmjax"]["false_completions"] == 0          # declared done, and completed
     journal = table2.read_journal(tmp_path / "whole" / table2.TRIALS_FILE, settings)
     assert {r["trial"]: r["declared_complete"] for r in journal.values() if r["row"] == "rmjax"} == {

@@ -7,7 +7,9 @@ raised an alarm, and whether the task was completed. Definitions:
 
   * failure event: a maximal run of ``truth == 1`` (runs closer than ``merge_gap`` steps are one
     event); it ends when ``truth`` returns to 0 (cleared) or at the end of the trial;
-  * detected: an alarm in ``[start - early_tolerance, end)``;
+  * detected: an alarm in ``[start - early_tolerance, end)``; its delay is ``max(0, alarm - start)``
+    control steps (Table II gives the median over the detected events: an alarm that comes only
+    long after the failure began counts as detected too);
   * false recovery trigger: an alarm outside every event's detection window;
   * recovery success: a detected event that was cleared (and, for the trial's last event, the
     task was completed);
@@ -106,16 +108,19 @@ def shadow_episodes(p_fail: Sequence[float], score: TrialScore, trial_id: str = 
                                               frame_change=change, instruction=instruction)
 
 
-def table_row(scores: Sequence[TrialScore]) -> dict[str, int]:
-    """Counts over trials: ``ROW_COUNTS``."""
+def table_row(scores: Sequence[TrialScore]) -> dict[str, float | int | None]:
+    """Counts over trials (``ROW_COUNTS``) and ``median_detection_delay`` (control steps; None
+    without a detected event)."""
     events = [event for score in scores for event in score.events]
+    delays = [max(0, event.detected_at - event.start) for event in events if event.detected_at is not None]
     return {"failure_events": len(events),
             "failures_detected": sum(event.detected_at is not None for event in events),
             "false_recovery_triggers": sum(len(score.false_alarms) for score in scores),
             "recovery_success": sum(event.recovered for event in events),
             "task_completion": sum(score.success for score in scores),
             "false_completions": sum(score.declared_complete and not score.success for score in scores),
-            "trials": len(scores)}
+            "trials": len(scores),
+            "median_detection_delay": float(np.median(delays)) if delays else None}
 
 
 def latency_summary(latencies_ms: Sequence[float], control_period_ms: float) -> dict[str, float]:
@@ -148,6 +153,8 @@ def table_markdown(rows: Mapping[str, Mapping[str, float]]) -> str:
 
     line("Failure events", lambda r: str(r["failure_events"]))
     line("Failures detected", lambda r: _fraction(r["failures_detected"], r["failure_events"]))
+    line("Detection delay, median (control steps)",
+         lambda r: "-" if r.get("median_detection_delay") is None else f"{r['median_detection_delay']:g}")
     line("False recovery triggers", lambda r: str(r["false_recovery_triggers"]))
     line("Recovery success", lambda r: _fraction(r["recovery_success"], r["failure_events"]))
     line("Task completion", lambda r: _fraction(r["task_completion"], r["trials"]))
