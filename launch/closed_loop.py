@@ -257,7 +257,7 @@ def main(argv):
                 "trials_per_task": FLAGS.trials, "seed": FLAGS.seed, "cameras": list(cameras), "image_size": size,
                 "action_repeat": FLAGS.action_repeat, "control_period_ms": period, "truth_stride": FLAGS.truth_stride,
                 "operating_point": alarm_settings(point, by_task) if by_task else None,
-                "completion": ("never" if completion == NEVER_COMPLETE else None if completion is None
+                "completion": ("never" if FLAGS.completion_rule == "never" else None if completion is None
                                else {"threshold": completion[0], "steps": completion[1]}),
                 "fresh_window_on_resume": FLAGS.fresh_window_on_resume,
                 **({"completion_alarm": True} if FLAGS.completion_alarm else {})}
@@ -299,7 +299,7 @@ def main(argv):
         if acting:
             for block in [point] + list(point.get("per_task", {}).values()):
                 block["closed_loop"]["acting_trials"] = acting
-        if completion == NEVER_COMPLETE:
+        if FLAGS.completion_rule == "never":
             point["completion"] = table2.shadow_completion_rule(shadow, FLAGS.target_premature, settings)
         elif bundle_point.get("completion"):
             point["completion"] = bundle_point["completion"]    # the rule the shadow trials ran with

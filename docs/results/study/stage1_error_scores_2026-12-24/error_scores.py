@@ -29,7 +29,7 @@ import orbax.checkpoint as ocp
 import tensorflow as tf
 import tensorflow_datasets as tfds
 
-from rmjax.data import schema
+from rmjax.data import schema, statistics
 from rmjax.data.pipeline import resize_frames
 from rmjax.losses.pretrain import feature_distance
 from rmjax.models import pretrain as P
@@ -54,9 +54,7 @@ def score(split, stage1, data, out_path, limit=None):
     branch = P.load_pretrained_branch(stage1 + "/export")
     model, config = branch.model, branch.model.config
     params = ocp.StandardCheckpointer().restore(stage1 + "/checkpoints/1500/state")["params"]
-    stats = json.load(open(f"{data}/pretrain/1.0.0/dataset_statistics.json"))
-    normalise = {key: (np.array(stats[key]["mean"], np.float32),
-                       np.maximum(np.array(stats[key]["std"], np.float32), 1e-6)) for key in ("state", "action")}
+    stats = statistics.load_statistics(f"{data}/pretrain/1.0.0")   # the corpus stage 1 was normalised with
     cameras, size, delta = branch.metadata["cameras"], branch.metadata["image_size"], branch.metadata["delta"]
     summary = jax.jit(lambda pairs: P.encode_context(model, branch.params, pairs)[1])
     inverse_head = P.InverseDynamics(config)
@@ -74,8 +72,7 @@ def score(split, stage1, data, out_path, limit=None):
         if limit is not None and number >= limit:
             break
         steps = len(actions)
-        commands = (actions - normalise["action"][0]) / normalise["action"][1]
-        state = (state - normalise["state"][0]) / normalise["state"][1]
+        commands, state = statistics.normalize(actions, stats["action"]), statistics.normalize(state, stats["state"])
         pair = lambda j: np.stack([frames[np.maximum(j - delta, 0)], frames[j]], 1)  # noqa: E731
         z = np.concatenate([np.asarray(summary(jnp.asarray(pair(np.arange(s, min(s + 64, steps))))))
                             for s in range(0, steps, 64)])
