@@ -159,7 +159,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_at_step: int 
                 workdir, train_state.params, stage1.model, stage1.qwen_config,
                 metadata={"cameras": list(train_config.camera_names), "image_size": train_config.image_size,
                           "delta": train_config.context_delta, "step": last_step,
-                          "dataset": train_config.dataset_dir or [m.dataset_dir for m in train_config.members]})
+                          "dataset": train_config.data_name})
             logging.info("exported E_theta + C_phi to %s", path)
 
         return loop.train(

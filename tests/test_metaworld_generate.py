@@ -207,7 +207,7 @@ def test_plans_are_nested_and_sized_like_the_paper():
     assert len(train) == 100 and len(plans["test"]["test"]) == 66
     assert len({s.task for s in plans["pretrain"]["train"]}) >= 10
     assert not {s.task for s in plans["pretrain"]["train"]} & set(UNSEEN_MONITOR_TASKS)
-    budgets = generate.label_budgets("paper", train)
+    budgets = generate.label_budgets(generate.PRESETS["paper"].budgets, train)
     assert len(budgets["13"]) == 52 and set(budgets["13"]) <= set(budgets["25"])
     test_types = {s.failure_type for s in plans["test"]["test"]}
     assert test_types == set(schema.FAILURE_TYPES)
@@ -240,7 +240,7 @@ def test_demo_plan_gives_every_task_its_failure_types_to_learn_and_to_be_tested_
     plans = generate.plan_corpora("demo", seed=0)
     train, validation, test = plans["monitor"]["train"], plans["monitor"]["validation"], plans["test"]["test"]
     assert (len(train), len(validation), len(test)) == (48, 24, 24)
-    assert set(generate.label_budgets("demo", train)["6"]) <= {s.episode_id for s in train}
+    assert set(generate.label_budgets(generate.PRESETS["demo"].budgets, train)["6"]) <= {s.episode_id for s in train}
     for task in MONITOR_TASKS:
         kinds = collections.Counter(s.failure_type for s in train if s.task == task)
         assert kinds["none"] == 6 and len(set(get_task(task).failures) - set(kinds)) <= 1, (task, kinds)
@@ -307,3 +307,60 @@ def test_reduced_tiny_corpus_is_readable_rlds(tmp_path):
         assert np.all(np.diff(failure) >= 0) and np.all(np.diff(completion) >= 0)
         assert ep["episode_metadata"]["success"] == bool(completion[-1])
         assert steps[0]["language_instruction"].decode() == button.instruction
+
+
+def test_the_chain_plan_plays_every_kind_in_both_rows_on_seeds_of_its_own():
+    """The chain corpus (built on request): per task every kind ('none' and the task's failure
+    types) in turn, open loop then oracle; nested budgets; seeds distinct from every other
+    corpus's and from Table II's trials (launch.closed_loop --seed 0-2)."""
+    from data_pipelines.metaworld import closed_loop
+
+    plans = generate.plan_corpora("paper", seed=0)
+    train, validation = plans["chain"]["train"], plans["chain"]["validation"]
+    assert (len(train), len(validation)) == (200, 40) and "chain" not in generate.DEFAULT_CORPORA
+    for task in MONITOR_TASKS:
+        kinds = ("none",) + get_task(task).failures
+        first = [(s.failure_type, s.row) for s in train if s.task == task][:2 * len(kinds)]
+        assert set(first) == {(kind, row) for kind in kinds for row in generate.CHAIN_ROWS}, task
+        assert all(s.action_repeat == 2 for s in train if s.task == task)
+    budgets = generate.label_budgets(generate.PRESETS["paper"].chain_budgets, train)
+    assert [len(budgets[n]) for n in ("13", "25", "50")] == [52, 100, 200]
+    assert set(budgets["13"]) <= set(budgets["25"]) <= set(budgets["50"])
+    table2 = {setup.seed for seed in range(3) for setup in closed_loop.plan_trials(MONITOR_TASKS, 40, seed)}
+    others = {s.seed for c in ("monitor", "test", "calibration") for v in plans[c].values() for s in v}
+    chain = {s.seed for s in train + validation}
+    assert len(chain) == 240 and not chain & (table2 | others)
+    with pytest.raises(ValueError, match="does not apply to task 'push'"):
+        generate.ChainSpec("x", "push", 0, 1, "drop", "open_loop")
+    with pytest.raises(ValueError, match="row 'rmjax' not in"):
+        generate.ChainSpec("x", "push", 0, 1, "none", "rmjax")
+
+
+def test_chain_episodes_are_written_with_the_loop_labels(tmp_path):
+    """Two chain episodes (a drop played open loop, its oracle twin that recovers) written as
+    RLDS: the failure label is the loop's truth (1 from the slip on, open loop; back to 0 after
+    the oracle's recovery), completion the simulator's success, budgets nested."""
+    tfds = pytest.importorskip("tensorflow_datasets")
+    spec = dict(task="pick-place", index=2, seed=11, failure_type="drop", action_repeat=2)
+    open_loop = generate.ChainSpec("pick-place-chain-002-open_loop", row="open_loop", **spec)
+    oracle = generate.ChainSpec("pick-place-chain-003-oracle", row="oracle", **spec)
+    report = generate.generate_corpus(str(tmp_path), "tiny", image_size=32, cameras=("corner4", "behindGripper"),
+                                      workers=1, corpora=("chain",),
+                                      plans={"chain": {"train": [open_loop, oracle], "validation": [
+                                          generate.ChainSpec("pick-place-chain_validation-000-open_loop", "pick-place",
+                                                             0, 12, "none", "open_loop")]}})
+    assert report["episodes"]["chain"]["episodes"] == 3
+    path = report["datasets"]["chain"]
+    with open(os.path.join(path, "label_budgets.json")) as f:
+        assert json.load(f)["budgets"] == {"1": [open_loop.episode_id], "2": [open_loop.episode_id,
+                                                                               oracle.episode_id]}
+    episodes = {ep["episode_metadata"]["episode_id"].decode(): ep
+                for ep in tfds.as_numpy(tfds.builder_from_directory(path).as_dataset(split="train"))}
+    labels = {name: {key: np.array([s[key] for s in ep["steps"]]) for key in ("failure", "completion", "phase")}
+              for name, ep in episodes.items()}
+    played, recovered = labels[open_loop.episode_id], labels[oracle.episode_id]
+    assert not episodes[open_loop.episode_id]["episode_metadata"]["success"] and played["failure"][-1] == 1
+    assert np.all(np.diff(played["failure"]) >= 0) and played["completion"].max() == 0
+    assert episodes[oracle.episode_id]["episode_metadata"]["success"] and recovered["completion"][-1] == 1
+    assert recovered["failure"].max() == 1 and recovered["failure"][-1] == 0, "the recovery clears the truth"
+    assert set(recovered["phase"]) <= {schema.PHASE_TO_INDEX[p] for p in get_task("pick-place").phases}

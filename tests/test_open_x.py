@@ -257,3 +257,29 @@ def test_mixture_members_must_agree_on_the_state_size(open_x, rmjax_data, tmp_pa
                         mixture=({"dataset_dir": open_x[0], "spec": str(short)}, {"dataset_dir": rmjax_data}))
     with pytest.raises(ValueError, match=r"different \(state, action\) sizes: .*open_x_robot/1.0.0: \(7, 4\), .*: \(8, 4\)"):
         make_pretrain_iterator(config)
+
+
+def test_each_mixture_member_may_keep_its_own_label_budget(tmp_path):
+    """A member's label_budget (a name in its manifest) wins over DataConfig.label_budget; held
+    out, no budget applies unless one is asked for (the monitor's pass over its train split)."""
+    from rmjax.data.budgets import write_budget_manifest
+
+    dirs = []
+    for name, count in (("bench", 3), ("chain", 4)):
+        episodes = make_synthetic_episodes(count, T=12, image_size=SIZE, seed=5, id_prefix=name)
+        held_out = make_synthetic_episodes(1, T=12, image_size=SIZE, seed=6, id_prefix=f"{name}_val")
+        path = write_synthetic_dataset(tmp_path / name, splits={"train": episodes, "val": held_out}, image_size=SIZE)
+        ids = [episode.episode_id for episode in episodes]
+        write_budget_manifest(path, {"1": ids[:1], "2": ids[:2], "4": ids}, nested=["1", "2"])
+        dirs.append((path, ids))
+    (bench, bench_ids), (chain, chain_ids) = dirs
+    config = DataConfig("", cameras=("front", "wrist"), image_size=SIZE, window=4, batch_size=2, label_budget="1",
+                        mixture=({"dataset_dir": bench}, {"dataset_dir": chain, "label_budget": "4"}))
+    assert config.members[1].label_budget == "4" and config.data_name == [bench, chain]
+    table = make_sft_iterator(config).table
+    assert table.episode_ids == [f"m0/{bench_ids[0]}"] + [f"m1/{i}" for i in chain_ids]
+    assert all(member.label_budget is None for member in config.held_out("val").members)
+    kept = config.held_out("train", label_budget=config.label_budget)
+    assert make_eval_iterator(kept).table.episode_ids == table.episode_ids
+    with pytest.raises(ValueError, match=r"mixture\[a\].label_budget=''"):
+        DataConfig("", cameras=("front",), mixture=({"dataset_dir": "a", "label_budget": ""},))

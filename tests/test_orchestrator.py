@@ -4,9 +4,11 @@ scoring, refusal of a mismatched bundle, and one short real Meta-World trial on 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 
+import numpy as np
 import pytest
 
 from rmjax.evaluation import calibration
@@ -483,7 +485,6 @@ def test_per_task_shadow_calibration_gives_each_task_its_own_threshold():
 def test_a_per_task_point_gives_each_task_its_alarm_and_motion_gate(tmp_path, monkeypatch):
     """launch.closed_loop with a file of one point per task: table2.json records each task's rule
     and every trial of a task runs with that task's alarm and motion gate."""
-    import numpy as np
 
     from data_pipelines.metaworld import closed_loop, table2
     from launch.closed_loop import alarm_settings
@@ -648,7 +649,6 @@ def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, co
                     fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False):
     """Stands in for closed_loop.run_trial: a faulted trial fails at step 2 of 6, the monitor
     rows alarm at step 3 and recover; a nominal one completes (the rmjax row raises a false alarm)."""
-    import numpy as np
 
     from data_pipelines.metaworld import closed_loop
 
@@ -720,7 +720,6 @@ def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride, comp
     """Stands in for closed_loop.run_trial in the shadow row: the alarm never fires; a faulted
     trial fails from step 4 of 8 (p_fail 0.9 there, 0.1 before), a nominal one has p_fail 0.2
     with one spike to 0.6."""
-    import numpy as np
 
     from data_pipelines.metaworld import closed_loop
 
@@ -786,3 +785,52 @@ def test_closed_loop_takes_the_first_calibrated_completion_rule():
     assert completion_rule([{"threshold": 0.6, "k": 2, "n": 2}, calibrated]) == (0.93, 3)
     assert completion_rule([{"completion": {"threshold": 0.7, "steps": 1}}, calibrated]) == (0.7, 1)
     assert completion_rule([{}, {"threshold": 0.5, "k": 1, "n": 1}]) is None
+
+
+class _FrameKeepingMonitor:
+    """A scripted monitor that keeps the frames it is shown (p_fail 0, p_comp 0)."""
+
+    def __init__(self):
+        self.frames = []
+
+    def reset(self, instruction):
+        return None
+
+    def step(self, frames):
+        self.frames.append({camera: frame.copy() for camera, frame in frames.items()})
+        return Prediction("reach", 0.0, 0.0, latency_ms=1.0)
+
+
+def test_a_recorded_trial_is_a_labelled_episode_of_what_the_monitor_saw():
+    """run_trial(record=True) keeps the frames the monitor was shown, the robot state and the
+    command the arm received at every step; chain_episode labels them with the trial's truth,
+    the simulator's phases and its success (kept once reached)."""
+    from data_pipelines.metaworld import closed_loop
+    from data_pipelines.metaworld.tasks import get_task
+
+    world = closed_loop.World(get_task("pick-place"), SIM_CAMERAS, 32, action_repeat=2)
+    monitor = _FrameKeepingMonitor()
+    try:
+        with pytest.raises(ValueError, match="record=True needs a World with cameras"):
+            closed_loop.run_trial(closed_loop.World(get_task("pick-place")), closed_loop.TrialSetup(
+                "pick-place", 0, 7, "none"), "open_loop", record=True)
+        trial = closed_loop.run_trial(world, closed_loop.TrialSetup("pick-place", 0, 7, "drop"), "rmjax", monitor,
+                                      AlarmState({"threshold": 2.0, "k": 1, "n": 1}), max_steps=30,
+                                      truth_stride=3, record=True)
+    finally:
+        world.close()
+    recording = trial.recording
+    assert len(monitor.frames) == trial.steps == len(recording.states) == len(recording.commands) == 30
+    for camera in SIM_CAMERAS:
+        assert all(np.array_equal(seen[camera], kept) for seen, kept in zip(monitor.frames, recording.frames[camera]))
+    episode = closed_loop.chain_episode(trial, "pick-place-chain-000")
+    assert episode.images["corner4"].shape == (30, 32, 32, 3) and episode.state.shape == (30, 4)
+    assert episode.action.shape == (30, 4) and np.all(np.abs(episode.action) <= 1.0)
+    assert np.array_equal(episode.failure, trial.truth) and np.array_equal(episode.phase, trial.sim_phase)
+    assert np.array_equal(episode.completion, np.maximum.accumulate(np.asarray(trial.completed, np.int32)))
+    assert episode.failure_type == "drop" and episode.action_repeat == 2 and not episode.success
+    np.testing.assert_allclose(episode.timestamps[:3], [0.0, 0.025, 0.05])
+    # the state is the robot's (hand, gripper) at each step, the command the one after its frame
+    assert np.all(np.abs(np.diff(episode.state[:, :3], axis=0)).max(axis=1) < 0.05)
+    with pytest.raises(ValueError, match="was not recorded"):
+        closed_loop.chain_episode(dataclasses.replace(trial, recording=None), "x")

@@ -29,6 +29,10 @@ persists until the orchestrator starts another skill), carried through a recover
 change is bisected afterwards to the exact step (`_Truth`). The orchestrator never sees it;
 scoring (`rmjax.orchestrator.scoring`) and the oracle row (which sees the carried value, so it
 may lag by up to `truth_stride - 1` steps) do.
+
+Recorded trials (`run_trial(record=True)`, `chain_episode`) are the chain corpus's episodes
+(`generate.py`, `--corpora chain`): the frames, robot states and commands of a trial labelled
+with its truth, so a monitor can be trained on what it sees in the loop.
 """
 
 from __future__ import annotations
@@ -186,6 +190,7 @@ class World:
                       if film_camera else None)
         self.faults = RecoverableFaults(faults_lib.FaultPlan(), 0)
         self.sim_step = 0
+        self.reward = 0.0      # Meta-World's dense reward after the last control step
         self.recent: collections.deque = collections.deque(maxlen=RECENT_COMMANDS)
         self.layouts: dict[int, int] = {}    # trial seed -> its layout seed (`nominal_layout`)
 
@@ -203,7 +208,7 @@ class World:
 
     def reset(self, layout_seed: int, faults: RecoverableFaults) -> None:
         self.env.reset(layout_seed)
-        self.faults, self.sim_step = faults, 0
+        self.faults, self.sim_step, self.reward = faults, 0, 0.0
         self.recent.clear()
         self._observe()
 
@@ -230,7 +235,7 @@ class World:
         for _ in range(self.action_repeat):
             if self.task.object_geom and self.faults.knock_due(self.env.hand_object_distance(), self.sim_step):
                 self.env.knock(self.faults.plan.knock_velocity)
-            self.env.step(self.faults.actuate(command, self.sim_step))
+            self.reward = self.env.step(self.faults.actuate(command, self.sim_step))
             self.sim_step += 1
             self._observe()
 
@@ -401,10 +406,45 @@ class Trial:
     declared_complete: bool = False   # the monitor's completion rule ended it (graph.Orchestrator)
     # [T] the simulator's success flag at each step (what a completion rule should declare)
     completed: list[bool] = dataclasses.field(default_factory=list)
+    recording: "Recording | None" = None   # what the cameras saw and the robot did (run_trial(record=))
 
     @property
     def alarms(self) -> list[int]:
         return [event.step for event in self.events if event.kind == "alarm"]
+
+
+@dataclasses.dataclass
+class Recording:
+    """A trial as a robot log: per control step t the cameras' frames and the robot state at t,
+    the command sent after them (noise included, as the arm received it; zeros after the last
+    step, when the orchestrator stopped) and Meta-World's reward after it."""
+
+    frames: dict[str, list[np.ndarray]]   # camera -> [T] uint8 [h, w, 3]
+    states: list[np.ndarray]              # [T] float32 [4]: hand xyz, gripper opening
+    commands: list[np.ndarray]            # [T] float32 [4]: dx, dy, dz, grip
+    rewards: list[float]                  # [T]
+    action_repeat: int                    # simulator steps per control step
+
+
+def chain_episode(trial: Trial, episode_id: str) -> schema.Episode:
+    """A recorded trial (``run_trial(record=True)``) as a labelled episode of the benchmark's
+    schema: phase = the simulator's phase rules, failure = the trial's ground truth (the plan
+    needs a recovery; module docstring), completion = 1 from the first step the simulator
+    reports success. What a monitor in the loop sees, labelled as the loop scores it."""
+    recording = trial.recording
+    if recording is None:
+        raise ValueError(f"trial {trial.setup.trial_id} ({trial.row}) was not recorded: run_trial(record=True)")
+    task = get_task(trial.setup.task)
+    steps = trial.steps
+    return schema.Episode(
+        episode_id=episode_id, task=task.name, instruction=task.instruction,
+        images={camera: np.stack(frames) for camera, frames in recording.frames.items()},
+        state=np.stack(recording.states).astype(np.float32), action=np.stack(recording.commands).astype(np.float32),
+        reward=np.asarray(recording.rewards, np.float32), seed=trial.setup.seed,
+        failure_type=trial.setup.failure_type, action_repeat=recording.action_repeat, success=trial.success,
+        phase=np.asarray(trial.sim_phase, np.int32), failure=np.asarray(trial.truth, np.int32),
+        completion=np.maximum.accumulate(np.asarray(trial.completed, np.int32)),
+        label_mask=np.ones(steps, bool), timestamps=np.arange(steps) * recording.action_repeat * SIM_DT)
 
 
 def _seeds(setup: TrialSetup, layout_attempt: int) -> tuple[int, int, int]:
@@ -435,7 +475,7 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
               alarm: graph_lib.Alarm | None = None, *, film: bool = False, truth_stride: int = 3,
               max_steps: int | None = None, completion: tuple[float, int] | None = None,
               fresh_window_on_resume: bool = False, still_min_command: float = 0.0,
-              completion_alarm: bool = False) -> Trial:
+              completion_alarm: bool = False, record: bool = False) -> Trial:
     """Plays one trial (module docstring).
 
     Args:
@@ -459,7 +499,11 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
         (``graph.TaskGraph.still_min_command``; the point's ``stillness.min_command``).
       completion_alarm: the graph's last time-out is an alarm, not DONE
         (``graph.TaskGraph.alarm_unconfirmed_completion``; a monitor row that acts on alarms).
+      record: keep the cameras' frames, robot states and commands (``Trial.recording``; the
+        world needs cameras): ``chain_episode`` turns the trial into a labelled episode.
     """
+    if record and not world.cameras:
+        raise ValueError(f"trial {setup.trial_id}: record=True needs a World with cameras")
     start_time = time.perf_counter()
     task, graph = world.task, skills.GRAPHS[setup.task]
     if row not in ("open_loop", "oracle"):
@@ -486,6 +530,7 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     phases, predictions, ran, frames, commanded, completed = [], [], [], [], [], []
     fault_onset, restarted = None, True
     command = None          # |xyz| of the command behind the current frame (None before the first)
+    recording = Recording({camera: [] for camera in world.cameras}, [], [], [], world.action_repeat) if record else None
     for step in range(budget):
         failed = truth.observe(step, skill, orchestrator.node, orchestrator.mode == graph_lib.RECOVER, restarted)
         restarted = False
@@ -496,12 +541,17 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
             fault_onset = step
         if film:
             frames.append(world.film_frame())
+        step_frames = world.frames() if (record or row not in ("open_loop", "oracle")) else None
+        if recording is not None:
+            for camera, frame in step_frames.items():
+                recording.frames[camera].append(frame)
+            recording.states.append(world.obs[:4].astype(np.float32))
         if row == "open_loop":
             prediction = None
         elif row == "oracle":
             prediction = graph_lib.Prediction(schema.PHASES[phase], float(failed), float(completed[-1]))
         else:
-            prediction = monitor.step(world.frames())
+            prediction = monitor.step(step_frames)
         predictions.append(prediction)
         commanded.append(command)
         orchestrator.update(step, prediction, skill.finished(world.obs), command)
@@ -519,10 +569,16 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
         action = skill.action(world.obs)
         command = float(np.linalg.norm(action[:3]))
         world.step(action)
+        if recording is not None:
+            recording.commands.append(world.recent[-1].astype(np.float32))
+            recording.rewards.append(world.reward)
+    if recording is not None and len(recording.commands) < len(recording.states):   # stopped: no command
+        recording.commands.append(np.zeros(4, np.float32))
+        recording.rewards.append(world.reward)
     outcome = orchestrator.mode if orchestrator.finished else "budget"
     success = bool(world.success)
     values = truth.refined()
     return Trial(setup, row, len(values), values, np.asarray(phases, np.int32), predictions,
                  ran, list(orchestrator.events), success, fault_onset, outcome,
                  time.perf_counter() - start_time, frames, list(orchestrator.frame_changes_seen), commanded,
-                 orchestrator.declared_complete, completed)
+                 orchestrator.declared_complete, completed, recording)

@@ -14,6 +14,12 @@ with `dataset_statistics.json` beside the data):
   calibration/1.0.0  labelled nominal runs (and transient faults) of the 4 monitor tasks, split
                   `calibration`: held out from every other choice, they set the candidate
                   alarms' split-conformal thresholds (`launch.calibrate --conformal_data`).
+  chain/1.0.0     labelled skill-chain episodes of the 4 monitor tasks (`--corpora chain`, not
+                  built by default): the closed loop's skills play each task under its
+                  recoverable faults (`closed_loop.py`), without a monitor (open loop: the chain
+                  runs on past a failure) or with the simulator's truth as one (oracle:
+                  recoveries), labelled as the loop scores them; splits `train` (nested label
+                  budgets) and `validation`. Seeds are the corpus's own, not any Table II seed's.
 
 and `generation_report.json` (counts, steps/s, phase agreement with the expert's branches; a
 later build of other corpora into the same directory, e.g. `--corpora calibration`, adds to it).
@@ -40,14 +46,17 @@ from collections.abc import Iterable, Iterator, Sequence
 import numpy as np
 import tqdm
 
+from data_pipelines.metaworld import closed_loop
 from data_pipelines.metaworld import render
 from data_pipelines.metaworld import rollout
 from data_pipelines.metaworld.tasks import MONITOR_TASKS, PRETRAIN_TASKS, TASKS, get_task
 from rmjax.data import schema
+from rmjax.evaluation import calibration as calibration_lib
 
 render.ensure_headless_gl()
 
-CORPORA = ("pretrain", "monitor", "test", "calibration")
+CORPORA = ("pretrain", "monitor", "test", "calibration", "chain")
+DEFAULT_CORPORA = CORPORA[:4]   # the benchmark; the chain corpus is built on request
 CALIBRATION_SPLIT = "calibration"
 REPORT_FILE = "generation_report.json"
 
@@ -70,6 +79,10 @@ class Preset:
       post_failure_steps: recorded steps kept after a failure onset.
       pretrain_action_repeats: control rates cycled through in pre-training.
       labelled_action_repeats: control rates cycled through in the labelled corpora.
+      chain_budgets: nested per-task label budgets of the chain corpus's train split (its
+        largest is the number of train episodes per task; empty: no chain corpus).
+      chain_validation_per_task: chain validation episodes per task.
+      chain_action_repeat: the chain corpus's control rate (`launch.closed_loop`'s default).
     """
 
     image_size: int
@@ -84,6 +97,9 @@ class Preset:
     pretrain_validation_tasks: int = 2
     pretrain_action_repeats: tuple[int, ...] = (1, 2, 3)
     labelled_action_repeats: tuple[int, ...] = (1, 2, 3)
+    chain_budgets: tuple[int, ...] = ()
+    chain_validation_per_task: int = 0
+    chain_action_repeat: int = 2
 
 
 PRESETS = {
@@ -91,7 +107,7 @@ PRESETS = {
                    budgets=(1, 2), validation_per_task=3,
                    test_per_task={t: 3 for t in MONITOR_TASKS}, calibration_per_task=2,
                    post_success_steps=4, post_failure_steps=12, pretrain_action_repeats=(3,),
-                   labelled_action_repeats=(2, 3)),
+                   labelled_action_repeats=(2, 3), chain_budgets=(1, 2), chain_validation_per_task=1),
     # ./demo.sh: the tiny image size and control rates with enough labelled episodes per task
     # (12; tiny has 2) for the monitor to learn phases and failures within its ~20 min.
     "demo": Preset(image_size=64, pretrain_tasks=PRETRAIN_TASKS, pretrain_per_task=3,
@@ -104,11 +120,52 @@ PRESETS = {
                     test_per_task={"pick-place": 17, "peg-insert-side": 17, "push": 16,
                                    "button-press-topdown": 16},
                     calibration_per_task=20, post_success_steps=8, post_failure_steps=24,
-                    pretrain_validation_tasks=len(PRETRAIN_TASKS)),
+                    pretrain_validation_tasks=len(PRETRAIN_TASKS), chain_budgets=(13, 25, 50),
+                    chain_validation_per_task=10),
 }
 
 _CORPUS_CODES = {"pretrain": 0, "monitor": 1, "validation": 2, "test": 3, "pretrain_validation": 4,
-                 "calibration": 5}
+                 "calibration": 5, "chain": 6, "chain_validation": 7}
+CHAIN_ROWS = ("open_loop", "oracle")   # how a chain episode is played (ChainSpec.row)
+
+
+@dataclasses.dataclass(frozen=True)
+class ChainSpec:
+    """One skill-chain episode of the chain corpus: a closed-loop trial played and recorded.
+
+    Attributes:
+      episode_id: unique id within its dataset.
+      task: a monitor task (`skills.GRAPHS`).
+      index, seed: the trial's index and seed (`closed_loop.TrialSetup`; layout, fault plan, noise).
+      failure_type: 'none' or one of the task's failure types (`closed_loop.trial_fault`).
+      row: 'open_loop' (the chain without a monitor) or 'oracle' (the simulator's truth as the
+        monitor: alarms at the truth, recoveries).
+      action_repeat: simulator steps per control step.
+    """
+
+    episode_id: str
+    task: str
+    index: int
+    seed: int
+    failure_type: str
+    row: str
+    action_repeat: int = 2
+
+    def __post_init__(self):
+        allowed = ("none",) + get_task(self.task).failures
+        if self.failure_type not in allowed:
+            raise ValueError(f"chain episode {self.episode_id}: failure {self.failure_type!r} does not apply to "
+                             f"task {self.task!r} (allowed: {allowed})")
+        if self.row not in CHAIN_ROWS:
+            raise ValueError(f"chain episode {self.episode_id}: row {self.row!r} not in {CHAIN_ROWS}")
+
+    @property
+    def setup(self) -> closed_loop.TrialSetup:
+        return closed_loop.TrialSetup(self.task, self.index, self.seed, self.failure_type)
+
+
+# The oracle row's alarm: the truth it is shown is 0 or 1, so any threshold in between.
+ORACLE_ALARM = calibration_lib.AlarmRule(threshold=0.5)
 _TASK_CODES = {name: i for i, name in enumerate(sorted(TASKS))}
 
 
@@ -216,18 +273,41 @@ def plan_corpora(preset: str | Preset,
     plans["monitor"] = {"train": train, "validation": validation}
     plans["test"] = {"test": test}
     plans["calibration"] = {CALIBRATION_SPLIT: held_out_nominal}
+    plans["chain"] = _chain_plan(cfg, seed)
     return plans
 
 
-def label_budgets(preset: str | Preset,
-                  train: Sequence[rollout.EpisodeSpec]) -> dict[str, list[str]]:
+def _chain_mix(index: int, failures: Sequence[str]) -> tuple[str, str]:
+    """(failure type, row) of the index-th chain episode of a task: every kind ('none' and the
+    task's failure types) in turn, each played open loop and then by the oracle, so every prefix
+    of a task's episodes holds both rows of the same kinds."""
+    kinds = ("none",) + tuple(failures)
+    return kinds[(index // len(CHAIN_ROWS)) % len(kinds)], CHAIN_ROWS[index % len(CHAIN_ROWS)]
+
+
+def _chain_plan(cfg: Preset, seed: int) -> dict[str, list[ChainSpec]]:
+    """Split -> the chain corpus's episodes (empty without ``cfg.chain_budgets``)."""
+    per_split = {"train": (cfg.chain_budgets[-1] if cfg.chain_budgets else 0, "chain"),
+                 "validation": (cfg.chain_validation_per_task if cfg.chain_budgets else 0, "chain_validation")}
+    plan = {}
+    for split, (count, code) in per_split.items():
+        plan[split] = []
+        for task in MONITOR_TASKS:
+            for i in range(count):
+                failure, row = _chain_mix(i, get_task(task).failures)
+                plan[split].append(ChainSpec(f"{task}-{code}-{i:03d}-{row}", task, i,
+                                             episode_seed(seed, code, task, i), failure, row,
+                                             cfg.chain_action_repeat))
+    return plan
+
+
+def label_budgets(budgets: Sequence[int], train: Sequence[rollout.EpisodeSpec | ChainSpec]) -> dict[str, list[str]]:
     """Budget name (episodes per task) -> episode ids: the first n train episodes of each task
     (so every smaller budget lies inside every larger one)."""
-    cfg = PRESETS[preset] if isinstance(preset, str) else preset
     per_task = collections.defaultdict(list)
     for spec in train:
         per_task[spec.task].append(spec.episode_id)
-    return {str(n): [i for ids in per_task.values() for i in ids[:n]] for n in cfg.budgets}
+    return {str(n): [i for ids in per_task.values() for i in ids[:n]] for n in budgets}
 
 
 # --- episode workers ---------------------------------------------------------------------
@@ -240,12 +320,14 @@ def _worker_init(cameras: tuple[str, ...], image_size: int) -> None:
     render.ensure_headless_gl()
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     _WORKER.clear()
-    _WORKER.update(cameras=cameras, image_size=image_size, envs={})
+    _WORKER.update(cameras=cameras, image_size=image_size, envs={}, worlds={})
     # Close the EGL renderers when a pool worker exits (atexit does not run there).
     multiprocessing.util.Finalize(None, _close_worker, exitpriority=10)
 
 
-def _episode(spec: rollout.EpisodeSpec) -> tuple[schema.Episode, dict]:
+def _episode(spec: rollout.EpisodeSpec | ChainSpec) -> tuple[schema.Episode, dict]:
+    if isinstance(spec, ChainSpec):
+        return _chain_episode(spec)
     envs = _WORKER["envs"]
     if spec.task not in envs:
         task_env = rollout.TaskEnv(get_task(spec.task))
@@ -260,9 +342,24 @@ def _episode(spec: rollout.EpisodeSpec) -> tuple[schema.Episode, dict]:
     return episode, info
 
 
+def _chain_episode(spec: ChainSpec) -> tuple[schema.Episode, dict]:
+    worlds = _WORKER["worlds"]
+    key = (spec.task, spec.action_repeat)
+    if key not in worlds:
+        worlds[key] = closed_loop.World(get_task(spec.task), _WORKER["cameras"], _WORKER["image_size"],
+                                        spec.action_repeat)
+    alarm = calibration_lib.AlarmState(ORACLE_ALARM) if spec.row == "oracle" else None
+    trial = closed_loop.run_trial(worlds[key], spec.setup, spec.row, alarm=alarm, record=True)
+    info = {"fault_onset": trial.fault_onset, "outcome": trial.outcome,
+            "recoveries": sum(event.kind == "alarm" for event in trial.events)}
+    return closed_loop.chain_episode(trial, spec.episode_id), info
+
+
 def _close_worker() -> None:
     for _, rig in _WORKER.get("envs", {}).values():
         rig.close()
+    for world in _WORKER.get("worlds", {}).values():
+        world.close()
     _WORKER.clear()
 
 
@@ -307,7 +404,7 @@ class _Progress:
 
 def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | None = None,
                     cameras: Sequence[str] = render.DEFAULT_CAMERAS, workers: int = 2,
-                    seed: int = 0, corpora: Sequence[str] = CORPORA, write: bool = True,
+                    seed: int = 0, corpora: Sequence[str] = DEFAULT_CORPORA, write: bool = True,
                     plans: dict | None = None) -> dict:
     """Generates (and, with `write`, writes as RLDS under `out_dir`) the benchmark corpora.
 
@@ -318,8 +415,8 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
       cameras: camera names (render.KNOWN_CAMERAS).
       workers: processes (spawn); 1 runs in this process.
       seed: base seed; the arrays are a pure function of (preset, seed).
-      corpora: subset of CORPORA to build (one whose plan holds no episode, e.g. the
-        calibration corpus of a preset without one, is skipped).
+      corpora: subset of CORPORA to build (default: the benchmark's, DEFAULT_CORPORA; one whose
+        plan holds no episode, e.g. the calibration corpus of a preset without one, is skipped).
       write: False only simulates and renders (benchmarks).
       plans: override `plan_corpora(preset, seed)` (e.g. a slice of it).
 
@@ -342,7 +439,8 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
     unknown = set(corpora) - set(CORPORA)
     if unknown:
         raise ValueError(f"unknown corpora {sorted(unknown)}; choose from {CORPORA}")
-    image_size = image_size or PRESETS[preset].image_size
+    cfg = PRESETS[preset]
+    image_size = image_size or cfg.image_size
     plans = plans or plan_corpora(preset, seed)
     empty = [c for c in corpora if not any(plans.get(c, {}).values())]
     if empty:
@@ -377,8 +475,9 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
                 state_dim=rollout.STATE_DIM, action_dim=rollout.ACTION_DIM,
                 labelled=corpus != "pretrain", overwrite=True,
                 description=f"rmjax Meta-World benchmark, corpus {corpus!r} (preset {preset})")
-            if corpus == "monitor":
-                budgets = label_budgets(preset, plans["monitor"]["train"])
+            budget_sizes = {"monitor": cfg.budgets, "chain": cfg.chain_budgets}.get(corpus)
+            if budget_sizes:
+                budgets = label_budgets(budget_sizes, plans[corpus]["train"])
                 write_budget_manifest(path, budgets, nested=list(budgets))
             report["datasets"][corpus] = path
     finally:
@@ -442,7 +541,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         help=f"comma-separated, from {','.join(render.KNOWN_CAMERAS)}")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--corpora", default=",".join(CORPORA))
+    parser.add_argument("--corpora", default=",".join(DEFAULT_CORPORA),
+                        help=f"comma-separated, from {','.join(CORPORA)} (chain: on request only)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     report = generate_corpus(args.out, args.preset, image_size=args.image_size,

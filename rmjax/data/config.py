@@ -131,11 +131,13 @@ def spec_or_none(spec, where: str) -> DatasetSpec | None:
 @dataclasses.dataclass(frozen=True)
 class MixtureMember:
     """One dataset of ``DataConfig.mixture``: its directory, key mapping (None or "": the rmjax
-    schema keys; a DatasetSpec, dict or JSON path) and sampling weight (> 0, relative)."""
+    schema keys; a DatasetSpec, dict or JSON path), sampling weight (> 0, relative) and label
+    budget (a name from its manifest; None: ``DataConfig.label_budget``)."""
 
     dataset_dir: str
     spec: DatasetSpec | None = None
     weight: float = 1.0
+    label_budget: str | None = None
 
     def __post_init__(self):
         if not self.dataset_dir:
@@ -146,6 +148,9 @@ class MixtureMember:
             raise ValueError(f"DataConfig.mixture[{self.dataset_dir}].weight={weight!r}: weights must be finite "
                              "numbers > 0 (relative sampling rates)")
         object.__setattr__(self, "weight", float(weight))
+        if self.label_budget is not None and not (isinstance(self.label_budget, str) and self.label_budget):
+            raise ValueError(f"DataConfig.mixture[{self.dataset_dir}].label_budget={self.label_budget!r}: expected a "
+                             "budget name (a non-empty string) or None")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -254,6 +259,11 @@ class DataConfig:
         return (MixtureMember(self.dataset_dir, self.spec),) if self.dataset_dir else ()
 
     @property
+    def data_name(self) -> str | list[str]:
+        """What a provenance records as the data read: ``dataset_dir``, or the mixture's directories."""
+        return self.dataset_dir or [member.dataset_dir for member in self.members]
+
+    @property
     def dataset_spec(self) -> DatasetSpec:
         """The spec of the (first) dataset: its own, or the rmjax schema keys of ``cameras``."""
         spec = self.members[0].spec if self.members else self.spec
@@ -284,9 +294,12 @@ class DataConfig:
 
     def held_out(self, split: str, **changes) -> "DataConfig":
         """This pipeline on ``split`` for evaluation: same window, delta, cameras and image size;
-        one ordered pass, no pairs, no augmentation, no label budget (``changes`` on top)."""
+        one ordered pass, no pairs, no augmentation, no label budget (``changes`` on top; a
+        ``label_budget`` given there keeps the mixture members' own budgets too)."""
+        mixture = self.mixture if "label_budget" in changes else tuple(
+            dataclasses.replace(member, label_budget=None) for member in self.mixture)
         return dataclasses.replace(self, **{"split": split, "shuffle": False, "pairs": False, "augment": False,
-                                            "label_budget": None, **changes})
+                                            "label_budget": None, "mixture": mixture, **changes})
 
 
 def _member(values, index: int) -> MixtureMember:
@@ -298,5 +311,5 @@ def _member(values, index: int) -> MixtureMember:
     known = {field.name for field in dataclasses.fields(MixtureMember)}
     if set(values) - known or "dataset_dir" not in values:
         raise ValueError(f"DataConfig.mixture[{index}] has fields {sorted(values)}; expected dataset_dir and "
-                         f"optionally spec, weight")
+                         f"optionally spec, weight, label_budget")
     return MixtureMember(**values)

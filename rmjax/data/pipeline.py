@@ -166,7 +166,8 @@ class _Member:
         if need_state and self.spec.state_key is None:
             raise ValueError(f"pre-training needs robot state: the DatasetSpec of {member.dataset_dir} has "
                              "state_key=None")
-        budget = None if config.label_budget is None else load_budget(member.dataset_dir, config.label_budget)
+        budget_name = config.label_budget if member.label_budget is None else member.label_budget
+        budget = None if budget_name is None else load_budget(member.dataset_dir, budget_name)
         if self.source.index is not None and not config.verify_episodes:
             self.table = index_table(self.source, self.spec, min_steps=min_steps, budget=budget,
                                      skip_bad_episodes=config.skip_bad_episodes)

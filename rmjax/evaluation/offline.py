@@ -74,8 +74,8 @@ def run_validation_data_config(config, *, batch_size: int | None = None) -> Data
     """The validation split a stage-2 run names (``config.data`` on ``config.eval_split``), as
     one ordered pass with the run's window, delta, cameras and image size (``DataConfig.held_out``)."""
     data = DataConfig.from_dict(config.data)
-    if not data.dataset_dir:
-        raise ValueError("the run's config.data.dataset_dir is empty: it names no dataset to calibrate on")
+    if not data.members:
+        raise ValueError("the run's config.data names no dataset (dataset_dir or mixture) to calibrate on")
     return data.held_out(config.eval_split, **({"batch_size": int(batch_size)} if batch_size else {}))
 
 
@@ -156,7 +156,7 @@ def calibrate_monitor(predict_fn: runner.PredictFn, data_config: DataConfig, *, 
         held_out = [result.predictions for result in held_out_results]
     point = choose_operating_point([result.predictions for result in results], held_out_episodes=held_out,
                                    threshold_on=conformal_config and f"{conformal_config.split} split", **choice)
-    point["provenance"] = {"data": data_config.dataset_dir, "split": data_config.split}
+    point["provenance"] = {"data": data_config.data_name, "split": data_config.split}
     if conformal_config is not None:
         point["provenance"]["threshold_on"] = {"data": conformal_config.dataset_dir, "split": conformal_config.split}
     return point
@@ -219,7 +219,7 @@ def evaluate_split(
         operating_point = {"threshold": float(threshold), "k": 1, "n": 1, "chosen_on": "threshold argument"}
     results, num_skipped = collect_split(predict_fn, data_config, progress=progress)
     episodes = [result.predictions for result in results]
-    full_provenance = {"data": data_config.dataset_dir, "split": data_config.split, "window": data_config.window,
+    full_provenance = {"data": data_config.data_name, "split": data_config.split, "window": data_config.window,
                        **(provenance or {})}
     built = score_episodes(episodes, operating_point, full_provenance,
                            counts={"num_windows": sum(result.num_steps for result in results),
