@@ -803,8 +803,8 @@ class _FrameKeepingMonitor:
 
 def test_a_recorded_trial_is_a_labelled_episode_of_what_the_monitor_saw():
     """run_trial(record=True) keeps the frames the monitor was shown, the robot state and the
-    command the arm received at every step; chain_episode labels them with the trial's truth,
-    the simulator's phases and its success (kept once reached)."""
+    command the arm received at every step; chain_episode labels them with the trial's truth
+    where the frames show it, the simulator's phases and its success (kept once reached)."""
     from data_pipelines.metaworld import closed_loop
     from data_pipelines.metaworld.tasks import get_task
 
@@ -814,7 +814,7 @@ def test_a_recorded_trial_is_a_labelled_episode_of_what_the_monitor_saw():
         with pytest.raises(ValueError, match="record=True needs a World with cameras"):
             closed_loop.run_trial(closed_loop.World(get_task("pick-place")), closed_loop.TrialSetup(
                 "pick-place", 0, 7, "none"), "open_loop", record=True)
-        trial = closed_loop.run_trial(world, closed_loop.TrialSetup("pick-place", 0, 7, "drop"), "rmjax", monitor,
+        trial = closed_loop.run_trial(world, closed_loop.TrialSetup("pick-place", 0, 7, "missed_grasp"), "rmjax", monitor,
                                       AlarmState({"threshold": 2.0, "k": 1, "n": 1}), max_steps=30,
                                       truth_stride=3, record=True)
     finally:
@@ -826,9 +826,13 @@ def test_a_recorded_trial_is_a_labelled_episode_of_what_the_monitor_saw():
     episode = closed_loop.chain_episode(trial, "pick-place-chain-000")
     assert episode.images["corner4"].shape == (30, 32, 32, 3) and episode.state.shape == (30, 4)
     assert episode.action.shape == (30, 4) and np.all(np.abs(episode.action) <= 1.0)
-    assert np.array_equal(episode.failure, trial.truth) and np.array_equal(episode.phase, trial.sim_phase)
+    # failure: the truth from where the frames can show it (a latched wrong target: once the hand
+    # heads off), not from where the plan became doomed
+    assert np.array_equal(episode.failure, recording.visible_truth) and np.all(episode.failure <= trial.truth)
+    assert episode.failure.any() and np.argmax(episode.failure) > np.argmax(trial.truth)
+    assert np.array_equal(episode.phase, trial.sim_phase)
     assert np.array_equal(episode.completion, np.maximum.accumulate(np.asarray(trial.completed, np.int32)))
-    assert episode.failure_type == "drop" and episode.action_repeat == 2 and not episode.success
+    assert episode.failure_type == "missed_grasp" and episode.action_repeat == 2 and not episode.success
     np.testing.assert_allclose(episode.timestamps[:3], [0.0, 0.025, 0.05])
     # the state is the robot's (hand, gripper) at each step, the command the one after its frame
     assert np.all(np.abs(np.diff(episode.state[:, :3], axis=0)).max(axis=1) < 0.05)

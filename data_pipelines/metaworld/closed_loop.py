@@ -259,13 +259,16 @@ def _start(skill: skills.Skill, world: World) -> skills.Skill:
 
 
 STUCK_STEPS = 10           # a ground-truth roll-out in which nothing moved for this long has failed
+DIVERGENCE_M = 0.03        # the hand this far from where a correct plan would take it: a visible error
 
 
-def plan_fails(world: World, running: skills.Skill | None, node: int, budget: int) -> bool:
+def plan_fails(world: World, running: skills.Skill | None, node: int, budget: int,
+               hand_path: list | None = None) -> bool:
     """Ground truth at the current state: True if the nominal chain — ``running`` (a started
     skill of node ``node``, copied; None: start node ``node`` afresh) then the later nodes —
     cannot complete the task within ``budget`` control steps, with only the faults under way.
-    A roll-out in which neither hand nor object moved 1 mm in ``STUCK_STEPS`` steps has failed."""
+    A roll-out in which neither hand nor object moved 1 mm in ``STUCK_STEPS`` steps has failed.
+    ``hand_path``: a list the roll-out's hand position [3] at each of its steps is appended to."""
     graph = skills.GRAPHS[world.task.name]
     state = world.save()
     world.faults = world.faults.persistent(world.sim_step)
@@ -277,6 +280,8 @@ def plan_fails(world: World, running: skills.Skill | None, node: int, budget: in
             if world.success:
                 return False
             positions.append(np.r_[world.obs[:3], world.obs[4:7]])
+            if hand_path is not None:
+                hand_path.append(world.obs[:3].copy())
             if len(positions) > STUCK_STEPS and np.abs(positions[-1] - positions[0]).max() < 1e-3:
                 return True
             if node + 1 < len(graph.nodes) and skill.finished(world.obs):
@@ -315,16 +320,65 @@ class _Truth:
         self._evaluated.append(due)
         return value
 
-    def _evaluate(self, record: tuple | None) -> int:
+    def _evaluate(self, record: tuple | None, fresh: bool = False) -> int:
+        """The truth at a recorded step (0 without a record); ``fresh``: the node's skill started
+        afresh, perceiving correctly, instead of the running one with its latched targets."""
         if record is None:
             return 0
         state, skill, node = record
         current = self._world.save()
         self._world.load(state)
         try:
-            return int(plan_fails(self._world, skill, node, self._budget))
+            return int(plan_fails(self._world, None if fresh else skill, node, self._budget))
         finally:
             self._world.load(current)
+
+    def visible(self, values: np.ndarray, hands: np.ndarray) -> np.ndarray:
+        """``values`` (``refined()``) from the first step at which the frames can show the failure:
+        in each run of 1s, the first step at which a fresh start of the current node (perceiving
+        correctly, the benchmark's counterfactual in the loop) cannot complete the task either (a
+        jam, a slip, a lost object: at once; bisected, a run taken as absorbing) or, if earlier, at
+        which the hand (``hands`` [T, 3], the recorded positions) is ``DIVERGENCE_M`` from where
+        that fresh start, from the run's first step, takes it (a latched wrong target: the hand
+        heads beside the object, pushes on without it). A run with neither stays 0."""
+        values = np.asarray(values, np.int32)
+        visible = np.zeros_like(values)
+        edges = np.flatnonzero(np.diff(np.r_[0, values, 0]))
+        for start, end in zip(edges[0::2], edges[1::2]):
+            steps = [t for t in range(start, end) if self._records[t] is not None]
+            if not steps:
+                continue
+            onsets = [self._diverges(steps[0], end, hands)]
+            if self._evaluate(self._records[steps[-1]], fresh=True):
+                low, high = -1, len(steps) - 1      # steps[high] fails afresh; steps[low] does not (or none)
+                while high - low > 1:
+                    mid = (low + high) // 2
+                    if self._evaluate(self._records[steps[mid]], fresh=True):
+                        high = mid
+                    else:
+                        low = mid
+                onsets.append(steps[high])
+            onsets = [onset for onset in onsets if onset is not None]
+            if onsets:
+                visible[min(onsets):end] = 1
+        return visible
+
+    def _diverges(self, start: int, end: int, hands: np.ndarray) -> int | None:
+        """First step in [start, end) at which the recorded hand is ``DIVERGENCE_M`` from the fresh
+        start's (from ``start``; None: never, or the fresh roll-out ended first)."""
+        state, _, node = self._records[start]
+        current = self._world.save()
+        self._world.load(state)
+        path: list[np.ndarray] = []
+        try:
+            plan_fails(self._world, None, node, end - start, hand_path=path)
+        finally:
+            self._world.load(current)
+        if not path:
+            return None
+        gaps = np.linalg.norm(np.asarray(hands[start:start + len(path)]) - np.asarray(path), axis=1)
+        far = np.flatnonzero(gaps >= DIVERGENCE_M)
+        return int(start + far[0]) if far.size else None
 
     def refined(self) -> np.ndarray:
         values = list(self.values)
@@ -421,6 +475,7 @@ class Recording:
 
     frames: dict[str, list[np.ndarray]]   # camera -> [T] uint8 [h, w, 3]
     states: list[np.ndarray]              # [T] float32 [4]: hand xyz, gripper opening
+    visible_truth: np.ndarray | None      # [T] 0/1 the truth the frames can show (_Truth.visible)
     commands: list[np.ndarray]            # [T] float32 [4]: dx, dy, dz, grip
     rewards: list[float]                  # [T]
     action_repeat: int                    # simulator steps per control step
@@ -428,9 +483,11 @@ class Recording:
 
 def chain_episode(trial: Trial, episode_id: str) -> schema.Episode:
     """A recorded trial (``run_trial(record=True)``) as a labelled episode of the benchmark's
-    schema: phase = the simulator's phase rules, failure = the trial's ground truth (the plan
-    needs a recovery; module docstring), completion = 1 from the first step the simulator
-    reports success. What a monitor in the loop sees, labelled as the loop scores it."""
+    schema: phase = the simulator's phase rules, failure = the trial's ground truth where the
+    frames can show it (``Recording.visible_truth``: the plan needs a recovery that a fresh,
+    correctly perceiving start of the skill would need too, the benchmark's counterfactual in
+    the loop), completion = 1 from the first step the simulator reports success. What a monitor
+    in the loop sees, labelled as a monitor can know it."""
     recording = trial.recording
     if recording is None:
         raise ValueError(f"trial {trial.setup.trial_id} ({trial.row}) was not recorded: run_trial(record=True)")
@@ -442,7 +499,7 @@ def chain_episode(trial: Trial, episode_id: str) -> schema.Episode:
         state=np.stack(recording.states).astype(np.float32), action=np.stack(recording.commands).astype(np.float32),
         reward=np.asarray(recording.rewards, np.float32), seed=trial.setup.seed,
         failure_type=trial.setup.failure_type, action_repeat=recording.action_repeat, success=trial.success,
-        phase=np.asarray(trial.sim_phase, np.int32), failure=np.asarray(trial.truth, np.int32),
+        phase=np.asarray(trial.sim_phase, np.int32), failure=np.asarray(recording.visible_truth, np.int32),
         completion=np.maximum.accumulate(np.asarray(trial.completed, np.int32)),
         label_mask=np.ones(steps, bool), timestamps=np.arange(steps) * recording.action_repeat * SIM_DT)
 
@@ -530,7 +587,8 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     phases, predictions, ran, frames, commanded, completed = [], [], [], [], [], []
     fault_onset, restarted = None, True
     command = None          # |xyz| of the command behind the current frame (None before the first)
-    recording = Recording({camera: [] for camera in world.cameras}, [], [], [], world.action_repeat) if record else None
+    recording = Recording({camera: [] for camera in world.cameras}, [], None, [], [], world.action_repeat) \
+        if record else None
     for step in range(budget):
         failed = truth.observe(step, skill, orchestrator.node, orchestrator.mode == graph_lib.RECOVER, restarted)
         restarted = False
@@ -578,6 +636,8 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     outcome = orchestrator.mode if orchestrator.finished else "budget"
     success = bool(world.success)
     values = truth.refined()
+    if recording is not None:
+        recording.visible_truth = truth.visible(values, np.asarray(recording.states)[:, :3])
     return Trial(setup, row, len(values), values, np.asarray(phases, np.int32), predictions,
                  ran, list(orchestrator.events), success, fault_onset, outcome,
                  time.perf_counter() - start_time, frames, list(orchestrator.frame_changes_seen), commanded,
