@@ -338,8 +338,9 @@ def test_the_chain_plan_plays_every_kind_in_both_rows_on_seeds_of_its_own():
 
 def test_chain_episodes_are_written_with_the_loop_labels(tmp_path):
     """Two chain episodes (a drop played open loop, its oracle twin that recovers) written as
-    RLDS: the failure label is the loop's truth (1 from the slip on, open loop; back to 0 after
-    the oracle's recovery), completion the simulator's success, budgets nested."""
+    RLDS: the failure label is the loop's truth where the frames show it (1 from the slip on,
+    open loop; back to 0 after the oracle's recovery), completion the simulator's success,
+    budgets nested."""
     tfds = pytest.importorskip("tensorflow_datasets")
     spec = dict(task="pick-place", index=2, seed=11, failure_type="drop", action_repeat=2)
     open_loop = generate.ChainSpec("pick-place-chain-002-open_loop", row="open_loop", **spec)
@@ -364,3 +365,8 @@ def test_chain_episodes_are_written_with_the_loop_labels(tmp_path):
     assert episodes[oracle.episode_id]["episode_metadata"]["success"] and recovered["completion"][-1] == 1
     assert recovered["failure"].max() == 1 and recovered["failure"][-1] == 0, "the recovery clears the truth"
     assert set(recovered["phase"]) <= {schema.PHASE_TO_INDEX[p] for p in get_task("pick-place").phases}
+    # an episode ends post_success_steps (8) after the first success, as the benchmark's do (an
+    # open-loop chain would press on to its last time-out)
+    nominal = next(iter(tfds.as_numpy(tfds.builder_from_directory(path).as_dataset(split="validation"))))
+    completion = np.array([s["completion"] for s in nominal["steps"]])
+    assert completion[-1] == 1 and len(completion) - int(np.argmax(completion)) == 9

@@ -481,26 +481,32 @@ class Recording:
     action_repeat: int                    # simulator steps per control step
 
 
-def chain_episode(trial: Trial, episode_id: str) -> schema.Episode:
+def chain_episode(trial: Trial, episode_id: str, post_success_steps: int | None = None) -> schema.Episode:
     """A recorded trial (``run_trial(record=True)``) as a labelled episode of the benchmark's
     schema: phase = the simulator's phase rules, failure = the trial's ground truth where the
     frames can show it (``Recording.visible_truth``: the plan needs a recovery that a fresh,
     correctly perceiving start of the skill would need too, the benchmark's counterfactual in
     the loop), completion = 1 from the first step the simulator reports success. What a monitor
-    in the loop sees, labelled as a monitor can know it."""
+    in the loop sees, labelled as a monitor can know it. ``post_success_steps``: the episode ends
+    this many steps after the first success, as the benchmark's do (None: the whole trial; an
+    open-loop chain runs its last skill on to its time-out, pressing on a pressed button)."""
     recording = trial.recording
     if recording is None:
         raise ValueError(f"trial {trial.setup.trial_id} ({trial.row}) was not recorded: run_trial(record=True)")
     task = get_task(trial.setup.task)
+    completion = np.maximum.accumulate(np.asarray(trial.completed, np.int32))
     steps = trial.steps
+    if post_success_steps is not None and completion.any():
+        steps = min(steps, int(np.argmax(completion)) + post_success_steps + 1)
     return schema.Episode(
         episode_id=episode_id, task=task.name, instruction=task.instruction,
-        images={camera: np.stack(frames) for camera, frames in recording.frames.items()},
-        state=np.stack(recording.states).astype(np.float32), action=np.stack(recording.commands).astype(np.float32),
-        reward=np.asarray(recording.rewards, np.float32), seed=trial.setup.seed,
+        images={camera: np.stack(frames[:steps]) for camera, frames in recording.frames.items()},
+        state=np.stack(recording.states[:steps]).astype(np.float32),
+        action=np.stack(recording.commands[:steps]).astype(np.float32),
+        reward=np.asarray(recording.rewards[:steps], np.float32), seed=trial.setup.seed,
         failure_type=trial.setup.failure_type, action_repeat=recording.action_repeat, success=trial.success,
-        phase=np.asarray(trial.sim_phase, np.int32), failure=np.asarray(recording.visible_truth, np.int32),
-        completion=np.maximum.accumulate(np.asarray(trial.completed, np.int32)),
+        phase=np.asarray(trial.sim_phase[:steps], np.int32),
+        failure=np.asarray(recording.visible_truth[:steps], np.int32), completion=completion[:steps],
         label_mask=np.ones(steps, bool), timestamps=np.arange(steps) * recording.action_repeat * SIM_DT)
 
 

@@ -141,6 +141,7 @@ class ChainSpec:
       row: 'open_loop' (the chain without a monitor) or 'oracle' (the simulator's truth as the
         monitor: alarms at the truth, recoveries).
       action_repeat: simulator steps per control step.
+      post_success_steps: recorded steps kept after the first success (``chain_episode``).
     """
 
     episode_id: str
@@ -150,6 +151,7 @@ class ChainSpec:
     failure_type: str
     row: str
     action_repeat: int = 2
+    post_success_steps: int = 8
 
     def __post_init__(self):
         allowed = ("none",) + get_task(self.task).failures
@@ -297,7 +299,7 @@ def _chain_plan(cfg: Preset, seed: int) -> dict[str, list[ChainSpec]]:
                 failure, row = _chain_mix(i, get_task(task).failures)
                 plan[split].append(ChainSpec(f"{task}-{code}-{i:03d}-{row}", task, i,
                                              episode_seed(seed, code, task, i), failure, row,
-                                             cfg.chain_action_repeat))
+                                             cfg.chain_action_repeat, cfg.post_success_steps))
     return plan
 
 
@@ -352,7 +354,7 @@ def _chain_episode(spec: ChainSpec) -> tuple[schema.Episode, dict]:
     trial = closed_loop.run_trial(worlds[key], spec.setup, spec.row, alarm=alarm, record=True)
     info = {"fault_onset": trial.fault_onset, "outcome": trial.outcome,
             "recoveries": sum(event.kind == "alarm" for event in trial.events)}
-    return closed_loop.chain_episode(trial, spec.episode_id), info
+    return closed_loop.chain_episode(trial, spec.episode_id, spec.post_success_steps), info
 
 
 def _close_worker() -> None:
