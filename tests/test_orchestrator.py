@@ -836,5 +836,10 @@ def test_a_recorded_trial_is_a_labelled_episode_of_what_the_monitor_saw():
     np.testing.assert_allclose(episode.timestamps[:3], [0.0, 0.025, 0.05])
     # the state is the robot's (hand, gripper) at each step, the command the one after its frame
     assert np.all(np.abs(np.diff(episode.state[:, :3], axis=0)).max(axis=1) < 0.05)
+    # post_success_steps: the episode ends that many steps after the first success
+    succeeded = dataclasses.replace(trial, completed=[False] * 10 + [True] * 20)
+    cut = closed_loop.chain_episode(succeeded, "cut", post_success_steps=3)
+    assert cut.num_steps == 14 and cut.images["corner4"].shape[0] == 14 and cut.completion.tolist()[9:] == [0] + [1] * 4
+    assert np.array_equal(cut.failure, episode.failure[:14]) and closed_loop.chain_episode(succeeded, "all").num_steps == 30
     with pytest.raises(ValueError, match="was not recorded"):
         closed_loop.chain_episode(dataclasses.replace(trial, recording=None), "x")
