@@ -32,7 +32,8 @@ may lag by up to `truth_stride - 1` steps) do.
 
 Recorded trials (`run_trial(record=True)`, `chain_episode`) are the chain corpus's episodes
 (`generate.py`, `--corpora chain`): the frames, robot states and commands of a trial labelled
-with its truth, so a monitor can be trained on what it sees in the loop.
+with its truth from where the frames can show it (`_Truth.visible`), so a monitor can be
+trained on what it sees in the loop.
 """
 
 from __future__ import annotations
