@@ -361,8 +361,7 @@ def calibrate_run(path: str, *, data_config=None, batch_size: int | None = None,
     workdir = paths.as_path(loaded.workdir, "workdir")
     conformal_config = None
     if conformal_data:
-        conformal_config = dataclasses.replace(data_config, dataset_dir=conformal_data, split=conformal_split,
-                                               mixture=())
+        conformal_config = offline.eval_data_config(data_config, dataset_dir=conformal_data, split=conformal_split)
     elif (workdir / offline.HELD_OUT_PREDICTIONS_FILE).exists():
         (workdir / offline.HELD_OUT_PREDICTIONS_FILE).unlink()
     point = offline.calibrate_monitor(loaded.predict_fn, data_config, progress=progress,

@@ -324,13 +324,16 @@ class _Truth:
     def _evaluate(self, record: tuple | None, fresh: bool = False) -> int:
         """The truth at a recorded step (0 without a record); ``fresh``: the node's skill started
         afresh, perceiving correctly, instead of the running one with its latched targets."""
-        if record is None:
-            return 0
+        return 0 if record is None else int(self._rollout(record, fresh=fresh))
+
+    def _rollout(self, record: tuple, *, fresh: bool, budget: int | None = None, hand_path: list | None = None) -> bool:
+        """``plan_fails`` from a recorded step (``budget``: the truth's by default); the world is
+        left as it was."""
         state, skill, node = record
         current = self._world.save()
         self._world.load(state)
         try:
-            return int(plan_fails(self._world, None if fresh else skill, node, self._budget))
+            return plan_fails(self._world, None if fresh else skill, node, budget or self._budget, hand_path)
         finally:
             self._world.load(current)
 
@@ -367,14 +370,8 @@ class _Truth:
     def _diverges(self, start: int, end: int, hands: np.ndarray) -> int | None:
         """First step in [start, end) at which the recorded hand is ``DIVERGENCE_M`` from the fresh
         start's (from ``start``; None: never, or the fresh roll-out ended first)."""
-        state, _, node = self._records[start]
-        current = self._world.save()
-        self._world.load(state)
         path: list[np.ndarray] = []
-        try:
-            plan_fails(self._world, None, node, end - start, hand_path=path)
-        finally:
-            self._world.load(current)
+        self._rollout(self._records[start], fresh=True, budget=end - start, hand_path=path)
         if not path:
             return None
         gaps = np.linalg.norm(np.asarray(hands[start:start + len(path)]) - np.asarray(path), axis=1)

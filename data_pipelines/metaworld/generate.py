@@ -352,9 +352,7 @@ def _chain_episode(spec: ChainSpec) -> tuple[schema.Episode, dict]:
                                         spec.action_repeat)
     alarm = calibration_lib.AlarmState(ORACLE_ALARM) if spec.row == "oracle" else None
     trial = closed_loop.run_trial(worlds[key], spec.setup, spec.row, alarm=alarm, record=True)
-    info = {"fault_onset": trial.fault_onset, "outcome": trial.outcome,
-            "recoveries": sum(event.kind == "alarm" for event in trial.events)}
-    return closed_loop.chain_episode(trial, spec.episode_id, spec.post_success_steps), info
+    return closed_loop.chain_episode(trial, spec.episode_id, spec.post_success_steps), {}
 
 
 def _close_worker() -> None:
