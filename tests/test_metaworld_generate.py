@@ -7,6 +7,9 @@ images and a handful of episodes. Budget: ~2 minutes on 2 cores.
 import collections
 import json
 import os
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -369,3 +372,34 @@ def test_chain_episodes_are_written_with_the_loop_labels(tmp_path):
     nominal = next(iter(tfds.as_numpy(tfds.builder_from_directory(path).as_dataset(split="validation"))))
     completion = np.array([s["completion"] for s in nominal["steps"]])
     assert completion[-1] == 1 and len(completion) - int(np.argmax(completion)) <= 9
+
+
+# A build whose worker process is killed mid-way (the out-of-memory killer, a crash in MuJoCo's
+# renderer): it must stop with an error naming what happened, not wait forever for the episode.
+_KILLED_WORKER_BUILD = textwrap.dedent("""
+    import multiprocessing, os, signal
+    from data_pipelines.metaworld import generate
+
+    update = generate._Progress.update
+
+    def kill_a_worker_after_the_first_episode(self, *args):
+        update(self, *args)
+        if self.bar.n == 1:
+            os.kill(multiprocessing.active_children()[0].pid, signal.SIGKILL)
+
+    generate._Progress.update = kill_a_worker_after_the_first_episode
+    plans = generate.plan_corpora("tiny", 0)
+    try:
+        generate.generate_corpus("unused", "tiny", image_size=32, workers=2, corpora=("test",),
+                                 write=False, plans={"test": {"test": plans["test"]["test"][:4]}})
+    except RuntimeError as error:
+        print("ERROR:", error)
+""")
+
+
+def test_a_killed_worker_stops_the_build_with_an_error():
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    done = subprocess.run([sys.executable, "-c", _KILLED_WORKER_BUILD], cwd=root, capture_output=True,
+                          text=True, timeout=180, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert "ERROR: an episode worker died after 1 of 4 episodes" in done.stdout, done.stdout + done.stderr[-3000:]
+    assert "corpus 'test'" in done.stdout

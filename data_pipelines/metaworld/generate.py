@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import concurrent.futures
 import dataclasses
 import json
 import logging
@@ -364,13 +365,13 @@ def _close_worker() -> None:
 
 
 def iter_episodes(specs: Sequence[rollout.EpisodeSpec],
-                  pool=None) -> Iterator[tuple[schema.Episode, dict]]:
+                  pool: concurrent.futures.Executor | None = None) -> Iterator[tuple[schema.Episode, dict]]:
     """Yields (episode, info) for each spec, in order: in `pool` (initialised with
     `_worker_init`), or in-process when `pool` is None (after `_worker_init` here)."""
     if pool is None:
         yield from map(_episode, specs)
     else:
-        yield from pool.imap(_episode, specs, chunksize=1)
+        yield from pool.map(_episode, specs)
 
 
 class _Progress:
@@ -452,12 +453,16 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
               "workers": workers, "corpora_built": list(corpora), "datasets": {}}
     earlier = _earlier_report(out_dir, report) if write else None
 
+    # An executor, not multiprocessing.Pool: a worker that dies (killed, out of memory, a crash in
+    # MuJoCo's renderer) or fails to start breaks it with an error, where a Pool waits forever.
     pool = None
     if workers > 1:
-        pool = multiprocessing.get_context("spawn").Pool(
-            workers, initializer=_worker_init, initargs=(cameras, image_size))
+        pool = concurrent.futures.ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_init, initargs=(cameras, image_size))
     else:
         _worker_init(cameras, image_size)
+    finished = False
     try:
         for corpus in corpora:
             def split_episodes(specs, corpus=corpus) -> Iterable[schema.Episode]:
@@ -480,10 +485,16 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
                 budgets = label_budgets(budget_sizes, plans[corpus]["train"])
                 write_budget_manifest(path, budgets, nested=list(budgets))
             report["datasets"][corpus] = path
+        finished = True
+    except concurrent.futures.process.BrokenProcessPool as error:
+        raise RuntimeError(
+            f"an episode worker died after {progress.bar.n} of {total} episodes (killed, out of memory, or "
+            f"a crash in the simulator or renderer) while building corpus {corpus!r} under {out_dir}: "
+            "that corpus is incomplete, build it again") from error
     finally:
         if pool is not None:
-            pool.close()
-            pool.join()
+            # on an error the queued episodes are dropped, not played to the end
+            pool.shutdown(wait=finished, cancel_futures=not finished)
         else:
             _close_worker()
         progress.bar.close()
