@@ -648,7 +648,8 @@ def test_http_client_checks_its_url():
 def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
                     fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False):
     """Stands in for closed_loop.run_trial: a faulted trial fails at step 2 of 6, the monitor
-    rows alarm at step 3 and recover; a nominal one completes (the rmjax row raises a false alarm)."""
+    rows alarm at step 3 and recover; a nominal one completes (the rmjax row raises a false alarm,
+    in pick-place once the simulator reports the task done)."""
 
     from data_pipelines.metaworld import closed_loop
 
@@ -662,7 +663,8 @@ def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, co
     return closed_loop.Trial(setup, row, 6, truth, np.zeros(6, int), predictions, ["reach"] * 6, events,
                              success=not faulted or row != "open_loop", fault_onset=2 if faulted else None,
                              outcome="done", seconds=0.0, frame_changes_seen=[None] * 6 if row == "rmjax" else [],
-                             declared_complete=row == "rmjax" and faulted)
+                             declared_complete=row == "rmjax" and faulted,
+                             completed=[step >= 1 and setup.task == "pick-place" for step in range(6)])
 
 
 def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, monkeypatch):
@@ -700,6 +702,10 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
     assert whole["rows"]["oracle"]["failures_detected"] == 2 and whole["rows"]["oracle"]["recovery_success"] == 2
     assert whole["rows"]["rmjax"]["false_recovery_triggers"] == 2 and whole["rows"]["rmjax"]["latency_p50_ms"] == 12.5
     assert [i["trial"] for i in whole["incidents"]["rmjax"]] == ["pick-place/00", "push/00"]
+    assert [i["after_success"] for i in whole["incidents"]["rmjax"]] == [True, False]
+    text = (tmp_path / "whole" / "table2.md").read_text()
+    assert "pick-place/00 (none) false_trigger at step 1 (simulator phase none, the task already done)" in text
+    assert "false recovery triggers after the simulator had reported the task done: 1 of 2" in text
     played.clear()
     with pytest.raises(KeyboardInterrupt):
         run(tmp_path / "cut", stop_after=6)                        # two trials played in every row

@@ -8,7 +8,9 @@ an operating point on trials), prints one progress line per trial, scores them
   OUT/table2.json   {"rows": {row: {failure_events, failures_detected, false_recovery_triggers,
                     recovery_success, task_completion, false_completions, trials[, latency_p50_ms, latency_p95_ms,
                     control_period_ms]}}, "per_task": {task: {row: counts}},
-                    "incidents": {row: [{trial, failure_type, kind: missed | false_trigger, step, sim_phase[, raised_by]}]},
+                    "incidents": {row: [{trial, failure_type, kind: missed | false_trigger, step, sim_phase[,
+                                         after_success (a false trigger once the simulator had reported the
+                                         task done), raised_by]}]},
                     "trials": [one summary per trial and row], "planned_trials": N, "settings": {...}}
   OUT/table2.md     the table, the per-task counts and every incident
   OUT/filmstrips/<row>_<task>_<index>.jpg   the filmed trials (`film_trials`)
@@ -64,6 +66,7 @@ def _record(trial: closed_loop.Trial, score: scoring.TrialScore) -> dict:
     raised = {event.step: event.raised_by for event in trial.events if event.kind == "alarm" and event.raised_by}
     incidents += [{"trial": trial.setup.trial_id, "failure_type": trial.setup.failure_type,
                    "kind": "false_trigger", "step": step, "sim_phase": schema.PHASES[int(trial.sim_phase[step])],
+                   "after_success": any(trial.completed[:step + 1]),
                    **({"raised_by": raised[step]} if step in raised else {})} for step in score.false_alarms]
     return {"trial": trial.setup.trial_id, "task": trial.setup.task, "row": trial.row, "seed": trial.setup.seed,
             "failure_type": trial.setup.failure_type, "fault_onset": trial.fault_onset, "steps": trial.steps,
@@ -276,9 +279,13 @@ def _markdown(table: Mapping) -> str:
     lines += ["## Missed failures and false recovery triggers (control steps)", ""]
     for row, listed in table["incidents"].items():
         text = "; ".join(f"{i['trial']} ({i['failure_type']}) {i['kind']} at step {i['step']} "
-                         f"(simulator phase {i['sim_phase']}" + (f", by {i['raised_by']}" if "raised_by" in i else "")
-                         + ")" for i in listed) or "none"
+                         f"(simulator phase {i['sim_phase']}" + (", the task already done" if i.get("after_success") else "")
+                         + (f", by {i['raised_by']}" if "raised_by" in i else "") + ")" for i in listed) or "none"
         lines.append(f"- {scoring.ROW_TITLES.get(row, row)}: {text}")
+        flagged = [i for i in listed if i["kind"] == "false_trigger" and "after_success" in i]
+        if flagged:
+            lines.append(f"  - false recovery triggers after the simulator had reported the task done: "
+                         f"{sum(i['after_success'] for i in flagged)} of {len(flagged)}")
     lines += ["", "## Settings", "", "```", json.dumps(table["settings"], indent=1), "```", ""]
     return "\n".join(lines)
 
