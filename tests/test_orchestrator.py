@@ -849,3 +849,27 @@ def test_a_recorded_trial_is_a_labelled_episode_of_what_the_monitor_saw():
     assert np.array_equal(cut.failure, episode.failure[:14]) and closed_loop.chain_episode(succeeded, "all").num_steps == 30
     with pytest.raises(ValueError, match="was not recorded"):
         closed_loop.chain_episode(dataclasses.replace(trial, recording=None), "x")
+
+
+def test_a_silent_monitor_holds_every_finished_skill_to_its_time_out():
+    """The chain corpus's silent row: a monitor that confirms nothing moves the graph on by
+    time-outs only, each finished skill held ``skill_timeout_steps`` as the monitored graph
+    does, and the trial ends at the last one (the hold a monitored graph waits through for the
+    completion, which the benchmark's episodes, ending 8 steps after success, do not show)."""
+    from data_pipelines.metaworld import closed_loop, skills
+    from data_pipelines.metaworld.tasks import get_task
+
+    world = closed_loop.World(get_task("pick-place"), SIM_CAMERAS, 32, action_repeat=2)
+    try:
+        trial = closed_loop.run_trial(world, closed_loop.TrialSetup("pick-place", 0, 7, "none"), "silent",
+                                      closed_loop.SilentMonitor(), graph_lib.ShadowAlarm(), record=True)
+    finally:
+        world.close()
+    kinds = [event.kind for event in trial.events]
+    assert kinds == ["timeout"] * 3 + ["done"] and "did not confirm completion" in trial.events[-1].detail
+    assert trial.success and not trial.declared_complete and trial.outcome == "done"
+    first_success = trial.completed.index(True)
+    episode = closed_loop.chain_episode(trial, "silent", post_success_steps=skills.SKILL_TIMEOUT_STEPS)
+    assert trial.steps - first_success > skills.SKILL_TIMEOUT_STEPS      # the chain held past success
+    assert episode.num_steps == first_success + skills.SKILL_TIMEOUT_STEPS + 1 and episode.completion[-1] == 1
+    assert not episode.failure.any()

@@ -408,6 +408,19 @@ class Monitor(Protocol):
     def step(self, frames) -> graph_lib.Prediction: ...
 
 
+class SilentMonitor:
+    """A monitor that never reports anything (no phase of the graph, p_fail and p_comp 0): the
+    graph moves on only by its skills' time-outs, holding every finished skill for
+    ``TaskGraph.skill_timeout_steps`` as a monitored graph does while its monitor confirms nothing
+    (the chain corpus's 'silent' row)."""
+
+    def reset(self, instruction: str) -> None:
+        return None
+
+    def step(self, frames) -> graph_lib.Prediction:
+        return graph_lib.Prediction(schema.PHASES[0], 0.0, 0.0)
+
+
 @dataclasses.dataclass(frozen=True)
 class TrialSetup:
     """One trial: task, index, seed, failure type (its plan is drawn from the seed)."""

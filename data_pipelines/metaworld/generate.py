@@ -50,9 +50,11 @@ import tqdm
 from data_pipelines.metaworld import closed_loop
 from data_pipelines.metaworld import render
 from data_pipelines.metaworld import rollout
+from data_pipelines.metaworld import skills
 from data_pipelines.metaworld.tasks import MONITOR_TASKS, PRETRAIN_TASKS, TASKS, get_task
 from rmjax.data import schema
 from rmjax.evaluation import calibration as calibration_lib
+from rmjax.orchestrator import graph as graph_lib
 
 render.ensure_headless_gl()
 
@@ -127,7 +129,10 @@ PRESETS = {
 
 _CORPUS_CODES = {"pretrain": 0, "monitor": 1, "validation": 2, "test": 3, "pretrain_validation": 4,
                  "calibration": 5, "chain": 6, "chain_validation": 7}
-CHAIN_ROWS = ("open_loop", "oracle")   # how a chain episode is played (ChainSpec.row)
+CHAIN_ROWS = ("open_loop", "oracle", "silent")   # how a chain episode is played (ChainSpec.row)
+# A silent chain's episodes keep the whole hold after its last skill (the time-out a monitored
+# graph waits for the monitor to confirm completion), where the benchmark's end 8 steps after success.
+SILENT_POST_SUCCESS_STEPS = skills.SKILL_TIMEOUT_STEPS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,8 +144,10 @@ class ChainSpec:
       task: a monitor task (`skills.GRAPHS`).
       index, seed: the trial's index and seed (`closed_loop.TrialSetup`; layout, fault plan, noise).
       failure_type: 'none' or one of the task's failure types (`closed_loop.trial_fault`).
-      row: 'open_loop' (the chain without a monitor) or 'oracle' (the simulator's truth as the
-        monitor: alarms at the truth, recoveries).
+      row: 'open_loop' (the chain without a monitor: each skill's end starts the next), 'oracle'
+        (the simulator's truth as the monitor: alarms at the truth, recoveries) or 'silent' (a
+        monitor that confirms nothing, `closed_loop.SilentMonitor`: every finished skill held to
+        its time-out, as in the loop while the monitor misses an edge or the completion).
       action_repeat: simulator steps per control step.
       post_success_steps: recorded steps kept after the first success (``chain_episode``).
     """
@@ -282,8 +289,8 @@ def plan_corpora(preset: str | Preset,
 
 def _chain_mix(index: int, failures: Sequence[str]) -> tuple[str, str]:
     """(failure type, row) of the index-th chain episode of a task: every kind ('none' and the
-    task's failure types) in turn, each played open loop and then by the oracle, so every prefix
-    of a task's episodes holds both rows of the same kinds."""
+    task's failure types) in turn, each played in every row (open loop, oracle, silent), so every
+    prefix of a task's episodes holds all rows of the same kinds."""
     kinds = ("none",) + tuple(failures)
     return kinds[(index // len(CHAIN_ROWS)) % len(kinds)], CHAIN_ROWS[index % len(CHAIN_ROWS)]
 
@@ -298,9 +305,10 @@ def _chain_plan(cfg: Preset, seed: int) -> dict[str, list[ChainSpec]]:
         for task in MONITOR_TASKS:
             for i in range(count):
                 failure, row = _chain_mix(i, get_task(task).failures)
+                post = SILENT_POST_SUCCESS_STEPS if row == "silent" else cfg.post_success_steps
                 plan[split].append(ChainSpec(f"{task}-{code}-{i:03d}-{row}", task, i,
                                              episode_seed(seed, code, task, i), failure, row,
-                                             cfg.chain_action_repeat, cfg.post_success_steps))
+                                             cfg.chain_action_repeat, post))
     return plan
 
 
@@ -351,8 +359,9 @@ def _chain_episode(spec: ChainSpec) -> tuple[schema.Episode, dict]:
     if key not in worlds:
         worlds[key] = closed_loop.World(get_task(spec.task), _WORKER["cameras"], _WORKER["image_size"],
                                         spec.action_repeat)
-    alarm = calibration_lib.AlarmState(ORACLE_ALARM) if spec.row == "oracle" else None
-    trial = closed_loop.run_trial(worlds[key], spec.setup, spec.row, alarm=alarm, record=True)
+    monitor, alarm = {"oracle": (None, calibration_lib.AlarmState(ORACLE_ALARM)),
+                      "silent": (closed_loop.SilentMonitor(), graph_lib.ShadowAlarm())}.get(spec.row, (None, None))
+    trial = closed_loop.run_trial(worlds[key], spec.setup, spec.row, monitor, alarm, record=True)
     return closed_loop.chain_episode(trial, spec.episode_id, spec.post_success_steps), {}
 
 
