@@ -314,9 +314,9 @@ def test_reduced_tiny_corpus_is_readable_rlds(tmp_path):
 
 def test_the_chain_plan_plays_every_kind_in_both_rows_on_seeds_of_its_own():
     """The chain corpus (built on request): per task every kind ('none' and the task's failure
-    types) in turn, open loop, oracle, silent; nested budgets; the silent row keeps the hold
-    after success; seeds distinct from every other corpus's and from Table II's trials
-    (launch.closed_loop --seed 0-2)."""
+    types) in turn, open loop then oracle (and silent when asked: its episodes keep the hold
+    after success); nested budgets; seeds distinct from every other corpus's and from Table II's
+    trials (launch.closed_loop --seed 0-2)."""
     from data_pipelines.metaworld import closed_loop
 
     plans = generate.plan_corpora("paper", seed=0)
@@ -324,10 +324,14 @@ def test_the_chain_plan_plays_every_kind_in_both_rows_on_seeds_of_its_own():
     assert (len(train), len(validation)) == (200, 40) and "chain" not in generate.DEFAULT_CORPORA
     for task in MONITOR_TASKS:
         kinds = ("none",) + get_task(task).failures
-        first = [(s.failure_type, s.row) for s in train if s.task == task][:len(generate.CHAIN_ROWS) * len(kinds)]
-        assert set(first) == {(kind, row) for kind in kinds for row in generate.CHAIN_ROWS}, task
+        first = [(s.failure_type, s.row) for s in train if s.task == task][:2 * len(kinds)]
+        assert set(first) == {(kind, row) for kind in kinds for row in generate.DEFAULT_CHAIN_ROWS}, task
         assert all(s.action_repeat == 2 for s in train if s.task == task)
-    assert {(s.row, s.post_success_steps) for s in train} == {("open_loop", 8), ("oracle", 8), ("silent", 16)}
+    three = generate.plan_corpora("paper", seed=0, chain_rows=generate.CHAIN_ROWS)["chain"]["train"]
+    assert {(s.row, s.post_success_steps) for s in three} == {("open_loop", 8), ("oracle", 8), ("silent", 16)}
+    assert [s.seed for s in three] == [s.seed for s in train]
+    with pytest.raises(ValueError, match="need distinct names from"):
+        generate.plan_corpora("paper", chain_rows=("open_loop", "rmjax"))
     budgets = generate.label_budgets(generate.PRESETS["paper"].chain_budgets, train)
     assert [len(budgets[n]) for n in ("13", "25", "50")] == [52, 100, 200]
     assert set(budgets["13"]) <= set(budgets["25"]) <= set(budgets["50"])

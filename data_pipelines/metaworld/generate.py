@@ -129,7 +129,8 @@ PRESETS = {
 
 _CORPUS_CODES = {"pretrain": 0, "monitor": 1, "validation": 2, "test": 3, "pretrain_validation": 4,
                  "calibration": 5, "chain": 6, "chain_validation": 7}
-CHAIN_ROWS = ("open_loop", "oracle", "silent")   # how a chain episode is played (ChainSpec.row)
+CHAIN_ROWS = ("open_loop", "oracle", "silent")   # how a chain episode can be played (ChainSpec.row)
+DEFAULT_CHAIN_ROWS = CHAIN_ROWS[:2]   # the rows the chain corpus plays unless asked (--chain_rows)
 # A silent chain's episodes keep the whole hold after its last skill (the time-out a monitored
 # graph waits for the monitor to confirm completion), where the benchmark's end 8 steps after success.
 SILENT_POST_SUCCESS_STEPS = skills.SKILL_TIMEOUT_STEPS
@@ -240,10 +241,14 @@ def _test_mix(task_index: int, count: int, failures: Sequence[str]) -> list[str]
     return order[:count]
 
 
-def plan_corpora(preset: str | Preset,
-                 seed: int = 0) -> dict[str, dict[str, list[rollout.EpisodeSpec]]]:
-    """corpus -> split -> episode specs (deterministic for a seed)."""
+def plan_corpora(preset: str | Preset, seed: int = 0,
+                 chain_rows: Sequence[str] = DEFAULT_CHAIN_ROWS) -> dict[str, dict[str, list[rollout.EpisodeSpec]]]:
+    """corpus -> split -> episode specs (deterministic for a seed); ``chain_rows``: the rows the
+    chain corpus's episodes are played in, in turn (distinct names of CHAIN_ROWS)."""
     cfg = PRESETS[preset] if isinstance(preset, str) else preset
+    chain_rows = tuple(chain_rows)
+    if not chain_rows or len(set(chain_rows)) != len(chain_rows) or not set(chain_rows) <= set(CHAIN_ROWS):
+        raise ValueError(f"chain rows {chain_rows}: need distinct names from {CHAIN_ROWS}")
     post = cfg.post_success_steps
     repeats = cfg.labelled_action_repeats
     plans: dict[str, dict[str, list[rollout.EpisodeSpec]]] = {}
@@ -283,19 +288,19 @@ def plan_corpora(preset: str | Preset,
     plans["monitor"] = {"train": train, "validation": validation}
     plans["test"] = {"test": test}
     plans["calibration"] = {CALIBRATION_SPLIT: held_out_nominal}
-    plans["chain"] = _chain_plan(cfg, seed)
+    plans["chain"] = _chain_plan(cfg, seed, chain_rows)
     return plans
 
 
-def _chain_mix(index: int, failures: Sequence[str]) -> tuple[str, str]:
+def _chain_mix(index: int, failures: Sequence[str], rows: Sequence[str]) -> tuple[str, str]:
     """(failure type, row) of the index-th chain episode of a task: every kind ('none' and the
-    task's failure types) in turn, each played in every row (open loop, oracle, silent), so every
-    prefix of a task's episodes holds all rows of the same kinds."""
+    task's failure types) in turn, each played in every one of ``rows`` (e.g. open loop, then by
+    the oracle), so every prefix of a task's episodes holds all rows of the same kinds."""
     kinds = ("none",) + tuple(failures)
-    return kinds[(index // len(CHAIN_ROWS)) % len(kinds)], CHAIN_ROWS[index % len(CHAIN_ROWS)]
+    return kinds[(index // len(rows)) % len(kinds)], rows[index % len(rows)]
 
 
-def _chain_plan(cfg: Preset, seed: int) -> dict[str, list[ChainSpec]]:
+def _chain_plan(cfg: Preset, seed: int, rows: Sequence[str]) -> dict[str, list[ChainSpec]]:
     """Split -> the chain corpus's episodes (empty without ``cfg.chain_budgets``)."""
     per_split = {"train": (cfg.chain_budgets[-1] if cfg.chain_budgets else 0, "chain"),
                  "validation": (cfg.chain_validation_per_task if cfg.chain_budgets else 0, "chain_validation")}
@@ -304,7 +309,7 @@ def _chain_plan(cfg: Preset, seed: int) -> dict[str, list[ChainSpec]]:
         plan[split] = []
         for task in MONITOR_TASKS:
             for i in range(count):
-                failure, row = _chain_mix(i, get_task(task).failures)
+                failure, row = _chain_mix(i, get_task(task).failures, rows)
                 post = SILENT_POST_SUCCESS_STEPS if row == "silent" else cfg.post_success_steps
                 plan[split].append(ChainSpec(f"{task}-{code}-{i:03d}-{row}", task, i,
                                              episode_seed(seed, code, task, i), failure, row,
@@ -415,7 +420,7 @@ class _Progress:
 def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | None = None,
                     cameras: Sequence[str] = render.DEFAULT_CAMERAS, workers: int = 2,
                     seed: int = 0, corpora: Sequence[str] = DEFAULT_CORPORA, write: bool = True,
-                    plans: dict | None = None) -> dict:
+                    plans: dict | None = None, chain_rows: Sequence[str] = DEFAULT_CHAIN_ROWS) -> dict:
     """Generates (and, with `write`, writes as RLDS under `out_dir`) the benchmark corpora.
 
     Args:
@@ -428,7 +433,8 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
       corpora: subset of CORPORA to build (default: the benchmark's, DEFAULT_CORPORA; one whose
         plan holds no episode, e.g. the calibration corpus of a preset without one, is skipped).
       write: False only simulates and renders (benchmarks).
-      plans: override `plan_corpora(preset, seed)` (e.g. a slice of it).
+      plans: override `plan_corpora(preset, seed, chain_rows)` (e.g. a slice of it).
+      chain_rows: the rows the chain corpus is played in (`plan_corpora`).
 
     With workers > 1 the episodes run in spawned processes: call this from under
     `if __name__ == "__main__":` in scripts.
@@ -451,7 +457,7 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
         raise ValueError(f"unknown corpora {sorted(unknown)}; choose from {CORPORA}")
     cfg = PRESETS[preset]
     image_size = image_size or cfg.image_size
-    plans = plans or plan_corpora(preset, seed)
+    plans = plans or plan_corpora(preset, seed, chain_rows)
     empty = [c for c in corpora if not any(plans.get(c, {}).values())]
     if empty:
         logging.info("corpora %s: no episodes in preset %r, not built", empty, preset)
@@ -488,7 +494,8 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
                 out_dir, splits=splits, name=corpus, cameras=cameras, image_size=image_size,
                 state_dim=rollout.STATE_DIM, action_dim=rollout.ACTION_DIM,
                 labelled=corpus != "pretrain", overwrite=True,
-                description=f"rmjax Meta-World benchmark, corpus {corpus!r} (preset {preset})")
+                description=f"rmjax Meta-World benchmark, corpus {corpus!r} (preset {preset}"
+                            + (f", rows {', '.join(chain_rows)})" if corpus == "chain" else ")"))
             budget_sizes = {"monitor": cfg.budgets, "chain": cfg.chain_budgets}.get(corpus)
             if budget_sizes:
                 budgets = label_budgets(budget_sizes, plans[corpus]["train"])
@@ -563,11 +570,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--corpora", default=",".join(DEFAULT_CORPORA),
                         help=f"comma-separated, from {','.join(CORPORA)} (chain: on request only)")
+    parser.add_argument("--chain_rows", default=",".join(DEFAULT_CHAIN_ROWS),
+                        help=f"comma-separated, from {','.join(CHAIN_ROWS)}: how the chain corpus's trials are played")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     report = generate_corpus(args.out, args.preset, image_size=args.image_size,
                              cameras=tuple(args.cameras.split(",")), workers=args.workers,
-                             seed=args.seed, corpora=tuple(args.corpora.split(",")))
+                             seed=args.seed, corpora=tuple(args.corpora.split(",")),
+                             chain_rows=tuple(args.chain_rows.split(",")))
     print(json.dumps({k: report[k] for k in ("frames", "seconds", "steps_per_second",
                                               "phase_agreement_nominal", "datasets")}, indent=1))
     return report
