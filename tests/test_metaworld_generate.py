@@ -364,6 +364,7 @@ def test_chain_episodes_are_written_with_the_loop_labels(tmp_path):
     with open(os.path.join(path, "label_budgets.json")) as f:
         assert json.load(f)["budgets"] == {"1": [open_loop.episode_id], "2": [open_loop.episode_id,
                                                                                oracle.episode_id]}
+    assert "rows open_loop, oracle" in tfds.builder_from_directory(path).info.description
     episodes = {ep["episode_metadata"]["episode_id"].decode(): ep
                 for ep in tfds.as_numpy(tfds.builder_from_directory(path).as_dataset(split="train"))}
     labels = {name: {key: np.array([s[key] for s in ep["steps"]]) for key in ("failure", "completion", "phase")}

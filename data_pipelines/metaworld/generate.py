@@ -317,6 +317,11 @@ def _chain_plan(cfg: Preset, seed: int, rows: Sequence[str]) -> dict[str, list[C
     return plan
 
 
+def _rows(plan: dict[str, list[ChainSpec]]) -> list[str]:
+    """The rows a chain corpus's plan plays, in the order they first appear."""
+    return list(dict.fromkeys(spec.row for specs in plan.values() for spec in specs))
+
+
 def label_budgets(budgets: Sequence[int], train: Sequence[rollout.EpisodeSpec | ChainSpec]) -> dict[str, list[str]]:
     """Budget name (episodes per task) -> episode ids: the first n train episodes of each task
     (so every smaller budget lies inside every larger one)."""
@@ -495,7 +500,7 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
                 state_dim=rollout.STATE_DIM, action_dim=rollout.ACTION_DIM,
                 labelled=corpus != "pretrain", overwrite=True,
                 description=f"rmjax Meta-World benchmark, corpus {corpus!r} (preset {preset}"
-                            + (f", rows {', '.join(chain_rows)})" if corpus == "chain" else ")"))
+                            + (f", rows {', '.join(_rows(plans[corpus]))})" if corpus == "chain" else ")"))
             budget_sizes = {"monitor": cfg.budgets, "chain": cfg.chain_budgets}.get(corpus)
             if budget_sizes:
                 budgets = label_budgets(budget_sizes, plans[corpus]["train"])
