@@ -369,10 +369,17 @@ def _chain_episode(spec: ChainSpec) -> tuple[schema.Episode, dict]:
     if key not in worlds:
         worlds[key] = closed_loop.World(get_task(spec.task), _WORKER["cameras"], _WORKER["image_size"],
                                         spec.action_repeat)
-    monitor, alarm = {"oracle": (None, calibration_lib.AlarmState(ORACLE_ALARM)),
-                      "silent": (closed_loop.SilentMonitor(), graph_lib.ShadowAlarm())}.get(spec.row, (None, None))
-    trial = closed_loop.run_trial(worlds[key], spec.setup, spec.row, monitor, alarm, record=True)
+    trial = closed_loop.run_trial(worlds[key], spec.setup, spec.row, *_chain_watchers(spec.row), record=True)
     return closed_loop.chain_episode(trial, spec.episode_id, spec.post_success_steps), {}
+
+
+def _chain_watchers(row: str) -> tuple[closed_loop.Monitor | None, graph_lib.Alarm | None]:
+    """(monitor, alarm) a chain row's trial is played with (``ChainSpec.row``)."""
+    if row == "oracle":
+        return None, calibration_lib.AlarmState(ORACLE_ALARM)
+    if row == "silent":
+        return closed_loop.SilentMonitor(), graph_lib.ShadowAlarm()
+    return None, None
 
 
 def _close_worker() -> None:
