@@ -314,8 +314,8 @@ def test_reduced_tiny_corpus_is_readable_rlds(tmp_path):
 
 def test_the_chain_plan_plays_every_kind_in_both_rows_on_seeds_of_its_own():
     """The chain corpus (built on request): per task every kind ('none' and the task's failure
-    types) in turn, open loop then oracle (and silent when asked: its episodes keep the hold
-    after success); nested budgets; seeds distinct from every other corpus's and from Table II's
+    types) in turn, open loop then oracle (and silent or oracle_hold when asked: their episodes
+    keep the hold after success); nested budgets; seeds distinct from every other corpus's and from Table II's
     trials (launch.closed_loop --seed 0-2)."""
     from data_pipelines.metaworld import closed_loop
 
@@ -327,9 +327,14 @@ def test_the_chain_plan_plays_every_kind_in_both_rows_on_seeds_of_its_own():
         first = [(s.failure_type, s.row) for s in train if s.task == task][:2 * len(kinds)]
         assert set(first) == {(kind, row) for kind in kinds for row in generate.DEFAULT_CHAIN_ROWS}, task
         assert all(s.action_repeat == 2 for s in train if s.task == task)
-    three = generate.plan_corpora("paper", seed=0, chain_rows=generate.CHAIN_ROWS)["chain"]["train"]
+    three = generate.plan_corpora("paper", seed=0, chain_rows=("open_loop", "oracle", "silent"))["chain"]["train"]
     assert {(s.row, s.post_success_steps) for s in three} == {("open_loop", 8), ("oracle", 8), ("silent", 16)}
     assert [s.seed for s in three] == [s.seed for s in train]
+    # the oracle_hold row in the oracle's place: the same kinds on the same seeds, the hold kept
+    held = generate.plan_corpora("paper", seed=0, chain_rows=("open_loop", "oracle_hold"))["chain"]["train"]
+    assert [(s.seed, s.failure_type) for s in held] == [(s.seed, s.failure_type) for s in train]
+    assert [(s.row, s.post_success_steps) for s in held] == [
+        ("oracle_hold", 16) if s.row == "oracle" else (s.row, 8) for s in train]
     with pytest.raises(ValueError, match="need distinct names from"):
         generate.plan_corpora("paper", chain_rows=("open_loop", "rmjax"))
     budgets = generate.label_budgets(generate.PRESETS["paper"].chain_budgets, train)

@@ -873,3 +873,32 @@ def test_a_silent_monitor_holds_every_finished_skill_to_its_time_out():
     assert trial.steps - first_success > skills.SKILL_TIMEOUT_STEPS      # the chain held past success
     assert episode.num_steps == first_success + skills.SKILL_TIMEOUT_STEPS + 1 and episode.completion[-1] == 1
     assert not episode.failure.any()
+
+
+def test_the_oracle_hold_row_holds_only_the_last_skill_of_a_success():
+    """The chain corpus's oracle_hold row: the oracle's phase edges and alarms, never its
+    completion, so the graph walks the chain on the truth's phases and holds the finished last
+    skill of a successful trial to its time-out (the hold a monitored graph waits through while
+    its monitor does not yet confirm completion), labelled done and nominal throughout."""
+    from data_pipelines.metaworld import closed_loop, skills
+    from data_pipelines.metaworld.tasks import get_task
+
+    world = closed_loop.World(get_task("pick-place"), SIM_CAMERAS, 32, action_repeat=2)
+    try:
+        setup = closed_loop.TrialSetup("pick-place", 0, 7, "none")
+        oracle_alarm = {"threshold": 0.5, "k": 1, "n": 1}      # the truth is 0 or 1 (generate.ORACLE_ALARM)
+        held = closed_loop.run_trial(world, setup, "oracle_hold", alarm=AlarmState(oracle_alarm), record=True)
+        oracle = closed_loop.run_trial(world, setup, "oracle", alarm=AlarmState(oracle_alarm))
+    finally:
+        world.close()
+    kinds = [event.kind for event in held.events]
+    assert kinds == ["edge"] * 3 + ["done"] and "did not confirm completion" in held.events[-1].detail
+    assert held.success and not held.declared_complete and oracle.declared_complete
+    first_success = held.completed.index(True)
+    # the oracle confirms the success at once (its first completion_steps successful steps)
+    assert oracle.steps == first_success + skills.GRAPHS["pick-place"].completion_steps
+    assert held.steps - first_success > skills.SKILL_TIMEOUT_STEPS      # the chain held past success
+    assert held.skills[:first_success] == oracle.skills[:first_success]   # the same chain up to the success
+    episode = closed_loop.chain_episode(held, "held", post_success_steps=skills.SKILL_TIMEOUT_STEPS)
+    assert episode.num_steps == first_success + skills.SKILL_TIMEOUT_STEPS + 1
+    assert episode.completion[first_success:].all() and not episode.failure.any()

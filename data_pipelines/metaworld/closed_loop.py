@@ -4,6 +4,10 @@ A trial plays one task under one injected fault (or none) with an `Orchestrator`
 monitor each control step (`rmjax.orchestrator`): the open-loop row (no monitor; each skill
 starts when the previous one finished), the rmjax row (a bundle, in process or over HTTP) and
 the oracle row (the simulator's own phase rules, success flag and failure truth as the monitor).
+The oracle_hold row is the oracle without its success flag (p_comp 0): phases and alarms as the
+oracle's, but the completion is never confirmed, so a trial that succeeds ends in the hold of its
+last skill to its time-out, as the monitored graph holds it while its monitor does not yet
+confirm the completion (the chain corpus's `oracle_hold` row).
 
 Faults (`trial_fault`): the benchmark's injectors (`faults.py`, same trigger rules and
 parameters where they can be overcome) in a form a recovery can physically overcome:
@@ -58,6 +62,8 @@ from data_pipelines.metaworld.tasks import TaskSpec, get_task
 RECENT_COMMANDS = 5        # commands a back-off averages over
 LAYOUT_ATTEMPTS = 4        # layouts tried until the nominal skill chain succeeds
 BUDGET_FACTOR = 3.0        # a trial may take this many times the task's nominal step budget
+# Rows whose "monitor" is the simulator itself (none, or its truth): no client, no camera frames.
+SIMULATOR_ROWS = ("open_loop", "oracle", "oracle_hold")
 
 
 # --------------------------------------------------------------------------------------------
@@ -555,9 +561,10 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     Args:
       world: a `World` of ``setup.task`` (with the monitor's cameras when ``monitor`` is given).
       setup: the trial.
-      row: 'open_loop' (no monitor), 'oracle' (the simulator's truth as the monitor) or any
+      row: 'open_loop' (no monitor), 'oracle' (the simulator's truth as the monitor),
+        'oracle_hold' (the oracle that never confirms the completion: module docstring) or any
         other name with ``monitor`` given.
-      monitor: the monitor client (rows other than open_loop / oracle).
+      monitor: the monitor client (rows other than ``SIMULATOR_ROWS``).
       alarm: a fresh alarm rule (rows other than open_loop).
       film: keep one film frame per step.
       truth_stride: the ground truth is evaluated every this many control steps and at every
@@ -580,7 +587,7 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
         raise ValueError(f"trial {setup.trial_id}: record=True needs a World with cameras")
     start_time = time.perf_counter()
     task, graph = world.task, skills.GRAPHS[setup.task]
-    if row not in ("open_loop", "oracle"):
+    if row not in SIMULATOR_ROWS:
         graph = dataclasses.replace(graph, still_min_command=float(still_min_command),
                                     alarm_unconfirmed_completion=bool(completion_alarm))
         if completion is not None:
@@ -593,7 +600,7 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     plan = trial_fault(setup.failure_type, task, np.random.default_rng(plan_seed))
     world.reset(layout, RecoverableFaults(plan, noise_seed))
     orchestrator = graph_lib.Orchestrator(graph, None if row == "open_loop" else alarm)
-    if row not in ("open_loop", "oracle"):
+    if row not in SIMULATOR_ROWS:
         if monitor is None:
             raise ValueError(f"row {row!r} needs a monitor")
         monitor.reset(task.instruction)
@@ -616,15 +623,16 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
             fault_onset = step
         if film:
             frames.append(world.film_frame())
-        step_frames = world.frames() if (record or row not in ("open_loop", "oracle")) else None
+        step_frames = world.frames() if (record or row not in SIMULATOR_ROWS) else None
         if recording is not None:
             for camera, frame in step_frames.items():
                 recording.frames[camera].append(frame)
             recording.states.append(world.obs[:4].astype(np.float32))
         if row == "open_loop":
             prediction = None
-        elif row == "oracle":
-            prediction = graph_lib.Prediction(schema.PHASES[phase], float(failed), float(completed[-1]))
+        elif row in SIMULATOR_ROWS:
+            confirmed = completed[-1] and row == "oracle"
+            prediction = graph_lib.Prediction(schema.PHASES[phase], float(failed), float(confirmed))
         else:
             prediction = monitor.step(step_frames)
         predictions.append(prediction)

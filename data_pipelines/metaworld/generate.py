@@ -129,11 +129,13 @@ PRESETS = {
 
 _CORPUS_CODES = {"pretrain": 0, "monitor": 1, "validation": 2, "test": 3, "pretrain_validation": 4,
                  "calibration": 5, "chain": 6, "chain_validation": 7}
-CHAIN_ROWS = ("open_loop", "oracle", "silent")   # how a chain episode can be played (ChainSpec.row)
+CHAIN_ROWS = ("open_loop", "oracle", "silent", "oracle_hold")   # how a chain episode can be played (ChainSpec.row)
 DEFAULT_CHAIN_ROWS = CHAIN_ROWS[:2]   # the rows the chain corpus plays unless asked (--chain_rows)
-# A silent chain's episodes keep the whole hold after its last skill (the time-out a monitored
-# graph waits for the monitor to confirm completion), where the benchmark's end 8 steps after success.
-SILENT_POST_SUCCESS_STEPS = skills.SKILL_TIMEOUT_STEPS
+# The rows whose graph holds a finished last skill to its time-out (no completion confirmed); their
+# episodes keep that whole hold (the time-out a monitored graph waits for the monitor to confirm
+# completion), where the benchmark's end 8 steps after success.
+HOLDING_ROWS = ("silent", "oracle_hold")
+HOLD_POST_SUCCESS_STEPS = skills.SKILL_TIMEOUT_STEPS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,9 +148,12 @@ class ChainSpec:
       index, seed: the trial's index and seed (`closed_loop.TrialSetup`; layout, fault plan, noise).
       failure_type: 'none' or one of the task's failure types (`closed_loop.trial_fault`).
       row: 'open_loop' (the chain without a monitor: each skill's end starts the next), 'oracle'
-        (the simulator's truth as the monitor: alarms at the truth, recoveries) or 'silent' (a
+        (the simulator's truth as the monitor: alarms at the truth, recoveries), 'silent' (a
         monitor that confirms nothing, `closed_loop.SilentMonitor`: every finished skill held to
-        its time-out, as in the loop while the monitor misses an edge or the completion).
+        its time-out, as in the loop while the monitor misses an edge or the completion) or
+        'oracle_hold' (the oracle without the completion: its phases and alarms, but a finished
+        last skill held to its time-out, as in the loop while the monitor does not yet confirm
+        that the task is done).
       action_repeat: simulator steps per control step.
       post_success_steps: recorded steps kept after the first success (``chain_episode``).
     """
@@ -310,7 +315,7 @@ def _chain_plan(cfg: Preset, seed: int, rows: Sequence[str]) -> dict[str, list[C
         for task in MONITOR_TASKS:
             for i in range(count):
                 failure, row = _chain_mix(i, get_task(task).failures, rows)
-                post = SILENT_POST_SUCCESS_STEPS if row == "silent" else cfg.post_success_steps
+                post = HOLD_POST_SUCCESS_STEPS if row in HOLDING_ROWS else cfg.post_success_steps
                 plan[split].append(ChainSpec(f"{task}-{code}-{i:03d}-{row}", task, i,
                                              episode_seed(seed, code, task, i), failure, row,
                                              cfg.chain_action_repeat, post))
@@ -375,7 +380,7 @@ def _chain_episode(spec: ChainSpec) -> tuple[schema.Episode, dict]:
 
 def _chain_watchers(row: str) -> tuple[closed_loop.Monitor | None, graph_lib.Alarm | None]:
     """(monitor, alarm) a chain row's trial is played with (``ChainSpec.row``)."""
-    if row == "oracle":
+    if row in ("oracle", "oracle_hold"):
         return None, calibration_lib.AlarmState(ORACLE_ALARM)
     if row == "silent":
         return closed_loop.SilentMonitor(), graph_lib.ShadowAlarm()
