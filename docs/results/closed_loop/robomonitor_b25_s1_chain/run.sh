@@ -7,7 +7,7 @@ export OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2
 name=${1:-rm_chain}
 R=/work/exp/chain/$name
 export JAX_COMPILATION_CACHE_DIR=/work/exp/chain/jax_cache_$name
-rm -rf $R
+mkdir -p /work/exp/chain   # the workdir is kept: a killed run resumes
 MIX="[{'dataset_dir': '/work/data/mw_paper/monitor/1.0.0'}, {'dataset_dir': '/work/data/mw_paper/chain/1.0.0', 'label_budget': '50'}]"
 t0=$(date +%s)
 python -m launch.monitor --config=configs/monitor.py:small --workdir=$R --config.init.pretrained_branch=/work/study_runs/stage1_full/export \
