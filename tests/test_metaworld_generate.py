@@ -324,7 +324,7 @@ def test_the_chain_plan_plays_every_kind_in_both_rows_on_seeds_of_its_own():
     assert (len(train), len(validation)) == (200, 40) and "chain" not in generate.DEFAULT_CORPORA
     for task in MONITOR_TASKS:
         kinds = ("none",) + get_task(task).failures
-        first = [(s.failure_type, s.row) for s in train if s.task == task][:2 * len(kinds)]
+        first = [(s.failure_type, s.row) for s in train if s.task == task][:len(generate.DEFAULT_CHAIN_ROWS) * len(kinds)]
         assert set(first) == {(kind, row) for kind in kinds for row in generate.DEFAULT_CHAIN_ROWS}, task
         assert all(s.action_repeat == 2 for s in train if s.task == task)
     three = generate.plan_corpora("paper", seed=0, chain_rows=("open_loop", "oracle", "silent"))["chain"]["train"]

@@ -880,15 +880,14 @@ def test_the_oracle_hold_row_holds_only_the_last_skill_of_a_success():
     completion, so the graph walks the chain on the truth's phases and holds the finished last
     skill of a successful trial to its time-out (the hold a monitored graph waits through while
     its monitor does not yet confirm completion), labelled done and nominal throughout."""
-    from data_pipelines.metaworld import closed_loop, skills
+    from data_pipelines.metaworld import closed_loop, generate, skills
     from data_pipelines.metaworld.tasks import get_task
 
     world = closed_loop.World(get_task("pick-place"), SIM_CAMERAS, 32, action_repeat=2)
     try:
         setup = closed_loop.TrialSetup("pick-place", 0, 7, "none")
-        oracle_alarm = {"threshold": 0.5, "k": 1, "n": 1}      # the truth is 0 or 1 (generate.ORACLE_ALARM)
-        held = closed_loop.run_trial(world, setup, "oracle_hold", alarm=AlarmState(oracle_alarm), record=True)
-        oracle = closed_loop.run_trial(world, setup, "oracle", alarm=AlarmState(oracle_alarm))
+        held = closed_loop.run_trial(world, setup, "oracle_hold", alarm=AlarmState(generate.ORACLE_ALARM), record=True)
+        oracle = closed_loop.run_trial(world, setup, "oracle", alarm=AlarmState(generate.ORACLE_ALARM))
     finally:
         world.close()
     kinds = [event.kind for event in held.events]

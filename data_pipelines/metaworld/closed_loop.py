@@ -62,8 +62,10 @@ from data_pipelines.metaworld.tasks import TaskSpec, get_task
 RECENT_COMMANDS = 5        # commands a back-off averages over
 LAYOUT_ATTEMPTS = 4        # layouts tried until the nominal skill chain succeeds
 BUDGET_FACTOR = 3.0        # a trial may take this many times the task's nominal step budget
-# Rows whose "monitor" is the simulator itself (none, or its truth): no client, no camera frames.
-SIMULATOR_ROWS = ("open_loop", "oracle", "oracle_hold")
+# Rows whose "monitor" is the simulator's truth (the oracle_hold row never confirms completion),
+# and those with no monitor client at all (no camera frames).
+ORACLE_ROWS = ("oracle", "oracle_hold")
+SIMULATOR_ROWS = ("open_loop",) + ORACLE_ROWS
 
 
 # --------------------------------------------------------------------------------------------
@@ -630,7 +632,7 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
             recording.states.append(world.obs[:4].astype(np.float32))
         if row == "open_loop":
             prediction = None
-        elif row in SIMULATOR_ROWS:
+        elif row in ORACLE_ROWS:
             confirmed = completed[-1] and row == "oracle"
             prediction = graph_lib.Prediction(schema.PHASES[phase], float(failed), float(confirmed))
         else:

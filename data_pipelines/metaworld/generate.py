@@ -380,7 +380,7 @@ def _chain_episode(spec: ChainSpec) -> tuple[schema.Episode, dict]:
 
 def _chain_watchers(row: str) -> tuple[closed_loop.Monitor | None, graph_lib.Alarm | None]:
     """(monitor, alarm) a chain row's trial is played with (``ChainSpec.row``)."""
-    if row in ("oracle", "oracle_hold"):
+    if row in closed_loop.ORACLE_ROWS:
         return None, calibration_lib.AlarmState(ORACLE_ALARM)
     if row == "silent":
         return closed_loop.SilentMonitor(), graph_lib.ShadowAlarm()
@@ -507,12 +507,12 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
                 for episodes in splits.values():
                     collections.deque(episodes, maxlen=0)
                 continue
+            rows_note = f", rows {', '.join(_rows(plans[corpus]))}" if corpus == "chain" else ""
             path = write_rlds_dataset(
                 out_dir, splits=splits, name=corpus, cameras=cameras, image_size=image_size,
                 state_dim=rollout.STATE_DIM, action_dim=rollout.ACTION_DIM,
                 labelled=corpus != "pretrain", overwrite=True,
-                description=f"rmjax Meta-World benchmark, corpus {corpus!r} (preset {preset}"
-                            + (f", rows {', '.join(_rows(plans[corpus]))})" if corpus == "chain" else ")"))
+                description=f"rmjax Meta-World benchmark, corpus {corpus!r} (preset {preset}{rows_note})")
             budget_sizes = {"monitor": cfg.budgets, "chain": cfg.chain_budgets}.get(corpus)
             if budget_sizes:
                 budgets = label_budgets(budget_sizes, plans[corpus]["train"])
