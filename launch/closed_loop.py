@@ -3,7 +3,7 @@ r"""Closed-loop Meta-World trials with the skill-graph orchestrator: Table II an
     OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 MUJOCO_GL=egl python -m launch.closed_loop \
         --bundle=BUNDLE --trials=40 --out=DIR [--http] [--tasks=pick-place,push] \
         [--cameras=corner4,behindGripper] [--image_size=128] [--operating_point=FILE] \
-        [--rows=open_loop,rmjax,oracle] [--action_repeat=2] [--films=1] [--seed=0] \
+        [--rows=open_loop,rmjax,oracle] [--action_repeat=2] [--films=1] [--film_camera=CAM] [--seed=0] \
         [--completion_rule=calibrated|graph|never] [--completion_alarm] [--fresh_window_on_resume]
 
     # An operating point calibrated on shadow trials of the loop itself (other seeds):
@@ -100,6 +100,8 @@ def define_flags():
     flags.DEFINE_string("operating_point", None, "operating_point.json of the run (default: the bundle's).")
     flags.DEFINE_integer("action_repeat", 2, "Simulator steps (12.5 ms) per control step and monitor call.")
     flags.DEFINE_integer("films", 1, "Filmstrips: the first N faulted trials of each task, in every row.")
+    flags.DEFINE_string("film_camera", None, "Camera the filmstrips show (default: the first simulator camera; "
+                        "any simulator camera, e.g. gripperPOV for the wrist's view).")
     flags.DEFINE_integer("truth_stride", 3, "Ground truth evaluated every N control steps (changes bisected).")
     flags.DEFINE_integer("seed", 0, "Base seed of the trials.")
     flags.DEFINE_enum("completion_rule", "calibrated", ["calibrated", "graph", "never"],
@@ -204,6 +206,15 @@ def simulator_view(cameras: list[str] | None, image_size: int | None,
     return tuple(cameras), int(image_size)
 
 
+def film_view(film_camera: str | None, cameras: tuple[str, ...]) -> str:
+    """The camera the filmstrips show: ``--film_camera`` where given (any simulator camera, shown
+    to the monitor or not), else the first of ``cameras``."""
+    film_camera = film_camera or cameras[0]
+    if film_camera not in render.KNOWN_CAMERAS:
+        raise app.UsageError(f"--film_camera={film_camera}: not a simulator camera ({', '.join(render.KNOWN_CAMERAS)})")
+    return film_camera
+
+
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
@@ -242,13 +253,14 @@ def main(argv):
         monitors.check_compatible(monitor.spec, cameras, (size, size), table2.task_phases(tasks),
                                   source=f"bundle {FLAGS.bundle}")
     render.check_cameras(cameras)
+    film_camera = film_view(FLAGS.film_camera, cameras)
     worlds = {}
 
     def make_world(task, with_cameras):
         key = (task, with_cameras)
         if key not in worlds:
             worlds[key] = closed_loop.World(get_task(task), cameras if with_cameras else (), size,
-                                            FLAGS.action_repeat, film_camera=cameras[0])
+                                            FLAGS.action_repeat, film_camera=film_camera)
         return worlds[key]
 
     setups = closed_loop.plan_trials(tasks, FLAGS.trials, FLAGS.seed)

@@ -625,7 +625,7 @@ def test_the_simulator_renders_what_the_bundle_expects_unless_told_otherwise(met
     then refused by check_compatible."""
     from absl import app
 
-    from launch.closed_loop import simulator_view
+    from launch.closed_loop import film_view, simulator_view
     from rmjax.serve.streaming import StreamingMonitor
 
     spec = monitors.InProcessMonitor(StreamingMonitor(metaworld_bundle)).spec
@@ -637,6 +637,11 @@ def test_the_simulator_renders_what_the_bundle_expects_unless_told_otherwise(met
         monitors.check_compatible(spec, cameras, (size, size), {})
     with pytest.raises(app.UsageError, match=r"\[32, 48\] \(not square\).*--image_size"):
         simulator_view(None, None, monitors.MonitorSpec(SIM_CAMERAS, (32, 48), spec.phases))
+    # The filmstrips show the first camera unless --film_camera names another simulator camera.
+    assert film_view(None, cameras) == cameras[0]
+    assert film_view("gripperPOV", cameras) == "gripperPOV"
+    with pytest.raises(app.UsageError, match=r"--film_camera=wrist: not a simulator camera"):
+        film_view("wrist", cameras)
 
 
 def test_http_client_checks_its_url():
