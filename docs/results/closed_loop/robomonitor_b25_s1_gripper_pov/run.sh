@@ -5,7 +5,8 @@
 #   run.sh stage1                 # stage1_generic_$TAG + stage1_full_$TAG
 #   run.sh NAME                   # the benchmark's 25 episodes per task (the adopted recipe)
 #   run.sh NAME chain             # + the chain corpus's 50 per task (its rows: as DATA/chain was built)
-# TAG=pov: CAMERAS=corner4,gripperPOV (default); TAG=pov3: CAMERAS=corner4,behindGripper,gripperPOV.
+# TAG=pov: CAMERAS=corner4,gripperPOV (default); TAG=pov3: CAMERAS=corner4,behindGripper,gripperPOV;
+# SEED: the SFT seed (default 1).
 # Every step resumes (the workdirs are kept); OUT holds the runs, DATA the corpora (built with
 # `generate --preset paper --cameras $CAMERAS --corpora pretrain,monitor,test,calibration,chain
 # --chain_rows open_loop,oracle_hold --workers 2 --out $DATA`).
@@ -13,7 +14,7 @@ set -e
 cd /work/main && source .venv/bin/activate
 export OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 MUJOCO_GL=egl
 TAG=${TAG:-pov}; CAMERAS=${CAMERAS:-corner4,gripperPOV}
-DATA=${DATA:-/work/data/mw_$TAG}; OUT=${OUT:-/work/exp/$TAG}; S1=${S1:-/work/study_runs}
+SEED=${SEED:-1}; DATA=${DATA:-/work/data/mw_$TAG}; OUT=${OUT:-/work/exp/$TAG}; S1=${S1:-/work/study_runs}
 t0=$(date +%s)
 if [ "$1" = stage1 ]; then
   python -m launch.pretrain --config=configs/pretrain.py:small,objectives=mask --workdir=$S1/stage1_generic_$TAG \
@@ -36,12 +37,12 @@ else
 fi
 python -m launch.monitor --config=configs/monitor.py:small --workdir=$R --config.init.pretrained_branch=$S1/stage1_full_$TAG/export \
   --config.loss.pointwise=False "${data[@]}" --config.data.cameras=$CAMERAS \
-  --config.data.label_budget=25 --config.seed=1 --config.model.fusion_dropout=0.5 > $R.train.out 2>&1
+  --config.data.label_budget=25 --config.seed=$SEED --config.model.fusion_dropout=0.5 > $R.train.out 2>&1
 echo "TRAIN_WALL $(( $(date +%s) - t0 ))"
 python -m launch.calibrate --checkpoint=$R --conformal_data=$DATA/calibration/1.0.0 > $R.calibrate.out 2>&1
 echo "CAL_WALL $(( $(date +%s) - t0 ))"
 python -m launch.export --checkpoint=$R --out=$R.bundle > $R.export.out 2>&1
-python -m launch.evaluate --checkpoint=$R --data=$DATA/test/1.0.0 --out=$R/eval --method=robomonitor --budget=25 --seed=1 > $R.evaluate.out 2>&1
+python -m launch.evaluate --checkpoint=$R --data=$DATA/test/1.0.0 --out=$R/eval --method=robomonitor --budget=25 --seed=$SEED > $R.evaluate.out 2>&1
 echo "EVAL_WALL $(( $(date +%s) - t0 ))"
 python -m launch.closed_loop --bundle=$R.bundle --operating_point=$R/operating_point.json --rows=rmjax --trials=40 --films=1 \
   --film_camera=gripperPOV --out=$R.cl_seed0 > $R.cl_seed0.out 2>&1
