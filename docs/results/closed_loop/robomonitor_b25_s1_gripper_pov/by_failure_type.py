@@ -2,8 +2,9 @@
 
     python by_failure_type.py TABLE2_JSON [TABLE2_JSON ...]
 
-One Markdown table, a column per run: "detected/events" per (task, failure type), and per
-task the trials the monitor declared complete while the task was not (false completions).
+One Markdown table, a column per run: "detected/events" of the rmjax row per (task, failure
+type), then per task the trials the monitor declared complete while the task was not (false
+completions).
 """
 
 import collections
@@ -11,10 +12,10 @@ import json
 import sys
 
 
-def counts(table2: str) -> tuple[dict, dict]:
-    """(task, failure type) -> [detected, events]; task -> false completions (rmjax rows)."""
-    events, false_done = collections.defaultdict(lambda: [0, 0]), collections.Counter()
-    with open(table2) as file:
+def counts(table2_path: str) -> tuple[dict, dict]:
+    """(task, failure type) -> [detected, events]; task -> false completions (the rmjax row)."""
+    events = collections.defaultdict(lambda: [0, 0])
+    with open(table2_path) as file:
         table = json.load(file)
     for trial in table["trials"]:
         if trial["row"] != "rmjax":
@@ -23,21 +24,20 @@ def counts(table2: str) -> tuple[dict, dict]:
             cell = events[(trial["task"], trial["failure_type"])]
             cell[0] += event["detected_at"] is not None
             cell[1] += 1
-    for task, rows in table["per_task"].items():
-        false_done[task] = rows["rmjax"]["false_completions"]
-    return events, false_done
+    false_completions = {task: rows["rmjax"]["false_completions"] for task, rows in table["per_task"].items()}
+    return events, false_completions
 
 
-def main(journals: list[str]) -> None:
-    tables = [counts(table2) for table2 in journals]
-    keys = sorted(set().union(*(table[0] for table in tables)))
-    print("| task | failure type | " + " | ".join(journals) + " |")
-    print("|---|---|" + "---|" * len(journals))
-    for task, kind in keys:
-        cells = [f"{t[0][(task, kind)][0]}/{t[0][(task, kind)][1]}" if (task, kind) in t[0] else "-" for t in tables]
-        print(f"| {task} | {kind} | " + " | ".join(cells) + " |")
+def main(table2_paths: list[str]) -> None:
+    runs = [counts(path) for path in table2_paths]
+    keys = sorted(set().union(*(events for events, _ in runs)))
+    print("| task | failure type | " + " | ".join(table2_paths) + " |")
+    print("|---|---|" + "---|" * len(table2_paths))
+    for key in keys:
+        cells = [f"{events[key][0]}/{events[key][1]}" if key in events else "-" for events, _ in runs]
+        print(f"| {key[0]} | {key[1]} | " + " | ".join(cells) + " |")
     for task in sorted({task for task, _ in keys}):
-        print(f"| {task} | false completions | " + " | ".join(str(t[1][task]) for t in tables) + " |")
+        print(f"| {task} | false completions | " + " | ".join(str(done[task]) for _, done in runs) + " |")
 
 
 if __name__ == "__main__":
