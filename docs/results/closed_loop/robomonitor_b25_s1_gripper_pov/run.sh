@@ -13,17 +13,17 @@
 set -e
 cd /work/main && source .venv/bin/activate
 export OMP_NUM_THREADS=1 TF_CPP_MIN_LOG_LEVEL=2 MUJOCO_GL=egl
-TAG=${TAG:-pov}; CAMERAS=${CAMERAS:-corner4,gripperPOV}
+TAG=${TAG:-pov}; CAMERAS=${CAMERAS:-corner4,gripperPOV}; NUM_CAMERAS=$(echo $CAMERAS | tr , '\n' | wc -l)
 SEED=${SEED:-1}; DATA=${DATA:-/work/data/mw_$TAG}; OUT=${OUT:-/work/exp/$TAG}; S1=${S1:-/work/study_runs}
 t0=$(date +%s)
 if [ "$1" = stage1 ]; then
   python -m launch.pretrain --config=configs/pretrain.py:small,objectives=mask --workdir=$S1/stage1_generic_$TAG \
     --config.data.dataset_dir=$DATA/pretrain/1.0.0 --config.data.cameras=$CAMERAS --config.model.state_dim=4 \
-    --config.model.num_cameras=$(echo $CAMERAS | tr , '\n' | wc -l) > $OUT/stage1_generic.out 2>&1
+    --config.model.num_cameras=$NUM_CAMERAS > $OUT/stage1_generic.out 2>&1
   echo "GENERIC_WALL $(( $(date +%s) - t0 ))"
   python -m launch.pretrain --config=configs/pretrain.py:small,objectives=future+inv+mask --workdir=$S1/stage1_full_$TAG \
     --config.data.dataset_dir=$DATA/pretrain/1.0.0 --config.data.cameras=$CAMERAS --config.model.state_dim=4 \
-    --config.model.num_cameras=$(echo $CAMERAS | tr , '\n' | wc -l) \
+    --config.model.num_cameras=$NUM_CAMERAS \
     --config.init.vision_tower=$S1/stage1_generic_$TAG/export > $OUT/stage1_full.out 2>&1
   echo "FULL_WALL $(( $(date +%s) - t0 ))"
   exit 0
