@@ -2,9 +2,12 @@
 
     python by_failure_type.py TABLE2_JSON [TABLE2_JSON ...]
 
-One Markdown table, a column per run: "detected/events" of the rmjax row per (task, failure
-type), then per task the trials the monitor declared complete while the task was not (false
-completions).
+Two Markdown tables, a column per run. The first: "detected/events" of the rmjax row per (task,
+failure type), then per task the trials the monitor declared complete while the task was not
+(false completions). The second: the rmjax row's false recovery triggers per (task, injected
+fault), "triggers (trials with one)"; the fault "none" holds the fault-free trials, the others
+alarms while no failure event was under way: before the fault, or after one the nominal chain
+absorbs.
 """
 
 import collections
@@ -12,32 +15,43 @@ import json
 import sys
 
 
-def counts(table2_path: str) -> tuple[dict, dict]:
-    """(task, failure type) -> [detected, events]; task -> false completions (the rmjax row)."""
+def counts(table2_path: str) -> tuple[dict, dict, dict]:
+    """(task, failure type) -> [detected, events]; task -> false completions; (task, failure type)
+    -> [false triggers, trials with one] (the rmjax row)."""
     events = collections.defaultdict(lambda: [0, 0])
+    false_triggers = collections.defaultdict(lambda: [0, 0])
     with open(table2_path) as file:
         table = json.load(file)
     for trial in table["trials"]:
         if trial["row"] != "rmjax":
             continue
+        triggers = false_triggers[(trial["task"], trial["failure_type"])]
+        triggers[0] += len(trial["false_alarms"])
+        triggers[1] += bool(trial["false_alarms"])
         for event in trial["events"]:
             cell = events[(trial["task"], trial["failure_type"])]
             cell[0] += event["detected_at"] is not None
             cell[1] += 1
     false_completions = {task: rows["rmjax"]["false_completions"] for task, rows in table["per_task"].items()}
-    return events, false_completions
+    return events, false_completions, false_triggers
 
 
 def main(table2_paths: list[str]) -> None:
     runs = [counts(path) for path in table2_paths]
-    keys = sorted(set().union(*(events for events, _ in runs)))
+    keys = sorted(set().union(*(events for events, _, _ in runs)))
     print("| task | failure type | " + " | ".join(table2_paths) + " |")
     print("|---|---|" + "---|" * len(table2_paths))
     for key in keys:
-        cells = [f"{events[key][0]}/{events[key][1]}" if key in events else "-" for events, _ in runs]
+        cells = [f"{events[key][0]}/{events[key][1]}" if key in events else "-" for events, _, _ in runs]
         print(f"| {key[0]} | {key[1]} | " + " | ".join(cells) + " |")
     for task in sorted({task for task, _ in keys}):
-        print(f"| {task} | false completions | " + " | ".join(str(done[task]) for _, done in runs) + " |")
+        print(f"| {task} | false completions | " + " | ".join(str(done[task]) for _, done, _ in runs) + " |")
+    print()
+    print("| task | injected fault | " + " | ".join(table2_paths) + " |")
+    print("|---|---|" + "---|" * len(table2_paths))
+    for key in sorted(set().union(*(triggers for _, _, triggers in runs))):
+        cells = [f"{triggers[key][0]} ({triggers[key][1]})" if key in triggers else "-" for _, _, triggers in runs]
+        print(f"| {key[0]} | {key[1]} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
