@@ -13,11 +13,20 @@ absorbs.
 import collections
 import json
 import sys
+from typing import NamedTuple
 
 
-def counts(table2_path: str) -> tuple[dict, dict, dict]:
-    """(task, failure type) -> [detected, events]; task -> false completions; (task, failure type)
-    -> [false triggers, trials with one] (the rmjax row)."""
+class RunCounts(NamedTuple):
+    """One run's rmjax row: (task, failure type) -> [detected, events]; task -> false completions;
+    (task, failure type) -> [false triggers, trials with one]."""
+
+    events: dict
+    false_completions: dict
+    false_triggers: dict
+
+
+def counts(table2_path: str) -> RunCounts:
+    """The counts of one run's table2.json."""
     events = collections.defaultdict(lambda: [0, 0])
     false_triggers = collections.defaultdict(lambda: [0, 0])
     with open(table2_path) as file:
@@ -33,24 +42,25 @@ def counts(table2_path: str) -> tuple[dict, dict, dict]:
             cell[0] += event["detected_at"] is not None
             cell[1] += 1
     false_completions = {task: rows["rmjax"]["false_completions"] for task, rows in table["per_task"].items()}
-    return events, false_completions, false_triggers
+    return RunCounts(events, false_completions, false_triggers)
 
 
 def main(table2_paths: list[str]) -> None:
     runs = [counts(path) for path in table2_paths]
-    keys = sorted(set().union(*(events for events, _, _ in runs)))
+    keys = sorted(set().union(*(run.events for run in runs)))
     print("| task | failure type | " + " | ".join(table2_paths) + " |")
     print("|---|---|" + "---|" * len(table2_paths))
     for key in keys:
-        cells = [f"{events[key][0]}/{events[key][1]}" if key in events else "-" for events, _, _ in runs]
+        cells = [f"{run.events[key][0]}/{run.events[key][1]}" if key in run.events else "-" for run in runs]
         print(f"| {key[0]} | {key[1]} | " + " | ".join(cells) + " |")
     for task in sorted({task for task, _ in keys}):
-        print(f"| {task} | false completions | " + " | ".join(str(done[task]) for _, done, _ in runs) + " |")
+        print(f"| {task} | false completions | " + " | ".join(str(run.false_completions[task]) for run in runs) + " |")
     print()
     print("| task | injected fault | " + " | ".join(table2_paths) + " |")
     print("|---|---|" + "---|" * len(table2_paths))
-    for key in sorted(set().union(*(triggers for _, _, triggers in runs))):
-        cells = [f"{triggers[key][0]} ({triggers[key][1]})" if key in triggers else "-" for _, _, triggers in runs]
+    for key in sorted(set().union(*(run.false_triggers for run in runs))):
+        cells = [f"{run.false_triggers[key][0]} ({run.false_triggers[key][1]})" if key in run.false_triggers else "-"
+                 for run in runs]
         print(f"| {key[0]} | {key[1]} | " + " | ".join(cells) + " |")
 
 
