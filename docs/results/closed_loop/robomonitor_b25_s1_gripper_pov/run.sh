@@ -37,6 +37,10 @@ fi
 name=$1; R=$OUT/$name
 export JAX_COMPILATION_CACHE_DIR=$OUT/jax_cache_$name
 loop=(python -m launch.closed_loop --bundle=$R.bundle --trials=40)
+play_seed0() {  # play_seed0 OPERATING_POINT OUT: the rmjax row on seed 0 at that point, filmed from the wrist
+  "${loop[@]}" --operating_point=$1 --rows=rmjax --films=1 --film_camera=gripperPOV --out=$2 > $2.out 2>&1
+  echo "CL_WALL $(( $(date +%s) - t0 ))"
+}
 if [ "$2" = shadow ] || [ "$2" = per_task ] || [ "$2" = acting ]; then
   # the shadow trials are played once ($R.shadow_cal); every other choice re-reads them
   [ -f $R.shadow_cal/operating_point.json ] || "${loop[@]}" --calibrate --seed=1 --films=0 --out=$R.shadow_cal > $R.shadow_cal.out 2>&1
@@ -46,12 +50,12 @@ if [ "$2" = shadow ] || [ "$2" = per_task ]; then
   budget=${3:-0.1}; suffix=; per_task=
   if [ "$2" = per_task ]; then suffix=_pt; per_task=--per_task; fi
   if [ "$budget" != 0.1 ]; then suffix=${suffix}_${budget//./}; fi
-  mkdir -p $R.shadow_cal$suffix && cp -n $R.shadow_cal/trials.jsonl $R.shadow_cal$suffix/
-  "${loop[@]}" --calibrate $per_task --seed=1 --films=0 --target_false_alarms=$budget --out=$R.shadow_cal$suffix \
-    > $R.shadow_cal$suffix.out 2>&1
-  "${loop[@]}" --operating_point=$R.shadow_cal$suffix/operating_point.json --rows=rmjax --films=1 --film_camera=gripperPOV \
-    --out=$R.cl_seed0_shadow$suffix > $R.cl_seed0_shadow$suffix.out 2>&1
-  echo "CL_WALL $(( $(date +%s) - t0 ))"
+  if [ -n "$suffix" ]; then  # another choice from the same trials (the pooled 0.1 point is $R.shadow_cal's own)
+    mkdir -p $R.shadow_cal$suffix && cp -n $R.shadow_cal/trials.jsonl $R.shadow_cal$suffix/
+    "${loop[@]}" --calibrate $per_task --seed=1 --films=0 --target_false_alarms=$budget --out=$R.shadow_cal$suffix \
+      > $R.shadow_cal$suffix.out 2>&1
+  fi
+  play_seed0 $R.shadow_cal$suffix/operating_point.json $R.cl_seed0_shadow$suffix
   exit 0
 fi
 if [ "$2" = acting ]; then
@@ -61,9 +65,7 @@ if [ "$2" = acting ]; then
   mkdir -p $R.acting_cal_pt && cp -n $R.shadow_cal/trials.jsonl $R.acting_cal_pt/
   "${loop[@]}" --calibrate --per_task --seed=1 --films=0 --acting_trials=$R.cl_seed2_shadow_pt --out=$R.acting_cal_pt \
     > $R.acting_cal_pt.out 2>&1
-  "${loop[@]}" --operating_point=$R.acting_cal_pt/operating_point.json --rows=rmjax --films=1 --film_camera=gripperPOV \
-    --out=$R.cl_seed0_acting_pt > $R.cl_seed0_acting_pt.out 2>&1
-  echo "CL_WALL $(( $(date +%s) - t0 ))"
+  play_seed0 $R.acting_cal_pt/operating_point.json $R.cl_seed0_acting_pt
   exit 0
 fi
 if [ "$2" = chain ]; then
@@ -80,6 +82,4 @@ echo "CAL_WALL $(( $(date +%s) - t0 ))"
 python -m launch.export --checkpoint=$R --out=$R.bundle > $R.export.out 2>&1
 python -m launch.evaluate --checkpoint=$R --data=$DATA/test/1.0.0 --out=$R/eval --method=robomonitor --budget=25 --seed=$SEED > $R.evaluate.out 2>&1
 echo "EVAL_WALL $(( $(date +%s) - t0 ))"
-"${loop[@]}" --operating_point=$R/operating_point.json --rows=rmjax --films=1 --film_camera=gripperPOV \
-  --out=$R.cl_seed0 > $R.cl_seed0.out 2>&1
-echo "CL_WALL $(( $(date +%s) - t0 ))"
+play_seed0 $R/operating_point.json $R.cl_seed0
