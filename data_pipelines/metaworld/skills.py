@@ -13,10 +13,12 @@ knocked or mis-perceived object is not followed, it needs a recovery (a new perc
 the open-loop row advances on it; the monitored rows advance on the monitor instead
 (`rmjax.orchestrator.graph`). Recoveries are skills too:
 
-  * `regrasp`: open the gripper, lift clear and hover over the object, following it until it
-    lies still (the object was dropped, or the grasp closed on nothing); the graph then resumes
-    where the monitor says (usually reach / pick) and the next grasp perceives the object where
-    it now lies;
+  * `regrasp`: open the gripper, back off for two steps against the recent commands (as
+    `back_off` does: it frees an arm jammed in the last command's direction, which a straight
+    move to the object need not oppose), then hover over the object, following it until it lies
+    still (the object was dropped, or the grasp closed on nothing); the graph then resumes where
+    the monitor says (usually reach / pick) and the next grasp perceives the object where it now
+    lies;
   * `back_off`: move 5 cm against the direction the arm was commanded to go, keeping the
     gripper as it was (a jammed arm is freed by backing off; a knocked object is re-perceived
     by the skill that resumes).
@@ -187,7 +189,13 @@ class Grasp(Skill):
 class MoveTo(Skill):
     """To a point derived from the latched goal (`target(goal)`), gripper effort `grip`; done
     within `tol` of it, or after `settle_steps` control steps without moving (blocked: an
-    inserted peg, a pressed button)."""
+    inserted peg, a pressed button).
+
+    `approach` (an offset from the latched object, None: none): a skill that starts more than
+    `align_xy` m off the target in xy first goes to `object + approach` (within 1 cm xy, 2 cm z)
+    and moves on to the target from there, as the nominal chain's reach would have brought it: a
+    press resumed beside the button after a recovery comes down on the button, not diagonally
+    onto its housing."""
 
     name: str
     gain: float
@@ -195,9 +203,13 @@ class MoveTo(Skill):
     grip: float
     tol: float = 0.02
     settle_steps: int = 6
+    approach: tuple[float, float, float] | None = None
+    align_xy: float = 0.02
 
     def _begin(self, view, recent):
         self._target = np.asarray(self.target(view[36:39], view[4:7]), np.float64)
+        off_target = np.linalg.norm(view[:2] - self._target[:2]) > self.align_xy
+        self._approach = view[4:7] + np.asarray(self.approach) if (self.approach and off_target) else None
         self._still = 0
         self._last = None
 
@@ -206,26 +218,46 @@ class MoveTo(Skill):
         if self._last is not None:
             self._still = self._still + 1 if np.linalg.norm(hand - self._last) < 5e-4 else 0
         self._last = hand.copy()
+        if self._approach is not None:
+            error = hand - self._approach
+            if np.linalg.norm(error[:2]) < 0.01 and abs(error[2]) < 0.02:
+                self._approach = None
+            else:
+                self._still = 0
+                return np.r_[_move(hand, self._approach, self.gain), self.grip]
         return np.r_[_move(hand, self._target, self.gain), self.grip]
 
     def finished(self, obs):
-        return np.linalg.norm(obs[:3] - self._target) < self.tol or self._still >= self.settle_steps
+        return self._approach is None and (np.linalg.norm(obs[:3] - self._target) < self.tol
+                                           or self._still >= self.settle_steps)
+
+
+def _away(recent: np.ndarray) -> np.ndarray:
+    """[3] unit direction against the mean of the recent commanded xyz ([n, 4]; up when the arm
+    was not commanded to move)."""
+    direction = recent[:, :3].mean(axis=0) if len(recent) else np.zeros(3)
+    norm = np.linalg.norm(direction)
+    return -direction / norm if norm > 1e-3 else np.array([0.0, 0.0, 1.0])
 
 
 @dataclasses.dataclass
 class Regrasp(Skill):
-    """Recovery: open the gripper and hover `hover` m above the object, following it, until it
-    lies still (a dropped puck can roll for a second); done then (or after `max_steps`)."""
+    """Recovery: open the gripper, back off for `backoff_steps` control steps at `backoff_speed`
+    against the recent commands (`_away`), then hover `hover` m above the object, following it,
+    until it lies still (a dropped puck can roll for a second); done then (or after `max_steps`)."""
 
     name: str = "regrasp"
     gain: float = 10.0
     hover: float = 0.1
     max_steps: int = 60
     still_steps: int = 3
+    backoff_steps: int = 2
+    backoff_speed: float = 0.5
 
     def _begin(self, view, recent):
         self._still = 0
         self._last_obj = view[4:7].copy()
+        self._away = _away(recent)
 
     def _target(self, obs):
         return np.r_[obs[4:6], obs[6] + self.hover]
@@ -234,11 +266,13 @@ class Regrasp(Skill):
         moved = np.linalg.norm(obs[4:7] - self._last_obj)
         self._still = self._still + 1 if moved < 1e-3 else 0
         self._last_obj = obs[4:7].copy()
+        if self._steps <= self.backoff_steps:
+            return np.r_[self.backoff_speed * self._away, -1.0]
         return np.r_[_move(obs[:3], self._target(obs), self.gain), -1.0]
 
     def finished(self, obs):
-        done = (obs[3] > 0.85 and np.linalg.norm(obs[:3] - self._target(obs)) < 0.02
-                and self._still >= self.still_steps)
+        done = (self._steps > self.backoff_steps and obs[3] > 0.85
+                and np.linalg.norm(obs[:3] - self._target(obs)) < 0.02 and self._still >= self.still_steps)
         return done or self._steps >= self.max_steps
 
 
@@ -253,10 +287,7 @@ class BackOff(Skill):
     max_steps: int = 20
 
     def _begin(self, view, recent):
-        direction = recent[:, :3].mean(axis=0) if len(recent) else np.zeros(3)
-        norm = np.linalg.norm(direction)
-        away = -direction / norm if norm > 1e-3 else np.array([0.0, 0.0, 1.0])
-        self._target = view[:3] + self.distance * away
+        self._target = view[:3] + self.distance * _away(recent)
         self._grip = float(recent[-1, 3]) if len(recent) else 0.0
 
     def _act(self, obs):
@@ -298,7 +329,9 @@ _FACTORIES = {
     "button-press-topdown": {
         "reach": lambda: Reach("reach", 25.0, ((0.0, 0.0, 0.1),), xy_tol=0.01, z_tol=0.02, grip_far=1.0),
         # down to the goal height (the expert's moving target, the button top, ends there)
-        "press": lambda: MoveTo("press", 25.0, lambda goal, obj: np.r_[obj[:2], goal[2]], grip=1.0, tol=0.005),
+        # (from beside the button, e.g. resumed after a back-off, first above it as the reach goes)
+        "press": lambda: MoveTo("press", 25.0, lambda goal, obj: np.r_[obj[:2], goal[2]], grip=1.0, tol=0.005,
+                                approach=(0.0, 0.0, 0.1)),
     },
 }
 _RECOVERIES = {"regrasp": Regrasp, "back_off": BackOff}
