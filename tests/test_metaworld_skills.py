@@ -90,7 +90,7 @@ def test_a_press_started_beside_the_button_first_goes_above_it():
     top and 40 cm from it, as after a back-off beside it) rises to the reach's approach point,
     then comes down on the button and presses it; the same press without the approach goes for
     the button diagonally and does not. Started over the button (the nominal chain's hand-over
-    from reach) it goes straight down."""
+    from reach, which the monitor may end up to 4 cm off the button) it goes straight down."""
     task = get_task("button-press-topdown")
     world = closed_loop.World(task, action_repeat=2)
     try:
@@ -106,9 +106,9 @@ def test_a_press_started_beside_the_button_first_goes_above_it():
 
         press = skills.make_skill(task.name, "press")
         view = world.obs.copy()
-        view[:3] = view[4:7] + (0.005, 0.0, 0.1)
+        view[:3] = view[4:7] + (0.03, 0.0, 0.1)
         press.start(view, np.zeros((0, 4)))
         action = press.action(view)
-        assert action[2] == -1.0 and abs(action[0]) < 0.2     # down at once, no approach
+        assert action[2] == -1.0 and action[0] < -0.5          # down at once, closing the 3 cm, no approach
     finally:
         world.close()

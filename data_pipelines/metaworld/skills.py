@@ -192,10 +192,11 @@ class MoveTo(Skill):
     inserted peg, a pressed button).
 
     `approach` (an offset from the latched object, None: none): a skill that starts more than
-    `align_xy` m off the target in xy first goes to `object + approach` (within 1 cm xy, 2 cm z)
-    and moves on to the target from there, as the nominal chain's reach would have brought it: a
-    press resumed beside the button after a recovery comes down on the button, not diagonally
-    onto its housing."""
+    `align_xy` m off the target in xy first goes to `object + approach` (until within `align_xy / 2`
+    in xy and 2 cm in z) and moves on to the target from there, as the nominal chain's reach would
+    have brought it: a press resumed beside the button after a recovery comes down on the button,
+    not diagonally onto its housing. (4 cm: where the phase labels call the hand aligned over the
+    button, so a press the monitor starts there, as in a nominal run, goes straight for it.)"""
 
     name: str
     gain: float
@@ -204,7 +205,7 @@ class MoveTo(Skill):
     tol: float = 0.02
     settle_steps: int = 6
     approach: tuple[float, float, float] | None = None
-    align_xy: float = 0.02
+    align_xy: float = 0.04
 
     def _begin(self, view, recent):
         self._target = np.asarray(self.target(view[36:39], view[4:7]), np.float64)
@@ -220,7 +221,7 @@ class MoveTo(Skill):
         self._last = hand.copy()
         if self._approach is not None:
             error = hand - self._approach
-            if np.linalg.norm(error[:2]) < 0.01 and abs(error[2]) < 0.02:
+            if np.linalg.norm(error[:2]) < self.align_xy / 2 and abs(error[2]) < 0.02:
                 self._approach = None
             else:
                 self._still = 0
