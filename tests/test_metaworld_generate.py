@@ -7,6 +7,7 @@ images and a handful of episodes. Budget: ~2 minutes on 2 cores.
 import collections
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -413,5 +414,7 @@ def test_a_killed_worker_stops_the_build_with_an_error():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     done = subprocess.run([sys.executable, "-c", _KILLED_WORKER_BUILD], cwd=root, capture_output=True,
                           text=True, timeout=180, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    assert "ERROR: an episode worker died after 1 of 4 episodes" in done.stdout, done.stdout + done.stderr[-3000:]
+    # (the other worker's episode, in flight at the kill, may finish first: 1 or 2 done)
+    assert re.search(r"ERROR: an episode worker died after [12] of 4 episodes", done.stdout), \
+        done.stdout + done.stderr[-3000:]
     assert "corpus 'test'" in done.stdout
