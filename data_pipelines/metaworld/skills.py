@@ -263,16 +263,19 @@ class Regrasp(Skill):
     def _target(self, obs):
         return np.r_[obs[4:6], obs[6] + self.hover]
 
+    def _backing_off(self) -> bool:
+        return self._steps <= self.backoff_steps
+
     def _act(self, obs):
         moved = np.linalg.norm(obs[4:7] - self._last_obj)
         self._still = self._still + 1 if moved < 1e-3 else 0
         self._last_obj = obs[4:7].copy()
-        if self._steps <= self.backoff_steps:
+        if self._backing_off():
             return np.r_[self.backoff_speed * self._away, -1.0]
         return np.r_[_move(obs[:3], self._target(obs), self.gain), -1.0]
 
     def finished(self, obs):
-        done = (self._steps > self.backoff_steps and obs[3] > 0.85
+        done = (not self._backing_off() and obs[3] > 0.85
                 and np.linalg.norm(obs[:3] - self._target(obs)) < 0.02 and self._still >= self.still_steps)
         return done or self._steps >= self.max_steps
 
