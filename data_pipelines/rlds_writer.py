@@ -4,7 +4,8 @@ The result is a plain tfds directory (``OUT/<name>/<version>/``) that any tfds u
 ``tfds.builder_from_directory(path).as_dataset(split=...)``; the layout is the one documented
 in ``rmjax/data/schema.py``. Beside it, ``schema.STATISTICS_FILE`` holds the state/action
 statistics, accumulated while the episodes stream through (episodes may come from a
-generator; nothing but the current episode is held in memory), and ``episode_index/`` the
+generator; nothing but the current episode is held in memory), ``schema.FINGERPRINT_FILE`` the
+content digests of every episode (``rmjax.data.fingerprint``), and ``episode_index/`` the
 episode index (``rmjax.data.index``: the pipelines start without reading the episodes and read
 only the frames an example uses), written by reading the shards back once.
 
@@ -30,6 +31,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from rmjax.data import schema
+from rmjax.data.fingerprint import Fingerprinter, save_fingerprint
 from rmjax.data.index import write_index
 from rmjax.data.statistics import RunningStatistics, save_statistics
 from rmjax.data.validation import EpisodeError, image_hw, validate_episode
@@ -165,6 +167,7 @@ def write_rlds_dataset(
                   labelled=labelled)
     features = features_dict(**layout, image_encoding=image_encoding)
     state_stats, action_stats = RunningStatistics(state_dim), RunningStatistics(action_dim)
+    fingerprinter = Fingerprinter(cameras, labelled)
     seen_ids: dict[str, str] = {}
     counts = {split_name: [0, 0] for split_name in splits}  # episodes, steps
 
@@ -182,6 +185,7 @@ def write_rlds_dataset(
                 action_stats.update(episode.action)
             counts[split_name][0] += 1
             counts[split_name][1] += episode.num_steps
+            fingerprinter.add(split_name, episode)
             yield episode.episode_id, episode_to_example(episode, cameras=cameras, labelled=labelled)
         if counts[split_name][0] == 0:
             raise ValueError(f"split {split_name!r} of dataset {name!r} has no episodes")
@@ -198,6 +202,7 @@ def write_rlds_dataset(
         "num_steps_per_split": {s: c[1] for s, c in counts.items()},
     }
     save_statistics(dataset_dir, statistics)
+    save_fingerprint(dataset_dir, fingerprinter.as_dict())
     write_index(dataset_dir, validated=True)  # every episode passed validate_episode above
     logging.info("wrote %s: %s", dataset_dir, statistics["num_episodes_per_split"])
     return dataset_dir

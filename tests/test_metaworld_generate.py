@@ -21,6 +21,7 @@ from data_pipelines.metaworld import generate, labels, render, rollout  # noqa: 
 from data_pipelines.metaworld.tasks import (MONITOR_TASKS, PRETRAIN_TASKS,  # noqa: E402
                                             UNSEEN_MONITOR_TASKS, get_task)
 from rmjax.data import schema  # noqa: E402
+from rmjax.data.fingerprint import load_fingerprint  # noqa: E402
 
 # Measured agreement of state-derived phases with the expert's branches on nominal runs is
 # ~0.92 (README.md); the test bound leaves room for layout variation.
@@ -270,6 +271,8 @@ def test_reduced_tiny_corpus_is_readable_rlds(tmp_path):
     assert report["frames"] > 0 and report["steps_per_second"] > 0
     with open(tmp_path / generate.REPORT_FILE) as f:
         assert json.load(f)["datasets"].keys() == {"pretrain", "monitor", "test"}
+    for corpus, path in report["datasets"].items():  # each corpus's digests, as its writer stored them
+        assert report["fingerprints"][corpus] == load_fingerprint(path)["digest"]
     # A later build of the calibration corpus into the same directory adds to the report; one
     # of another build (image size) is refused before simulating anything.
     calibration = {"calibration": {generate.CALIBRATION_SPLIT: full["calibration"][generate.CALIBRATION_SPLIT][:1]}}

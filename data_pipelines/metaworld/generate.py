@@ -21,7 +21,8 @@ with `dataset_statistics.json` beside the data):
                   recoveries), labelled as the loop scores them; splits `train` (nested label
                   budgets) and `validation`. Seeds are the corpus's own, not any Table II seed's.
 
-and `generation_report.json` (counts, steps/s, phase agreement with the expert's branches; a
+and `generation_report.json` (counts, steps/s, phase agreement with the expert's branches, each
+corpus's content digests, `rmjax.data.fingerprint`, to compare with another machine's build; a
 later build of other corpora into the same directory, e.g. `--corpora calibration`, adds to it).
 Episodes are a pure function of (preset, --seed): the same seed gives identical arrays with
 any number of workers. Presets: `tiny` (64 px, ~1,000 frames, under 2 minutes on 2 cores) and
@@ -53,6 +54,7 @@ from data_pipelines.metaworld import rollout
 from data_pipelines.metaworld import skills
 from data_pipelines.metaworld.tasks import MONITOR_TASKS, PRETRAIN_TASKS, TASKS, get_task
 from rmjax.data import schema
+from rmjax.data.fingerprint import load_fingerprint
 from rmjax.evaluation import calibration as calibration_lib
 from rmjax.orchestrator import graph as graph_lib
 
@@ -482,7 +484,7 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
     total = sum(len(specs) for c in corpora for specs in plans[c].values())
     progress = _Progress(total)
     report = {"preset": preset, "seed": seed, "image_size": image_size, "cameras": list(cameras),
-              "workers": workers, "corpora_built": list(corpora), "datasets": {}}
+              "workers": workers, "corpora_built": list(corpora), "datasets": {}, "fingerprints": {}}
     earlier = _earlier_report(out_dir, report) if write else None
 
     # An executor, not multiprocessing.Pool: a worker that dies (killed, out of memory, a crash in
@@ -518,6 +520,7 @@ def generate_corpus(out_dir: str, preset: str = "tiny", *, image_size: int | Non
                 budgets = label_budgets(budget_sizes, plans[corpus]["train"])
                 write_budget_manifest(path, budgets, nested=list(budgets))
             report["datasets"][corpus] = path
+            report["fingerprints"][corpus] = load_fingerprint(path)["digest"]
         finished = True
     except concurrent.futures.process.BrokenProcessPool as error:
         raise RuntimeError(
@@ -569,9 +572,10 @@ def _earlier_report(out_dir: str, report: dict) -> dict | None:
 
 
 def merge_report(earlier: dict, report: dict) -> dict:
-    """``report`` with the dataset paths and episode counts of ``earlier``'s other corpora; its
+    """``report`` with the dataset paths, digests and episode counts of ``earlier``'s other corpora; its
     timing and agreement fields stay this build's (of ``corpora_built``)."""
-    return dict(report, **{key: {**earlier.get(key, {}), **report[key]} for key in ("datasets", "episodes")})
+    return dict(report, **{key: {**earlier.get(key, {}), **report[key]}
+                           for key in ("datasets", "fingerprints", "episodes")})
 
 
 def main(argv: Sequence[str] | None = None) -> dict:

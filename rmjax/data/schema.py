@@ -21,7 +21,7 @@ An rmjax dataset is an RLDS dataset written with tensorflow-datasets (readable w
   episode_metadata/success          bool
 
 Dataset statistics (mean/std/min/max of state and action) live beside the data in
-``STATISTICS_FILE`` (JSON).
+``STATISTICS_FILE`` (JSON), the content digests of every episode in ``FINGERPRINT_FILE``.
 """
 
 from __future__ import annotations
@@ -54,6 +54,7 @@ INSTRUCTION_KEY = "language_instruction"
 LABEL_KEYS = ("phase", "failure", "completion")
 LABEL_MASK_KEY = "label_mask"
 STATISTICS_FILE = "dataset_statistics.json"
+FINGERPRINT_FILE = "fingerprint.json"   # content digests (rmjax.data.fingerprint)
 
 
 def image_key(camera: str) -> str:
