@@ -12,7 +12,8 @@
 #   run.sh NAME acting            # the per-task point (0.1) played on seed 2 with its alarms acted on,
 #                                 # the per-task points chosen again on the shadow + those trials, tested on seed 0
 # TAG=pov: CAMERAS=corner4,gripperPOV (default); TAG=pov3: CAMERAS=corner4,behindGripper,gripperPOV;
-# SEED: the SFT seed (default 1).
+# SEED: the SFT seed (default 1); HELD_OUT_LOOP=0: NAME's training ends at its test report (no seed-0
+# loop at the held-out point).
 # Every step resumes (the workdirs are kept); OUT holds the runs, DATA the corpora (built with
 # `generate --preset paper --cameras $CAMERAS --corpora pretrain,monitor,test,calibration,chain
 # --chain_rows open_loop,oracle_hold --workers 2 --out $DATA`).
@@ -82,4 +83,4 @@ echo "CAL_WALL $(( $(date +%s) - t0 ))"
 python -m launch.export --checkpoint=$R --out=$R.bundle > $R.export.out 2>&1
 python -m launch.evaluate --checkpoint=$R --data=$DATA/test/1.0.0 --out=$R/eval --method=robomonitor --budget=25 --seed=$SEED > $R.evaluate.out 2>&1
 echo "EVAL_WALL $(( $(date +%s) - t0 ))"
-play_seed0 $R/operating_point.json $R.cl_seed0
+[ "${HELD_OUT_LOOP:-1}" = 0 ] || play_seed0 $R/operating_point.json $R.cl_seed0
