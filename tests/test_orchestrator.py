@@ -188,6 +188,18 @@ def test_a_persisting_alarm_retries_after_rearm_steps():
     assert orchestrator.recoveries == 2
 
 
+def test_a_persisting_alarm_waits_to_clear_without_rearm_steps():
+    """rearm_steps=None: an alarm that persists after the resume never re-fires; one that clears
+    and rises again does."""
+    graph = TaskGraph("push", (Node("reach", "reach", "back_off"), Node("push", "push", "back_off")),
+                      max_recoveries=3, rearm_steps=None)
+    orchestrator = _orchestrator(graph)
+    ran = _play(orchestrator, [("push", 0.9, 0, False), ("push", 0.9, 0, True)] + [("push", 0.9, 0, False)] * 12
+                + [("push", 0.1, 0, False), ("push", 0.9, 0, False)])
+    assert ran == ["back_off"] + ["push"] * 14 + ["back_off"]
+    assert orchestrator.recoveries == 2
+
+
 def test_open_loop_advances_on_skill_done_only():
     orchestrator = graph_lib.Orchestrator(GRAPH, None)
     for step, done in enumerate([False, True, False, True, True, False, True]):

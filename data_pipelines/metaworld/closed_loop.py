@@ -557,7 +557,7 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
               alarm: graph_lib.Alarm | None = None, *, film: bool = False, truth_stride: int = 3,
               max_steps: int | None = None, completion: tuple[float, int] | None = None,
               fresh_window_on_resume: bool = False, still_min_command: float = 0.0,
-              completion_alarm: bool = False, record: bool = False) -> Trial:
+              completion_alarm: bool = False, rearm_when_cleared: bool = False, record: bool = False) -> Trial:
     """Plays one trial (module docstring).
 
     Args:
@@ -582,6 +582,8 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
         (``graph.TaskGraph.still_min_command``; the point's ``stillness.min_command``).
       completion_alarm: the graph's last time-out is an alarm, not DONE
         (``graph.TaskGraph.alarm_unconfirmed_completion``; a monitor row that acts on alarms).
+      rearm_when_cleared: after a recovery the alarm re-arms only once it has cleared, never
+        after the graph's ``rearm_steps`` (``graph.TaskGraph.rearm_steps=None``; the monitor rows).
       record: keep the cameras' frames, robot states and commands (``Trial.recording``; the
         world needs cameras): ``chain_episode`` turns the trial into a labelled episode.
     """
@@ -591,7 +593,8 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     task, graph = world.task, skills.GRAPHS[setup.task]
     if row not in SIMULATOR_ROWS:
         graph = dataclasses.replace(graph, still_min_command=float(still_min_command),
-                                    alarm_unconfirmed_completion=bool(completion_alarm))
+                                    alarm_unconfirmed_completion=bool(completion_alarm),
+                                    rearm_steps=None if rearm_when_cleared else graph.rearm_steps)
         if completion is not None:
             graph = dataclasses.replace(graph, completion_threshold=float(completion[0]),
                                         completion_steps=int(completion[1]))

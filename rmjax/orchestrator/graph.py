@@ -19,7 +19,8 @@ it decides which skill runs next:
     object lost, the node's ``recovery_if_lost`` follows (once; e.g. back off, then see that a
     drop happened and re-grasp); otherwise the graph resumes at the node of the phase the
     monitor then reports. The alarm re-arms once it has cleared, or ``rearm_steps`` steps after
-    the resume (a monitor still alarming then says the recovery did not remove the failure);
+    the resume (a monitor still alarming then says the recovery did not remove the failure;
+    ``rearm_steps=None``: only once it has cleared);
     after ``max_recoveries`` recoveries a further alarm aborts the trial (the orchestrator
     gives up);
   * the motion gate of the stillness alarm: a frame that does not change is evidence of a jam only
@@ -99,7 +100,8 @@ class TaskGraph:
       completion_threshold: p_comp at or above which a step counts as "complete".
       completion_steps: consecutive "complete" steps that end the trial as DONE.
       rearm_steps: after a recovery, the alarm re-arms once it has cleared, or after this many
-        steps of the resumed graph (the recovery did not remove the failure: try again).
+        steps of the resumed graph (the recovery did not remove the failure: try again); None:
+        only once it has cleared.
       skill_timeout_steps: steps a finished skill waits for the monitor's edge before the
         graph moves on without it (module docstring; 0: wait for the monitor forever).
       still_min_command: the motion gate (module docstring): the smallest |xyz| command behind a
@@ -115,7 +117,7 @@ class TaskGraph:
     confirm_steps: int = 2
     completion_threshold: float = 0.5
     completion_steps: int = 2
-    rearm_steps: int = 8
+    rearm_steps: int | None = 8
     skill_timeout_steps: int = 0
     still_min_command: float = 0.0
     alarm_unconfirmed_completion: bool = False
@@ -251,7 +253,8 @@ class Orchestrator:
                 self._after_recovery(step, prediction)
             return
         self._since_resume += 1
-        if not alarm or self._since_resume > self.graph.rearm_steps:
+        rearm_steps = self.graph.rearm_steps
+        if not alarm or (rearm_steps is not None and self._since_resume > rearm_steps):
             self._armed = True
         if alarm and self._armed:
             self._armed = False
