@@ -513,7 +513,8 @@ def test_a_per_task_point_gives_each_task_its_alarm_and_motion_gate(tmp_path, mo
     seen = []
 
     def trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
-              fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False):
+              fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False,
+              rearm_when_cleared=False):
         seen.append((setup.task, alarm.rule.threshold, still_min_command))
         return closed_loop.Trial(setup, row, 2, np.zeros(2, int), np.zeros(2, int),
                                  [Prediction("reach", 0.0, 0.0, latency_ms=1.0)] * 2, ["reach"] * 2, [],
@@ -663,7 +664,8 @@ def test_http_client_checks_its_url():
 
 
 def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
-                    fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False):
+                    fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False,
+                    rearm_when_cleared=False):
     """Stands in for closed_loop.run_trial: a faulted trial fails at step 2 of 6, the monitor
     rows alarm at step 3 and recover; a nominal one completes (the rmjax row raises a false alarm,
     in pick-place once the simulator reports the task done)."""
@@ -739,7 +741,8 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
 
 
 def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
-                  fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False):
+                  fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False,
+                  rearm_when_cleared=False):
     """Stands in for closed_loop.run_trial in the shadow row: the alarm never fires; a faulted
     trial fails from step 4 of 8 (p_fail 0.9 there, 0.1 before), a nominal one has p_fail 0.2
     with one spike to 0.6."""
