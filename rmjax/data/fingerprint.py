@@ -108,9 +108,8 @@ def fingerprint_path(dataset_dir: str | os.PathLike):
 
 
 def save_fingerprint(dataset_dir: str | os.PathLike, fingerprint: Mapping) -> str:
-    path = fingerprint_path(dataset_dir)
-    path.write_text(json.dumps(fingerprint, indent=1))
-    return str(path)
+    """Writes ``DATASET/fingerprint.json`` (atomically: a cut write leaves no half file); returns its path."""
+    return str(paths.write_text_atomic(fingerprint_path(dataset_dir), json.dumps(fingerprint, indent=1)))
 
 
 def load_fingerprint(dataset_dir_or_file: str | os.PathLike) -> dict:
