@@ -27,10 +27,10 @@ from rmjax.data.fingerprint import (Fingerprinter, compare, fingerprint_path, lo
                                     save_fingerprint)
 
 
-def stored_episodes(dataset_dir: str) -> Iterator[tuple[str, schema.Episode, tuple[str, ...], bool]]:
-    """``(split, episode, cameras, labelled)`` for every stored episode, decoded (a step's frames
-    as the dataset stores them)."""
-    builder = tfds.builder_from_directory(dataset_dir)
+def stored_episodes(builder: tfds.core.DatasetBuilder
+                    ) -> Iterator[tuple[str, schema.Episode, tuple[str, ...], bool]]:
+    """``(split, episode, cameras, labelled)`` for every episode of the dataset ``builder`` reads
+    (``tfds.builder_from_directory``), decoded (a step's frames as the dataset stores them)."""
     steps = builder.info.features["steps"]
     cameras = tuple(key[len(schema.IMAGE_KEY_PREFIX):] for key in steps["observation"].keys()
                     if key.startswith(schema.IMAGE_KEY_PREFIX))
@@ -58,7 +58,7 @@ def compute_fingerprint(dataset_dir: str) -> dict:
     builder = tfds.builder_from_directory(dataset_dir)
     total = sum(split.num_examples for split in builder.info.splits.values())
     fingerprinter = None
-    for split, episode, cameras, labelled in tqdm.tqdm(stored_episodes(dataset_dir), total=total,
+    for split, episode, cameras, labelled in tqdm.tqdm(stored_episodes(builder), total=total,
                                                         desc="fingerprint", unit="ep", dynamic_ncols=True):
         fingerprinter = fingerprinter or Fingerprinter(cameras, labelled)
         fingerprinter.add(split, episode)
