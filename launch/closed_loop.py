@@ -4,7 +4,8 @@ r"""Closed-loop Meta-World trials with the skill-graph orchestrator: Table II an
         --bundle=BUNDLE --trials=40 --out=DIR [--http] [--tasks=pick-place,push] \
         [--cameras=corner4,behindGripper] [--image_size=128] [--operating_point=FILE] \
         [--rows=open_loop,rmjax,oracle] [--action_repeat=2] [--films=1] [--film_camera=CAM] [--seed=0] \
-        [--completion_rule=calibrated|graph|never] [--completion_alarm] [--fresh_window_on_resume] [--rearm_when_cleared]
+        [--completion_rule=calibrated|graph|never] [--completion_alarm] [--fresh_window_on_resume] [--rearm_when_cleared] \
+        [--rearm_hold_steps=0]
 
     # An operating point calibrated on shadow trials of the loop itself (other seeds):
     python -m launch.closed_loop --bundle=BUNDLE --calibrate --seed=1 --trials=40 --out=CAL \
@@ -23,7 +24,8 @@ the recorded commands or by ``--calibrate`` on shadow trials; at every gate the 
 arm command at all are withheld, ``rmjax.orchestrator.graph``). ``--completion_alarm``: a chain that
 is through while the monitor does not confirm completion raises an alarm (recovery) instead of
 ending the trial; ``--rearm_when_cleared``: after a recovery the alarm fires again only once it has
-cleared (not when it persists for the graph's ``rearm_steps``). The bundle is
+cleared (not when it persists for the graph's ``rearm_steps``); ``--rearm_hold_steps=N``: and not
+within N steps of the graph's resume (a refractory period after each recovery). The bundle is
 refused before the first trial when its cameras, frame size or phase vocabulary do not match
 the simulator and the task graphs. The simulator renders the bundle's cameras at the bundle's
 frame size unless ``--cameras`` / ``--image_size`` say otherwise (then a mismatch is refused);
@@ -116,6 +118,9 @@ def define_flags():
     flags.DEFINE_bool("rearm_when_cleared", False, "After a recovery the alarm re-arms only once it has cleared (by "
                       "default also when it persists for the graph's rearm_steps, 8: the recovery did not remove the "
                       "failure, try again).")
+    flags.DEFINE_integer("rearm_hold_steps", 0, "After a recovery the alarm stays disarmed for this many steps of the "
+                         "resumed graph (a refractory period: a re-grasp or a second press looks like the failure "
+                         "it recovers from until it is under way).", lower_bound=0)
     flags.DEFINE_bool("fresh_window_on_resume", False, "When the graph resumes after a recovery, the monitor starts a "
                       "new window (it does not see the recovery's frames).")
     flags.DEFINE_bool("calibrate", False, "Play the shadow row (alarms not acted on) and choose the operating point on "
@@ -277,7 +282,8 @@ def main(argv):
                                else {"threshold": completion[0], "steps": completion[1]}),
                 "fresh_window_on_resume": FLAGS.fresh_window_on_resume,
                 **({"completion_alarm": True} if FLAGS.completion_alarm else {}),
-                **({"rearm_when_cleared": True} if FLAGS.rearm_when_cleared else {})}
+                **({"rearm_when_cleared": True} if FLAGS.rearm_when_cleared else {}),
+                **({"rearm_hold_steps": FLAGS.rearm_hold_steps} if FLAGS.rearm_hold_steps else {})}
     try:
         table = table2.run_table(setups, rows, make_world, monitor=monitor,
                                  make_alarm=lambda task, row: calibration.AlarmState(
@@ -288,7 +294,7 @@ def main(argv):
                                  fresh_window_on_resume=FLAGS.fresh_window_on_resume,
                                  still_min_command={task: calibration.motion_gate(p) for task, p in by_task.items()},
                                  completion_alarm=FLAGS.completion_alarm, rearm_when_cleared=FLAGS.rearm_when_cleared,
-                                 log=lambda line: print(line, flush=True))
+                                 rearm_hold_steps=FLAGS.rearm_hold_steps, log=lambda line: print(line, flush=True))
     finally:
         if monitor is not None:
             monitor.close()

@@ -200,6 +200,25 @@ def test_a_persisting_alarm_waits_to_clear_without_rearm_steps():
     assert orchestrator.recoveries == 2
 
 
+def test_the_rearm_hold_keeps_the_alarm_disarmed_after_a_resume_then_waits_for_it_to_clear():
+    """rearm_hold_steps=4: an alarm that clears and rises within 4 steps of the resume is ignored;
+    one that persists past the hold still needs to clear first (rearm_steps=None); after it clears
+    a new alarm fires. The trial's first alarm is not held."""
+    graph = TaskGraph("push", (Node("reach", "reach", "back_off"), Node("push", "push", "back_off")),
+                      max_recoveries=3, rearm_steps=None, rearm_hold_steps=4)
+    recovered = [("push", 0.9, 0, False), ("push", 0.9, 0, True)]      # alarm, back off, resume
+    held = _play(_orchestrator(graph), recovered + [("push", 0.1, 0, False), ("push", 0.9, 0, False),
+                                                    ("push", 0.1, 0, False), ("push", 0.9, 0, False),
+                                                    ("push", 0.9, 0, False), ("push", 0.9, 0, False)])
+    assert held == ["back_off"] + ["push"] * 7                        # cleared twice inside the hold
+    after = _orchestrator(graph)
+    ran = _play(after, recovered + [("push", 0.1, 0, False)] * 4 + [("push", 0.1, 0, False), ("push", 0.9, 0, False)])
+    assert ran == ["back_off"] + ["push"] * 6 + ["back_off"]          # cleared at hold + 1, then fires
+    assert after.recoveries == 2
+    with pytest.raises(ValueError, match="rearm_hold_steps -1 must be >= 0"):
+        dataclasses.replace(graph, rearm_hold_steps=-1)
+
+
 def test_open_loop_advances_on_skill_done_only():
     orchestrator = graph_lib.Orchestrator(GRAPH, None)
     for step, done in enumerate([False, True, False, True, True, False, True]):
@@ -514,7 +533,7 @@ def test_a_per_task_point_gives_each_task_its_alarm_and_motion_gate(tmp_path, mo
 
     def trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
               fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False,
-              rearm_when_cleared=False):
+              rearm_when_cleared=False, rearm_hold_steps=0):
         seen.append((setup.task, alarm.rule.threshold, still_min_command))
         return closed_loop.Trial(setup, row, 2, np.zeros(2, int), np.zeros(2, int),
                                  [Prediction("reach", 0.0, 0.0, latency_ms=1.0)] * 2, ["reach"] * 2, [],
@@ -665,7 +684,7 @@ def test_http_client_checks_its_url():
 
 def _scripted_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
                     fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False,
-                    rearm_when_cleared=False):
+                    rearm_when_cleared=False, rearm_hold_steps=0):
     """Stands in for closed_loop.run_trial: a faulted trial fails at step 2 of 6, the monitor
     rows alarm at step 3 and recover; a nominal one completes (the rmjax row raises a false alarm,
     in pick-place once the simulator reports the task done)."""
@@ -742,7 +761,7 @@ def test_table2_run_resumes_after_a_cut_and_refuses_other_settings(tmp_path, mon
 
 def _shadow_trial(world, setup, row, monitor, alarm, *, film, truth_stride, completion=None,
                   fresh_window_on_resume=False, still_min_command=0.0, completion_alarm=False,
-                  rearm_when_cleared=False):
+                  rearm_when_cleared=False, rearm_hold_steps=0):
     """Stands in for closed_loop.run_trial in the shadow row: the alarm never fires; a faulted
     trial fails from step 4 of 8 (p_fail 0.9 there, 0.1 before), a nominal one has p_fail 0.2
     with one spike to 0.6."""

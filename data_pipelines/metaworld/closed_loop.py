@@ -557,7 +557,8 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
               alarm: graph_lib.Alarm | None = None, *, film: bool = False, truth_stride: int = 3,
               max_steps: int | None = None, completion: tuple[float, int] | None = None,
               fresh_window_on_resume: bool = False, still_min_command: float = 0.0,
-              completion_alarm: bool = False, rearm_when_cleared: bool = False, record: bool = False) -> Trial:
+              completion_alarm: bool = False, rearm_when_cleared: bool = False, rearm_hold_steps: int = 0,
+              record: bool = False) -> Trial:
     """Plays one trial (module docstring).
 
     Args:
@@ -584,6 +585,8 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
         (``graph.TaskGraph.alarm_unconfirmed_completion``; a monitor row that acts on alarms).
       rearm_when_cleared: after a recovery the alarm re-arms only once it has cleared, never
         after the graph's ``rearm_steps`` (``graph.TaskGraph.rearm_steps=None``; the monitor rows).
+      rearm_hold_steps: after a recovery the alarm stays disarmed this many steps of the resumed
+        graph (``graph.TaskGraph.rearm_hold_steps``; the monitor rows).
       record: keep the cameras' frames, robot states and commands (``Trial.recording``; the
         world needs cameras): ``chain_episode`` turns the trial into a labelled episode.
     """
@@ -594,7 +597,8 @@ def run_trial(world: World, setup: TrialSetup, row: str, monitor: Monitor | None
     if row not in SIMULATOR_ROWS:
         graph = dataclasses.replace(graph, still_min_command=float(still_min_command),
                                     alarm_unconfirmed_completion=bool(completion_alarm),
-                                    rearm_steps=None if rearm_when_cleared else graph.rearm_steps)
+                                    rearm_steps=None if rearm_when_cleared else graph.rearm_steps,
+                                    rearm_hold_steps=int(rearm_hold_steps))
         if completion is not None:
             graph = dataclasses.replace(graph, completion_threshold=float(completion[0]),
                                         completion_steps=int(completion[1]))

@@ -186,7 +186,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
               make_alarm: Callable[[str, str], object], out_dir: str, films: set[str] = frozenset(),
               settings: Mapping, truth_stride: int = 3, completion: tuple[float, int] | None = None,
               fresh_window_on_resume: bool = False, still_min_command: Mapping[str, float] | None = None,
-              completion_alarm: bool = False, rearm_when_cleared: bool = False, log=print) -> dict:
+              completion_alarm: bool = False, rearm_when_cleared: bool = False, rearm_hold_steps: int = 0,
+              log=print) -> dict:
     """Plays ``setups`` in every row, writes OUT (module docstring; after each trial) and returns
     table2.json's dict.
 
@@ -203,8 +204,9 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
       completion_alarm: the rmjax row's graphs raise an alarm when their chain is through and the
         monitor does not confirm completion (``graph.TaskGraph.alarm_unconfirmed_completion``);
         never in the shadow row, whose alarms are not acted on.
-      rearm_when_cleared: the monitor rows' alarms re-arm after a recovery only once they have
-        cleared (``closed_loop.run_trial``).
+      rearm_when_cleared, rearm_hold_steps: the monitor rows' alarms re-arm after a recovery only
+        once they have cleared, and not within ``rearm_hold_steps`` steps of the resume
+        (``closed_loop.run_trial``).
     """
     unknown = [row for row in rows if row not in KNOWN_ROWS]
     if unknown or (set(rows) & set(MONITOR_ROWS) and monitor is None):
@@ -236,7 +238,8 @@ def run_table(setups: Sequence[closed_loop.TrialSetup], rows: Sequence[str],
                                           completion=completion, fresh_window_on_resume=fresh_window_on_resume,
                                           still_min_command=(still_min_command or {}).get(setup.task, 0.0),
                                           completion_alarm=completion_alarm and row == "rmjax",
-                                          rearm_when_cleared=rearm_when_cleared)
+                                          rearm_when_cleared=rearm_when_cleared,
+                                          rearm_hold_steps=rearm_hold_steps)
             score = scoring.score_trial(trial.truth, trial.alarms, trial.success,
                                         declared_complete=trial.declared_complete)
             records[row].append(_record(trial, score))

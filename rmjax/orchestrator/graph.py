@@ -20,7 +20,9 @@ it decides which skill runs next:
     drop happened and re-grasp); otherwise the graph resumes at the node of the phase the
     monitor then reports. The alarm re-arms once it has cleared, or ``rearm_steps`` steps after
     the resume (a monitor still alarming then says the recovery did not remove the failure;
-    ``rearm_steps=None``: only once it has cleared);
+    ``rearm_steps=None``: only once it has cleared), and never within ``rearm_hold_steps`` steps
+    of the resume (a refractory period: the resumed skill re-approaching a dropped object or a
+    button it missed looks like the failure it recovers from until it is under way);
     after ``max_recoveries`` recoveries a further alarm aborts the trial (the orchestrator
     gives up);
   * the motion gate of the stillness alarm: a frame that does not change is evidence of a jam only
@@ -102,6 +104,8 @@ class TaskGraph:
       rearm_steps: after a recovery, the alarm re-arms once it has cleared, or after this many
         steps of the resumed graph (the recovery did not remove the failure: try again); None:
         only once it has cleared.
+      rearm_hold_steps: after a recovery, the alarm stays disarmed for this many steps of the
+        resumed graph whatever the monitor says (0: none).
       skill_timeout_steps: steps a finished skill waits for the monitor's edge before the
         graph moves on without it (module docstring; 0: wait for the monitor forever).
       still_min_command: the motion gate (module docstring): the smallest |xyz| command behind a
@@ -118,6 +122,7 @@ class TaskGraph:
     completion_threshold: float = 0.5
     completion_steps: int = 2
     rearm_steps: int | None = 8
+    rearm_hold_steps: int = 0
     skill_timeout_steps: int = 0
     still_min_command: float = 0.0
     alarm_unconfirmed_completion: bool = False
@@ -131,7 +136,7 @@ class TaskGraph:
             raise ValueError(f"task graph {self.task!r}: node phases {phases} must be distinct names "
                              f"from {schema.PHASES}")
         bad = [f"{name} {getattr(self, name)} must be >= {low}" for name, low in (
-            ("max_recoveries", 0), ("skill_timeout_steps", 0), ("still_min_command", 0),
+            ("max_recoveries", 0), ("rearm_hold_steps", 0), ("skill_timeout_steps", 0), ("still_min_command", 0),
             ("confirm_steps", 1), ("completion_steps", 1)) if not getattr(self, name) >= low]
         if self.alarm_unconfirmed_completion and not self.skill_timeout_steps:
             bad.append("alarm_unconfirmed_completion needs skill_timeout_steps > 0")
@@ -254,7 +259,8 @@ class Orchestrator:
             return
         self._since_resume += 1
         rearm_steps = self.graph.rearm_steps
-        if not alarm or (rearm_steps is not None and self._since_resume > rearm_steps):
+        held = self._since_resume <= self.graph.rearm_hold_steps
+        if not held and (not alarm or (rearm_steps is not None and self._since_resume > rearm_steps)):
             self._armed = True
         if alarm and self._armed:
             self._armed = False
